@@ -1,0 +1,35 @@
+# Two commands do all set-up on a fresh machine:
+#   make reproduce   the main job (creates .venv, installs, runs)
+#   make test        lint + the test suite (creates .venv, installs, runs)
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+OUT ?= results/reproduce
+ARGS ?=
+
+.PHONY: venv reproduce test lint bench clean
+
+$(VENV)/.installed: pyproject.toml requirements/constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade pip
+	$(PIP) install --quiet -c requirements/constraints.txt torch==2.13.0
+	$(PIP) install --quiet -c requirements/constraints.txt -e ".[dev]"
+	touch $@
+
+venv: $(VENV)/.installed
+
+reproduce: venv
+	$(VENV)/bin/physafe reproduce --out $(OUT) $(ARGS)
+
+lint: venv
+	$(VENV)/bin/ruff check physafe tests bench
+
+test: lint
+	$(PY) -m pytest -q -n 2 $(ARGS)
+
+bench: venv
+	$(PY) bench/bench_env.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,161 @@
+"""The Aero 2 pitch dynamics and their RK4 integrator, written once.
+
+The equations are written over *components* (theta, q, w0, w1) and a small array
+namespace (:class:`Ops`), so the same lines serve three kinds of number:
+
+* Python floats: the light path of the single Gymnasium environment (no array overhead);
+* NumPy arrays: SciPy checks and analysis;
+* PyTorch tensors: the batched environment and the differentiable safety lookahead.
+
+Model (Quanser 1-DoF pitch model with the nonlinear gravity term)::
+
+    theta'   = q
+    Jp q'    = Dt (F(w0) - F(w1)) - Dp q - Ksp sin(theta)
+    tau w_i' = K V_i - w_i,          V_i saturated to [-v_max, v_max]
+
+with F(w) = Kpp w (nominal) and an inelastic end stop at |theta| = theta_stop
+applied after every RK4 micro-step (theta is clamped and the outward rate removed).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from physafe.dynamics.params import Aero2Params
+
+CONTROL_DT = 0.1  # s, 10 Hz control (paper, Methodology)
+SUBSTEPS = 5  # RK4 micro-steps per control step (paper, Methodology)
+
+
+class Ops:
+    """The handful of array operations the model needs, for one kind of number."""
+
+    __slots__ = ("sin", "clip", "where", "abs", "stack")
+
+    def __init__(self, sin, clip, where, abs_, stack):
+        self.sin, self.clip, self.where, self.abs, self.stack = sin, clip, where, abs_, stack
+
+
+SCALAR_OPS = Ops(
+    math.sin,
+    lambda x, lo, hi: lo if x < lo else (hi if x > hi else x),
+    lambda c, a, b: a if c else b,
+    abs,
+    tuple,
+)
+NUMPY_OPS = Ops(np.sin, np.clip, np.where, np.abs, lambda xs: np.stack(xs, axis=-1))
+TORCH_OPS = Ops(
+    torch.sin, torch.clamp, torch.where, torch.abs, lambda xs: torch.stack(xs, dim=-1)
+)
+
+
+def ops_for(x: Any) -> Ops:
+    """The namespace matching ``x`` (tensor, ndarray or float)."""
+    if isinstance(x, torch.Tensor):
+        return TORCH_OPS
+    if isinstance(x, np.ndarray):
+        return NUMPY_OPS
+    return SCALAR_OPS
+
+
+def _thrust(w, p: Aero2Params, ops: Ops):
+    """Rotor thrust in N for rotor speed ``w`` in rad/s."""
+    force = p.kf * w * ops.abs(w) if p.thrust_quadratic else p.Kpp * w
+    if p.reverse_thrust_ratio != 1.0:
+        force = ops.where(w < 0, p.reverse_thrust_ratio * force, force)
+    return force
+
+
+def _derivatives(theta, q, w0, w1, v0, v1, p: Aero2Params, ops: Ops):
+    """Time derivatives of the four state components; voltages already saturated."""
+    torque = p.Dt * (_thrust(w0, p, ops) - _thrust(w1, p, ops))
+    dq = (torque - p.Dp * q - p.Ksp * ops.sin(theta)) / p.Jp
+    dw0 = (p.K * v0 - w0) / p.tau
+    dw1 = (p.K * v1 - w1) / p.tau
+    return q, dq, dw0, dw1
+
+
+def _end_stop(theta, q, p: Aero2Params, ops: Ops):
+    """Inelastic mechanical stop: clamp theta, drop the rate that points outward."""
+    stop = p.theta_stop
+    outward = ((theta >= stop) & (q > 0)) | ((theta <= -stop) & (q < 0))
+    return ops.clip(theta, -stop, stop), ops.where(outward, q * 0.0, q)
+
+
+def rk4_components(
+    state: tuple,
+    voltages: tuple,
+    p: Aero2Params,
+    dt: float = CONTROL_DT,
+    substeps: int = SUBSTEPS,
+    ops: Ops | None = None,
+) -> tuple:
+    """Advance ``(theta, q, w0, w1)`` by ``dt`` seconds with zero-order-hold ``(V0, V1)``.
+
+    Components may be floats, arrays or tensors of one common shape. Returns the new
+    4-tuple. This is the single integrator behind every user of the physics.
+    """
+    if ops is None:
+        ops = ops_for(state[0])
+    v0 = ops.clip(voltages[0], -p.v_max, p.v_max)
+    v1 = ops.clip(voltages[1], -p.v_max, p.v_max)
+    h = dt / substeps
+    half, sixth = 0.5 * h, h / 6.0
+    th, q, w0, w1 = state
+    for _ in range(substeps):
+        a = _derivatives(th, q, w0, w1, v0, v1, p, ops)
+        b = _derivatives(
+            th + half * a[0], q + half * a[1], w0 + half * a[2], w1 + half * a[3],
+            v0, v1, p, ops,
+        )
+        c = _derivatives(
+            th + half * b[0], q + half * b[1], w0 + half * b[2], w1 + half * b[3],
+            v0, v1, p, ops,
+        )
+        d = _derivatives(
+            th + h * c[0], q + h * c[1], w0 + h * c[2], w1 + h * c[3], v0, v1, p, ops
+        )
+        th = th + sixth * (a[0] + 2.0 * (b[0] + c[0]) + d[0])
+        q = q + sixth * (a[1] + 2.0 * (b[1] + c[1]) + d[1])
+        w0 = w0 + sixth * (a[2] + 2.0 * (b[2] + c[2]) + d[2])
+        w1 = w1 + sixth * (a[3] + 2.0 * (b[3] + c[3]) + d[3])
+        th, q = _end_stop(th, q, p, ops)
+    return th, q, w0, w1
+
+
+def f(x, u, p: Aero2Params | None = None):
+    """Continuous-time dynamics x' = f(x, u).
+
+    x: (..., 4) [theta rad, theta_dot rad/s, omega0 rad/s, omega1 rad/s];
+    u: (..., 2) motor voltages in V (saturated to +/-v_max). Returns (..., 4).
+    The end stop is a constraint on the state and is applied by the integrator.
+    """
+    p = p or Aero2Params()
+    ops = ops_for(x)
+    v0 = ops.clip(u[..., 0], -p.v_max, p.v_max)
+    v1 = ops.clip(u[..., 1], -p.v_max, p.v_max)
+    return ops.stack(
+        _derivatives(x[..., 0], x[..., 1], x[..., 2], x[..., 3], v0, v1, p, ops)
+    )
+
+
+def rk4_step(x, u, p: Aero2Params | None = None, dt: float = CONTROL_DT,
+             substeps: int = SUBSTEPS):
+    """One control step of RK4 for arrays or tensors.
+
+    x: (..., 4), u: (..., 2) volts, held constant over ``dt``. Returns (..., 4).
+    Differentiable when given tensors that require grad.
+    """
+    if not dt > 0:
+        raise ValueError(f"dt = {dt!r}: must be > 0 seconds")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps = {substeps!r}: must be an integer >= 1")
+    p = p or Aero2Params()
+    ops = ops_for(x)
+    state = (x[..., 0], x[..., 1], x[..., 2], x[..., 3])
+    out = rk4_components(state, (u[..., 0], u[..., 1]), p, dt, int(substeps), ops)
+    return ops.stack(out)

@@ -1,0 +1,1 @@
+"""Experiments: configs, training and evaluation runs, multi-seed reproduction, reports."""
