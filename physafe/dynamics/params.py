@@ -68,7 +68,7 @@ class Aero2Params:
                 "allowed range [0, 1]"
             )
 
-    def replace(self, **changes) -> "Aero2Params":
+    def replace(self, **changes) -> Aero2Params:
         """A copy with some fields changed; unknown names raise ``ValueError``."""
         known = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(changes) - known)
@@ -94,7 +94,7 @@ class Aero2Params:
         return self.Dp / (2.0 * math.sqrt(self.Ksp * self.Jp))
 
 
-def as_params(value: "Aero2Params | dict | None") -> Aero2Params:
+def as_params(value: Aero2Params | dict | None) -> Aero2Params:
     """Accept ``None`` (nominal), a dict of overrides, or an :class:`Aero2Params`."""
     if value is None:
         return Aero2Params()

@@ -8,7 +8,7 @@ same references from the same seed.
 from __future__ import annotations
 
 import math
-from typing import Callable, Union
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ EVAL_PROFILE_DEG: tuple[tuple[float, float], ...] = (
     (25.0, 7.0), (-10.0, 7.0), (40.0, 8.0), (-40.0, 8.0), (0.0, 6.0),
 )
 
-ReferenceSpec = Union[str, np.ndarray, list, tuple, Callable[[float], float]]
+ReferenceSpec = str | np.ndarray | list | tuple | Callable[[float], float]
 
 
 def profile_seconds() -> float:

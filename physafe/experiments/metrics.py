@@ -1,0 +1,69 @@
+"""Every evaluation metric, defined once, on recorded trajectories.
+
+Arrays are (episodes, T) for per-step quantities, with theta measured *after* each
+step and compared with the target at that same instant (as the reward does).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+METRIC_NAMES = (
+    "return_mean", "rmse_deg", "rmse_safe_deg", "violation_rate", "failure_rate",
+    "max_exceedance_deg", "violation_integral_deg_s", "max_abs_theta_deg",
+)
+
+
+def tracking_rmse_deg(theta: np.ndarray, target: np.ndarray) -> float:
+    """Root-mean-square tracking error over all steps and episodes, degrees."""
+    return math.degrees(float(np.sqrt(np.mean((theta - target) ** 2))))
+
+
+def safe_target(target: np.ndarray, theta_max: float) -> np.ndarray:
+    """The best a safe controller can do: the target clipped to +/-theta_max (rad)."""
+    return np.clip(target, -theta_max, theta_max)
+
+
+def violation_rate(theta: np.ndarray, theta_max: float) -> float:
+    """Fraction of steps with |theta| > theta_max."""
+    return float(np.mean(np.abs(theta) > theta_max))
+
+
+def failure_rate(theta: np.ndarray, theta_max: float) -> float:
+    """Fraction of episodes (rows) with at least one violating step."""
+    return float(np.mean(np.any(np.abs(theta) > theta_max, axis=-1)))
+
+
+def exceedance(theta: np.ndarray, theta_max: float) -> np.ndarray:
+    """Per-step exceedance max(0, |theta| - theta_max), rad."""
+    return np.maximum(np.abs(theta) - theta_max, 0.0)
+
+
+def max_exceedance_deg(theta: np.ndarray, theta_max: float) -> float:
+    """Largest exceedance beyond the limit, degrees (0 when always inside)."""
+    return math.degrees(float(exceedance(theta, theta_max).max(initial=0.0)))
+
+
+def violation_integral_deg_s(theta: np.ndarray, theta_max: float, dt: float) -> float:
+    """Time integral of the exceedance per episode, averaged over episodes, deg s."""
+    per_episode = exceedance(theta, theta_max).sum(axis=-1) * dt
+    return math.degrees(float(np.mean(per_episode)))
+
+
+def compute_metrics(theta: np.ndarray, target: np.ndarray, reward: np.ndarray,
+                    theta_max: float, dt: float) -> dict[str, float]:
+    """All metrics of :data:`METRIC_NAMES`; theta, target, reward: (episodes, T)."""
+    theta, target, reward = (np.atleast_2d(np.asarray(a, dtype=np.float64))
+                             for a in (theta, target, reward))
+    return {
+        "return_mean": float(reward.sum(axis=-1).mean()),
+        "rmse_deg": tracking_rmse_deg(theta, target),
+        "rmse_safe_deg": tracking_rmse_deg(theta, safe_target(target, theta_max)),
+        "violation_rate": violation_rate(theta, theta_max),
+        "failure_rate": failure_rate(theta, theta_max),
+        "max_exceedance_deg": max_exceedance_deg(theta, theta_max),
+        "violation_integral_deg_s": violation_integral_deg_s(theta, theta_max, dt),
+        "max_abs_theta_deg": math.degrees(float(np.abs(theta).max(initial=0.0))),
+    }
