@@ -1,0 +1,13 @@
+# Naive Baseline (paper: lambda = 0).
+#
+# Plain PPO: the physics-informed safety penalty is switched off, so the policy is trained
+# on the tracking reward alone. The task is the paper's: safety limit theta_max = 30 deg,
+# step targets up to +/-40 deg (beyond the limit), lookahead horizon H = 3 (unused at
+# lambda = 0, kept so the three configurations differ only in lambda).
+#
+# Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
+# plus the safety block; everything else is the default.
+name: naive
+safety:
+  lam: 0.0      # lambda: penalty weight
+  horizon: 3    # H: lookahead control steps

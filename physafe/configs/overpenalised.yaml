@@ -1,0 +1,13 @@
+# PINN Over-penalised (paper: lambda = 1000).
+#
+# PPO with the physics-informed safety penalty weighted so heavily that the policy
+# sacrifices tracking to stay away from the limit. The task is the paper's: safety limit
+# theta_max = 30 deg, step targets up to +/-40 deg (beyond the limit), lookahead horizon
+# H = 3.
+#
+# Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
+# plus the safety block; everything else is the default.
+name: overpenalised
+safety:
+  lam: 1000.0   # lambda: penalty weight
+  horizon: 3    # H: lookahead control steps

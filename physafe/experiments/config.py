@@ -1,0 +1,553 @@
+"""Typed configuration of a training run: defaults, YAML files and ``--set`` overrides.
+
+A run is one :class:`TrainConfig` with three sections (``task``, ``ppo``, ``safety``).
+Every field's range or allowed choices live once, in its ``dataclasses.field`` metadata,
+and one generic validator enforces them whenever a config is constructed, so a
+:class:`TrainConfig` that exists is valid. Errors are :class:`ConfigError` and name the
+full dotted key (``ppo.learning_rate``) and what is allowed.
+
+Precedence: defaults < YAML file (may set only some keys) < ``--set key=value`` items.
+The paper's three configurations ship in :data:`CONFIG_DIR` (``naive``, ``balanced``,
+``overpenalised``; see :func:`builtin_config_path`).
+
+Metadata keys understood by the validator (numbers; for tuples they apply to each item):
+``min``/``max`` (inclusive), ``min_open``/``max_open`` (make that bound exclusive),
+``choices`` (tuple of allowed values), ``min_len`` (strings and tuples).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+import re
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import yaml
+
+from physafe.dynamics import SUBSTEPS, Aero2Params
+from physafe.envs.reference import REFERENCE_KINDS
+from physafe.envs.task import INITIAL_STATES, make_task
+from physafe.experiments.io import atomic_write_text
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    """An invalid configuration: unknown key, wrong type or value out of range."""
+
+
+def _f(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING, **meta):
+    """A dataclass field with validation metadata (see the module docstring)."""
+    if factory is not dataclasses.MISSING:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+class _Section:
+    """Base of the config dataclasses: validates and normalises fields on construction."""
+
+    _prefix: ClassVar[str] = ""  # dotted prefix of this section's keys in messages
+
+    def __post_init__(self) -> None:
+        hints = _type_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            key = self._prefix + f.name
+            if f.metadata.get("aero2_params"):
+                value = _coerce_params(key, getattr(self, f.name))
+            else:
+                value = _coerce(key, getattr(self, f.name), hints[f.name])
+                _check_meta(key, value, f.metadata)
+            object.__setattr__(self, f.name, value)
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks of the section (after every field is valid)."""
+
+
+@dataclass(frozen=True)
+class TaskConfig(_Section):
+    """The tracking task (see :class:`physafe.envs.task.Aero2Task`)."""
+
+    _prefix: ClassVar[str] = "task."
+
+    theta_max_deg: float = _f(30.0, min=0, min_open=True)  # safety limit on |pitch|, deg
+    target_max_deg: float = _f(40.0, min=0)  # largest |target| the reference draws, deg
+    episode_seconds: float | None = _f(None, min=0, min_open=True)  # None: 30 s / ref's own
+    reference: str = _f("steps", choices=REFERENCE_KINDS)  # kind of target trajectory
+    preview: int = _f(5, min=0)  # future targets r_{t+1..t+preview} in the observation
+    hold_seconds: tuple[float, float] = _f((3.0, 8.0), min=0, min_open=True)  # hold min/max, s
+    transition_seconds: float = _f(2.0, min=0)  # S-curve length between targets, s (0: step)
+    effort_weight: float = _f(0.01, min=0)  # reward weight on mean(action**2), -
+    initial_state: str = _f("rest", choices=INITIAL_STATES)  # rest, or random theta/rate
+    params: dict[str, float] = _f(factory=dict, aero2_params=True)  # Aero2Params overrides
+
+    def _check(self) -> None:
+        try:
+            make_task(**to_task_kwargs(self))
+        except ValueError as exc:  # ranges that depend on others, e.g. the end stop
+            msg = str(exc)
+            named = msg.split(" ", 1)[0] in {f.name for f in dataclasses.fields(self)}
+            raise ConfigError(f"task.{msg}" if named else f"task: {msg}") from None
+
+
+@dataclass(frozen=True)
+class PPOConfig(_Section):
+    """PPO hyper-parameters (CleanRL-style continuous-action PPO)."""
+
+    _prefix: ClassVar[str] = "ppo."
+
+    num_envs: int = _f(64, min=1)  # parallel environments
+    num_steps: int = _f(64, min=1)  # rollout length per env per update, control steps
+    learning_rate: float = _f(3e-4, min=0, min_open=True)  # Adam step size (initial)
+    anneal_lr: bool = _f(True)  # decay the learning rate linearly to 0 over the run
+    gamma: float = _f(0.99, min=0, max=1)  # discount factor per control step
+    gae_lambda: float = _f(0.95, min=0, max=1)  # GAE lambda
+    num_minibatches: int = _f(8, min=1)  # minibatches per epoch
+    update_epochs: int = _f(5, min=1)  # passes over each rollout
+    clip_coef: float = _f(0.2, min=0, min_open=True)  # PPO ratio clip epsilon
+    clip_vloss: bool = _f(False)  # clip the value loss as well
+    ent_coef: float = _f(0.0, min=0)  # entropy bonus weight
+    vf_coef: float = _f(0.5, min=0)  # value loss weight
+    max_grad_norm: float = _f(0.5, min=0, min_open=True)  # global gradient-norm clip
+    target_kl: float | None = _f(None, min=0, min_open=True)  # early-stop KL; None: never
+    norm_adv: bool = _f(True)  # normalise advantages per minibatch
+    hidden_sizes: tuple[int, ...] = _f((64, 64), min=1, min_len=1)  # MLP layer widths
+    activation: str = _f("tanh", choices=("tanh", "relu"))  # MLP nonlinearity
+    init_log_std: float = _f(-0.5)  # initial log std of the Gaussian policy (action units)
+    normalize_obs: bool = _f(False)  # running mean/std normalisation of observations
+
+
+@dataclass(frozen=True)
+class SafetyConfig(_Section):
+    """The physics-informed safety penalty (lambda * predicted violation over H steps)."""
+
+    _prefix: ClassVar[str] = "safety."
+
+    lam: float = _f(0.0, min=0)  # the paper's lambda, penalty weight (0: plain PPO)
+    horizon: int = _f(3, min=1)  # H, lookahead control steps through the model
+    theta_max_deg: float | None = _f(None, min=0, min_open=True)  # limit, deg; None: task's
+    substeps: int | None = _f(None, min=1)  # RK4 substeps per step; None: the env's (5)
+    action_mode: str = _f("sample", choices=("sample", "mean"))  # policy action in lookahead
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Section):
+    """One training run."""
+
+    _prefix: ClassVar[str] = ""
+
+    name: str = _f("run", min_len=1)  # label of the run (used in output names)
+    seed: int = _f(0, min=0)  # seed of torch, NumPy and the environments
+    total_steps: int = _f(2_000_000, min=1)  # environment steps over the run (all envs)
+    env: str | None = _f(None, min_len=1)  # Gymnasium id; None: physafe's batched Aero 2
+    device: str = _f("cpu", min_len=1)  # torch device, e.g. "cpu", "cuda", "cuda:0"
+    torch_threads: int = _f(1, min=1)  # torch.set_num_threads
+    checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
+    task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
+    ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
+    safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty
+
+    def _check(self) -> None:
+        ppo = self.ppo
+        if self.batch_size < ppo.num_minibatches:
+            raise ConfigError(
+                f"ppo.num_minibatches = {ppo.num_minibatches}: exceeds the batch "
+                f"ppo.num_envs * ppo.num_steps = {self.batch_size}; allowed range "
+                f"[1, {self.batch_size}]")
+
+    # --- derived quantities ---
+    @property
+    def batch_size(self) -> int:
+        """Transitions per update, num_envs * num_steps."""
+        return self.ppo.num_envs * self.ppo.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        """Transitions per minibatch, batch_size // num_minibatches."""
+        return self.batch_size // self.ppo.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        """PPO updates in the run, max(1, total_steps // batch_size)."""
+        return max(1, self.total_steps // self.batch_size)
+
+    @property
+    def safety_theta_max_deg(self) -> float:
+        """The limit the safety penalty uses, deg (safety's, else the task's)."""
+        s = self.safety.theta_max_deg
+        return self.task.theta_max_deg if s is None else s
+
+    @property
+    def safety_substeps(self) -> int:
+        """RK4 substeps of the safety lookahead (safety's, else the environment's)."""
+        return SUBSTEPS if self.safety.substeps is None else self.safety.substeps
+
+
+# --------------------------------------------------------------------------- validation
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _type_hints(cls: type) -> dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _type_name(tp: Any) -> str:
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp).replace("typing.", "")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """``value`` as type ``tp`` (int -> float, list -> tuple, integral float -> int)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None:
+            if type(None) in args:
+                return None
+            raise ConfigError(f"{key} = None: expected {_type_name(tp)}")
+        (inner,) = [a for a in args if a is not type(None)]
+        return _coerce(key, value, inner)
+    if value is None:
+        raise ConfigError(f"{key} = None: expected {_type_name(tp)} (None is not allowed)")
+    if tp is float:
+        if not _is_number(value):
+            raise ConfigError(f"{key} = {value!r}: expected a number (float), "
+                              f"got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} = {value!r}: must be finite")
+        return float(value)
+    if tp is int:
+        if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+            return int(value)
+        if not _is_number(value) or isinstance(value, float):
+            raise ConfigError(f"{key} = {value!r}: expected an integer, "
+                              f"got {type(value).__name__}")
+        return int(value)
+    if tp in (bool, str):
+        if not isinstance(value, tp):
+            raise ConfigError(f"{key} = {value!r}: expected {tp.__name__}, "
+                              f"got {type(value).__name__}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} = {value!r}: expected a list ({_type_name(tp)}), "
+                              f"got {type(value).__name__}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            item_types = [args[0]] * len(value)
+        else:
+            if len(value) != len(args):
+                raise ConfigError(f"{key} = {list(value)!r}: expected a list of "
+                                  f"{len(args)} items, got {len(value)}")
+            item_types = list(args)
+        return tuple(_coerce(f"{key}[{i}]", v, t)
+                     for i, (v, t) in enumerate(zip(value, item_types)))
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} = {value!r}: expected a mapping, "
+                              f"got {type(value).__name__}")
+        key_type, value_type = typing.get_args(tp)
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, key_type):
+                raise ConfigError(f"{key}: key {k!r} must be {key_type.__name__}")
+            out[k] = _coerce(f"{key}.{k}", v, value_type)
+        return out
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, Mapping):
+            return _build(tp, value, f"{key}.")
+        if not isinstance(value, tp):
+            raise ConfigError(f"{key}: expected a mapping (or {tp.__name__}), "
+                              f"got {type(value).__name__}")
+        return value
+    raise TypeError(f"{key}: unsupported config type {tp!r}")  # a bug in this module
+
+
+def _range_text(meta: Mapping[str, Any]) -> str:
+    lo, hi = meta.get("min", -math.inf), meta.get("max", math.inf)
+    left = "(" if meta.get("min_open") or lo == -math.inf else "["
+    right = ")" if meta.get("max_open") or hi == math.inf else "]"
+    return f"{left}{lo}, {hi}{right}"
+
+
+def _in_range(value: float, meta: Mapping[str, Any]) -> bool:
+    lo, hi = meta.get("min", -math.inf), meta.get("max", math.inf)
+    above = value > lo if meta.get("min_open") else value >= lo
+    below = value < hi if meta.get("max_open") else value <= hi
+    return above and below
+
+
+def _check_meta(key: str, value: Any, meta: Mapping[str, Any]) -> None:
+    """Enforce a field's metadata (range, choices, length) on its coerced value."""
+    if value is None:
+        return
+    shown = list(value) if isinstance(value, tuple) else value
+    if "min_len" in meta and isinstance(value, (str, tuple)) and len(value) < meta["min_len"]:
+        raise ConfigError(f"{key} = {shown!r}: needs at least {meta['min_len']} "
+                          f"{'character' if isinstance(value, str) else 'item'}(s)")
+    if "choices" in meta and value not in meta["choices"]:
+        allowed = ", ".join(repr(c) for c in meta["choices"])
+        raise ConfigError(f"{key} = {value!r}: allowed choices {allowed}")
+    if "min" in meta or "max" in meta:
+        items = value if isinstance(value, tuple) else (value,)
+        for item in items:
+            if _is_number(item) and not _in_range(item, meta):
+                each = "each item: " if isinstance(value, tuple) else ""
+                raise ConfigError(f"{key} = {shown!r}: {each}allowed range "
+                                  f"{_range_text(meta)}")
+
+
+def _coerce_params(key: str, params: Any) -> dict[str, Any]:
+    """Aero2Params overrides: known names, numbers (true/false for flags), valid values."""
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"{key} = {params!r}: expected a mapping of Aero2Params fields, "
+                          f"got {type(params).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(Aero2Params)}
+    unknown = [str(k) for k in params if k not in fields]
+    if unknown:
+        hints = [m for u in unknown for m in difflib.get_close_matches(u, fields, n=1)]
+        hint = f" (did you mean {', '.join(repr(h) for h in hints)}?)" if hints else ""
+        raise ConfigError(f"{key}: unknown Aero2Params field(s) {unknown}{hint}; "
+                          f"allowed: {', '.join(fields)}")
+    out = {}
+    for name, value in params.items():
+        flag = isinstance(fields[name].default, bool)
+        out[name] = _coerce(f"{key}.{name}", value, bool if flag else float)
+    try:
+        Aero2Params().replace(**out)
+    except ValueError as exc:
+        raise ConfigError(f"{key}: {exc}") from None
+    return out
+
+
+# --------------------------------------------------------------------------- dict <-> config
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if isinstance(data, cls):
+        return data
+    if not isinstance(data, Mapping):
+        where = prefix.rstrip(".") or "config"
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k in data:
+        if not isinstance(k, str) or k not in fields:
+            full = f"{prefix}{k}"
+            close = difflib.get_close_matches(str(k), fields, n=1)
+            hint = f" (did you mean '{prefix}{close[0]}'?)" if close else ""
+            raise ConfigError(f"unknown config key '{full}'{hint}; allowed keys"
+                              f"{' in ' + repr(prefix.rstrip('.')) if prefix else ''}: "
+                              f"{', '.join(fields)}")
+    hints = _type_hints(cls)
+    kwargs = {}
+    for k, v in data.items():
+        tp = hints[k]
+        kwargs[k] = _build(tp, v, f"{prefix}{k}.") if dataclasses.is_dataclass(tp) else v
+    return cls(**kwargs)
+
+
+def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
+    """A validated :class:`TrainConfig` from nested dicts; missing keys take defaults.
+
+    Raises :class:`ConfigError` on unknown keys, wrong types or out-of-range values.
+    """
+    return _build(TrainConfig, d, "")
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """Plain nested dicts/lists/scalars (YAML- and JSON-safe); inverse of config_from_dict."""
+    return _plain(cfg)
+
+
+def to_task_kwargs(task: TaskConfig) -> dict[str, Any]:
+    """Keyword options for :func:`physafe.envs.task.make_task` (``params`` as a dict)."""
+    kwargs = {f.name: getattr(task, f.name) for f in dataclasses.fields(task)}
+    kwargs["params"] = dict(task.params)
+    return kwargs
+
+
+# --------------------------------------------------------------------------- YAML
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader with YAML 1.2 floats (``1e-3``, ``2e6``) and duplicate keys refused."""
+
+
+_FLOAT_TAG = "tag:yaml.org,2002:float"
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag != _FLOAT_TAG]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_Loader.add_implicit_resolver(
+    _FLOAT_TAG,
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                  |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                  |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                  |[-+]?\.(?:inf|Inf|INF)
+                  |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."),
+)
+
+
+def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def yaml_load(text: str) -> Any:
+    """Parse YAML as config files are parsed (safe; ``1e-3`` is a float)."""
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+
+
+def _deep_merge(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in update.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """A copy of ``d`` with ``key=value`` items applied (command-line ``--set``).
+
+    Keys are dotted (``ppo.learning_rate``); values are YAML (``1e-3``, ``true``, ``null``,
+    ``[64, 64]``); a mapping value is merged into a mapping. Unknown keys are left for
+    validation to report; an item without ``=`` raises :class:`ConfigError`.
+    """
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    out = copy.deepcopy(dict(d))
+    for item in overrides:
+        key, sep, text = str(item).partition("=")
+        key = key.strip()
+        parts = key.split(".")
+        if not sep or not key or any(not p for p in parts):
+            raise ConfigError(f"override {item!r}: expected key=value with a dotted key, "
+                              "e.g. ppo.learning_rate=1e-3")
+        try:
+            value = yaml_load(text) if text.strip() else None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"override {item!r}: value is not valid YAML ({exc})") from None
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"override {item!r}: '{'.'.join(parts[:i + 1])}' is not a "
+                                  "section")
+            node = child
+        leaf = parts[-1]
+        if isinstance(value, Mapping) and isinstance(node.get(leaf), dict):
+            node[leaf] = _deep_merge(node[leaf], value)
+        else:
+            node[leaf] = value
+    return out
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The mapping in a YAML config file (not validated); an empty file is ``{}``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config file ({exc})") from None
+    try:
+        data = yaml_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: invalid YAML ({exc})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must be a mapping of keys, got "
+                          f"{type(data).__name__}")
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> TrainConfig:
+    """Defaults, deep-merged with the YAML file at ``path`` (if any), then ``overrides``.
+
+    Raises :class:`ConfigError`; an error in the file is prefixed with its path.
+    """
+    base = config_to_dict(TrainConfig())
+    from_file = base if path is None else _deep_merge(base, read_config_file(path))
+    overrides = list(overrides) if not isinstance(overrides, str) else [overrides]
+    merged = apply_overrides(from_file, overrides)
+    try:
+        return config_from_dict(merged)
+    except ConfigError as exc:
+        if path is not None:
+            try:
+                config_from_dict(from_file)
+            except ConfigError as file_exc:
+                raise ConfigError(f"{path}: {file_exc}") from None
+        if overrides:
+            raise ConfigError(f"--set {' '.join(overrides)}: {exc}") from None
+        raise
+
+
+def config_to_yaml(cfg: TrainConfig) -> str:
+    """The full config as YAML text (loads back to an equal config)."""
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False, default_flow_style=None)
+
+
+def save_config(cfg: TrainConfig, path: str | Path) -> Path:
+    """Write the full config as YAML, atomically; returns the path."""
+    return atomic_write_text(path, config_to_yaml(cfg))
+
+
+def builtin_config_names() -> list[str]:
+    """Names of the configurations shipped in :data:`CONFIG_DIR`."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def builtin_config_path(name: str) -> Path:
+    """Path of a shipped configuration (``"balanced"`` or ``"balanced.yaml"``)."""
+    stem = name[:-5] if name.endswith(".yaml") else name
+    path = CONFIG_DIR / f"{stem}.yaml"
+    if "/" in stem or "\\" in stem or not path.is_file():
+        raise ConfigError(f"no built-in config {name!r}; available: "
+                          f"{', '.join(builtin_config_names())}")
+    return path
+
+
+__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "TrainConfig",
+           "config_from_dict", "config_to_dict", "apply_overrides", "load_config",
+           "save_config", "config_to_yaml", "read_config_file", "yaml_load",
+           "to_task_kwargs", "CONFIG_DIR", "builtin_config_path", "builtin_config_names"]
