@@ -11,3 +11,10 @@ if _ENV_ID not in _gym.registry:
         entry_point="physafe.envs.aero2:Aero2TrackingEnv",
         vector_entry_point="physafe.envs.batched:Aero2VectorEnv",
     )
+
+
+def load_policy(run_dir, deterministic: bool = True):
+    """The trained policy of a run directory as a callable obs -> action."""
+    from physafe.experiments.policy import load_policy as _load
+
+    return _load(run_dir, deterministic)

@@ -1,4 +1,4 @@
-"""Command-line interface: thin; parses arguments and calls :mod:`physafe.experiments`."""
+"""physafe command line: train, evaluate, reproduce, demo. Thin: parses and delegates."""
 
 from __future__ import annotations
 
@@ -13,21 +13,75 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from physafe.experiments.config import builtin_config_path, load_config
+    from physafe.experiments.train import TrainingDiverged, train
+
+    path = args.config
+    if path is not None and not path.endswith((".yaml", ".yml")):
+        path = builtin_config_path(path)
+    overrides = list(args.set or [])
+    if args.env is not None:
+        overrides.append(f"env={args.env}")
+    cfg = load_config(path, overrides)
+    try:
+        row = train(cfg, args.out, progress=not args.no_progress)
+    except TrainingDiverged as err:
+        print(f"physafe train: {err}", file=sys.stderr)
+        return 3
+    print(f"finished {args.out}: update {row.get('update')}, "
+          f"return {row.get('episode_return_mean', float('nan')):.2f}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from physafe.experiments.evaluate_run import evaluate_target, format_table
+
+    result = evaluate_target(args.target, reference=args.reference, episodes=args.episodes,
+                             out=args.out)
+    print(f"{args.target} on {result['reference']} ({result['episodes']} episodes)")
+    print(format_table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="physafe", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+
     demo = sub.add_parser("demo", help="simulate the open-loop plant and plot its response")
     demo.add_argument("--out", default="results/demo")
     demo.set_defaults(func=_demo)
-    reproduce = sub.add_parser("reproduce", help="the main job (for now: the plant demo)")
-    reproduce.add_argument("--out", default="results/reproduce")
-    reproduce.set_defaults(func=_demo)
+
+    tr = sub.add_parser("train", help="train one run (resumes if DIR holds a checkpoint)")
+    tr.add_argument("--config", help="YAML file, or a built-in name: naive, balanced, "
+                                     "overpenalised")
+    tr.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config key (repeatable), e.g. --set safety.lam=150")
+    tr.add_argument("--env", help="train on a Gymnasium id instead of the Aero 2")
+    tr.add_argument("--out", required=True, help="run directory")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_train)
+
+    ev = sub.add_parser("evaluate", help="evaluate a run directory or a controller (mpc, lqi)")
+    ev.add_argument("target", help="run directory, or a controller name")
+    ev.add_argument("--episodes", type=int, default=10, help="random-step episodes")
+    ev.add_argument("--reference", default="profile", choices=("steps", "scurve", "profile"))
+    ev.add_argument("--out", help="directory for eval.json (default: the run directory)")
+    ev.set_defaults(func=_evaluate)
+
+    rep = sub.add_parser("reproduce", help="the main job (for now: the plant demo)")
+    rep.add_argument("--out", default="results/reproduce")
+    rep.set_defaults(func=_demo)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"physafe {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

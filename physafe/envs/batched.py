@@ -73,6 +73,17 @@ class BatchedAero2Env:
         idx = self._t[:, None] + self._window_offsets
         return observe(self._x, self._ref.gather(1, idx), self.scale)
 
+    # --- checkpointing: everything needed to continue bit-for-bit ---
+    def state_dict(self) -> dict:
+        return {"x": self._x.clone(), "ref": self._ref.clone(), "t": self._t.clone(),
+                "return": self._return.clone(), "cost": self._cost.clone(),
+                "generator": self._generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._x, self._ref, self._t = state["x"].clone(), state["ref"].clone(), state["t"].clone()
+        self._return, self._cost = state["return"].clone(), state["cost"].clone()
+        self._generator.set_state(state["generator"])
+
     # --- API ---
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Reset every environment; returns (N, obs_dim) observations."""

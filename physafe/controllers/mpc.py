@@ -1,0 +1,335 @@
+"""Nonlinear MPC with hard pitch constraints (CasADi + IPOPT) on the simulator's own model.
+
+The prediction model is not retyped: :func:`discrete_step_function` passes CasADi symbols
+through :func:`physafe.dynamics.model.rk4_components` (the integrator every environment
+uses) with a CasADi :class:`~physafe.dynamics.model.Ops` namespace, with the task's ``dt``,
+``substeps`` and parameters. On the nominal plant its predictions are the simulator's steps.
+
+Optimal control problem, solved every control step for each environment (row) separately,
+by multiple shooting over ``N = horizon`` steps from the measured state x_0::
+
+    min   sum_{k=1..N}  q_theta (theta_k - r_k)^2 + q_rate thetadot_k^2
+        + sum_{k=0..N-1} r_voltage |a_k|^2 + r_delta |a_k - a_{k-1}|^2
+    s.t.  x_{k+1} = F(x_k, v_max a_k),   a_k in [-1, 1]^2,
+          |theta_k| <= theta_max - margin           (k = 1..N, hard)
+
+``a = V / v_max`` is the normalised action the environment takes; ``a_{-1}`` is the action
+applied at the previous step. ``r_k`` is the target k steps ahead: the window handed to
+:meth:`MPCController.act` (r_t .. r_{t+preview}) gives r_1..r_preview, and the last entry
+is held beyond it. Targets are the raw task targets (they may lie beyond the limit): the
+constraint, not the cost, keeps the pitch inside, so for a 40 deg target the pitch settles
+on the constraint at 30 deg minus the margin. The margin (default 0.05 deg) absorbs the
+solver's tolerance so that riding the constraint is not counted as a violation.
+
+Soft fallback: when the hard problem fails (it is infeasible, e.g. the state is already
+beyond the limit or moving outward too fast to be stopped, or IPOPT does not converge), the
+same problem is solved with slacks s_k >= 0, |theta_k| <= theta_max - margin + s_k, and
+the penalty ``soft_l1 sum s_k + soft_l2 sum s_k^2`` (exact L1 penalty: with a large
+``soft_l1`` the soft solution equals the hard one whenever the hard one exists). If the
+current state is already outside, the hard problem is skipped. If even the soft solve
+fails, the first action of the shifted previous plan (or the soft iterate, whichever is
+finite) is applied; every returned action is finite and inside [-1, 1].
+
+Warm start: each row keeps its previous solution; the next solve starts from it shifted by
+one step (last action and state repeated). Weights (defaults, SI units: rad, rad/s,
+normalised actions):
+
+* ``q_theta = 100``: 10 deg of error costs 3 per step, so tracking dominates;
+* ``q_rate = 1``: damps the (very lightly damped, zeta = 0.024) pendulum;
+* ``r_voltage = 0.01``: small, only keeps the common-mode voltage (which does not move the
+  pitch) at zero; it biases a held 20 deg by about 0.001 deg;
+* ``r_delta = 0.05``: smooths the commands (chattering between the voltage bounds).
+
+Horizon default 15 steps (1.5 s): from 68 deg/s the bar needs about 0.7 s of full reverse
+voltage to stop, so the horizon must contain the whole braking manoeuvre plus settling.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from physafe.controllers._checks import check_float, check_int
+from physafe.dynamics import Aero2Params, as_params
+from physafe.dynamics.model import Ops, rk4_components
+from physafe.envs.task import Aero2Task, make_task
+
+try:  # CasADi is an optional dependency (extra "control")
+    import casadi
+except ImportError:  # pragma: no cover - exercised only without casadi
+    casadi = None
+
+
+def _require_casadi() -> None:
+    if casadi is None:
+        raise ImportError("the MPC controller needs CasADi: pip install 'physafe[control]' "
+                          "(or pip install casadi)")
+
+
+def casadi_ops() -> Ops:
+    """The model's array namespace for CasADi SX/MX expressions."""
+    _require_casadi()
+    return Ops(
+        sin=casadi.sin,
+        clip=lambda x, lo, hi: casadi.fmin(casadi.fmax(x, lo), hi),
+        where=casadi.if_else,
+        abs_=casadi.fabs,
+        stack=lambda xs: casadi.vertcat(*xs),
+    )
+
+
+@contextlib.contextmanager
+def _logical_operators(cls):
+    """Give CasADi's symbolic class ``&`` and ``|`` while the model graph is being built.
+
+    The model's end stop combines comparisons with ``&``/``|`` directly (not through
+    :class:`Ops`), and CasADi's SX/MX define neither operator; here they map to
+    ``casadi.logic_and``/``logic_or`` and are removed again on exit. (If the model ever
+    takes its logical operations from ``Ops``, this shim can go.)
+    """
+    names = ("__and__", "__or__")
+    saved = {name: cls.__dict__.get(name) for name in names}
+    cls.__and__ = lambda a, b: casadi.logic_and(a, b)
+    cls.__or__ = lambda a, b: casadi.logic_or(a, b)
+    try:
+        yield
+    finally:
+        for name, old in saved.items():
+            if old is None:
+                delattr(cls, name)
+            else:
+                setattr(cls, name, old)
+
+
+def discrete_step_function(params: Aero2Params | dict | None = None, dt: float = 0.1,
+                           substeps: int = 5):
+    """``casadi.Function`` F(x (4,), v (2,) volts) -> x_next (4,): one control step.
+
+    Built from :func:`physafe.dynamics.model.rk4_components` with symbolic inputs, so it is
+    the simulator's integrator (voltage saturation and end stop included).
+    """
+    _require_casadi()
+    p = as_params(params)
+    x = casadi.SX.sym("x", 4)
+    v = casadi.SX.sym("v", 2)
+    with _logical_operators(casadi.SX):
+        out = rk4_components((x[0], x[1], x[2], x[3]), (v[0], v[1]), p, dt, substeps,
+                             casadi_ops())
+    return casadi.Function("aero2_step", [x, v], [casadi.vertcat(*out)], ["x", "v"],
+                           ["x_next"])
+
+
+@dataclass(frozen=True)
+class MPCOptions:
+    """Options of :class:`MPCController` (see the module docstring for their meaning)."""
+
+    horizon: int = 15
+    q_theta: float = 100.0
+    q_rate: float = 1.0
+    r_voltage: float = 0.01
+    r_delta: float = 0.05
+    margin_deg: float = 0.05
+    soft_l1: float = 1e4
+    soft_l2: float = 1e6
+    max_iter: int = 100
+    tol: float = 1e-6
+    model_params: Aero2Params | dict | None = None  # None: the task's (nominal) parameters
+
+    def validate(self, task: Aero2Task) -> MPCOptions:
+        check_int("horizon", self.horizon, 1, 200)
+        check_float("q_theta", self.q_theta, 0.0, lo_open=True)
+        for name in ("q_rate", "r_voltage", "r_delta"):
+            check_float(name, getattr(self, name), 0.0)
+        check_float("margin_deg", self.margin_deg, 0.0, task.theta_max_deg, hi_open=True)
+        check_float("soft_l1", self.soft_l1, 0.0, lo_open=True)
+        check_float("soft_l2", self.soft_l2, 0.0)
+        check_int("max_iter", self.max_iter, 1, 100_000)
+        check_float("tol", self.tol, 0.0, 1.0, lo_open=True, hi_open=True)
+        if self.model_params is not None and not isinstance(self.model_params,
+                                                            (Aero2Params, dict)):
+            raise ValueError(f"model_params = {self.model_params!r}: must be None, a dict of "
+                             "Aero2Params overrides or an Aero2Params")
+        return self
+
+
+def option_names(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(cls))
+
+
+class _Problem:
+    """One NLP (hard or soft) over scaled states, normalised actions and optional slacks."""
+
+    def __init__(self, step, n: int, opts: MPCOptions, theta_lim: float, v_max: float,
+                 x_scale: np.ndarray, soft: bool):
+        self.n, self.soft = n, soft
+        xs = casadi.SX.sym("xs", 4, n)  # scaled states x_1..x_N
+        a = casadi.SX.sym("a", 2, n)  # normalised actions a_0..a_{N-1}
+        s = casadi.SX.sym("s", n) if soft else casadi.SX(0, 1)
+        x0 = casadi.SX.sym("x0", 4)
+        ref = casadi.SX.sym("ref", n)
+        a_prev = casadi.SX.sym("a_prev", 2)
+        scale = casadi.DM(x_scale)
+        cost, g = 0, []
+        x_k, a_last = x0, a_prev
+        for k in range(n):
+            x_next = xs[:, k] * scale
+            g.append((step(x_k, v_max * a[:, k]) - x_next) / scale)
+            cost += opts.q_theta * (x_next[0] - ref[k]) ** 2 + opts.q_rate * x_next[1] ** 2
+            cost += opts.r_voltage * casadi.sumsqr(a[:, k])
+            cost += opts.r_delta * casadi.sumsqr(a[:, k] - a_last)
+            x_k, a_last = x_next, a[:, k]
+        lbg, ubg = [0.0] * (4 * n), [0.0] * (4 * n)
+        inf = np.inf
+        lbx_x = np.tile([[-inf], [-inf], [-inf], [-inf]], (1, n))
+        ubx_x = -lbx_x
+        if soft:
+            theta = xs[0, :].T * x_scale[0]
+            g += [theta - s, theta + s]
+            lbg += [-inf] * n + [-theta_lim] * n
+            ubg += [theta_lim] * n + [inf] * n
+            cost += opts.soft_l1 * casadi.sum1(s) + opts.soft_l2 * casadi.sumsqr(s)
+        else:
+            lbx_x[0, :] = -theta_lim / x_scale[0]
+            ubx_x[0, :] = theta_lim / x_scale[0]
+        w = casadi.vertcat(casadi.vec(xs), casadi.vec(a), s)
+        self.lbx = np.concatenate([lbx_x.T.ravel(), -np.ones(2 * n),
+                                   np.zeros(n) if soft else np.zeros(0)])
+        self.ubx = np.concatenate([ubx_x.T.ravel(), np.ones(2 * n),
+                                   np.full(n, inf) if soft else np.zeros(0)])
+        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        nlp = {"x": w, "p": casadi.vertcat(x0, ref, a_prev), "f": cost,
+               "g": casadi.vertcat(*g)}
+        ipopt = {"print_level": 0, "sb": "yes", "max_iter": opts.max_iter, "tol": opts.tol,
+                 # keep iterates strictly inside the original bounds: no relaxed bound
+                 # lets theta creep past the limit or a voltage past the model's clip
+                 "bound_relax_factor": 0.0}
+        self.solver = casadi.nlpsol("aero2_mpc_soft" if soft else "aero2_mpc", "ipopt", nlp,
+                                    {"ipopt": ipopt, "print_time": False, "expand": True})
+        self.nw = int(w.numel())
+
+    def solve(self, guess: np.ndarray, params: np.ndarray):
+        sol = self.solver(x0=guess, p=params, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg,
+                          ubg=self.ubg)
+        stats = self.solver.stats()
+        return np.asarray(sol["x"]).ravel(), bool(stats["success"]), stats
+
+
+class MPCController:
+    """Nonlinear MPC (module docstring) as a batched :class:`~physafe.experiments.evaluation
+    .Controller`: one solver state per environment row.
+
+    Attributes for benchmarks and tests: ``solve_times`` (seconds per row-solve, all since
+    construction), ``soft_solves`` and ``failed_solves`` (counts), ``last_status`` (IPOPT
+    return status per row), ``last_plan`` (per row, predicted states (N, 4) SI).
+    """
+
+    def __init__(self, task: Aero2Task | dict | None = None, **options):
+        _require_casadi()
+        self.task = make_task(task)
+        unknown = sorted(set(options) - set(option_names(MPCOptions)))
+        if unknown:
+            raise ValueError(f"unknown MPC option(s) {unknown}; allowed: "
+                             f"{sorted(option_names(MPCOptions))}")
+        self.options = MPCOptions(**options).validate(self.task)
+        opts = self.options
+        self.model_params = as_params(opts.model_params) if opts.model_params is not None \
+            else self.task.params
+        self.horizon = opts.horizon
+        self.v_max = self.model_params.v_max
+        self.theta_lim = self.task.theta_max - math.radians(opts.margin_deg)
+        self.x_scale = np.array([1.0, 1.0, self.model_params.omega_max,
+                                 self.model_params.omega_max])
+        self.step_function = discrete_step_function(self.model_params, self.task.dt,
+                                                    self.task.substeps)
+        args = (self.step_function, self.horizon, opts, self.theta_lim, self.v_max,
+                self.x_scale)
+        self._hard = _Problem(*args, soft=False)
+        self._soft = _Problem(*args, soft=True)
+        self.solve_times: list[float] = []
+        self.soft_solves = 0
+        self.failed_solves = 0
+        self.reset(1)
+
+    # --- Controller protocol ---
+    def reset(self, num_envs: int) -> None:
+        check_int("num_envs", num_envs, 1)
+        n = self.horizon
+        self.num_envs = num_envs
+        self._xs_guess = np.zeros((num_envs, 4, n))
+        self._a_guess = np.zeros((num_envs, 2, n))
+        self._a_prev = np.zeros((num_envs, 2))
+        self._warm = np.zeros(num_envs, dtype=bool)
+        self.last_status = [""] * num_envs
+        self.last_plan = [np.zeros((n, 4)) for _ in range(num_envs)]
+
+    def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+        x = np.asarray(torch.as_tensor(state).detach().cpu(), dtype=np.float64)
+        w = np.asarray(torch.as_tensor(window).detach().cpu(), dtype=np.float64)
+        if x.ndim != 2 or x.shape != (self.num_envs, 4):
+            raise ValueError(f"state has shape {tuple(x.shape)}: expected ({self.num_envs}, 4)"
+                             " (call reset(num_envs) first)")
+        if w.ndim != 2 or w.shape[0] != self.num_envs or w.shape[1] < 1:
+            raise ValueError(f"window has shape {tuple(w.shape)}: expected "
+                             f"({self.num_envs}, preview + 1)")
+        if not (np.isfinite(x).all() and np.isfinite(w).all()):
+            raise ValueError("state or window contains NaN or infinite values")
+        out = np.stack([self.solve(i, x[i], w[i]) for i in range(self.num_envs)])
+        return torch.as_tensor(out, dtype=torch.float64)
+
+    # --- one row ---
+    def targets(self, window: np.ndarray) -> np.ndarray:
+        """r_1..r_N from the window r_0..r_P: entries 1..P, then the last one held."""
+        ahead = window[1:] if window.size > 1 else window
+        idx = np.minimum(np.arange(self.horizon), ahead.size - 1)
+        return ahead[idx]
+
+    def solve(self, row: int, x0: np.ndarray, window: np.ndarray) -> np.ndarray:
+        """Solve the OCP for one row; returns the first normalised action (2,) in [-1, 1]."""
+        start = time.perf_counter()
+        n = self.horizon
+        if not self._warm[row]:
+            self._xs_guess[row] = (x0 / self.x_scale)[:, None]
+            self._a_guess[row] = self._a_prev[row][:, None]
+        params = np.concatenate([x0, self.targets(window), self._a_prev[row]])
+        guess = np.concatenate([self._xs_guess[row].T.ravel(), self._a_guess[row].T.ravel()])
+        sol, ok, status = None, False, "skipped (outside the limit)"
+        if abs(x0[0]) <= self.theta_lim:
+            sol, ok, stats = self._hard.solve(guess, params)
+            status = stats["return_status"]
+        if not ok:
+            self.soft_solves += 1
+            slack_guess = np.maximum(np.abs(self._xs_guess[row][0] * self.x_scale[0])
+                                     - self.theta_lim, 0.0)
+            soft_sol, ok, stats = self._soft.solve(np.concatenate([guess, slack_guess]),
+                                                   params)
+            status = f"soft: {stats['return_status']}"
+            if np.isfinite(soft_sol).all():
+                sol = soft_sol[: 6 * n]
+        if not ok:
+            self.failed_solves += 1
+        if sol is None or not np.isfinite(sol).all():
+            # shifted previous plan as a last resort (or hold the previous action)
+            sol = guess if np.isfinite(guess).all() else None
+        if sol is None:
+            action = np.clip(np.nan_to_num(self._a_prev[row]), -1.0, 1.0)
+        else:
+            xs = sol[: 4 * n].reshape(n, 4).T
+            a = np.clip(sol[4 * n: 6 * n].reshape(n, 2).T, -1.0, 1.0)
+            action = a[:, 0].copy()
+            self.last_plan[row] = (xs * self.x_scale[:, None]).T
+            # shift for the next warm start: drop the first step, repeat the last
+            self._xs_guess[row] = np.concatenate([xs[:, 1:], xs[:, -1:]], axis=1)
+            self._a_guess[row] = np.concatenate([a[:, 1:], a[:, -1:]], axis=1)
+            self._warm[row] = True
+        self._a_prev[row] = action
+        self.last_status[row] = status
+        self.solve_times.append(time.perf_counter() - start)
+        return action
+
+
+__all__ = ["MPCController", "MPCOptions", "discrete_step_function", "casadi_ops"]

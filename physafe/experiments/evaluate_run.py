@@ -1,0 +1,74 @@
+"""``physafe evaluate``: deterministic evaluation of a run directory or a named controller."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from physafe.experiments.config import TrainConfig, load_config, to_task_kwargs
+from physafe.experiments.evaluation import EVAL_SEED_OFFSET, evaluate
+from physafe.experiments.io import atomic_write_json
+from physafe.experiments.metrics import METRIC_NAMES
+
+
+def predicted_violation_rate(policy, cfg: TrainConfig, traj_states: np.ndarray,
+                             traj_windows: np.ndarray) -> float:
+    """Fraction of lookahead states beyond theta_max along recorded states (mean actions)."""
+    import torch
+
+    from physafe.envs import make_task
+    from physafe.safety import SafetyLookahead
+
+    task = make_task(**to_task_kwargs(cfg.task))
+    s = cfg.safety
+    theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
+    look = SafetyLookahead(task, 0.0, s.horizon, theta_max, s.substeps, "mean")
+    x = torch.as_tensor(traj_states, dtype=torch.float32).reshape(-1, 4)
+    w = torch.as_tensor(traj_windows, dtype=torch.float32).reshape(x.shape[0], -1)
+    with torch.no_grad():
+        states, _ = look.unroll(policy.model, x, w)
+    return float((look.penalty(states[..., 0]) > 0).float().mean())
+
+
+def resolve_controller(target: str, task_kwargs: dict | None = None):
+    """(controller, config or None, default task kwargs) for a run dir or a controller name."""
+    path = Path(target)
+    if (path / "config.yaml").exists():
+        from physafe.experiments.policy import load_policy
+
+        cfg = load_config(path / "config.yaml")
+        return load_policy(path), cfg, to_task_kwargs(cfg.task)
+    try:
+        from physafe.controllers import CONTROLLER_NAMES, make_controller
+    except ImportError:  # controllers are optional (CasADi)
+        CONTROLLER_NAMES, make_controller = (), None
+    if target in CONTROLLER_NAMES:
+        from physafe.envs import make_task
+
+        kwargs = task_kwargs or to_task_kwargs(TrainConfig().task)
+        return make_controller(target, make_task(**kwargs)), None, kwargs
+    raise ValueError(f"{target!r} is neither a run directory (no config.yaml) nor a "
+                     f"controller name {tuple(CONTROLLER_NAMES)}")
+
+
+def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 10,
+                    out: str | Path | None = None, seed: int = EVAL_SEED_OFFSET) -> dict:
+    """Evaluate and write ``eval.json`` (into the run directory, or ``out``)."""
+    if episodes < 1:
+        raise ValueError(f"episodes = {episodes!r}: must be >= 1")
+    controller, cfg, task_kwargs = resolve_controller(target)
+    metrics, traj = evaluate(controller, task_kwargs, reference=reference,
+                             episodes=episodes, seed=seed)
+    result = {"target": str(target), **metrics}
+    out_dir = Path(out) if out is not None else (Path(target) if cfg is not None else None)
+    if out_dir is None:
+        raise ValueError("evaluating a controller needs --out DIR for eval.json")
+    atomic_write_json(Path(out_dir) / "eval.json", result)
+    return result
+
+
+def format_table(result: dict) -> str:
+    rows = [f"{'metric':<26} value"] + [f"{k:<26} {result[k]:.4g}" for k in METRIC_NAMES]
+    return "\n".join(rows)

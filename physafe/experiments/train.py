@@ -1,0 +1,267 @@
+"""One training run: PPO (+ the physics-informed safety loss on the Aero 2) into a directory.
+
+A run directory holds ``config.yaml`` (resolved), ``progress.csv``, TensorBoard events in
+``tb/``, ``checkpoint.pt`` (everything needed to continue bit-for-bit: policy, optimiser,
+environment state, every RNG) and, once finished, ``policy.pt``. Restarting the same
+command on the same directory resumes from the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import io
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physafe.envs import BatchedAero2Env, make_task
+from physafe.experiments.config import (
+    ConfigError,
+    TrainConfig,
+    config_to_dict,
+    load_config,
+    save_config,
+    to_task_kwargs,
+)
+from physafe.experiments.io import append_csv_row, atomic_torch_save, atomic_write_text
+from physafe.ppo import (
+    ActorCritic,
+    NonFiniteLossError,
+    PPOHyperparameters,
+    RolloutBuffer,
+    ppo_update,
+)
+from physafe.ppo.vec import GymVectorAdapter
+from physafe.safety import SafetyLookahead
+
+PROGRESS_COLUMNS = (
+    "update", "global_step", "episode_return_mean", "episode_cost_mean", "cost_rate",
+    "policy_gradient_loss", "value_loss", "entropy", "safety_loss",
+    "predicted_violation_rate", "approx_kl", "clip_fraction", "explained_variance",
+    "learning_rate", "rollout_seconds", "update_seconds", "sps",
+)
+EPISODE_WINDOW = 100  # episode statistics are means over the last this-many episodes
+
+
+class TrainingDiverged(RuntimeError):
+    """Raised when a loss turns NaN/inf; the last good checkpoint is left in place."""
+
+
+def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorCritic:
+    p = cfg.ppo
+    return ActorCritic(obs_dim, act_dim, p.hidden_sizes, p.activation, p.init_log_std,
+                       p.normalize_obs)
+
+
+def build_env(cfg: TrainConfig):
+    """The training environment: batched Aero 2, or any Gymnasium id (``cfg.env``)."""
+    if cfg.env is None:
+        return BatchedAero2Env(cfg.ppo.num_envs, make_task(**to_task_kwargs(cfg.task)),
+                               seed=cfg.seed)
+    return GymVectorAdapter(cfg.env, cfg.ppo.num_envs)
+
+
+def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
+    """The safety lookahead for the Aero 2 (always measured; weighted by lambda)."""
+    if not isinstance(env, BatchedAero2Env):
+        return None
+    s = cfg.safety
+    theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
+    return SafetyLookahead(env.task, s.lam, s.horizon, theta_max, s.substeps,
+                           s.action_mode, seed=cfg.seed + 7919)
+
+
+def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
+    p = cfg.ppo
+    return PPOHyperparameters(p.num_minibatches, p.update_epochs, p.clip_coef, p.clip_vloss,
+                              p.ent_coef, p.vf_coef, p.max_grad_norm, p.target_kl,
+                              p.norm_adv)
+
+
+def _truncate_progress(path: Path, last_update: int) -> None:
+    """Keep only the complete rows up to ``last_update`` (after a resume)."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines()
+    if not lines:
+        return
+    header = next(csv.reader([lines[0]]))
+    kept = [lines[0]]
+    for line in lines[1:]:
+        fields = next(csv.reader([line]), [])
+        if len(fields) == len(header) and fields[0].isdigit() and int(fields[0]) <= last_update:
+            kept.append(line)
+    atomic_write_text(path, "\n".join(kept) + "\n")
+
+
+def _check_run_dir(cfg: TrainConfig, out: Path) -> None:
+    path = out / "config.yaml"
+    if path.exists():
+        existing = config_to_dict(load_config(path))
+        if existing != config_to_dict(cfg):
+            diff = sorted(k for k in set(existing) | set(config_to_dict(cfg))
+                          if existing.get(k) != config_to_dict(cfg).get(k))
+            raise ConfigError(f"{out} holds a run with a different config (sections {diff}); "
+                              "resume with the same config or choose another --out")
+    else:
+        save_config(cfg, path)
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
+          max_updates: int | None = None) -> dict:
+    """Train (or resume) the run of ``cfg`` in ``out_dir``; returns the last progress row.
+
+    ``max_updates`` stops after that many updates in this call (the run stays resumable);
+    it exists for tests of interruption.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_run_dir(cfg, out)
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    env = build_env(cfg)
+    policy = build_policy(cfg, env.obs_dim, 2 if isinstance(env, BatchedAero2Env)
+                          else env.act_dim)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
+    safety = build_safety(cfg, env)
+    hp = _hyperparameters(cfg)
+    shuffle = torch.Generator().manual_seed(cfg.seed + 104729)
+    p = cfg.ppo
+    batch_size, num_updates = cfg.batch_size, cfg.num_updates
+    extras = {} if safety is None else {"physical_state": (4,),
+                                        "reference_window": (safety.window_length,)}
+    buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, policy.log_std.numel(),
+                           extras)
+
+    ckpt_path, progress_path = out / "checkpoint.pt", out / "progress.csv"
+    update, global_step = 0, 0
+    returns = collections.deque(maxlen=EPISODE_WINDOW)
+    costs = collections.deque(maxlen=EPISODE_WINDOW)
+    obs = env.reset(seed=cfg.seed)
+    start = torch.ones(p.num_envs)
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=False)
+        policy.load_state_dict(ck["policy"])
+        optimizer.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["torch_rng"])
+        shuffle.set_state(ck["shuffle_rng"])
+        if safety is not None:
+            safety.generator.set_state(ck["safety_rng"])
+        if isinstance(env, BatchedAero2Env):
+            env.load_state_dict(ck["env"])
+        obs, start = ck["obs"], ck["start"]
+        update, global_step = ck["update"], ck["global_step"]
+        returns.extend(ck["returns"])
+        costs.extend(ck["costs"])
+        _truncate_progress(progress_path, update)
+
+    def save_checkpoint() -> None:
+        atomic_torch_save({
+            "policy": policy.state_dict(), "optimizer": optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(), "shuffle_rng": shuffle.get_state(),
+            "safety_rng": None if safety is None else safety.generator.get_state(),
+            "env": env.state_dict() if isinstance(env, BatchedAero2Env) else None,
+            "obs": obs, "start": start, "update": update, "global_step": global_step,
+            "returns": list(returns), "costs": list(costs),
+        }, ckpt_path)
+
+    writer = SummaryWriter(str(out / "tb"), purge_step=global_step if update else None)
+    bar = tqdm(total=num_updates * batch_size, initial=global_step, unit="step",
+               disable=not progress, dynamic_ncols=True, desc=out.name, smoothing=0.1)
+    row: dict = {}
+    calls = 0
+    try:
+        while update < num_updates and (max_updates is None or calls < max_updates):
+            lr = p.learning_rate * (1.0 - update / num_updates if p.anneal_lr else 1.0)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            t0 = time.perf_counter()
+            for t in range(p.num_steps):
+                buffer.obs[t] = obs
+                buffer.starts[t] = start
+                if safety is not None:
+                    buffer.extras["physical_state"][t] = env.physical_state
+                    buffer.extras["reference_window"][t] = env.reference_windows(
+                        safety.window_length)
+                with torch.no_grad():
+                    dist = policy.distribution(obs)
+                    action = dist.sample()
+                    buffer.logprobs[t] = dist.log_prob(action).sum(-1)
+                    buffer.values[t] = policy.value(obs)
+                buffer.actions[t] = action
+                obs, reward, terminated, truncated, info = env.step(action)
+                done = terminated | truncated
+                bootstrap = truncated & ~terminated
+                if bool(bootstrap.any()):
+                    # a time limit is not a terminal state: bootstrap from the final obs
+                    with torch.no_grad():
+                        final_value = policy.value(info["final_obs"])
+                    reward = reward + p.gamma * final_value * bootstrap.to(reward.dtype)
+                buffer.rewards[t] = reward
+                buffer.costs[t] = info["cost"]
+                if bool(done.any()):
+                    returns.extend(info["episode_return"][done].tolist())
+                    costs.extend(info["episode_cost"][done].tolist())
+                start = done.to(torch.float32)
+            with torch.no_grad():
+                last_value = policy.value(obs)
+            advantages, value_targets = buffer.compute_advantages(
+                last_value, start, p.gamma, p.gae_lambda)
+            t1 = time.perf_counter()
+            try:
+                stats = ppo_update(policy, optimizer, buffer.flatten(advantages, value_targets),
+                                   hp, shuffle, safety)
+            except NonFiniteLossError as err:
+                raise TrainingDiverged(f"update {update + 1}: {err}") from err
+            policy.obs_norm.update(buffer.obs)
+            t2 = time.perf_counter()
+            update += 1
+            calls += 1
+            global_step += batch_size
+            row = {
+                "update": update, "global_step": global_step,
+                "episode_return_mean": float(np.mean(returns)) if returns else float("nan"),
+                "episode_cost_mean": float(np.mean(costs)) if costs else float("nan"),
+                "cost_rate": buffer.costs.mean().item(),
+                "safety_loss": stats.get("safety_loss", float("nan")),
+                "predicted_violation_rate": stats.get("predicted_violation_rate",
+                                                      float("nan")),
+                "learning_rate": lr, "rollout_seconds": t1 - t0, "update_seconds": t2 - t1,
+                "sps": batch_size / (t2 - t0),
+            }
+            for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
+                        "clip_fraction", "explained_variance"):
+                row[key] = stats[key]
+            row = {k: row[k] for k in PROGRESS_COLUMNS}
+            append_csv_row(progress_path, row)
+            for key, value in row.items():
+                if key not in ("update", "global_step"):
+                    writer.add_scalar(key, value, global_step)
+            if update % cfg.checkpoint_every == 0 or update == num_updates:
+                save_checkpoint()
+            bar.update(batch_size)
+            bar.set_postfix(ret=f"{row['episode_return_mean']:.1f}",
+                            cost=f"{row['cost_rate']:.3f}", refresh=False)
+    finally:
+        bar.close()
+        writer.close()
+    if update >= num_updates:
+        save_policy(policy, cfg, env.obs_dim, out / "policy.pt")
+    return row
+
+
+def save_policy(policy: ActorCritic, cfg: TrainConfig, obs_dim: int, path: Path) -> None:
+    """The trained policy alone (weights, normalisation statistics, architecture)."""
+    buf = io.BytesIO()
+    torch.save({"state_dict": policy.state_dict(), "obs_dim": obs_dim,
+                "act_dim": policy.log_std.numel(), "config": config_to_dict(cfg)}, buf)
+    from physafe.experiments.io import atomic_write_bytes
+
+    atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,117 @@
+"""The PPO update (clipped surrogate, value loss, entropy bonus) with an optional
+auxiliary actor loss. It knows nothing about any particular plant."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from physafe.ppo.policy import ActorCritic
+
+# aux_actor_loss(policy, minibatch) -> (loss added to the actor loss, stats to log)
+AuxActorLoss = Callable[[ActorCritic, dict], tuple[torch.Tensor, dict[str, float]]]
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss became NaN or infinite: the run must stop, keeping its last good checkpoint."""
+
+
+@dataclass
+class PPOHyperparameters:
+    """The knobs of one update (see :class:`physafe.experiments.config.PPOConfig`)."""
+
+    num_minibatches: int = 8
+    update_epochs: int = 5
+    clip_coef: float = 0.2
+    clip_vloss: bool = False
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None
+    norm_adv: bool = True
+
+
+def explained_variance(y_pred: torch.Tensor, y_true: torch.Tensor) -> float:
+    """1 - Var[y - y_pred] / Var[y]; NaN when Var[y] = 0."""
+    var_y = torch.var(y_true)
+    return float("nan") if var_y == 0 else float(1 - torch.var(y_true - y_pred) / var_y)
+
+
+def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dict,
+               hp: PPOHyperparameters, generator: torch.Generator,
+               aux_actor_loss: AuxActorLoss | None = None) -> dict[str, float]:
+    """Several epochs of minibatch updates on one rollout; returns mean statistics.
+
+    batch: dict of (B, ...) tensors with obs, actions, logprobs, values, advantages,
+    returns (plus whatever the auxiliary loss reads). ``generator`` shuffles minibatches.
+    Raises :class:`NonFiniteLossError` before any step that would apply a NaN/inf.
+    """
+    size = batch["obs"].shape[0]
+    mb_size = max(1, size // hp.num_minibatches)
+    sums: dict[str, float] = {}
+    count, stop = 0, False
+    for _ in range(hp.update_epochs):
+        order = torch.randperm(size, generator=generator)
+        for start in range(0, size - mb_size + 1, mb_size):
+            idx = order[start:start + mb_size]
+            mb = {k: v[idx] for k, v in batch.items()}
+            dist = policy.distribution(mb["obs"])
+            logprob = dist.log_prob(mb["actions"]).sum(-1)
+            entropy = dist.entropy().sum(-1).mean()
+            log_ratio = logprob - mb["logprobs"]
+            ratio = log_ratio.exp()
+            with torch.no_grad():
+                approx_kl = ((ratio - 1) - log_ratio).mean()
+                clip_frac = ((ratio - 1.0).abs() > hp.clip_coef).float().mean()
+            adv = mb["advantages"]
+            if hp.norm_adv and adv.numel() > 1:
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            pg_loss = torch.max(-adv * ratio,
+                                -adv * ratio.clamp(1 - hp.clip_coef, 1 + hp.clip_coef)).mean()
+            value = policy.value(mb["obs"])
+            if hp.clip_vloss:
+                clipped = mb["values"] + (value - mb["values"]).clamp(-hp.clip_coef,
+                                                                       hp.clip_coef)
+                v_loss = 0.5 * torch.max((value - mb["returns"]).square(),
+                                         (clipped - mb["returns"]).square()).mean()
+            else:
+                v_loss = 0.5 * (value - mb["returns"]).square().mean()
+            loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
+            stats = {"policy_gradient_loss": pg_loss.item(), "value_loss": v_loss.item(),
+                     "entropy": entropy.item(), "approx_kl": approx_kl.item(),
+                     "clip_fraction": clip_frac.item()}
+            if aux_actor_loss is not None:
+                aux, aux_stats = aux_actor_loss(policy, mb)
+                loss = loss + aux
+                stats.update(aux_stats)
+                stats["aux_actor_loss"] = aux.item()
+            if not torch.isfinite(loss):
+                raise NonFiniteLossError(
+                    f"non-finite loss {loss.item()} (policy_gradient_loss="
+                    f"{stats['policy_gradient_loss']}, value_loss={stats['value_loss']}, "
+                    f"aux={stats.get('aux_actor_loss')}): stopping; the last good "
+                    "checkpoint is kept")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            try:
+                nn.utils.clip_grad_norm_(policy.parameters(), hp.max_grad_norm,
+                                         error_if_nonfinite=True)
+            except RuntimeError as err:
+                raise NonFiniteLossError(f"non-finite gradient ({err}): stopping; the last "
+                                         "good checkpoint is kept") from err
+            optimizer.step()
+            for k, v in stats.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += 1
+            if hp.target_kl is not None and approx_kl.item() > hp.target_kl:
+                stop = True
+                break
+        if stop:
+            break
+    out = {k: v / max(count, 1) for k, v in sums.items()}
+    out["explained_variance"] = explained_variance(batch["values"], batch["returns"])
+    out["minibatch_updates"] = float(count)
+    return out

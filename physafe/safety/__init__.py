@@ -1,0 +1,5 @@
+"""Physics-informed safety: the H-step lookahead penalty (the paper's L_Safety)."""
+
+from physafe.safety.lookahead import SafetyLookahead, clip_straight_through
+
+__all__ = ["SafetyLookahead", "clip_straight_through"]
