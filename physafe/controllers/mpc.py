@@ -40,6 +40,10 @@ normalised actions):
   pitch) at zero; it biases a held 20 deg by about 0.001 deg;
 * ``r_delta = 0.05``: smooths the commands (chattering between the voltage bounds).
 
+On the nominal plant the closed loop is actuator-limited (bang-bang transitions), so the
+metrics barely depend on the weights: a scan (q_rate 0..1, r_delta 0..0.05, horizon 10..25)
+moved the profile RMSE by under 0.01 deg; the defaults are the cheapest to solve.
+
 Horizon default 15 steps (1.5 s): from 68 deg/s the bar needs about 0.7 s of full reverse
 voltage to stop, so the horizon must contain the whole braking manoeuvre plus settling.
 """
