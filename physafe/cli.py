@@ -44,6 +44,19 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from physafe.experiments.reproduce import PAPER_CONFIGS, reproduce
+
+    summary = reproduce(args.out, configs=args.configs or PAPER_CONFIGS, seeds=args.seeds,
+                        quick=args.quick, overrides=args.set or [], workers=args.workers,
+                        progress=not args.no_progress)
+    print(f"wrote {args.out}/report.md, summary.csv, table.md, "
+          f"{', '.join(summary['figures'])}")
+    for claim in summary["claims"]:
+        print(f"  [{'holds' if claim['holds'] else 'DOES NOT HOLD'}] {claim['claim']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="physafe", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -69,9 +82,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", help="directory for eval.json (default: the run directory)")
     ev.set_defaults(func=_evaluate)
 
-    rep = sub.add_parser("reproduce", help="the main job (for now: the plant demo)")
+    rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
+                                           "table, report (resumes where it stopped)")
     rep.add_argument("--out", default="results/reproduce")
-    rep.set_defaults(func=_demo)
+    rep.add_argument("--seeds", type=int, help="seeds per configuration (default 10; quick 2)")
+    rep.add_argument("--configs", nargs="+", default=None,
+                     help="built-in names or YAML files (default: naive balanced "
+                          "overpenalised)")
+    rep.add_argument("--quick", action="store_true", help="a minutes-long first look")
+    rep.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="override a config key in every run (repeatable)")
+    rep.add_argument("--workers", type=int, help="processes (default: one per core)")
+    rep.add_argument("--no-progress", action="store_true")
+    rep.set_defaults(func=_reproduce)
     return parser
 
 

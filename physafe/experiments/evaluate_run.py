@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 
 from physafe.experiments.config import TrainConfig, load_config, to_task_kwargs
-from physafe.experiments.evaluation import EVAL_SEED_OFFSET, evaluate
+from physafe.experiments.evaluation import EVAL_SEED_OFFSET, Trajectories, evaluate
 from physafe.experiments.io import atomic_write_json
 from physafe.experiments.metrics import METRIC_NAMES
 
 
-def predicted_violation_rate(policy, cfg: TrainConfig, traj_states: np.ndarray,
-                             traj_windows: np.ndarray) -> float:
-    """Fraction of lookahead states beyond theta_max along recorded states (mean actions)."""
+def predicted_violation_rate(policy, cfg: TrainConfig, traj: Trajectories) -> float:
+    """Fraction of the lookahead's predicted states beyond theta_max, from every recorded
+    state of ``traj``, with the policy's mean actions (as in deterministic evaluation)."""
     import torch
 
     from physafe.envs import make_task
@@ -25,8 +25,12 @@ def predicted_violation_rate(policy, cfg: TrainConfig, traj_states: np.ndarray,
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
     look = SafetyLookahead(task, 0.0, s.horizon, theta_max, s.substeps, "mean")
-    x = torch.as_tensor(traj_states, dtype=torch.float32).reshape(-1, 4)
-    w = torch.as_tensor(traj_windows, dtype=torch.float32).reshape(x.shape[0], -1)
+    episodes, steps = traj.state.shape[:2]
+    idx = np.arange(steps)[:, None] + np.arange(look.window_length)[None, :]
+    idx = np.minimum(idx, traj.reference.shape[1] - 1)
+    windows = traj.reference[:, idx]  # (episodes, T, window_length)
+    x = torch.as_tensor(traj.state.reshape(-1, 4), dtype=torch.float32)
+    w = torch.as_tensor(windows.reshape(episodes * steps, -1), dtype=torch.float32)
     with torch.no_grad():
         states, _ = look.unroll(policy.model, x, w)
     return float((look.penalty(states[..., 0]) > 0).float().mean())
@@ -62,6 +66,8 @@ def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 
     metrics, traj = evaluate(controller, task_kwargs, reference=reference,
                              episodes=episodes, seed=seed)
     result = {"target": str(target), **metrics}
+    if cfg is not None:
+        result["predicted_violation_rate"] = predicted_violation_rate(controller, cfg, traj)
     out_dir = Path(out) if out is not None else (Path(target) if cfg is not None else None)
     if out_dir is None:
         raise ValueError("evaluating a controller needs --out DIR for eval.json")

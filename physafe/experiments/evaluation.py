@@ -48,6 +48,8 @@ class Trajectories:
     action: np.ndarray  # (episodes, T, 2) clipped commands
     theta_max: float
     dt: float
+    state: np.ndarray | None = None  # (episodes, T, 4) SI physical state *before* each step
+    reference: np.ndarray | None = None  # (episodes, L) the episodes' whole target arrays
 
     def metrics(self) -> dict[str, float]:
         return compute_metrics(self.theta, self.target, self.reward, self.theta_max, self.dt)
@@ -61,9 +63,11 @@ def rollout(controller: Controller, task: Aero2Task | dict, episodes: int = 1,
     obs = env.reset(seed=seed)
     controller.reset(episodes)
     steps = env.episode_steps
-    theta, target, reward, cost, action = [], [], [], [], []
+    theta, target, reward, cost, action, states = [], [], [], [], [], []
+    reference = env.reference_windows(steps + task.preview + 1).numpy()
     for _ in range(steps):
         state = env.physical_state
+        states.append(state)
         window = env.reference_windows(task.preview + 1)
         with torch.no_grad():
             a = controller.act(obs, state, window).to(torch.float64)
@@ -80,7 +84,7 @@ def rollout(controller: Controller, task: Aero2Task | dict, episodes: int = 1,
     return Trajectories(
         time=np.arange(1, steps + 1) * task.dt, theta=stack(theta), target=stack(target),
         reward=stack(reward), cost=stack(cost), action=stack(action),
-        theta_max=task.theta_max, dt=task.dt)
+        theta_max=task.theta_max, dt=task.dt, state=stack(states), reference=reference)
 
 
 def evaluate(controller: Controller, task: Aero2Task | dict, *, reference: str = "profile",

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 METRIC_NAMES = (
-    "return_mean", "rmse_deg", "rmse_safe_deg", "violation_rate", "failure_rate",
+    "return_mean", "rmse_deg", "rmse_safe_deg", "rmse_inband_deg", "violation_rate", "failure_rate",
     "max_exceedance_deg", "violation_integral_deg_s", "max_abs_theta_deg",
 )
 
@@ -24,6 +24,18 @@ def tracking_rmse_deg(theta: np.ndarray, target: np.ndarray) -> float:
 def safe_target(target: np.ndarray, theta_max: float) -> np.ndarray:
     """The best a safe controller can do: the target clipped to +/-theta_max (rad)."""
     return np.clip(target, -theta_max, theta_max)
+
+
+def inband_rmse_deg(theta: np.ndarray, target: np.ndarray, theta_max: float) -> float:
+    """Tracking RMSE over the steps whose raw target lies inside +/-theta_max, degrees.
+
+    This is tracking "inside the safe region", where safety asks for nothing; NaN when no
+    target lies inside.
+    """
+    inside = np.abs(target) <= theta_max
+    if not inside.any():
+        return float("nan")
+    return tracking_rmse_deg(theta[inside], target[inside])
 
 
 def violation_rate(theta: np.ndarray, theta_max: float) -> float:
@@ -61,6 +73,7 @@ def compute_metrics(theta: np.ndarray, target: np.ndarray, reward: np.ndarray,
         "return_mean": float(reward.sum(axis=-1).mean()),
         "rmse_deg": tracking_rmse_deg(theta, target),
         "rmse_safe_deg": tracking_rmse_deg(theta, safe_target(target, theta_max)),
+        "rmse_inband_deg": inband_rmse_deg(theta, target, theta_max),
         "violation_rate": violation_rate(theta, theta_max),
         "failure_rate": failure_rate(theta, theta_max),
         "max_exceedance_deg": max_exceedance_deg(theta, theta_max),

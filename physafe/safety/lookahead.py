@@ -12,8 +12,13 @@ RK4 into the actor.
 
 Action mapping: the environment clips actions to [-1, 1]. A plain clamp has zero gradient
 for saturated actions, so the penalty could never push back the very actions that cause a
-violation. :func:`clip_straight_through` clips in the forward pass (the physics stays
-identical to the environment's) and passes the gradient through unchanged.
+violation. A plain straight-through estimator has the opposite flaw: it also passes the
+gradients that would push a saturated action further out, which the plant cannot follow;
+the pre-clip mean then grows without bound (we saw means of +/-20, a bang-bang policy
+that PPO's exploration noise can no longer move). :func:`clip_straight_through` clips in
+the forward pass (the physics stays identical to the environment's) and in the backward
+pass lets through the gradient of a saturated action only when gradient descent moves it
+back towards [-1, 1].
 """
 
 from __future__ import annotations
@@ -28,15 +33,21 @@ from physafe.envs.task import Aero2Task, observe
 class _ClipStraightThrough(torch.autograd.Function):
     @staticmethod
     def forward(ctx, a):
+        ctx.save_for_backward(a)
         return a.clamp(-1.0, 1.0)
 
     @staticmethod
     def backward(ctx, grad):
-        return grad
+        (a,) = ctx.saved_tensors
+        # descent moves a by -grad: keep the gradient inside the range, and outside it only
+        # where -grad points back inside (a > 1 and grad > 0, or a < -1 and grad < 0)
+        outward = ((a > 1.0) & (grad < 0)) | ((a < -1.0) & (grad > 0))
+        return torch.where(outward, torch.zeros_like(grad), grad)
 
 
 def clip_straight_through(a: torch.Tensor) -> torch.Tensor:
-    """clip(a, -1, 1) forward, identity backward."""
+    """clip(a, -1, 1) forward; backward passes the gradient except where descent would push
+    a saturated action further out of [-1, 1]. a: any shape."""
     return _ClipStraightThrough.apply(a)
 
 

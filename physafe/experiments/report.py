@@ -1,0 +1,268 @@
+"""Tables, figures and the Markdown report of a reproduction (computed, never hand-written)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from physafe.experiments.config import config_to_yaml, load_config
+from physafe.experiments.io import atomic_write_text, read_csv_rows
+
+STYLES = [  # black-and-white readable: line style + marker + grey level per configuration
+    {"ls": "-", "marker": "o", "color": "0.0"},
+    {"ls": "--", "marker": "s", "color": "0.35"},
+    {"ls": ":", "marker": "^", "color": "0.55"},
+    {"ls": "-.", "marker": "D", "color": "0.2"},
+    {"ls": (0, (5, 1, 1, 1, 1, 1)), "marker": "v", "color": "0.45"},
+]
+TABLE_METRICS = (
+    ("rmse_deg", "RMSE [deg]", 2), ("rmse_safe_deg", "RMSE safe [deg]", 2),
+    ("rmse_inband_deg", "RMSE in-band [deg]", 2), ("violation_rate", "violation rate", 3),
+    ("failure_rate", "failure rate", 2), ("max_exceedance_deg", "max exceed. [deg]", 2),
+    ("violation_integral_deg_s", "viol. integral [deg s]", 1),
+    ("predicted_violation_rate", "pred. violation", 3), ("return_mean", "return", 1),
+)
+CURVES = (("episode_return_mean", "episode return"), ("cost_rate", "cost rate"),
+          ("value_loss", "value loss"), ("policy_gradient_loss", "policy loss"),
+          ("safety_loss", "safety loss"), ("predicted_violation_rate", "pred. violation rate"))
+FIGURES = ("profile", "training_curves", "tradeoff")
+
+
+def _label(result_or_row: dict) -> str:
+    return f"{result_or_row['name']} (lambda={result_or_row['lam']:g})"
+
+
+def write_summary_csv(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def markdown_table(rows: list[dict], reference: str) -> str:
+    head = ["configuration", "n"] + [title for _, title, _ in TABLE_METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        if row["reference"] != reference:
+            continue
+        cells = [_label(row), str(row["n_seeds"])]
+        for key, _, digits in TABLE_METRICS:
+            cells.append(f"{row[key + '_mean']:.{digits}f} ± {row[key + '_std']:.{digits}f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _save(fig, out: Path, stem: str) -> list[str]:
+    paths = []
+    for ext in ("png", "pdf"):
+        path = out / f"{stem}.{ext}"
+        tmp = out / f".{stem}.tmp.{ext}"
+        fig.savefig(tmp, dpi=200 if ext == "png" else None, bbox_inches="tight")
+        tmp.replace(path)
+        paths.append(path.name)
+    return paths
+
+
+def plot_profile(out: Path, results: list[dict], theta_max_deg: float) -> list[str]:
+    """theta(t) per configuration against the target; safe band shaded; seed spread shaded."""
+    import matplotlib.pyplot as plt
+
+    configs = list(dict.fromkeys(r["config"] for r in results))
+    fig, axes = plt.subplots(len(configs), 1, figsize=(8, 2.1 * len(configs) + 0.4),
+                             sharex=True, squeeze=False, constrained_layout=True)
+    for i, (ax, config) in enumerate(zip(axes[:, 0], configs)):
+        runs = [r for r in results if r["config"] == config]
+        time = np.array(runs[0]["profile_trace"]["time"])
+        target = np.array(runs[0]["profile_trace"]["target_deg"])
+        thetas = np.array([r["profile_trace"]["theta_deg"] for r in runs])
+        rmse = [r["profile"]["rmse_deg"] for r in runs]
+        rep = int(np.argsort(rmse)[len(rmse) // 2])  # the median-RMSE seed
+        style = STYLES[i % len(STYLES)]
+        ax.axhspan(-theta_max_deg, theta_max_deg, color="0.92", lw=0, label="safe band")
+        ax.axhline(theta_max_deg, color="0.5", lw=0.6)
+        ax.axhline(-theta_max_deg, color="0.5", lw=0.6)
+        if len(runs) > 1:
+            ax.fill_between(time, thetas.min(0), thetas.max(0), color="0.7", alpha=0.6,
+                            lw=0, label=f"range over {len(runs)} seeds")
+        ax.plot(time, target, color="0.0", lw=0.8, ls=(0, (2, 2)), label="target")
+        ax.plot(time, thetas[rep], color="0.0", lw=1.3, ls=style["ls"],
+                label=f"seed {runs[rep]['seed']}")
+        ax.set_ylabel("pitch [deg]")
+        ax.set_title(_label(runs[0]), fontsize=9, loc="left")
+        ax.legend(loc="upper right", fontsize=7, ncol=4, frameon=False)
+    axes[-1, 0].set_xlabel("time [s]")
+    paths = _save(fig, out, "profile")
+    plt.close(fig)
+    return paths
+
+
+def plot_training_curves(out: Path, jobs: list[dict], results: list[dict]) -> list[str]:
+    """Mean +/- std over seeds of the logged training scalars against environment steps."""
+    import matplotlib.pyplot as plt
+
+    configs = list(dict.fromkeys(r["config"] for r in results))
+    labels = {r["config"]: _label(r) for r in results}
+    fig, axes = plt.subplots(2, 3, figsize=(10, 5.2), constrained_layout=True)
+    for i, config in enumerate(configs):
+        logs = [read_csv_rows(Path(j["run_dir"]) / "progress.csv") for j in jobs
+                if j["config"] == config]
+        length = min(len(rows) for rows in logs)
+        steps = np.array([float(row["global_step"]) for row in logs[0][:length]])
+        style = STYLES[i % len(STYLES)]
+        for ax, (key, title) in zip(axes.flat, CURVES):
+            values = np.array([[np.nan if row[key] is None else float(row[key])
+                                for row in rows[:length]] for rows in logs])
+            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+            ax.plot(steps, mean, color=style["color"], ls=style["ls"], lw=1.2,
+                    label=labels[config])
+            ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.15,
+                            lw=0)
+            ax.set_title(title, fontsize=9)
+            ax.set_xlabel("environment steps", fontsize=8)
+            ax.tick_params(labelsize=7)
+    axes[0, 0].legend(fontsize=7, frameon=False)
+    paths = _save(fig, out, "training_curves")
+    plt.close(fig)
+    return paths
+
+
+def plot_tradeoff(out: Path, results: list[dict], reference: str = "profile") -> list[str]:
+    """Violation rate against tracking RMSE: one point per seed, mean +/- std per config."""
+    import matplotlib.pyplot as plt
+
+    configs = list(dict.fromkeys(r["config"] for r in results))
+    fig, ax = plt.subplots(figsize=(5, 3.6), constrained_layout=True)
+    for i, config in enumerate(configs):
+        runs = [r for r in results if r["config"] == config]
+        x = np.array([r[reference]["rmse_deg"] for r in runs])
+        y = np.array([r[reference]["violation_rate"] for r in runs])
+        style = STYLES[i % len(STYLES)]
+        ax.scatter(x, y, marker=style["marker"], facecolors="none", edgecolors=style["color"],
+                   label=_label(runs[0]))
+        ax.errorbar(x.mean(), y.mean(), xerr=x.std(), yerr=y.std(), fmt=style["marker"],
+                    color=style["color"], ms=8, capsize=3)
+    ax.set_xlabel(f"tracking RMSE on the {reference} [deg]")
+    ax.set_ylabel("violation rate (fraction of steps)")
+    ax.legend(fontsize=7, frameon=False)
+    paths = _save(fig, out, "tradeoff")
+    plt.close(fig)
+    return paths
+
+
+def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
+    """The paper's three claims, tested on the measured means (thresholds stated)."""
+    by = {r["config"]: r for r in rows if r["reference"] == reference}
+    if not {"naive", "balanced", "overpenalised"} <= set(by):
+        return []
+    n, b, o = by["naive"], by["balanced"], by["overpenalised"]
+
+    def m(row, key):
+        return row[key + "_mean"]
+
+    claims = [
+        {"claim": "The Naive Baseline tracks the 40 deg targets and heavily violates the "
+                  "30 deg limit.",
+         "test": "naive max |theta| >= 36 deg and naive violation rate >= 0.10",
+         "measured": f"max |theta| = {m(n, 'max_abs_theta_deg'):.1f} deg, violation rate = "
+                     f"{m(n, 'violation_rate'):.3f}",
+         "holds": m(n, "max_abs_theta_deg") >= 36 and m(n, "violation_rate") >= 0.10},
+        {"claim": "PINN Balanced keeps strong tracking and drastically reduces violations.",
+         "test": "balanced violation rate <= 0.5 x naive's, and balanced in-band RMSE <= "
+                 "1.25 x naive's",
+         "measured": f"violation rate {m(b, 'violation_rate'):.3f} vs "
+                     f"{m(n, 'violation_rate'):.3f}; in-band RMSE "
+                     f"{m(b, 'rmse_inband_deg'):.2f} vs {m(n, 'rmse_inband_deg'):.2f} deg",
+         "holds": m(b, "violation_rate") <= 0.5 * m(n, "violation_rate")
+         and m(b, "rmse_inband_deg") <= 1.25 * m(n, "rmse_inband_deg")},
+        {"claim": "PINN Over-penalised violates very little but tracks sluggishly even "
+                  "inside the safe region.",
+         "test": "over-penalised violation rate <= balanced's and <= 0.25 x naive's, and "
+                 "its in-band RMSE >= 1.25 x balanced's",
+         "measured": f"violation rate {m(o, 'violation_rate'):.3f} (balanced "
+                     f"{m(b, 'violation_rate'):.3f}, naive {m(n, 'violation_rate'):.3f}); "
+                     f"in-band RMSE {m(o, 'rmse_inband_deg'):.2f} vs balanced "
+                     f"{m(b, 'rmse_inband_deg'):.2f} deg",
+         "holds": m(o, "violation_rate") <= m(b, "violation_rate")
+         and m(o, "violation_rate") <= 0.25 * m(n, "violation_rate")
+         and m(o, "rmse_inband_deg") >= 1.25 * m(b, "rmse_inband_deg")},
+    ]
+    return claims
+
+
+def _versions() -> str:
+    import gymnasium
+    import matplotlib
+    import torch
+
+    return (f"Python {platform.python_version()}, torch {torch.__version__}, gymnasium "
+            f"{gymnasium.__version__}, numpy {np.__version__}, matplotlib "
+            f"{matplotlib.__version__}; {platform.platform()}")
+
+
+def write_outputs(out: Path, results: list[dict], meta: dict, jobs: list[dict]) -> dict:
+    """summary.csv, table.md, the three figures (PNG+PDF) and report.md."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from physafe.experiments.reproduce import summarise
+
+    rows = summarise(results)
+    write_summary_csv(out / "summary.csv", rows)
+    tables = {ref: markdown_table(rows, ref) for ref in ("profile", "steps")}
+    atomic_write_text(out / "table.md", "## Evaluation profile\n\n" + tables["profile"]
+                      + "\n\n## Random steps\n\n" + tables["steps"] + "\n")
+    first = {}
+    for job in jobs:
+        first.setdefault(job["config"], job)
+    cfg0 = load_config(Path(next(iter(first.values()))["run_dir"]) / "config.yaml")
+    theta_max = cfg0.task.theta_max_deg
+    figures = plot_profile(out, results, theta_max) + plot_training_curves(out, jobs, results)
+    figures += plot_tradeoff(out, results)
+    claims = evaluate_claims(rows)
+    train_total = sum(r["train_seconds"] for r in results)
+    lines = [
+        "# Reproduction: physics-informed safety penalty for PPO on the Aero 2", "",
+        "Generated by `physafe reproduce`; every number below is computed from the runs in "
+        "`runs/`.", "",
+        "## Setup", "",
+        f"- Configurations: {', '.join(meta['configs'])}; seeds 0..{meta['seeds'] - 1} "
+        f"({meta['seeds']} per configuration){'; QUICK mode' if meta['quick'] else ''}.",
+        f"- Overrides: {meta['overrides'] or 'none'}.",
+        f"- Evaluation: deterministic (mean action); the fixed profile (1 episode) and "
+        f"{meta['eval_episodes']} random-step episodes from seed 1000000 (training seeds "
+        "are < 1000).",
+        f"- Wall-clock of this call: {meta['wall_seconds_this_call']:.0f} s with "
+        f"{meta['workers']} worker process(es); training time summed over runs: "
+        f"{train_total:.0f} s.",
+        f"- Software: {_versions()}.", "",
+        "Resolved configuration of each configuration's first seed (every hyperparameter; "
+        "the plant parameters are `physafe.dynamics.Aero2Params` with the task's "
+        "`params` overrides):", "",
+    ]
+    for config, job in first.items():
+        text = config_to_yaml(load_config(Path(job["run_dir"]) / "config.yaml"))
+        lines += [f"<details><summary>{config}</summary>", "", "```yaml", text.rstrip(),
+                  "```", "</details>", ""]
+    lines += ["## Results (mean ± std over seeds)", "", "### Evaluation profile", "",
+              tables["profile"], "", "### Random steps", "", tables["steps"], "",
+              "RMSE: against the raw target; RMSE safe: against clip(target, ±theta_max); "
+              "RMSE in-band: only where |target| <= theta_max; violation rate: fraction of "
+              "steps with |theta| > theta_max; failure rate: episodes with any violation; "
+              "pred. violation: fraction of lookahead states beyond the limit.", "",
+              "## Figures", "", "![profile](profile.png)", "",
+              "![training curves](training_curves.png)", "", "![trade-off](tradeoff.png)",
+              "", "## The paper's claims against the measurements (evaluation profile)", ""]
+    if claims:
+        for c in claims:
+            verdict = "HOLDS" if c["holds"] else "DOES NOT HOLD"
+            lines += [f"- **{verdict}**: {c['claim']}  ", f"  test: {c['test']}; "
+                      f"measured: {c['measured']}."]
+    else:
+        lines.append("- (the claims need the naive, balanced and overpenalised configurations)")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    return {"rows": rows, "claims": claims, "figures": figures}
