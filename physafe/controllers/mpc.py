@@ -50,7 +50,6 @@ voltage to stop, so the horizon must contain the whole braking manoeuvre plus se
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass, fields
@@ -84,30 +83,9 @@ def casadi_ops() -> Ops:
         where=casadi.if_else,
         abs_=casadi.fabs,
         stack=lambda xs: casadi.vertcat(*xs),
+        logical_and=casadi.logic_and,
+        logical_or=casadi.logic_or,
     )
-
-
-@contextlib.contextmanager
-def _logical_operators(cls):
-    """Give CasADi's symbolic class ``&`` and ``|`` while the model graph is being built.
-
-    The model's end stop combines comparisons with ``&``/``|`` directly (not through
-    :class:`Ops`), and CasADi's SX/MX define neither operator; here they map to
-    ``casadi.logic_and``/``logic_or`` and are removed again on exit. (If the model ever
-    takes its logical operations from ``Ops``, this shim can go.)
-    """
-    names = ("__and__", "__or__")
-    saved = {name: cls.__dict__.get(name) for name in names}
-    cls.__and__ = lambda a, b: casadi.logic_and(a, b)
-    cls.__or__ = lambda a, b: casadi.logic_or(a, b)
-    try:
-        yield
-    finally:
-        for name, old in saved.items():
-            if old is None:
-                delattr(cls, name)
-            else:
-                setattr(cls, name, old)
 
 
 def discrete_step_function(params: Aero2Params | dict | None = None, dt: float = 0.1,
@@ -121,9 +99,8 @@ def discrete_step_function(params: Aero2Params | dict | None = None, dt: float =
     p = as_params(params)
     x = casadi.SX.sym("x", 4)
     v = casadi.SX.sym("v", 2)
-    with _logical_operators(casadi.SX):
-        out = rk4_components((x[0], x[1], x[2], x[3]), (v[0], v[1]), p, dt, substeps,
-                             casadi_ops())
+    out = rk4_components((x[0], x[1], x[2], x[3]), (v[0], v[1]), p, dt, substeps,
+                         casadi_ops())
     return casadi.Function("aero2_step", [x, v], [casadi.vertcat(*out)], ["x", "v"],
                            ["x_next"])
 

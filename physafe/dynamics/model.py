@@ -34,10 +34,11 @@ SUBSTEPS = 5  # RK4 micro-steps per control step (paper, Methodology)
 class Ops:
     """The handful of array operations the model needs, for one kind of number."""
 
-    __slots__ = ("sin", "clip", "where", "abs", "stack")
+    __slots__ = ("sin", "clip", "where", "abs", "stack", "logical_and", "logical_or")
 
-    def __init__(self, sin, clip, where, abs_, stack):
+    def __init__(self, sin, clip, where, abs_, stack, logical_and, logical_or):
         self.sin, self.clip, self.where, self.abs, self.stack = sin, clip, where, abs_, stack
+        self.logical_and, self.logical_or = logical_and, logical_or
 
 
 SCALAR_OPS = Ops(
@@ -46,11 +47,13 @@ SCALAR_OPS = Ops(
     lambda c, a, b: a if c else b,
     abs,
     tuple,
+    lambda a, b: a and b,
+    lambda a, b: a or b,
 )
-NUMPY_OPS = Ops(np.sin, np.clip, np.where, np.abs, lambda xs: np.stack(xs, axis=-1))
-TORCH_OPS = Ops(
-    torch.sin, torch.clamp, torch.where, torch.abs, lambda xs: torch.stack(xs, dim=-1)
-)
+NUMPY_OPS = Ops(np.sin, np.clip, np.where, np.abs, lambda xs: np.stack(xs, axis=-1),
+                np.logical_and, np.logical_or)
+TORCH_OPS = Ops(torch.sin, torch.clamp, torch.where, torch.abs,
+                lambda xs: torch.stack(xs, dim=-1), torch.logical_and, torch.logical_or)
 
 
 def ops_for(x: Any) -> Ops:
@@ -82,7 +85,8 @@ def _derivatives(theta, q, w0, w1, v0, v1, p: Aero2Params, ops: Ops):
 def _end_stop(theta, q, p: Aero2Params, ops: Ops):
     """Inelastic mechanical stop: clamp theta, drop the rate that points outward."""
     stop = p.theta_stop
-    outward = ((theta >= stop) & (q > 0)) | ((theta <= -stop) & (q < 0))
+    outward = ops.logical_or(ops.logical_and(theta >= stop, q > 0),
+                             ops.logical_and(theta <= -stop, q < 0))
     return ops.clip(theta, -stop, stop), ops.where(outward, q * 0.0, q)
 
 
