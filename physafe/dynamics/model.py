@@ -163,3 +163,37 @@ def rk4_step(x, u, p: Aero2Params | None = None, dt: float = CONTROL_DT,
     state = (x[..., 0], x[..., 1], x[..., 2], x[..., 3])
     out = rk4_components(state, (u[..., 0], u[..., 1]), p, dt, int(substeps), ops)
     return ops.stack(out)
+
+
+def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
+                     compile: bool = False):
+    """``step(theta, q, w0, w1, v0, v1) -> (theta, q, w0, w1)`` on (B,) tensors.
+
+    The same :func:`rk4_components`; with ``compile=True`` it is wrapped in ``torch.compile``
+    (fused forward and backward kernels, ~30x faster here for the differentiable lookahead).
+    If compilation fails (no C++ compiler, unsupported platform) it warns once and runs
+    eagerly.
+    """
+
+    def step(theta, q, w0, w1, v0, v1):
+        return rk4_components((theta, q, w0, w1), (v0, v1), p, dt, substeps, TORCH_OPS)
+
+    if not compile:
+        return step
+    compiled = torch.compile(step, dynamic=False)
+    state = {"fn": compiled}
+
+    def guarded(*args):
+        try:
+            return state["fn"](*args)
+        except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
+            if state["fn"] is step:
+                raise
+            import warnings
+
+            warnings.warn(f"torch.compile failed ({type(err).__name__}: {err}); running the "
+                          "integrator eagerly", RuntimeWarning, stacklevel=2)
+            state["fn"] = step
+            return step(*args)
+
+    return guarded

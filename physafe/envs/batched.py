@@ -15,8 +15,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from physafe.dynamics import rk4_components
-from physafe.dynamics.model import TORCH_OPS
+from physafe.dynamics.model import torch_integrator
 from physafe.envs.aero2 import check_action
 from physafe.envs.task import Aero2Task, make_task, observe, safety_cost, tracking_reward
 
@@ -40,9 +39,8 @@ class BatchedAero2Env:
         self.obs_dim = self.task.obs_dim
         self.episode_steps = self.task.episode_steps
         self.scale = torch.as_tensor(self.task.obs_scale(), dtype=dtype, device=self.device)
-        self._advance = self._integrate
-        if compile:
-            self._advance = torch.compile(self._integrate, dynamic=False)
+        self._integrator = torch_integrator(self.params, self.task.dt, self.task.substeps,
+                                            compile)
         self._generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         n, length = num_envs, self.episode_steps + self.task.preview + 1
         self._x = torch.zeros(n, 4, dtype=dtype, device=self.device)
@@ -102,10 +100,9 @@ class BatchedAero2Env:
         self._return[idx] = 0
         self._cost[idx] = 0
 
-    def _integrate(self, x: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
-        state = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
-        out = rk4_components(state, (voltage[:, 0], voltage[:, 1]), self.params,
-                             self.task.dt, self.task.substeps, TORCH_OPS)
+    def _advance(self, x: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
+        out = self._integrator(x[:, 0], x[:, 1], x[:, 2], x[:, 3], voltage[:, 0],
+                               voltage[:, 1])
         return torch.stack(out, dim=1)
 
     @torch.no_grad()

@@ -85,6 +85,12 @@ class Aero2Task:
                              f"{self.dt} <= min <= max (seconds)")
         object.__setattr__(self, "hold_seconds", (float(hold[0]), float(hold[1])))
         _check("transition_seconds", self.transition_seconds, 0.0, math.inf)
+        if isinstance(self.reference, str) and self.reference == "scurve" \
+                and self.transition_seconds > self.hold_seconds[0]:
+            # Each S-curve starts from the previous *target*: a shorter hold would jump.
+            raise ValueError(f"transition_seconds = {self.transition_seconds!r}: must be <= "
+                             f"hold_seconds[0] = {self.hold_seconds[0]!r} for reference "
+                             "'scurve' (each target is reached before the next begins)")
         _check("effort_weight", self.effort_weight, 0.0, math.inf)
         if self.initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state = {self.initial_state!r}: allowed "

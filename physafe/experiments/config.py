@@ -150,6 +150,7 @@ class TrainConfig(_Section):
     device: str = _f("cpu", min_len=1)  # torch device, e.g. "cpu", "cuda", "cuda:0"
     torch_threads: int = _f(1, min=1)  # torch.set_num_threads
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
+    compile: bool = _f(False)  # torch.compile the RK4 (env rollout and safety lookahead)
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty

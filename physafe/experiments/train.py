@@ -61,7 +61,7 @@ def build_env(cfg: TrainConfig):
     """The training environment: batched Aero 2, or any Gymnasium id (``cfg.env``)."""
     if cfg.env is None:
         return BatchedAero2Env(cfg.ppo.num_envs, make_task(**to_task_kwargs(cfg.task)),
-                               seed=cfg.seed)
+                               seed=cfg.seed, compile=cfg.compile)
     return GymVectorAdapter(cfg.env, cfg.ppo.num_envs)
 
 
@@ -72,7 +72,7 @@ def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
     return SafetyLookahead(env.task, s.lam, s.horizon, theta_max, s.substeps,
-                           s.action_mode, seed=cfg.seed + 7919)
+                           s.action_mode, seed=cfg.seed + 7919, compile=cfg.compile)
 
 
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:

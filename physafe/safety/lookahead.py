@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import torch
 
-from physafe.dynamics import Aero2Params, rk4_components
-from physafe.dynamics.model import TORCH_OPS
+from physafe.dynamics import Aero2Params
+from physafe.dynamics.model import torch_integrator
 from physafe.envs.task import Aero2Task, observe
 
 
@@ -63,7 +63,7 @@ class SafetyLookahead:
     def __init__(self, task: Aero2Task, lam: float, horizon: int = 3,
                  theta_max: float | None = None, substeps: int | None = None,
                  action_mode: str = "sample", model_params: Aero2Params | None = None,
-                 seed: int = 0):
+                 seed: int = 0, compile: bool = False):
         if not lam >= 0:
             raise ValueError(f"lam = {lam!r}: the safety weight lambda must be >= 0")
         if not isinstance(horizon, int) or horizon < 1:
@@ -82,6 +82,7 @@ class SafetyLookahead:
         self.window_length = horizon + task.preview + 1
         self.generator = torch.Generator().manual_seed(int(seed))
         self._scale = torch.as_tensor(task.obs_scale(), dtype=torch.float32)
+        self._integrate = torch_integrator(self.params, task.dt, self.substeps, compile)
 
     def unroll(self, policy, x0: torch.Tensor, window: torch.Tensor,
                noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -104,8 +105,7 @@ class SafetyLookahead:
             else:
                 action = mean
             voltage = p.v_max * clip_straight_through(action)
-            state = rk4_components(state, (voltage[:, 0], voltage[:, 1]), p,
-                                   self.task.dt, self.substeps, TORCH_OPS)
+            state = self._integrate(*state, voltage[:, 0], voltage[:, 1])
             states.append(torch.stack(state, dim=1))
             observations.append(obs)
         return torch.stack(states, dim=1), torch.stack(observations, dim=1)
