@@ -143,10 +143,16 @@ class Aero2Task:
 
         Index k is the target at time k * dt; the tail covers the last preview window.
         """
-        return generate_reference(
+        ref = generate_reference(
             self.reference, n_envs, self.episode_steps + self.preview + 1, generator,
             target_max=self.target_max, dt=self.dt, hold_seconds=self.hold_seconds,
             transition_seconds=self.transition_seconds)
+        if callable(self.reference):  # arrays are checked once, in __post_init__
+            peak = float(ref.abs().max())
+            if peak > self.params.theta_stop:
+                raise ValueError(f"reference callable reaches {peak:.3f} rad, beyond the end "
+                                 f"stop {self.params.theta_stop:.3f} rad: targets are in rad")
+        return ref
 
     def sample_initial_states(self, n_envs: int, generator: torch.Generator) -> torch.Tensor:
         """Initial physical states, (n_envs, 4) float64 SI."""
