@@ -36,15 +36,15 @@ def _from(**sections) -> TrainConfig:
 def test_defaults_validate_and_match_the_spec():
     cfg = TrainConfig()
     assert config_from_dict({}) == cfg
-    assert cfg.name == "run" and cfg.seed == 0 and cfg.total_steps == 2_000_000
+    assert cfg.name == "run" and cfg.seed == 0 and cfg.total_steps == 1_000_000
     assert cfg.env is None and cfg.device == "cpu" and cfg.torch_threads == 1
     assert cfg.task == TaskConfig() and cfg.task.theta_max_deg == 30.0
     assert cfg.task.target_max_deg == 40.0 and cfg.task.hold_seconds == (3.0, 8.0)
     assert cfg.ppo.num_envs == 64 and cfg.ppo.learning_rate == 3e-4
     assert cfg.ppo.hidden_sizes == (64, 64) and cfg.ppo.target_kl is None
     assert cfg.safety == SafetyConfig(lam=0.0, horizon=3)
-    assert cfg.batch_size == 64 * 64 and cfg.minibatch_size == 64 * 64 // 8
-    assert cfg.num_updates == 2_000_000 // 4096
+    assert cfg.batch_size == 64 * 64 and cfg.minibatch_size == 64 * 64 // 4
+    assert cfg.num_updates == 1_000_000 // 4096
     assert cfg.safety_theta_max_deg == 30.0 and cfg.safety_substeps == 5
 
 
@@ -316,10 +316,11 @@ def test_builtin_configs(name, lam):
     assert cfg.task.theta_max_deg == 30.0 and cfg.task.target_max_deg == 40.0
     text = path.read_text()
     assert text.startswith("#") and "lambda" in text
-    # only the name and the safety block are set
-    assert set(yaml_load(text)) <= {"name", "safety"}
+    # only the name, the compile switch and the safety block are set
+    assert set(yaml_load(text)) <= {"name", "compile", "safety"}
     # the three differ only in name and lambda
-    assert dataclasses.replace(cfg, name="run", safety=SafetyConfig(lam=0.0)) == TrainConfig()
+    assert dataclasses.replace(cfg, name="run", compile=False,
+                               safety=SafetyConfig(lam=0.0)) == TrainConfig()
 
 
 def test_builtin_config_names_and_unknown_name():

@@ -7,6 +7,7 @@
 # Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
 # plus the safety block; everything else is the default.
 name: balanced
+compile: true  # torch.compile the RK4 (3x faster training; eager fallback)
 safety:
   lam: 150.0    # lambda: penalty weight
   horizon: 3    # H: lookahead control steps

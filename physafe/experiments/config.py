@@ -109,8 +109,8 @@ class PPOConfig(_Section):
     anneal_lr: bool = _f(True)  # decay the learning rate linearly to 0 over the run
     gamma: float = _f(0.99, min=0, max=1)  # discount factor per control step
     gae_lambda: float = _f(0.95, min=0, max=1)  # GAE lambda
-    num_minibatches: int = _f(8, min=1)  # minibatches per epoch
-    update_epochs: int = _f(5, min=1)  # passes over each rollout
+    num_minibatches: int = _f(4, min=1)  # minibatches per epoch (1024 samples by default)
+    update_epochs: int = _f(4, min=1)  # passes over each rollout
     clip_coef: float = _f(0.2, min=0, min_open=True)  # PPO ratio clip epsilon
     clip_vloss: bool = _f(False)  # clip the value loss as well
     ent_coef: float = _f(0.0, min=0)  # entropy bonus weight
@@ -145,7 +145,7 @@ class TrainConfig(_Section):
 
     name: str = _f("run", min_len=1)  # label of the run (used in output names)
     seed: int = _f(0, min=0)  # seed of torch, NumPy and the environments
-    total_steps: int = _f(2_000_000, min=1)  # environment steps over the run (all envs)
+    total_steps: int = _f(1_000_000, min=1)  # environment steps over the run (all envs)
     env: str | None = _f(None, min_len=1)  # Gymnasium id; None: physafe's batched Aero 2
     device: str = _f("cpu", min_len=1)  # torch device, e.g. "cpu", "cuda", "cuda:0"
     torch_threads: int = _f(1, min=1)  # torch.set_num_threads

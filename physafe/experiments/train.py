@@ -220,6 +220,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                                    hp, shuffle, safety)
             except NonFiniteLossError as err:
                 raise TrainingDiverged(f"update {update + 1}: {err}") from err
+            bad = [name for name, value in policy.state_dict().items()
+                   if not bool(torch.isfinite(value).all())]
+            if bad:  # never checkpoint (or roll out) a policy holding NaN/inf
+                raise TrainingDiverged(f"update {update + 1}: non-finite policy parameters "
+                                       f"{bad}: stopping; the last good checkpoint is kept")
             policy.obs_norm.update(buffer.obs)
             t2 = time.perf_counter()
             update += 1

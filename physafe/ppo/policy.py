@@ -76,8 +76,10 @@ class ActorCritic(nn.Module):
         return self.actor(self.obs_norm(obs)), self.log_std.exp()
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        """No argument validation: a NaN mean must give a NaN loss, which the update
+        reports as :class:`~physafe.ppo.ppo.NonFiniteLossError` (not a ValueError)."""
         mean, std = self.actor_params(obs)
-        return torch.distributions.Normal(mean, std.expand_as(mean))
+        return torch.distributions.Normal(mean, std.expand_as(mean), validate_args=False)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """(B,) state values."""
