@@ -102,8 +102,12 @@ def test_make_vec_full_episode_same_step_autoreset():
     # The returned observation is the new episode's (rest state, t = 0); final_obs is the
     # last one of the old episode (its rotor entries are those of the physical state).
     np.testing.assert_allclose(obs[:, :4], 0.0)
-    np.testing.assert_allclose(info["final_obs"][:, 2], info["physical_state"][:, 2] / P.omega_max,
+    final_state = info["final_info"]["physical_state"]
+    np.testing.assert_allclose(info["final_obs"][:, 2], final_state[:, 2] / P.omega_max,
                                rtol=1e-5)
+    # Gymnasium's same-step convention: the top level carries the reset info
+    assert info["_final_info"].all()
+    np.testing.assert_allclose(info["physical_state"], 0.0)
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
     assert not trunc.any() and "final_obs" not in info
     venv.close()
@@ -132,14 +136,17 @@ def test_vector_env_matches_gymnasium_sync_vector_env():
         if "final_obs" in r1[4]:
             np.testing.assert_allclose(r1[4]["final_obs"], np.stack(r2[4]["final_obs"]),
                                        atol=1e-6)
-        # Difference in convention (documented, not a mismatch of the physics): at an
-        # autoreset step SyncVectorEnv's infos hold the *reset* info and the ended step's
-        # info under "final_info"; Aero2VectorEnv keeps the ended step's info at top level
-        # and has no "final_info".
-        step_info = r2[4]["final_info"] if "final_obs" in r2[4] else r2[4]
-        assert "final_info" not in r1[4]
-        for key in ("cost", "physical_state", "reference", "voltage"):
-            np.testing.assert_allclose(r1[4][key], step_info[key], atol=1e-6)
+        # Same convention as SyncVectorEnv: at an autoreset step the ended step's info is
+        # under "final_info" and the top level holds the reset info (state, target).
+        if "final_obs" in r2[4]:
+            for key in ("cost", "physical_state", "reference", "voltage"):
+                np.testing.assert_allclose(r1[4]["final_info"][key],
+                                           np.stack(r2[4]["final_info"][key]), atol=1e-6)
+            keys = ("physical_state", "reference")
+        else:
+            keys = ("cost", "physical_state", "reference", "voltage")
+        for key in keys:
+            np.testing.assert_allclose(r1[4][key], r2[4][key], atol=1e-6)
     ours.close()
     sync.close()
 

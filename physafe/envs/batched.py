@@ -175,7 +175,14 @@ class Aero2VectorEnv(gym.vector.VectorEnv):
                if k not in ("final_obs", "episode_return", "episode_cost")}
         trunc = truncated.numpy()
         if trunc.any():
+            # Gymnasium's same-step convention: the ended step's info goes to "final_info";
+            # the top level carries the reset info (new state and target) for those envs
             out["final_obs"] = info["final_obs"].numpy().astype(np.float32)
             out["_final_obs"] = trunc.copy()
+            out["final_info"] = {k: v.copy() for k, v in out.items()
+                                 if not k.startswith(("final", "_final"))}
+            out["_final_info"] = trunc.copy()
+            out["physical_state"][trunc] = self.batched.physical_state.numpy()[trunc]
+            out["reference"][trunc] = self.batched.reference_windows(1)[:, 0].numpy()[trunc]
         return (obs.numpy().astype(np.float32), reward.numpy(), terminated.numpy(),
                 trunc, out)
