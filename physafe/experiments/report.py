@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import platform
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -73,28 +74,37 @@ def plot_profile(out: Path, results: list[dict], theta_max_deg: float) -> list[s
     import matplotlib.pyplot as plt
 
     configs = list(dict.fromkeys(r["config"] for r in results))
-    fig, axes = plt.subplots(len(configs), 1, figsize=(8, 2.1 * len(configs) + 0.4),
-                             sharex=True, squeeze=False, constrained_layout=True)
-    for i, (ax, config) in enumerate(zip(axes[:, 0], configs)):
+    fig, axes = plt.subplots(len(configs), 1, figsize=(8, 1.9 * len(configs) + 0.8),
+                             sharex=True, sharey=True, squeeze=False, constrained_layout=True)
+    peak = max(max(abs(v) for v in r["profile_trace"]["theta_deg"]) for r in results)
+    top = max(45.0, peak + 5.0)
+    for ax, config in zip(axes[:, 0], configs):
         runs = [r for r in results if r["config"] == config]
         time = np.array(runs[0]["profile_trace"]["time"])
         target = np.array(runs[0]["profile_trace"]["target_deg"])
         thetas = np.array([r["profile_trace"]["theta_deg"] for r in runs])
         rmse = [r["profile"]["rmse_deg"] for r in runs]
         rep = int(np.argsort(rmse)[len(rmse) // 2])  # the median-RMSE seed
-        style = STYLES[i % len(STYLES)]
-        ax.axhspan(-theta_max_deg, theta_max_deg, color="0.92", lw=0, label="safe band")
-        ax.axhline(theta_max_deg, color="0.5", lw=0.6)
-        ax.axhline(-theta_max_deg, color="0.5", lw=0.6)
+        # the forbidden region |theta| > theta_max, hatched so it survives grey-scale print
+        for lo, hi in ((theta_max_deg, top), (-top, -theta_max_deg)):
+            ax.axhspan(lo, hi, facecolor="none", edgecolor="0.75", hatch="///", lw=0)
+        ax.axhline(theta_max_deg, color="0.4", lw=0.7)
+        ax.axhline(-theta_max_deg, color="0.4", lw=0.7)
         if len(runs) > 1:
-            ax.fill_between(time, thetas.min(0), thetas.max(0), color="0.7", alpha=0.6,
-                            lw=0, label=f"range over {len(runs)} seeds")
-        ax.plot(time, target, color="0.0", lw=0.8, ls=(0, (2, 2)), label="target")
-        ax.plot(time, thetas[rep], color="0.0", lw=1.3, ls=style["ls"],
-                label=f"seed {runs[rep]['seed']}")
+            ax.fill_between(time, thetas.min(0), thetas.max(0), color="0.75", alpha=0.8,
+                            lw=0, label="range over seeds")
+        ax.plot(time, target, color="0.0", lw=0.9, ls=(0, (2, 2)), label="target")
+        ax.plot(time, thetas[rep], color="0.0", lw=1.3, label="median-RMSE seed")
+        ax.set_ylim(-top, top)
         ax.set_ylabel("pitch [deg]")
-        ax.set_title(_label(runs[0]), fontsize=9, loc="left")
-        ax.legend(loc="upper right", fontsize=7, ncol=4, frameon=False)
+        ax.set_title(f"{_label(runs[0])}: seed {runs[rep]['seed']} drawn, {len(runs)} "
+                     f"seed(s) shaded", fontsize=9, loc="left")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    handles.append(plt.Rectangle((0, 0), 1, 1, facecolor="none", edgecolor="0.6",
+                                 hatch="///"))
+    labels.append(f"|pitch| > {theta_max_deg:g} deg (unsafe)")
+    fig.legend(handles, labels, loc="outside upper center", ncol=4, fontsize=8,
+               frameon=False)
     axes[-1, 0].set_xlabel("time [s]")
     paths = _save(fig, out, "profile")
     plt.close(fig)
@@ -117,7 +127,9 @@ def plot_training_curves(out: Path, jobs: list[dict], results: list[dict]) -> li
         for ax, (key, title) in zip(axes.flat, CURVES):
             values = np.array([[np.nan if row[key] is None else float(row[key])
                                 for row in rows[:length]] for rows in logs])
-            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+            with warnings.catch_warnings():  # updates before any episode ended are NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
             ax.plot(steps, mean, color=style["color"], ls=style["ls"], lw=1.2,
                     label=labels[config])
             ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.15,
