@@ -3,7 +3,8 @@
 A run directory holds ``config.yaml`` (resolved), ``progress.csv``, TensorBoard events in
 ``tb/``, ``checkpoint.pt`` (everything needed to continue bit-for-bit: policy, optimiser,
 environment state, every RNG) and, once finished, ``policy.pt``. Restarting the same
-command on the same directory resumes from the last checkpoint.
+command on the same directory resumes from the last checkpoint (bit-for-bit on the Aero 2;
+a Gymnasium environment cannot be saved, so it resumes from a fresh reset).
 """
 
 from __future__ import annotations
@@ -156,7 +157,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             safety.generator.set_state(ck["safety_rng"])
         if isinstance(env, BatchedAero2Env):
             env.load_state_dict(ck["env"])
-        obs, start = ck["obs"], ck["start"]
+            obs, start = ck["obs"], ck["start"]
+        # a Gymnasium env cannot be restored: it continues from its fresh reset (new
+        # episodes), so the saved observation would not match it
         update, global_step = ck["update"], ck["global_step"]
         returns.extend(ck["returns"])
         costs.extend(ck["costs"])
