@@ -29,7 +29,7 @@ test: lint
 	$(PY) -m pytest -q -n 2 $(ARGS)
 
 bench: venv
-	$(PY) bench/bench_env.py
+	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -18,7 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.config import builtin_config_path, load_config, to_task_kwargs
+from physafe.experiments.config import (
+    ConfigError,
+    builtin_config_path,
+    config_to_dict,
+    load_config,
+    to_task_kwargs,
+)
 from physafe.experiments.evaluation import EVAL_SEED_OFFSET, evaluate
 from physafe.experiments.io import atomic_write_json, atomic_write_text
 from physafe.experiments.metrics import METRIC_NAMES
@@ -28,6 +34,7 @@ PAPER_SEEDS = 10
 EVAL_EPISODES = 10
 QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=24576"]}
 REFERENCES = ("profile", "steps")
+REFERENCE_CONTROLLERS = ("mpc", "lqi")
 SUMMARY_METRICS = (*METRIC_NAMES, "predicted_violation_rate")
 
 
@@ -86,22 +93,75 @@ def run_one(job: dict) -> dict:
     return result
 
 
+def run_controller(job: dict) -> dict:
+    """Evaluate one reference controller (MPC, LQI) on the same episodes as the policies."""
+    import torch
+
+    from physafe.controllers import make_controller
+    from physafe.envs import make_task
+
+    torch.set_num_threads(1)
+    result_path = Path(job["run_dir"]) / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    task_kwargs = job["task_kwargs"]
+    controller = make_controller(job["controller"], make_task(**task_kwargs))
+    result = {"config": job["controller"], "name": job["controller"].upper(),
+              "lam": float("nan"), "seed": 0, "train_seconds": 0.0, "reference_controller": True}
+    for reference in REFERENCES:
+        metrics, traj = evaluate(controller, task_kwargs, reference=reference,
+                                 episodes=job["eval_episodes"], seed=EVAL_SEED_OFFSET)
+        metrics["predicted_violation_rate"] = float("nan")  # no policy to look ahead with
+        result[reference] = metrics
+        if reference == "profile":
+            result["profile_trace"] = {
+                "time": traj.time.tolist(),
+                "theta_deg": np.degrees(traj.theta[0]).round(4).tolist(),
+                "target_deg": np.degrees(traj.target[0]).round(4).tolist(),
+            }
+    atomic_write_json(result_path, result)
+    return result
+
+
+def _run(job: dict) -> dict:
+    return run_controller(job) if "controller" in job else run_one(job)
+
+
 def plan_jobs(out: Path, configs, seeds: int, overrides, eval_episodes: int) -> list[dict]:
     jobs = []
     for name in configs:
         path = resolve_config_path(name)
         load_config(path, list(overrides))  # refuse a bad config before any work starts
         for seed in range(seeds):
+            run_dir = out / "runs" / config_key(name) / f"seed_{seed}"
+            _check_existing_run(run_dir, load_config(path, [*overrides, f"seed={seed}"]))
             jobs.append({"config": config_key(name), "config_path": str(path), "seed": seed,
                          "overrides": list(overrides), "eval_episodes": eval_episodes,
-                         "run_dir": str(out / "runs" / config_key(name) / f"seed_{seed}")})
+                         "run_dir": str(run_dir)})
     return jobs
+
+
+def _check_existing_run(run_dir: Path, cfg) -> None:
+    """Refuse to reuse (or resume) a run trained with another configuration.
+
+    Without this, a completed run (``result.json``) would be skipped whatever the
+    configuration asked for now, e.g. after a change of ``--set`` or ``--quick``.
+    """
+    path = run_dir / "config.yaml"
+    if path.exists() and config_to_dict(load_config(path)) != config_to_dict(cfg):
+        raise ConfigError(f"{run_dir} holds a run with a different configuration than the "
+                          "one asked for now; rerun with the same configurations and --set "
+                          "items, or choose another --out")
 
 
 def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = None,
               quick: bool = False, overrides=(), workers: int | None = None,
-              progress: bool = True) -> dict:
-    """Run the whole protocol into ``out``; returns the summary per configuration."""
+              controllers=REFERENCE_CONTROLLERS, progress: bool = True) -> dict:
+    """Run the whole protocol into ``out``; returns the summary per configuration.
+
+    ``controllers`` (default MPC and LQI) are evaluated on the same episodes and appear as
+    reference rows in the tables and the trade-off figure.
+    """
     from tqdm import tqdm
 
     from physafe.experiments.report import write_outputs
@@ -114,29 +174,38 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
     overrides = [*(QUICK["overrides"] if quick else []), *overrides]
     episodes = QUICK["eval_episodes"] if quick else EVAL_EPISODES
     jobs = plan_jobs(out, configs, seeds, overrides, episodes)
+    task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"], overrides).task)
+    controller_jobs = [{"controller": name, "task_kwargs": task_kwargs,
+                        "eval_episodes": episodes, "run_dir": str(out / "controllers" / name)}
+                       for name in controllers]
+    jobs_all = jobs + controller_jobs
+    unknown = sorted(set(controllers) - {"mpc", "lqi"})
+    if unknown:
+        raise ValueError(f"controllers {unknown}: allowed {REFERENCE_CONTROLLERS}")
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     t0 = time.perf_counter()
     results = []
-    todo = [j for j in jobs if not (Path(j["run_dir"]) / "result.json").exists()]
-    for job in jobs:
+    todo = [j for j in jobs_all if not (Path(j["run_dir"]) / "result.json").exists()]
+    for job in jobs_all:
         if job not in todo:
             results.append(json.loads((Path(job["run_dir"]) / "result.json").read_text()))
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="run",
+    bar = tqdm(total=len(jobs_all), initial=len(jobs_all) - len(todo), unit="run",
                disable=not progress, desc="reproduce", dynamic_ncols=True)
     if todo:
         if workers == 1:
             for job in todo:
-                results.append(run_one(job))
+                results.append(_run(job))
                 bar.update(1)
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = [pool.submit(run_one, job) for job in todo]
+                futures = [pool.submit(_run, job) for job in todo]
                 for future in as_completed(futures):
                     results.append(future.result())
                     bar.update(1)
     bar.close()
     wall = time.perf_counter() - t0
-    meta = {"configs": [config_key(c) for c in configs], "seeds": seeds, "quick": quick,
+    meta = {"configs": [config_key(c) for c in configs], "controllers": list(controllers),
+            "seeds": seeds, "quick": quick,
             "overrides": overrides, "eval_episodes": episodes, "workers": workers,
             "wall_seconds_this_call": wall, "runs_trained_this_call": len(todo)}
     previous = out / "meta.json"
@@ -144,7 +213,7 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
         meta["wall_seconds_this_call"] = json.loads(previous.read_text()).get(
             "wall_seconds_this_call", wall)
     atomic_write_json(previous, meta)
-    key = {c: i for i, c in enumerate(meta["configs"])}
+    key = {c: i for i, c in enumerate(meta["configs"] + meta["controllers"])}
     results.sort(key=lambda r: (key[r["config"]], r["seed"]))
     return write_outputs(out, results, meta, jobs)
 
@@ -157,10 +226,12 @@ def summarise(results: list[dict]) -> list[dict]:
         runs = [r for r in results if r["config"] == config]
         for reference in REFERENCES:
             row = {"config": config, "name": runs[0]["name"], "lam": runs[0]["lam"],
-                   "reference": reference, "n_seeds": len(runs)}
+                   "reference": reference, "n_seeds": len(runs),
+                   "reference_controller": bool(runs[0].get("reference_controller", False))}
             for metric in SUMMARY_METRICS:
                 values = np.array([r[reference][metric] for r in runs], dtype=float)
-                row[f"{metric}_mean"] = float(np.nanmean(values))
+                row[f"{metric}_mean"] = float(np.nanmean(values)) if np.isfinite(
+                    values).any() else float("nan")
                 row[f"{metric}_std"] = float(np.nanstd(values, ddof=1)) if len(values) > 1 \
                     else 0.0
             rows.append(row)

@@ -28,7 +28,12 @@ from physafe.experiments.config import (
     save_config,
     to_task_kwargs,
 )
-from physafe.experiments.io import append_csv_row, atomic_torch_save, atomic_write_text
+from physafe.experiments.io import (
+    append_csv_row,
+    atomic_torch_save,
+    atomic_write_text,
+    read_csv_rows,
+)
 from physafe.ppo import (
     ActorCritic,
     NonFiniteLossError,
@@ -262,6 +267,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         writer.close()
     if update >= num_updates:
         save_policy(policy, cfg, env.obs_dim, out / "policy.pt")
+    if not row and progress_path.exists():  # nothing left to do: report the last row
+        rows = read_csv_rows(progress_path)
+        row = rows[-1] if rows else {}
     return row
 
 
