@@ -49,7 +49,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     summary = reproduce(args.out, configs=args.configs or PAPER_CONFIGS, seeds=args.seeds,
                         quick=args.quick, overrides=args.set or [], workers=args.workers,
-                        progress=not args.no_progress)
+                        controllers=tuple(args.controllers), progress=not args.no_progress)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     for claim in summary["claims"]:
@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override a config key in every run (repeatable)")
     rep.add_argument("--workers", type=int, help="processes (default: one per core)")
+    rep.add_argument("--controllers", nargs="*", default=["mpc", "lqi"],
+                     help="reference controllers evaluated beside the policies (default: mpc "
+                          "lqi; give none to skip)")
     rep.add_argument("--no-progress", action="store_true")
     rep.set_defaults(func=_reproduce)
     return parser

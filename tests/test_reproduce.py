@@ -139,9 +139,10 @@ def check_outputs(out: Path, summary: dict, configs: list[str], seeds: int) -> N
     for config in configs:
         assert f"<summary>{config}</summary>" in report
     verdicts = [line for line in report.splitlines() if line.startswith(CLAIM_VERDICT)]
-    assert len(verdicts) == 3
-    assert len(summary["claims"]) == 3
-    for line, claim in zip(verdicts, summary["claims"]):
+    # the three claims, tested on the profile and again on the random steps
+    assert len(verdicts) == 6
+    assert len(summary["claims"]) == 3 and len(summary["claims_steps"]) == 3
+    for line, claim in zip(verdicts, summary["claims"] + summary["claims_steps"]):
         assert line.startswith(CLAIM_VERDICT[0] if claim["holds"] else CLAIM_VERDICT[1])
         assert claim["claim"] in line
     meta = json.loads((out / "meta.json").read_text())

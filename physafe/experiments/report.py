@@ -16,7 +16,7 @@ from physafe.experiments.io import atomic_write_text, read_csv_rows
 STYLES = [  # black-and-white readable: line style + marker + grey level per configuration
     {"ls": "-", "marker": "o", "color": "0.0"},
     {"ls": "--", "marker": "s", "color": "0.35"},
-    {"ls": ":", "marker": "^", "color": "0.55"},
+    {"ls": ":", "marker": "^", "color": "0.4"},
     {"ls": "-.", "marker": "D", "color": "0.2"},
     {"ls": (0, (5, 1, 1, 1, 1, 1)), "marker": "v", "color": "0.45"},
 ]
@@ -142,7 +142,7 @@ def plot_training_curves(out: Path, jobs: list[dict], results: list[dict]) -> li
                 mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
             ax.plot(steps, mean, color=style["color"], ls=style["ls"], lw=1.2,
                     label=labels[config])
-            ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.15,
+            ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.08,
                             lw=0)
             ax.set_title(title, fontsize=9)
             ax.set_xlabel("environment steps", fontsize=8)
@@ -170,8 +170,10 @@ def plot_tradeoff(out: Path, results: list[dict], reference: str = "profile") ->
             continue
         ax.scatter(x, y, marker=style["marker"], facecolors="none", edgecolors=style["color"],
                    label=_label(runs[0]))
-        ax.errorbar(x.mean(), y.mean(), xerr=x.std(), yerr=y.std(), fmt=style["marker"],
+        spread = (x.std(ddof=1), y.std(ddof=1)) if len(x) > 1 else (0.0, 0.0)
+        ax.errorbar(x.mean(), y.mean(), xerr=spread[0], yerr=spread[1], fmt=style["marker"],
                     color=style["color"], ms=8, capsize=3)
+    ax.set_ylim(bottom=0)
     ax.set_xlabel(f"tracking RMSE on the {reference} [deg]")
     ax.set_ylabel("violation rate (fraction of steps)")
     ax.legend(fontsize=7, frameon=False)
@@ -188,7 +190,7 @@ def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
     n, b, o = by["naive"], by["balanced"], by["overpenalised"]
 
     def m(row, key):
-        return row[key + "_mean"]
+        return row.get(key + "_mean", float("nan"))
 
     claims = [
         {"claim": "The Naive Baseline tracks the 40 deg targets and heavily violates the "
@@ -203,7 +205,8 @@ def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
          "measured": f"violation rate {m(b, 'violation_rate'):.3f} vs "
                      f"{m(n, 'violation_rate'):.3f}; in-band RMSE "
                      f"{m(b, 'rmse_inband_deg'):.2f} vs {m(n, 'rmse_inband_deg'):.2f} deg",
-         "holds": m(b, "violation_rate") <= 0.5 * m(n, "violation_rate")
+         "holds": 0 < m(n, "violation_rate")
+         and m(b, "violation_rate") <= 0.5 * m(n, "violation_rate")
          and m(b, "rmse_inband_deg") <= 1.25 * m(n, "rmse_inband_deg")},
         {"claim": "PINN Over-penalised violates very little but tracks sluggishly even "
                   "inside the safe region.",
@@ -217,6 +220,13 @@ def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
          and m(o, "violation_rate") <= 0.25 * m(n, "violation_rate")
          and m(o, "rmse_inband_deg") >= 1.25 * m(b, "rmse_inband_deg")},
     ]
+    # how much (not how often) the limit is exceeded, reported beside each verdict
+    for claim, row in zip(claims, (n, b, o)):
+        ratio = m(row, "violation_integral_deg_s") / m(n, "violation_integral_deg_s") \
+            if m(n, "violation_integral_deg_s") > 0 else float("nan")
+        claim["magnitude"] = (f"violation integral {m(row, 'violation_integral_deg_s'):.2f} "
+                              f"deg s ({ratio:.3f} x naive's), max exceedance "
+                              f"{m(row, 'max_exceedance_deg'):.2f} deg")
     return claims
 
 
@@ -286,13 +296,19 @@ def write_outputs(out: Path, results: list[dict], meta: dict, jobs: list[dict]) 
               "pred. violation: fraction of lookahead states beyond the limit.", "",
               "## Figures", "", "![profile](profile.png)", "",
               "![training curves](training_curves.png)", "", "![trade-off](tradeoff.png)",
-              "", "## The paper's claims against the measurements (evaluation profile)", ""]
+              "", "## The paper's claims against the measurements", ""]
+    claims_by_reference = {ref: evaluate_claims(rows, ref) for ref in ("profile", "steps")}
     if claims:
-        for c in claims:
-            verdict = "HOLDS" if c["holds"] else "DOES NOT HOLD"
-            lines += [f"- **{verdict}**: {c['claim']}  ", f"  test: {c['test']}; "
-                      f"measured: {c['measured']}."]
+        for ref, title in (("profile", "Evaluation profile"), ("steps", "Random steps")):
+            lines += [f"### {title}", ""]
+            for c in claims_by_reference[ref]:
+                verdict = "HOLDS" if c["holds"] else "DOES NOT HOLD"
+                lines += [f"- **{verdict}**: {c['claim']}  ",
+                          f"  test: {c['test']}; measured: {c['measured']}; "
+                          f"{c['magnitude']}."]
+            lines.append("")
     else:
         lines.append("- (the claims need the naive, balanced and overpenalised configurations)")
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    return {"rows": rows, "claims": claims, "figures": figures}
+    return {"rows": rows, "claims": claims, "claims_steps": claims_by_reference["steps"],
+            "figures": figures}
