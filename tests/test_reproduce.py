@@ -380,5 +380,5 @@ def test_cli_reproduce_with_a_process_pool(tmp_path):
     assert "the claims need the naive, balanced and overpenalised" in report
     assert not any(line.startswith(CLAIM_VERDICT) for line in report.splitlines())
     assert meta["workers"] == 2 and meta["runs_trained_this_call"] == 2 + len(controllers)
-    assert meta["overrides"][0] == "total_steps=24576"  # --quick's, then the user's
+    assert meta["overrides"][0] == "total_steps=409600"  # --quick's, then the user's
     assert meta["overrides"][1:] == ["total_steps=4096", *TINY[1:]]

@@ -32,7 +32,7 @@ from physafe.experiments.metrics import METRIC_NAMES
 PAPER_CONFIGS = ("naive", "balanced", "overpenalised")
 PAPER_SEEDS = 10
 EVAL_EPISODES = 10
-QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=24576"]}
+QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=409600"]}  # ~2 min
 REFERENCES = ("profile", "steps")
 REFERENCE_CONTROLLERS = ("mpc", "lqi")
 SUMMARY_METRICS = (*METRIC_NAMES, "predicted_violation_rate")
