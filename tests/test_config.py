@@ -324,10 +324,17 @@ def test_builtin_configs(name, lam):
 
 
 def test_builtin_config_names_and_unknown_name():
-    assert builtin_config_names() == ["balanced", "naive", "overpenalised"]
+    assert builtin_config_names() == ["balanced", "balanced_h6", "naive", "overpenalised"]
     with pytest.raises(ConfigError, match="no built-in config 'nave'; available: balanced, "
-                                          "naive, overpenalised"):
+                                          "balanced_h6, naive, overpenalised"):
         builtin_config_path("nave")
+
+
+def test_extension_config_differs_from_balanced_only_in_horizon():
+    base, h6 = load_config(builtin_config_path("balanced")), load_config(
+        builtin_config_path("balanced_h6"))
+    assert h6.safety.horizon == 6 and h6.safety.lam == base.safety.lam == 150.0
+    assert dataclasses.replace(h6, name=base.name, safety=base.safety) == base
 
 
 def test_to_task_kwargs_constructs_the_task():
