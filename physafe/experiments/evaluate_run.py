@@ -76,5 +76,7 @@ def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 
 
 
 def format_table(result: dict) -> str:
-    rows = [f"{'metric':<26} value"] + [f"{k:<26} {result[k]:.4g}" for k in METRIC_NAMES]
+    keys = [*METRIC_NAMES, *(["predicted_violation_rate"] if "predicted_violation_rate" in result
+                             else [])]
+    rows = [f"{'metric':<26} value"] + [f"{k:<26} {result[k]:.4g}" for k in keys]
     return "\n".join(rows)
