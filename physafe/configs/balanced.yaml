@@ -7,7 +7,8 @@
 # Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
 # plus the safety block; everything else is the default.
 name: balanced
-compile: true  # torch.compile the RK4 (3x faster training; eager fallback)
+compile: true  # torch.compile the RK4: ~2x faster training (33k vs 15k steps/s); a cold
+               # compile costs ~45 s per process, ~4 s from the on-disk cache; eager fallback
 safety:
   lam: 150.0    # lambda: penalty weight
   horizon: 3    # H: lookahead control steps

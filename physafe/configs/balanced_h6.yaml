@@ -7,7 +7,8 @@
 # just beyond the limit during long +/-40 deg holds, while H = 6 keeps it inside at the same
 # tracking error.
 name: balanced_h6
-compile: true  # torch.compile the RK4 (3x faster training; eager fallback)
+compile: true  # torch.compile the RK4: ~2x faster training (33k vs 15k steps/s); a cold
+               # compile costs ~45 s per process, ~4 s from the on-disk cache; eager fallback
 safety:
   lam: 150.0    # lambda: penalty weight
   horizon: 6    # H: lookahead control steps (0.6 s)
