@@ -273,7 +273,8 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, monkeypatch, capsys):
     assert "physafe reproduce: error: seeds = 0" in capsys.readouterr().err
     assert cli.main(["reproduce", "--configs", "nope", "--out", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "no built-in config 'nope'" in err and "balanced, balanced_h6, naive, overpenalised" in err
+    assert "no built-in config 'nope'" in err
+    assert "balanced, balanced_h6, naive, overpenalised" in err
 
 
 # --------------------------------------------------------------------------- claims
