@@ -65,3 +65,20 @@ def check_weight_matrix(name: str, value, n: int, *, definite: bool) -> np.ndarr
         raise ValueError(f"{name} must be positive semidefinite (smallest eigenvalue "
                          f"{smallest:.3g}, allowed range [0, inf))")
     return arr
+
+
+def controller_inputs(state, window, num_envs: int) -> tuple[np.ndarray, np.ndarray]:
+    """``act``'s state (N, 4) and window (N, preview + 1) as checked float64 arrays."""
+    import torch
+
+    x = np.asarray(torch.as_tensor(state).detach().cpu(), dtype=np.float64)
+    w = np.asarray(torch.as_tensor(window).detach().cpu(), dtype=np.float64)
+    if x.ndim != 2 or x.shape != (num_envs, 4):
+        raise ValueError(f"state has shape {tuple(x.shape)}: expected ({num_envs}, 4)"
+                         " (call reset(num_envs) first)")
+    if w.ndim != 2 or w.shape[0] != num_envs or w.shape[1] < 1:
+        raise ValueError(f"window has shape {tuple(w.shape)}: expected "
+                         f"({num_envs}, preview + 1)")
+    if not (np.isfinite(x).all() and np.isfinite(w).all()):
+        raise ValueError("state or window contains NaN or infinite values")
+    return x, w

@@ -63,6 +63,7 @@ from physafe.controllers._checks import (
     check_float,
     check_int,
     check_weight_matrix,
+    controller_inputs,
 )
 from physafe.dynamics import Aero2Params, as_params, f, rk4_step
 from physafe.envs.task import Aero2Task, make_task
@@ -219,16 +220,7 @@ class LQIController:
         self.z = np.zeros(num_envs)
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
-        x = np.asarray(torch.as_tensor(state).detach().cpu(), dtype=np.float64)
-        w = np.asarray(torch.as_tensor(window).detach().cpu(), dtype=np.float64)
-        if x.ndim != 2 or x.shape != (self.num_envs, 4):
-            raise ValueError(f"state has shape {tuple(x.shape)}: expected ({self.num_envs}, 4)"
-                             " (call reset(num_envs) first)")
-        if w.ndim != 2 or w.shape[0] != self.num_envs or w.shape[1] < 1:
-            raise ValueError(f"window has shape {tuple(w.shape)}: expected "
-                             f"({self.num_envs}, preview + 1)")
-        if not (np.isfinite(x).all() and np.isfinite(w).all()):
-            raise ValueError("state or window contains NaN or infinite values")
+        x, w = controller_inputs(state, window, self.num_envs)
         setpoint = w[:, min(1, w.shape[1] - 1)]
         x_ss, u_ss = self.steady_state(setpoint)
         kx, kz = self.K[:, :4], self.K[:, 4]

@@ -57,7 +57,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from physafe.controllers._checks import check_float, check_int
+from physafe.controllers._checks import check_float, check_int, controller_inputs
 from physafe.dynamics import Aero2Params, as_params
 from physafe.dynamics.model import Ops, rk4_components
 from physafe.envs.task import Aero2Task, make_task
@@ -249,16 +249,7 @@ class MPCController:
         self.last_plan = [np.zeros((n, 4)) for _ in range(num_envs)]
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
-        x = np.asarray(torch.as_tensor(state).detach().cpu(), dtype=np.float64)
-        w = np.asarray(torch.as_tensor(window).detach().cpu(), dtype=np.float64)
-        if x.ndim != 2 or x.shape != (self.num_envs, 4):
-            raise ValueError(f"state has shape {tuple(x.shape)}: expected ({self.num_envs}, 4)"
-                             " (call reset(num_envs) first)")
-        if w.ndim != 2 or w.shape[0] != self.num_envs or w.shape[1] < 1:
-            raise ValueError(f"window has shape {tuple(w.shape)}: expected "
-                             f"({self.num_envs}, preview + 1)")
-        if not (np.isfinite(x).all() and np.isfinite(w).all()):
-            raise ValueError("state or window contains NaN or infinite values")
+        x, w = controller_inputs(state, window, self.num_envs)
         out = np.stack([self.solve(i, x[i], w[i]) for i in range(self.num_envs)])
         return torch.as_tensor(out, dtype=torch.float64)
 

@@ -78,19 +78,30 @@ def run_one(job: dict) -> dict:
     task_kwargs = to_task_kwargs(cfg.task)
     result = {"config": job["config"], "name": cfg.name, "lam": cfg.safety.lam,
               "seed": job["seed"], "train_seconds": train_seconds}
+    result.update(_evaluate_all(policy, task_kwargs, job["eval_episodes"],
+                                lambda traj: predicted_violation_rate(policy, cfg, traj)))
+    atomic_write_json(result_path, result)
+    return result
+
+
+def _evaluate_all(controller, task_kwargs: dict, episodes: int, predicted) -> dict:
+    """Metrics on every evaluation reference, plus the profile trace for the figure.
+
+    ``predicted(traj)`` gives the lookahead's predicted violation rate along ``traj``.
+    """
+    out = {}
     for reference in REFERENCES:
-        metrics, traj = evaluate(policy, task_kwargs, reference=reference,
-                                 episodes=job["eval_episodes"], seed=EVAL_SEED_OFFSET)
-        metrics["predicted_violation_rate"] = predicted_violation_rate(policy, cfg, traj)
-        result[reference] = metrics
+        metrics, traj = evaluate(controller, task_kwargs, reference=reference,
+                                 episodes=episodes, seed=EVAL_SEED_OFFSET)
+        metrics["predicted_violation_rate"] = predicted(traj)
+        out[reference] = metrics
         if reference == "profile":
-            result["profile_trace"] = {
+            out["profile_trace"] = {
                 "time": traj.time.tolist(),
                 "theta_deg": np.degrees(traj.theta[0]).round(4).tolist(),
                 "target_deg": np.degrees(traj.target[0]).round(4).tolist(),
             }
-    atomic_write_json(result_path, result)
-    return result
+    return out
 
 
 def run_controller(job: dict) -> dict:
@@ -108,17 +119,9 @@ def run_controller(job: dict) -> dict:
     controller = make_controller(job["controller"], make_task(**task_kwargs))
     result = {"config": job["controller"], "name": job["controller"].upper(),
               "lam": float("nan"), "seed": 0, "train_seconds": 0.0, "reference_controller": True}
-    for reference in REFERENCES:
-        metrics, traj = evaluate(controller, task_kwargs, reference=reference,
-                                 episodes=job["eval_episodes"], seed=EVAL_SEED_OFFSET)
-        metrics["predicted_violation_rate"] = float("nan")  # no policy to look ahead with
-        result[reference] = metrics
-        if reference == "profile":
-            result["profile_trace"] = {
-                "time": traj.time.tolist(),
-                "theta_deg": np.degrees(traj.theta[0]).round(4).tolist(),
-                "target_deg": np.degrees(traj.target[0]).round(4).tolist(),
-            }
+    # no policy to look ahead with: the predicted violation rate is undefined
+    result.update(_evaluate_all(controller, task_kwargs, job["eval_episodes"],
+                                lambda traj: float("nan")))
     atomic_write_json(result_path, result)
     return result
 
