@@ -283,3 +283,36 @@ def test_saturated_actions_already_pushing_back_get_no_outward_gradient():
     loss.backward()
     for grad in actor_grads(down):
         assert torch.count_nonzero(grad) == 0
+
+
+def test_lambda_zero_measures_once_per_update_and_ppo_averages_only_reports():
+    """At lam = 0 the lookahead only logs: one unroll per update, on its first minibatch;
+    ppo_update averages each statistic over the minibatches that reported it."""
+    from physafe.ppo import PPOHyperparameters, ppo_update
+
+    torch.manual_seed(0)
+    task = make_task()
+    policy = ActorCritic(task.obs_dim, 2)
+    look = SafetyLookahead(task, 0.0, action_mode="mean")
+    n = 4
+    x0, w = _violating_case(n)
+    batch = {"obs": torch.randn(n, task.obs_dim), "actions": torch.randn(n, 2),
+             "logprobs": torch.zeros(n), "values": torch.zeros(n),
+             "advantages": torch.randn(n), "returns": torch.randn(n),
+             "physical_state": x0.float(), "reference_window": w.float()}
+    calls = []
+    original = look.unroll
+    look.unroll = lambda *a, **k: (calls.append(1), original(*a, **k))[1]
+    with torch.no_grad():
+        states, _ = original(policy, x0.float(), w.float())
+        first_rate = (look.penalty(states[..., 0]) > 0).float().mean().item()
+    hp = PPOHyperparameters(num_minibatches=1, update_epochs=4)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=0.0)  # parameters stay put
+    for update in range(2):
+        look.new_update()
+        stats = ppo_update(policy, optimizer, batch, hp, torch.Generator().manual_seed(0),
+                           look)
+        assert len(calls) == update + 1
+        assert stats["predicted_violation_rate"] == pytest.approx(first_rate)
+        assert stats["minibatch_updates"] == 4.0
+    assert first_rate > 0

@@ -223,6 +223,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             advantages, value_targets = buffer.compute_advantages(
                 last_value, start, p.gamma, p.gae_lambda)
             t1 = time.perf_counter()
+            if safety is not None:
+                safety.new_update()
             try:
                 stats = ppo_update(policy, optimizer, buffer.flatten(advantages, value_targets),
                                    hp, shuffle, safety)

@@ -52,6 +52,7 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
     size = batch["obs"].shape[0]
     mb_size = max(1, size // hp.num_minibatches)
     sums: dict[str, float] = {}
+    counts: dict[str, int] = {}  # an auxiliary loss may report on some minibatches only
     count, stop = 0, False
     for _ in range(hp.update_epochs):
         order = torch.randperm(size, generator=generator)
@@ -105,13 +106,14 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
             optimizer.step()
             for k, v in stats.items():
                 sums[k] = sums.get(k, 0.0) + v
+                counts[k] = counts.get(k, 0) + 1
             count += 1
             if hp.target_kl is not None and approx_kl.item() > hp.target_kl:
                 stop = True
                 break
         if stop:
             break
-    out = {k: v / max(count, 1) for k, v in sums.items()}
+    out = {k: v / counts[k] for k, v in sums.items()}
     out["explained_variance"] = explained_variance(batch["values"], batch["returns"])
     out["minibatch_updates"] = float(count)
     return out

@@ -56,8 +56,9 @@ class SafetyLookahead:
 
     Reads from each minibatch ``physical_state`` (B, 4) and ``reference_window``
     (B, horizon + preview + 1): targets r_t .. r_{t+H+preview} in rad.
-    With ``lam == 0`` it still measures (without a graph) and returns a zero loss, so the
-    update is exactly plain PPO while the predicted violations are logged.
+    With ``lam == 0`` it returns a zero loss, so the update is exactly plain PPO, and measures
+    the predicted violations (without a graph) on the first minibatch after each
+    :meth:`new_update`, for logging.
     """
 
     def __init__(self, task: Aero2Task, lam: float, horizon: int = 3,
@@ -83,6 +84,7 @@ class SafetyLookahead:
         self.generator = torch.Generator().manual_seed(int(seed))
         self._scale = torch.as_tensor(task.obs_scale(), dtype=torch.float32)
         self._integrate = torch_integrator(self.params, task.dt, self.substeps, compile)
+        self._measured = False  # lam == 0: measured already in this update?
 
     def unroll(self, policy, x0: torch.Tensor, window: torch.Tensor,
                noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -114,9 +116,17 @@ class SafetyLookahead:
         """Per-state ReLU(|theta| / theta_max - 1); theta (B, H) rad -> (B, H)."""
         return torch.relu(theta.abs() / self.theta_max - 1.0)
 
+    def new_update(self) -> None:
+        """Mark the start of a PPO update (with lam == 0, the next minibatch is measured)."""
+        self._measured = False
+
     def __call__(self, policy, minibatch: dict) -> tuple[torch.Tensor, dict[str, float]]:
         x0, window = minibatch["physical_state"], minibatch["reference_window"]
         if self.lam == 0.0:
+            # nothing to optimise: measure once per update (the first minibatch), for logging
+            if self._measured:
+                return x0.new_zeros(()), {}
+            self._measured = True
             with torch.no_grad():
                 states, _ = self.unroll(policy, x0, window)
         else:
