@@ -24,7 +24,8 @@ B. Update-time overhead of the safety term.
    * From ``progress.csv`` of real training runs (naive config, ``max_updates``
      updates each, first ``--skip`` updates dropped): median ``update_seconds`` and
      ``rollout_seconds`` at lambda = 150 vs lambda = 0, for compile true and false.
-     (lambda = 0 still runs the lookahead without a graph, to log predicted violations.)
+     (lambda = 0 runs the lookahead without a graph on one minibatch per update, to log
+     predicted violations.)
    * Directly: :func:`physafe.ppo.ppo_update` on one fixed rollout batch (built as
      ``train.py`` builds it) with ``aux_actor_loss=None`` vs ``SafetyLookahead(lam=0)`` vs
      ``SafetyLookahead(lam=150)``, median over repeats (interleaved; policy and optimiser
@@ -695,8 +696,9 @@ def markdown(r: dict) -> str:
               f"only); {len(sb['seeds'])} seed(s) {sb['seeds']}.", ""]
     lines += ["## B. Update-time overhead of the safety term (lambda = 150 vs 0)", "",
               f"From `progress.csv` of real runs (naive config, seed 0, {p['b_updates']} "
-              f"updates, first {p['b_skip']} skipped; medians). lambda = 0 still runs the "
-              "lookahead (no graph) to log predicted violations.", "",
+              f"updates, first {p['b_skip']} skipped; medians). lambda = 0 runs the "
+              "lookahead (no graph) on one minibatch per update, to log predicted "
+              "violations.", "",
               "| compile | update s, lam 0 | update s, lam 150 | update overhead | "
               "rollout s, lam 0 | rollout s, lam 150 | rollout+update overhead | <= +30 % | "
               "other cores (lam 0 / 150) |",
