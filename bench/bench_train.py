@@ -292,6 +292,7 @@ def worker_direct(args: dict) -> dict:
         build_env,
         build_policy,
         build_safety,
+        collect_rollout,
     )
     from physafe.ppo import RolloutBuffer, ppo_update
     from physafe.safety import SafetyLookahead
@@ -307,26 +308,8 @@ def worker_direct(args: dict) -> dict:
                            {"physical_state": (4,), "reference_window": (probe.window_length,)})
     obs = env.reset(seed=cfg.seed)
     start = torch.ones(p.num_envs)
-    for t in range(p.num_steps):  # the rollout of train.py (without episode statistics)
-        buffer.obs[t] = obs
-        buffer.starts[t] = start
-        buffer.extras["physical_state"][t] = env.physical_state
-        buffer.extras["reference_window"][t] = env.reference_windows(probe.window_length)
-        with torch.no_grad():
-            dist = policy.distribution(obs)
-            action = dist.sample()
-            buffer.logprobs[t] = dist.log_prob(action).sum(-1)
-            buffer.values[t] = policy.value(obs)
-        buffer.actions[t] = action
-        obs, reward, terminated, truncated, info = env.step(action)
-        done = terminated | truncated
-        bootstrap = truncated & ~terminated
-        if bool(bootstrap.any()):
-            with torch.no_grad():
-                reward = reward + p.gamma * policy.value(info["final_obs"]) * bootstrap.to(
-                    reward.dtype)
-        buffer.rewards[t] = reward
-        start = done.to(torch.float32)
+    obs, start = collect_rollout(env, policy, buffer, obs, start, p.gamma,
+                                 probe.window_length)  # the rollout of train.py
     with torch.no_grad():
         last_value = policy.value(obs)
     adv, targets = buffer.compute_advantages(last_value, start, p.gamma, p.gae_lambda)

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from physafe.envs import BatchedAero2Env, make_task
+from physafe.experiments.train import collect_rollout
 from physafe.ppo import (
     ActorCritic,
     NonFiniteLossError,
@@ -126,19 +127,7 @@ def rollout_batch(num_envs=8, num_steps=24, horizon=3, seed=0, theta_push=True):
     buf = RolloutBuffer(num_steps, num_envs, task.obs_dim, 2,
                         {"physical_state": (4,), "reference_window": (window,)})
     obs, start = env.reset(seed=seed), torch.ones(num_envs)
-    for t in range(num_steps):
-        buf.obs[t], buf.starts[t] = obs, start
-        buf.extras["physical_state"][t] = env.physical_state
-        buf.extras["reference_window"][t] = env.reference_windows(window)
-        with torch.no_grad():
-            dist = policy.distribution(obs)
-            action = dist.sample()
-            buf.logprobs[t] = dist.log_prob(action).sum(-1)
-            buf.values[t] = policy.value(obs)
-        buf.actions[t] = action
-        obs, reward, _, truncated, _ = env.step(action)
-        buf.rewards[t] = reward
-        start = truncated.float()
+    obs, start = collect_rollout(env, policy, buf, obs, start, 0.99, window)
     with torch.no_grad():
         last_value = policy.value(obs)
     adv, ret = buf.compute_advantages(last_value, start, 0.99, 0.95)

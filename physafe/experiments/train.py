@@ -104,6 +104,48 @@ def _truncate_progress(path: Path, last_update: int) -> None:
     atomic_write_text(path, "\n".join(kept) + "\n")
 
 
+def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.Tensor,
+                    start: torch.Tensor, gamma: float, window_length: int | None = None,
+                    returns: list | None = None, costs: list | None = None):
+    """Fill ``buffer`` with ``buffer.num_steps`` steps of ``env`` under ``policy`` (sampled).
+
+    obs: (N, obs_dim) current observations; start: (N,) 1 where obs begins an episode.
+    With ``window_length`` it also stores the privileged ``physical_state`` (N, 4) and the
+    ``reference_window`` (N, window_length) of each sample for the safety lookahead.
+    Finished episodes' return and cost are appended to ``returns`` / ``costs``.
+    Returns the observations and episode-start flags to continue from.
+    """
+    for t in range(buffer.num_steps):
+        buffer.obs[t] = obs
+        buffer.starts[t] = start
+        if window_length is not None:
+            buffer.extras["physical_state"][t] = env.physical_state
+            buffer.extras["reference_window"][t] = env.reference_windows(window_length)
+        with torch.no_grad():
+            dist = policy.distribution(obs)
+            action = dist.sample()
+            buffer.logprobs[t] = dist.log_prob(action).sum(-1)
+            buffer.values[t] = policy.value(obs)
+        buffer.actions[t] = action
+        obs, reward, terminated, truncated, info = env.step(action)
+        done = terminated | truncated
+        bootstrap = truncated & ~terminated
+        if bool(bootstrap.any()):
+            # a time limit is not a terminal state: bootstrap from the final obs
+            with torch.no_grad():
+                final_value = policy.value(info["final_obs"])
+            reward = reward + gamma * final_value * bootstrap.to(reward.dtype)
+        buffer.rewards[t] = reward
+        buffer.costs[t] = info["cost"]
+        if bool(done.any()):
+            if returns is not None:
+                returns.extend(info["episode_return"][done].tolist())
+            if costs is not None:
+                costs.extend(info["episode_cost"][done].tolist())
+        start = done.to(torch.float32)
+    return obs, start
+
+
 def _check_run_dir(cfg: TrainConfig, out: Path) -> None:
     path = out / "config.yaml"
     if path.exists():
@@ -191,33 +233,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             for group in optimizer.param_groups:
                 group["lr"] = lr
             t0 = time.perf_counter()
-            for t in range(p.num_steps):
-                buffer.obs[t] = obs
-                buffer.starts[t] = start
-                if safety is not None:
-                    buffer.extras["physical_state"][t] = env.physical_state
-                    buffer.extras["reference_window"][t] = env.reference_windows(
-                        safety.window_length)
-                with torch.no_grad():
-                    dist = policy.distribution(obs)
-                    action = dist.sample()
-                    buffer.logprobs[t] = dist.log_prob(action).sum(-1)
-                    buffer.values[t] = policy.value(obs)
-                buffer.actions[t] = action
-                obs, reward, terminated, truncated, info = env.step(action)
-                done = terminated | truncated
-                bootstrap = truncated & ~terminated
-                if bool(bootstrap.any()):
-                    # a time limit is not a terminal state: bootstrap from the final obs
-                    with torch.no_grad():
-                        final_value = policy.value(info["final_obs"])
-                    reward = reward + p.gamma * final_value * bootstrap.to(reward.dtype)
-                buffer.rewards[t] = reward
-                buffer.costs[t] = info["cost"]
-                if bool(done.any()):
-                    returns.extend(info["episode_return"][done].tolist())
-                    costs.extend(info["episode_cost"][done].tolist())
-                start = done.to(torch.float32)
+            obs, start = collect_rollout(
+                env, policy, buffer, obs, start, p.gamma,
+                None if safety is None else safety.window_length, returns, costs)
             with torch.no_grad():
                 last_value = policy.value(obs)
             advantages, value_targets = buffer.compute_advantages(
