@@ -26,7 +26,7 @@ from physafe.experiments.config import (
     to_task_kwargs,
 )
 from physafe.experiments.evaluation import EVAL_SEED_OFFSET, evaluate
-from physafe.experiments.io import atomic_write_json, atomic_write_text
+from physafe.experiments.io import atomic_write_json
 from physafe.experiments.metrics import METRIC_NAMES
 
 PAPER_CONFIGS = ("naive", "balanced", "overpenalised")
@@ -241,4 +241,4 @@ def summarise(results: list[dict]) -> list[dict]:
     return rows
 
 
-__all__ = ["reproduce", "run_one", "summarise", "PAPER_CONFIGS", "atomic_write_text"]
+__all__ = ["reproduce", "run_one", "run_controller", "summarise", "PAPER_CONFIGS"]

@@ -31,6 +31,7 @@ from physafe.experiments.config import (
 from physafe.experiments.io import (
     append_csv_row,
     atomic_torch_save,
+    atomic_write_bytes,
     atomic_write_text,
     read_csv_rows,
 )
@@ -298,6 +299,4 @@ def save_policy(policy: ActorCritic, cfg: TrainConfig, obs_dim: int, path: Path)
     buf = io.BytesIO()
     torch.save({"state_dict": policy.state_dict(), "obs_dim": obs_dim,
                 "act_dim": policy.log_std.numel(), "config": config_to_dict(cfg)}, buf)
-    from physafe.experiments.io import atomic_write_bytes
-
     atomic_write_bytes(path, buf.getvalue())
