@@ -3,33 +3,34 @@
 A. Time to threshold. The evaluation RMSE on the fixed evaluation profile
    (:func:`physafe.experiments.evaluation.evaluate`, ``reference="profile"``, deterministic
    policy) must drop below ``--threshold`` degrees (12: an untrained policy gets ~28 deg, a
-   converged Naive policy ~9.3 deg). Checked after every chunk of training; evaluation time
-   is excluded from the training clock.
+   converged Naive policy ~9.3 deg). Checked after every update for physafe (a
+   ``train(..., callback=...)`` hook) and after every 2,048-step ``.learn`` chunk for SB3;
+   evaluation time is excluded from both clocks.
 
-   * physafe's PPO, the shipped ``naive`` config (lambda = 0, 1M steps, 64 envs x 64 steps
-     = 4096 steps per update), ``checkpoint_every=1``, trained by repeated
-     ``train(cfg, run_dir, max_updates=chunk)`` calls (each resumes the checkpoint), for
-     ``compile=true`` (the config's) and ``compile=false``. The clock is everything the
-     ``train`` calls take: environment/model construction, torch.compile (cold: every run
-     is a fresh process with an empty Inductor cache), checkpoints, progress files. The
+   * physafe's PPO, one ``train(cfg, run_dir)`` call per run; its clock is the whole call
+     minus the evaluations: environment/model construction, torch.compile, the rollouts,
+     updates, progress files, TensorBoard, checkpoints. Configs: the shipped ``fast``
+     config (compile off) and the paper's ``naive`` config (lambda = 0) with compile off,
+     and on (cold: an empty Inductor cache; warm: the cache the cold run filled). The
      "compile-free" figure subtracts the first update's excess over the steady per-update
      time.
    * Stable-Baselines3 PPO with its defaults (``PPO("MlpPolicy", gym.make(...), seed=s)``:
-     n_steps 2048, batch 64, lr 3e-4, 10 epochs), ``.learn`` in chunks with
-     ``reset_num_timesteps=False``, evaluated through the same ``evaluate`` call by a
-     Controller wrapping ``model.predict(obs, deterministic=True)``. Stops at the threshold,
-     at ``--sb3-steps`` or at ``--sb3-minutes`` of training clock, whichever comes first.
+     n_steps 2048, batch 64, lr 3e-4, 10 epochs), ``.learn`` in 2,048-step chunks with
+     ``reset_num_timesteps=False``, evaluated through the same ``evaluate`` call; its clock
+     includes ``gym.make`` and the model's construction.
+   * Both workers import ``torch._dynamo`` before their clock starts: ``torch.optim``
+     pulls it in on the first optimiser (~1.3 s here, once per process, for either
+     library), and it is no more training time than ``import torch`` is.
 
-B. Update-time overhead of the safety term.
-   * From ``progress.csv`` of real training runs (naive config, ``max_updates``
-     updates each, first ``--skip`` updates dropped): median ``update_seconds`` and
-     ``rollout_seconds`` at lambda = 150 vs lambda = 0, for compile true and false.
-     (lambda = 0 runs the lookahead without a graph on one minibatch per update, to log
-     predicted violations.)
-   * Directly: :func:`physafe.ppo.ppo_update` on one fixed rollout batch (built as
-     ``train.py`` builds it) with ``aux_actor_loss=None`` vs ``SafetyLookahead(lam=0)`` vs
-     ``SafetyLookahead(lam=150)``, median over repeats (interleaved; policy and optimiser
-     reset before each repeat).
+B. Update-time overhead of the safety term, for the ``naive`` config (compile on, as
+   shipped, and off) and the ``fast`` config (compile off, as shipped):
+   * directly: :func:`physafe.ppo.ppo_update` on one fixed rollout batch (built as
+     ``train.py`` builds it) without the safety module, with ``SafetyLookahead(lam=0)``,
+     ``lam=150`` (every sample of every minibatch, the paper's), and ``lam=150`` on a random
+     subsample of 256 and of 128 samples per minibatch (``safety.batch_size``); median of
+     interleaved repeats (policy and optimiser reset before each);
+   * from ``progress.csv`` of real training runs (lambda 0 vs 150, first updates skipped):
+     median ``update_seconds`` and ``rollout_seconds``.
 
 Every measurement runs in its own subprocess (``torch.set_num_threads(1)``), one after
 another, so nothing (compiled code, caches, threads) carries over between them.
@@ -59,6 +60,7 @@ import numpy as np
 
 BENCH = Path(__file__).resolve()
 REPO = BENCH.parent.parent
+SAFETY_SUBSAMPLES = (256, 128)  # safety.batch_size values measured in part B
 
 
 # --------------------------------------------------------------------------- helpers
@@ -100,83 +102,72 @@ def _setup_torch():
 # Each worker runs in a fresh subprocess and prints one JSON line (the last line).
 
 
+def _preimport():
+    """What either library's first optimiser would import inside the clock."""
+    import torch._dynamo  # noqa: F401
+
+
 def worker_physafe(args: dict) -> dict:
-    """Part A for physafe: chunked training of the naive config until the threshold."""
+    """Part A for physafe: one train() call, evaluated after every update until sustained."""
     torch = _setup_torch()
+    _preimport()
+    from physafe.envs.task import make_task
     from physafe.experiments.config import builtin_config_path, load_config, to_task_kwargs
     from physafe.experiments.evaluation import evaluate
-    from physafe.experiments.policy import Policy, load_policy
+    from physafe.experiments.policy import Policy
     from physafe.experiments.train import build_policy, train
 
-    overrides = [f"seed={args['seed']}", "checkpoint_every=1",
-                 f"compile={'true' if args['compile'] else 'false'}"]
-    cfg = load_config(builtin_config_path("naive"), overrides)
+    overrides = [f"seed={args['seed']}", f"compile={'true' if args['compile'] else 'false'}"]
+    cfg = load_config(builtin_config_path(args["config"]), overrides)
     task_kwargs = to_task_kwargs(cfg.task)
-    run_dir = Path(args["run_dir"])
-    max_updates = min(cfg.num_updates, max(1, args["budget_steps"] // cfg.batch_size))
-
     torch.manual_seed(cfg.seed)  # an untrained policy of the same architecture, for scale
-    from physafe.envs.task import make_task
-
     untrained = Policy(build_policy(cfg, make_task(**task_kwargs).obs_dim, 2))
     rmse0 = evaluate(untrained, task_kwargs, reference="profile")[0]["rmse_deg"]
 
-    clock, eval_seconds, checkpoints, calls = 0.0, 0.0, [], []
-    reached = None
-    update = 0
-    while update < max_updates:
-        k = min(args["chunk"], max_updates - update)
-        t0 = time.perf_counter()
-        row = train(cfg, run_dir, progress=False, max_updates=k)
-        dt = time.perf_counter() - t0
-        clock += dt
-        update = int(row["update"])
-        t1 = time.perf_counter()
-        metrics, _ = evaluate(load_policy(run_dir), task_kwargs, reference="profile")
-        eval_seconds += time.perf_counter() - t1
-        calls.append({"updates": k, "seconds": dt})
-        checkpoints.append({"update": update, "global_step": int(row["global_step"]),
-                            "train_clock_s": clock, "rmse_deg": metrics["rmse_deg"]})
-        print(f"physafe compile={args['compile']} seed={args['seed']} update {update} "
-              f"step {int(row['global_step'])} clock {clock:.1f}s rmse "
-              f"{metrics['rmse_deg']:.2f}", file=sys.stderr, flush=True)
-        if reached is None and metrics["rmse_deg"] < args["threshold"]:
-            reached = checkpoints[-1]
-        if _done(checkpoints, args["threshold"], args["confirm"]):
-            break
-    sustained = _sustained(checkpoints, args["threshold"], args["confirm"])
+    checkpoints: list[dict] = []
+    excluded = [0.0]  # evaluation seconds inside the train() call
+    budget_updates = max(1, args["budget_steps"] // cfg.batch_size)
 
-    rows = _read_progress(run_dir)
+    def callback(row, policy):
+        t = time.perf_counter()
+        metrics, _ = evaluate(Policy(policy), task_kwargs, reference="profile")
+        policy.train()
+        clock = t - t0 - excluded[0]
+        checkpoints.append({"update": int(row["update"]),
+                            "global_step": int(row["global_step"]),
+                            "train_clock_s": clock, "rmse_deg": metrics["rmse_deg"]})
+        excluded[0] += time.perf_counter() - t
+        return _done(checkpoints, args["threshold"], args["confirm"]) \
+            or int(row["update"]) >= budget_updates
+
+    t0 = time.perf_counter()
+    train(cfg, Path(args["run_dir"]), progress=False, callback=callback)
+    clock = time.perf_counter() - t0 - excluded[0]
+    reached = next((c for c in checkpoints if c["rmse_deg"] < args["threshold"]), None)
+    sustained = _sustained(checkpoints, args["threshold"], args["confirm"])
+    rows = _read_progress(Path(args["run_dir"]))
     per_update = [r["rollout_seconds"] + r["update_seconds"] for r in rows]
     steady = _median(per_update[1:]) if len(per_update) > 1 else per_update[0]
     first_excess = max(0.0, per_update[0] - steady)
-    in_loop = float(sum(per_update))
     best = min(checkpoints, key=lambda c: c["rmse_deg"])
+
+    def minus_compile(c):
+        return None if c is None else c["train_clock_s"] - first_excess
+
     return {
-        "seed": args["seed"], "compile": args["compile"], "chunk_updates": args["chunk"],
-        "batch_size": cfg.batch_size, "config_num_updates": cfg.num_updates,
-        "budget_updates": max_updates, "untrained_rmse_deg": rmse0,
-        "reached": reached is not None,
+        "config": args["config"], "seed": args["seed"], "compile": args["compile"],
+        "warm_cache": args.get("warm_cache", False), "batch_size": cfg.batch_size,
+        "untrained_rmse_deg": rmse0, "reached": reached is not None,
         "time_to_threshold_s": reached["train_clock_s"] if reached else None,
         "steps_to_threshold": reached["global_step"] if reached else None,
-        "updates_to_threshold": reached["update"] if reached else None,
-        "rmse_at_stop_deg": checkpoints[-1]["rmse_deg"],
-        "best_rmse_deg": best["rmse_deg"], "best_at_step": best["global_step"],
-        "train_clock_s": clock, "eval_seconds_excluded": eval_seconds,
-        "in_loop_seconds": in_loop,  # sum of rollout_seconds + update_seconds
-        "call_overhead_seconds": clock - in_loop,  # env/model build, resume, checkpoints
-        "first_update_seconds": per_update[0], "steady_update_seconds": steady,
-        "first_update_excess_s": first_excess,  # ~ compile time of the env and lookahead
-        "compile_free_time_s": (reached["train_clock_s"] - first_excess) if reached else None,
-        "confirm_chunks": args["confirm"],
+        "compile_free_time_s": minus_compile(reached),
         "sustained_time_s": sustained["train_clock_s"] if sustained else None,
-        "sustained_compile_free_time_s": (sustained["train_clock_s"] - first_excess)
-        if sustained else None,
         "sustained_steps": sustained["global_step"] if sustained else None,
-        "steady_sps": cfg.batch_size / steady,
-        "median_rollout_seconds": _median([r["rollout_seconds"] for r in rows[1:]]),
-        "median_update_seconds": _median([r["update_seconds"] for r in rows[1:]]),
-        "checkpoints": checkpoints, "calls": calls,
+        "sustained_compile_free_time_s": minus_compile(sustained),
+        "best_rmse_deg": best["rmse_deg"], "train_clock_s": clock,
+        "eval_seconds_excluded": excluded[0], "in_loop_seconds": float(sum(per_update)),
+        "first_update_excess_s": first_excess, "steady_sps": cfg.batch_size / steady,
+        "checkpoints": checkpoints,
     }
 
 
@@ -199,6 +190,7 @@ class SB3Controller:
 def worker_sb3(args: dict) -> dict:
     """Part A for SB3: default PPO, chunked .learn until threshold / steps / minutes."""
     _setup_torch()
+    _preimport()
     import gymnasium as gym
     import stable_baselines3
     from stable_baselines3 import PPO
@@ -260,31 +252,27 @@ def worker_sb3(args: dict) -> dict:
 
 
 def worker_progress(args: dict) -> dict:
-    """Part B(1): a real training run of ``updates`` updates; medians from progress.csv."""
+    """Part B from real runs: ``updates`` updates; medians from progress.csv."""
     _setup_torch()
     from physafe.experiments.config import builtin_config_path, load_config
     from physafe.experiments.train import train
 
-    cfg = load_config(builtin_config_path("naive"),
+    cfg = load_config(builtin_config_path(args["config"]),
                       [f"compile={'true' if args['compile'] else 'false'}",
                        f"safety.lam={args['lam']}", "seed=0"])
     run_dir = Path(args["run_dir"])
-    t0 = time.perf_counter()
     train(cfg, run_dir, progress=False, max_updates=args["updates"])
-    wall = time.perf_counter() - t0
     rows = _read_progress(run_dir)[args["skip"]:]
     upd = [r["update_seconds"] for r in rows]
     roll = [r["rollout_seconds"] for r in rows]
-    return {"lam": args["lam"], "compile": args["compile"], "updates": args["updates"],
-            "skipped": args["skip"], "n": len(rows), "wall_s": wall,
+    return {"config": args["config"], "lam": args["lam"], "compile": args["compile"],
+            "updates": args["updates"], "skipped": args["skip"],
             "median_update_seconds": _median(upd), "median_rollout_seconds": _median(roll),
-            "min_update_seconds": min(upd), "max_update_seconds": max(upd),
-            "median_total_seconds": _median([a + b for a, b in zip(upd, roll)]),
-            "update_seconds": upd, "rollout_seconds": roll}
+            "median_total_seconds": _median([a + b for a, b in zip(upd, roll)])}
 
 
 def worker_direct(args: dict) -> dict:
-    """Part B(2): ppo_update on one fixed batch, without / with the lookahead (lam 0, 150)."""
+    """Part B directly: ppo_update on one fixed batch, without / with the lookahead."""
     torch = _setup_torch()
     from physafe.experiments.config import builtin_config_path, load_config
     from physafe.experiments.train import (
@@ -297,7 +285,12 @@ def worker_direct(args: dict) -> dict:
     from physafe.ppo import RolloutBuffer, ppo_update
     from physafe.safety import SafetyLookahead
 
-    cfg = load_config(builtin_config_path("naive"),
+    import torch._dynamo
+
+    # five lookahead variants x (state without / with grad) are more graphs than dynamo's
+    # default limit of 8 per function; a training run needs three
+    torch._dynamo.config.recompile_limit = 32
+    cfg = load_config(builtin_config_path(args["config"]),
                       [f"compile={'true' if args['compile'] else 'false'}", "seed=0"])
     p = cfg.ppo
     torch.manual_seed(cfg.seed)
@@ -308,24 +301,26 @@ def worker_direct(args: dict) -> dict:
                            {"physical_state": (4,), "reference_window": (probe.window_length,)})
     obs = env.reset(seed=cfg.seed)
     start = torch.ones(p.num_envs)
-    obs, start = collect_rollout(env, policy, buffer, obs, start, p.gamma,
-                                 probe.window_length)  # the rollout of train.py
+    for _ in range(3):  # a few rollouts in, so normalisation statistics are not trivial
+        obs, start = collect_rollout(env, policy, buffer, obs, start, p.gamma,
+                                     probe.window_length)
+        policy.obs_norm.update(buffer.obs)
     with torch.no_grad():
         last_value = policy.value(obs)
     adv, targets = buffer.compute_advantages(last_value, start, p.gamma, p.gae_lambda)
     batch = buffer.flatten(adv, targets)
     hp = _hyperparameters(cfg)
-    s = cfg.safety
-    variants = {
-        "no_safety_module": None,
-        "lookahead_lam0": SafetyLookahead(env.task, 0.0, s.horizon, seed=7919,
-                                          compile=args["compile"]),
-        "lookahead_lam150": SafetyLookahead(env.task, 150.0, s.horizon, seed=7919,
-                                            compile=args["compile"]),
-    }
+    h = cfg.safety.horizon
+
+    def lookahead(lam, m=None):
+        return SafetyLookahead(env.task, lam, h, seed=7919, compile=args["compile"],
+                               batch_size=m)
+
+    variants = {"none": None, "lam0": lookahead(0.0), "lam150": lookahead(150.0)}
+    for m in SAFETY_SUBSAMPLES:
+        variants[f"lam150_m{m}"] = lookahead(150.0, m)
     policy0 = copy.deepcopy(policy.state_dict())
     times: dict[str, list[float]] = {k: [] for k in variants}
-    first: dict[str, float] = {}
     for rep in range(args["warmup"] + args["repeats"]):
         for name, aux in variants.items():
             policy.load_state_dict(policy0)
@@ -333,20 +328,14 @@ def worker_direct(args: dict) -> dict:
             shuffle = torch.Generator().manual_seed(104729)
             t0 = time.perf_counter()
             ppo_update(policy, optimizer, batch, hp, shuffle, aux)
-            dt = time.perf_counter() - t0
-            if rep == 0:
-                first[name] = dt
             if rep >= args["warmup"]:
-                times[name].append(dt)
+                times[name].append(time.perf_counter() - t0)
     med = {k: _median(v) for k, v in times.items()}
-    base = med["no_safety_module"]
-    return {"compile": args["compile"], "batch_size": cfg.batch_size,
-            "minibatch_size": cfg.minibatch_size, "epochs": p.update_epochs,
-            "horizon": s.horizon, "warmup": args["warmup"], "repeats": args["repeats"],
-            "median_seconds": med, "first_call_seconds": first,
-            "min_seconds": {k: min(v) for k, v in times.items()},
-            "overhead_vs_no_module_pct": {k: 100.0 * (v / base - 1.0) for k, v in med.items()},
-            "times": times}
+    return {"config": args["config"], "compile": args["compile"],
+            "batch_size": cfg.batch_size, "minibatch_size": cfg.minibatch_size,
+            "minibatch_steps": hp.num_minibatches * hp.update_epochs, "horizon": h,
+            "repeats": args["repeats"], "median_seconds": med,
+            "overhead_pct": {k: 100.0 * (v / med["none"] - 1.0) for k, v in med.items()}}
 
 
 WORKERS = {"physafe": worker_physafe, "sb3": worker_sb3, "progress": worker_progress,
@@ -433,134 +422,87 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def _ratio(sb3: dict, ph: dict, sb3_key: str, ph_key: str, sb3_all: bool) -> dict | None:
-    """SB3 / physafe of two medians; a lower bound (SB3's whole clock) if SB3 fell short."""
-    num, den = sb3[sb3_key if sb3_all else "median_train_clock_s"], ph[ph_key]
-    if num is None or den is None:
-        return None
-    value = num / den
-    return {"ratio": value, "lower_bound": not sb3_all,
-            # a lower bound below 10x neither shows nor refutes the target
-            "target_10x_met": True if value >= 10.0 else (False if sb3_all else None)}
+# --------------------------------------------------------------------------- summaries
+
+PHYSAFE_VARIANTS = (  # (key, label, config, compile, warm cache)
+    ("fast", "physafe `fast` config (compile off)", "fast", False, False),
+    ("naive", "physafe `naive` config, compile off", "naive", False, False),
+    ("naive_compiled_cold", "physafe `naive` config, compile on, cold cache", "naive", True,
+     False),
+    ("naive_compiled_warm", "physafe `naive` config, compile on, warm cache", "naive", True,
+     True),
+)
+LABELS = {key: label for key, label, *_ in PHYSAFE_VARIANTS}
+
+
+def _variant(run: dict) -> str:
+    for key, _, config, compile_, warm in PHYSAFE_VARIANTS:
+        if (run["config"], run["compile"], run["warm_cache"]) == (config, compile_, warm):
+            return key
+    raise KeyError(run)
 
 
 def summarise_a(physafe_runs: list[dict], sb3_runs: list[dict], threshold: float) -> dict:
-    out: dict = {"threshold_deg": threshold, "physafe": {}, "sb3": {}}
-    variants = [("compile_true", True, False), ("compile_false", False, False),
-                ("compile_true_warm_cache", True, True)]
-    for key, compile_, warm in variants:
-        runs = [r for r in physafe_runs
-                if r["compile"] is compile_ and r.get("warm_cache", False) is warm]
-        if not runs:
-            continue
-        out["physafe"][key] = {
-            "seeds": [r["seed"] for r in runs], "reached": [r["reached"] for r in runs],
-            "all_reached": all(r["reached"] for r in runs),
-            "all_sustained": all(r["sustained_time_s"] is not None for r in runs),
-            "median_time_to_threshold_s": _median([r["time_to_threshold_s"] for r in runs]),
-            "median_compile_free_time_s": _median([r["compile_free_time_s"] for r in runs]),
-            "median_steps_to_threshold": _median([r["steps_to_threshold"] for r in runs]),
-            "median_sustained_time_s": _median([r["sustained_time_s"] for r in runs]),
-            "median_sustained_compile_free_time_s": _median(
-                [r["sustained_compile_free_time_s"] for r in runs]),
-            "median_sustained_steps": _median([r["sustained_steps"] for r in runs]),
-            "median_first_update_excess_s": _median([r["first_update_excess_s"]
-                                                     for r in runs]),
-            "median_steady_sps": _median([r["steady_sps"] for r in runs]),
-            "median_best_rmse_deg": _median([r["best_rmse_deg"] for r in runs]),
-            "median_other_cpu_cores": _median([r.get("other_cpu_cores") for r in runs]),
-        }
-    sb = {
-        "seeds": [r["seed"] for r in sb3_runs], "reached": [r["reached"] for r in sb3_runs],
-        "all_reached": bool(sb3_runs) and all(r["reached"] for r in sb3_runs),
-        "all_sustained": bool(sb3_runs) and all(r["sustained_time_s"] is not None
-                                                for r in sb3_runs),
-        "median_time_to_threshold_s": _median([r["time_to_threshold_s"] for r in sb3_runs]),
-        "median_steps_to_threshold": _median([r["steps_to_threshold"] for r in sb3_runs]),
-        "median_sustained_time_s": _median([r["sustained_time_s"] for r in sb3_runs]),
-        "median_sustained_steps": _median([r["sustained_steps"] for r in sb3_runs]),
-        "median_train_clock_s": _median([r["train_clock_s"] for r in sb3_runs]),
-        "median_steps_trained": _median([r["steps_trained"] for r in sb3_runs]),
-        "median_best_rmse_deg": _median([r["best_rmse_deg"] for r in sb3_runs]),
-        "median_sps": _median([r["sps"] for r in sb3_runs]),
-        "median_other_cpu_cores": _median([r.get("other_cpu_cores") for r in sb3_runs]),
-    }
+    keys = ("time_to_threshold_s", "compile_free_time_s", "steps_to_threshold",
+            "sustained_time_s", "sustained_compile_free_time_s", "sustained_steps")
+    out: dict = {"threshold_deg": threshold, "physafe": {}}
+    for key, *_ in PHYSAFE_VARIANTS:
+        runs = [r for r in physafe_runs if _variant(r) == key]
+        if runs:
+            out["physafe"][key] = {"seeds": [r["seed"] for r in runs],
+                                   "all_reached": all(r["reached"] for r in runs),
+                                   **{k: _median([r[k] for r in runs]) for k in keys}}
+    sb = {"seeds": [r["seed"] for r in sb3_runs],
+          "all_reached": bool(sb3_runs) and all(r["reached"] for r in sb3_runs),
+          "sps": _median([r["sps"] for r in sb3_runs]),
+          **{k: _median([r.get(k) for r in sb3_runs]) for k in keys
+             if k in ("time_to_threshold_s", "steps_to_threshold", "sustained_time_s",
+                      "sustained_steps")}}
     out["sb3"] = sb
     ratios = {}
     for key, ph in out["physafe"].items():
-        first, sust = sb["all_reached"], sb["all_sustained"]
-        steps_first = (sb["median_steps_to_threshold"] if first else sb["median_steps_trained"])
-        steps_sust = (sb["median_sustained_steps"] if sust else sb["median_steps_trained"])
+        def ratio(sb_key, ph_key, ph=ph):
+            a, b = sb.get(sb_key), ph.get(ph_key)
+            return None if a is None or not b else a / b
         ratios[key] = {
-            "first_crossing_time": _ratio(sb, ph, "median_time_to_threshold_s",
-                                          "median_time_to_threshold_s", first),
-            "first_crossing_time_compile_free": _ratio(
-                sb, ph, "median_time_to_threshold_s", "median_compile_free_time_s", first),
-            "first_crossing_steps": (steps_first / ph["median_steps_to_threshold"]
-                                     if ph["median_steps_to_threshold"] else None),
-            "sustained_time": _ratio(sb, ph, "median_sustained_time_s",
-                                     "median_sustained_time_s", sust),
-            "sustained_time_compile_free": _ratio(
-                sb, ph, "median_sustained_time_s", "median_sustained_compile_free_time_s",
-                sust),
-            "sustained_steps": (steps_sust / ph["median_sustained_steps"]
-                                if ph["median_sustained_steps"] else None),
+            "time": ratio("time_to_threshold_s", "time_to_threshold_s"),
+            "time_compile_free": ratio("time_to_threshold_s", "compile_free_time_s"),
+            "steps": ratio("steps_to_threshold", "steps_to_threshold"),
+            "sustained_time": ratio("sustained_time_s", "sustained_time_s"),
+            "sustained_time_compile_free": ratio("sustained_time_s",
+                                                 "sustained_compile_free_time_s"),
         }
     out["ratios"] = ratios
     return out
 
 
 def summarise_b(progress_runs: list[dict], direct_runs: list[dict]) -> dict:
-    out: dict = {"progress_csv": {}, "direct_ppo_update": {}}
-    for compile_ in (True, False):
-        key = f"compile_{str(compile_).lower()}"
-        by_lam = {r["lam"]: r for r in progress_runs if r["compile"] is compile_}
+    real = {}
+    for r in progress_runs:
+        real.setdefault(f"{r['config']}_compile_{str(r['compile']).lower()}", {})[r["lam"]] = r
+    progress = {}
+    for key, by_lam in real.items():
         if 0.0 in by_lam and 150.0 in by_lam:
             a, b = by_lam[0.0], by_lam[150.0]
-            pct = 100.0 * (b["median_update_seconds"] / a["median_update_seconds"] - 1.0)
-            out["progress_csv"][key] = {
-                "lam0_median_update_s": a["median_update_seconds"],
-                "lam150_median_update_s": b["median_update_seconds"],
-                "lam0_median_rollout_s": a["median_rollout_seconds"],
-                "lam150_median_rollout_s": b["median_rollout_seconds"],
-                "update_overhead_pct": pct,
+            progress[key] = {
+                "lam0_update_s": a["median_update_seconds"],
+                "lam150_update_s": b["median_update_seconds"],
+                "lam0_rollout_s": a["median_rollout_seconds"],
+                "lam150_rollout_s": b["median_rollout_seconds"],
+                "update_overhead_pct": 100.0 * (b["median_update_seconds"]
+                                                / a["median_update_seconds"] - 1.0),
                 "total_overhead_pct": 100.0 * (b["median_total_seconds"]
-                                               / a["median_total_seconds"] - 1.0),
-                "target_30pct_met": pct <= 30.0,
-                "lam0_other_cpu_cores": a.get("other_cpu_cores"),
-                "lam150_other_cpu_cores": b.get("other_cpu_cores"),
-            }
-    for r in direct_runs:
-        key = f"compile_{str(r['compile']).lower()}"
-        med = r["median_seconds"]
-        out["direct_ppo_update"][key] = {
-            "median_seconds": med,
-            "overhead_vs_no_module_pct": r["overhead_vs_no_module_pct"],
-            "lam150_vs_lam0_pct": 100.0 * (med["lookahead_lam150"]
-                                           / med["lookahead_lam0"] - 1.0),
-            "target_30pct_met_vs_no_module": r["overhead_vs_no_module_pct"][
-                "lookahead_lam150"] <= 30.0,
-            "target_30pct_met_vs_lam0": med["lookahead_lam150"] / med["lookahead_lam0"]
-            <= 1.3,
-            "other_cpu_cores": r.get("other_cpu_cores"),
-        }
-    return out
+                                               / a["median_total_seconds"] - 1.0)}
+    direct = {f"{r['config']}_compile_{str(r['compile']).lower()}": r for r in direct_runs}
+    return {"progress_csv": progress, "direct_ppo_update": direct}
 
 
 def _fmt(x, spec=".1f", none="-"):
     return none if x is None else format(x, spec)
 
 
-TARGET_TEXT = {True: "met", False: "NOT met", None: "not shown (lower bound < 10x)"}
-VARIANT_LABELS = {"compile_true": "physafe compile=true (cold compile)",
-                  "compile_false": "physafe compile=false",
-                  "compile_true_warm_cache": "physafe compile=true, warm compile cache"}
-
-
-def _ratio_text(x: dict | None) -> str:
-    if x is None:
-        return "-"
-    return f"{'> ' if x['lower_bound'] else ''}{x['ratio']:.2f}x"
+def _x(x) -> str:
+    return "-" if x is None else f"{x:.1f}x"
 
 
 def _cores(x) -> str:
@@ -568,147 +510,100 @@ def _cores(x) -> str:
 
 
 def markdown(r: dict) -> str:
-    m, a, b, p = r["machine"], r["summary_a"], r["summary_b"], r["parameters"]
-    thr, confirm = a["threshold_deg"], p["confirm_chunks"]
+    m, p = r["machine"], r["parameters"]
     lines = [
-        "# Training benchmark (bench/bench_train.py)",
-        "",
+        "# Training benchmark (bench/bench_train.py)", "",
         f"Machine: {m['processor']}, nproc {m['nproc']}, torch {m['torch']} "
         f"(torch.set_num_threads(1)), gymnasium {m.get('gymnasium', '-')}, SB3 "
-        f"{m.get('sb3', '-')}, Python {m['python']}; {m['date']}. Load average at start / end: "
-        f"{', '.join(f'{x:.2f}' for x in m['load_average_at_start'])} / "
-        f"{', '.join(f'{x:.2f}' for x in m['load_average_at_end'])}"
-        + (" (`physafe reproduce` was running at start)"
-           if m["physafe_reproduce_running_at_start"] else "") + ".",
-        "",
-        "Every measurement ran in its own fresh process, one after another; CPU only. "
-        "\"other cores\" is the CPU the rest of the machine used meanwhile (from /proc/stat, "
-        "in cores of 2; 0 = quiet): above ~0.3 the timing shared the machine. Part A's runs "
-        "each compile cold (an empty torch.compile/Inductor cache), except the row marked "
-        "\"warm cache\": the first seed again, on the on-disk cache its first run filled "
-        "(what a second run on the same machine gets). Part B's compiled runs share one cache "
-        "(their first updates are skipped anyway).",
-        "",
-        f"Command: `{r['command'].strip()}`",
-        "",
-        f"## A. Wall-clock to evaluation RMSE < {thr:g} deg on the profile",
-        "",
-        "Deterministic evaluation (`evaluate(controller, task, reference=\"profile\")`) after "
-        f"every chunk ({p['physafe_chunk_updates']} updates = "
-        f"{p['physafe_chunk_updates'] * 4096:,} steps for physafe, "
-        f"{p['sb3_chunk_steps']:,} steps for SB3); evaluation time excluded. physafe: the "
-        "`naive` config (lambda = 0, 1M-step schedule, 64 envs x 64 steps = 4096 steps per "
-        "update, 4 epochs x 4 minibatches), `checkpoint_every=1`, chunked "
-        "`train(..., max_updates=k)` calls; its clock includes everything those calls do "
-        "(torch.compile, env build, resume, checkpoints). \"Compile-free\" subtracts the "
-        "first update's excess over the steady per-update time. SB3: "
-        "`PPO(\"MlpPolicy\", gym.make(\"physafe/Aero2Tracking-v0\"), seed=s)` defaults "
-        "(n_steps 2048, batch 64, lr 3e-4, 10 epochs), `.learn(chunk, "
-        f"reset_num_timesteps=False)`, budget {p['sb3_budget_steps']:,} steps or "
-        f"{p['sb3_budget_seconds'] / 60:g} min. \"First\": the first evaluation below "
-        f"{thr:g} deg. \"Sustained\": the first one followed by {confirm} more below it in a "
-        "row (training continued to check). The times are those of the evaluation that "
-        "first passed, so each is late by up to one chunk: for SB3 a chunk is "
-        f"{p['sb3_chunk_steps']:,} steps (~{p['sb3_chunk_steps'] / a['sb3']['median_sps']:.0f} "
-        "s of training), for physafe under a second; this favours physafe in the ratios.",
-        "",
-        "| run | seed | first: time s | compile-free s | steps | sustained: time s | "
-        "compile-free s | steps | best RMSE deg | untrained RMSE deg | first-update excess s "
-        "| steady steps/s | other cores |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for x in r["physafe_runs"]:
-        label = VARIANT_LABELS["compile_true_warm_cache" if x.get("warm_cache") else
-                               f"compile_{str(x['compile']).lower()}"]
-        lines.append(
-            f"| {label} | {x['seed']} | {_fmt(x['time_to_threshold_s'])} | "
-            f"{_fmt(x['compile_free_time_s'])} | {_fmt(x['steps_to_threshold'], ',.0f')} | "
-            f"{_fmt(x['sustained_time_s'])} | {_fmt(x['sustained_compile_free_time_s'])} | "
-            f"{_fmt(x['sustained_steps'], ',.0f')} | {x['best_rmse_deg']:.2f} | "
-            f"{x['untrained_rmse_deg']:.2f} | {x['first_update_excess_s']:.1f} | "
-            f"{x['steady_sps']:,.0f} | {_cores(x.get('other_cpu_cores'))} |")
-    for x in r["sb3_runs"]:
-        short = f"> {x['train_clock_s']:.1f}"
-        lines.append(
-            f"| SB3 PPO defaults | {x['seed']} | "
-            f"{_fmt(x['time_to_threshold_s'], none=short)} | - | "
-            f"{_fmt(x['steps_to_threshold'], ',.0f', none='> ' + format(x['steps_trained'], ','))}"
-            f" | {_fmt(x['sustained_time_s'], none=short)} | - | "
-            f"{_fmt(x['sustained_steps'], ',.0f', none='> ' + format(x['steps_trained'], ','))}"
-            f" | {x['best_rmse_deg']:.2f} | {x['untrained_rmse_deg']:.2f} | - | "
-            f"{x['sps']:,.0f} | {_cores(x.get('other_cpu_cores'))} |")
-    sb = a["sb3"]
-    lines += ["", "Medians (over seeds):", "",
-              "| run | seeds | first: time s | compile-free s | steps | sustained: time s | "
-              "compile-free s | steps |",
-              "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for key, ph in a["physafe"].items():
-        lines.append(
-            f"| {VARIANT_LABELS[key]} | {len(ph['seeds'])} | "
-            f"{_fmt(ph['median_time_to_threshold_s'])} | "
-            f"{_fmt(ph['median_compile_free_time_s'])} | "
-            f"{_fmt(ph['median_steps_to_threshold'], ',.0f')} | "
-            f"{_fmt(ph['median_sustained_time_s'])} | "
-            f"{_fmt(ph['median_sustained_compile_free_time_s'])} | "
-            f"{_fmt(ph['median_sustained_steps'], ',.0f')} |")
-    lines.append(
-        f"| SB3 PPO defaults | {len(sb['seeds'])} | "
-        f"{_fmt(sb['median_time_to_threshold_s'])} | - | "
-        f"{_fmt(sb['median_steps_to_threshold'], ',.0f')} | "
-        f"{_fmt(sb['median_sustained_time_s'])} | - | "
-        f"{_fmt(sb['median_sustained_steps'], ',.0f')} |")
-    lines += ["", "Ratios SB3 / physafe of the medians (> 1: physafe faster; target >= 10x on "
-              "time):", "",
-              "| physafe variant | first: time | first: vs compile-free | first: steps | "
-              "sustained: time | sustained: vs compile-free | sustained: steps | 10x target "
-              "(first / sustained time) |",
-              "|---|---:|---:|---:|---:|---:|---:|---|"]
-    for key, ra in a["ratios"].items():
-        st = (f"{ra['first_crossing_steps']:.2f}x" if ra["first_crossing_steps"] else "-")
-        ss = (f"{ra['sustained_steps']:.2f}x" if ra["sustained_steps"] else "-")
-        t1 = TARGET_TEXT[ra["first_crossing_time"]["target_10x_met"]] \
-            if ra["first_crossing_time"] else "-"
-        t2 = TARGET_TEXT[ra["sustained_time"]["target_10x_met"]] \
-            if ra["sustained_time"] else "-"
-        lines.append(
-            f"| {VARIANT_LABELS[key]} | {_ratio_text(ra['first_crossing_time'])} | "
-            f"{_ratio_text(ra['first_crossing_time_compile_free'])} | {st} | "
-            f"{_ratio_text(ra['sustained_time'])} | "
-            f"{_ratio_text(ra['sustained_time_compile_free'])} | {ss} | {t1} / {t2} |")
-    lines += ["", f"SB3 trains at {sb['median_sps']:,.0f} steps/s (median, training clock "
-              f"only); {len(sb['seeds'])} seed(s) {sb['seeds']}.", ""]
-    lines += ["## B. Update-time overhead of the safety term (lambda = 150 vs 0)", "",
-              f"From `progress.csv` of real runs (naive config, seed 0, {p['b_updates']} "
-              f"updates, first {p['b_skip']} skipped; medians). lambda = 0 runs the "
-              "lookahead (no graph) on one minibatch per update, to log predicted "
-              "violations.", "",
-              "| compile | update s, lam 0 | update s, lam 150 | update overhead | "
-              "rollout s, lam 0 | rollout s, lam 150 | rollout+update overhead | <= +30 % | "
-              "other cores (lam 0 / 150) |",
-              "|---|---:|---:|---:|---:|---:|---:|---|---|"]
-    for key, x in b["progress_csv"].items():
-        lines.append(
-            f"| {key.split('_')[1]} | {x['lam0_median_update_s']:.3f} | "
-            f"{x['lam150_median_update_s']:.3f} | {x['update_overhead_pct']:+.1f} % | "
-            f"{x['lam0_median_rollout_s']:.3f} | {x['lam150_median_rollout_s']:.3f} | "
-            f"{x['total_overhead_pct']:+.1f} % | "
-            f"{'met' if x['target_30pct_met'] else 'NOT met'} | "
-            f"{_cores(x.get('lam0_other_cpu_cores'))} / "
-            f"{_cores(x.get('lam150_other_cpu_cores'))} |")
-    lines += ["", "Direct: `ppo_update` on one fixed 4096-sample rollout batch (4 epochs x 4 "
-              f"minibatches of 1024, H = 3), median of {p['direct_repeats']} interleaved "
-              f"repeats after {p['direct_warmup']} warm-up; seconds per update.", "",
-              "| compile | no safety module | lookahead lam 0 | lookahead lam 150 | "
-              "lam 150 vs none | lam 150 vs lam 0 | lam 0 vs none | other cores |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for key, x in b["direct_ppo_update"].items():
-        med, ov = x["median_seconds"], x["overhead_vs_no_module_pct"]
-        lines.append(
-            f"| {key.split('_')[1]} | {med['no_safety_module']:.4f} | "
-            f"{med['lookahead_lam0']:.4f} | {med['lookahead_lam150']:.4f} | "
-            f"{ov['lookahead_lam150']:+.1f} % | {x['lam150_vs_lam0_pct']:+.1f} % | "
-            f"{ov['lookahead_lam0']:+.1f} % | {_cores(x.get('other_cpu_cores'))} |")
-    lines.append("")
+        f"{m.get('sb3', '-')}, Python {m['python']}; {m['date']}. Load average at start / "
+        f"end: {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])} / "
+        f"{', '.join(f'{x:.2f}' for x in m['load_average_at_end'])}. Total "
+        f"{r['total_wall_s'] / 60:.1f} min.", "",
+        "Every measurement ran in its own fresh process, one after another, one torch "
+        "thread. \"other cores\": CPU the rest of the machine used meanwhile (of 2; 0 = "
+        "quiet). Method: the docstring of bench/bench_train.py.", "",
+        f"Command: `{r['command'].strip()}`", ""]
+    a = r.get("summary_a")
+    if a:
+        thr = a["threshold_deg"]
+        lines += [
+            f"## A. Wall-clock to evaluation RMSE < {thr:g} deg on the profile", "",
+            "physafe is evaluated after every update (2,048 steps for `fast`, 4,096 for "
+            "`naive`), SB3 after every 2,048 steps; evaluation time excluded from both clocks. "
+            f"\"Sustained\": the first crossing followed by {p['confirm']} more evaluations "
+            "below the threshold.", "",
+            "| run | seed | time s | compile-free s | steps | sustained s | sustained steps "
+            "| best RMSE deg | untrained RMSE deg | steady steps/s | other cores |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for x in r["physafe_runs"]:
+            lines.append(
+                f"| {LABELS[_variant(x)]} | {x['seed']} | {_fmt(x['time_to_threshold_s'])} | "
+                f"{_fmt(x['compile_free_time_s'])} | {_fmt(x['steps_to_threshold'], ',.0f')} "
+                f"| {_fmt(x['sustained_time_s'])} | {_fmt(x['sustained_steps'], ',.0f')} | "
+                f"{x['best_rmse_deg']:.2f} | {x['untrained_rmse_deg']:.2f} | "
+                f"{x['steady_sps']:,.0f} | {_cores(x.get('other_cpu_cores'))} |")
+        for x in r["sb3_runs"]:
+            lines.append(
+                f"| SB3 PPO defaults | {x['seed']} | {_fmt(x['time_to_threshold_s'])} | - | "
+                f"{_fmt(x['steps_to_threshold'], ',.0f')} | {_fmt(x['sustained_time_s'])} | "
+                f"{_fmt(x['sustained_steps'], ',.0f')} | {x['best_rmse_deg']:.2f} | "
+                f"{x['untrained_rmse_deg']:.2f} | {x['sps']:,.0f} | "
+                f"{_cores(x.get('other_cpu_cores'))} |")
+        sb = a["sb3"]
+        lines += ["", "Medians over seeds, and SB3 / physafe ratios of the medians (> 1: "
+                  "physafe faster; target: >= 10x in time):", "",
+                  "| run | seeds | time s | steps | sustained s | time ratio | compile-free "
+                  "ratio | steps ratio | sustained ratio | 10x target |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+        for key, ph in a["physafe"].items():
+            ra = a["ratios"][key]
+            met = ra["time"] is not None and ra["time"] >= 10.0
+            lines.append(
+                f"| {LABELS[key]} | {len(ph['seeds'])} | {_fmt(ph['time_to_threshold_s'])} | "
+                f"{_fmt(ph['steps_to_threshold'], ',.0f')} | "
+                f"{_fmt(ph['sustained_time_s'])} | {_x(ra['time'])} | "
+                f"{_x(ra['time_compile_free'])} | {_x(ra['steps'])} | "
+                f"{_x(ra['sustained_time'])} | {'met' if met else 'NOT met'} |")
+        lines += [f"| SB3 PPO defaults | {len(sb['seeds'])} | "
+                  f"{_fmt(sb['time_to_threshold_s'])} | "
+                  f"{_fmt(sb['steps_to_threshold'], ',.0f')} | "
+                  f"{_fmt(sb['sustained_time_s'])} | 1x | - | 1x | 1x | |", "",
+                  f"SB3 trains at {sb['sps']:,.0f} steps/s (median).", ""]
+    b = r.get("summary_b")
+    if b:
+        lines += ["## B. Update-time overhead of the safety term (lambda = 150 vs none)", "",
+                  "Directly: `ppo_update` on one fixed rollout batch, median of "
+                  f"{p['direct_repeats']} interleaved repeats; milliseconds per update and "
+                  "overhead against the update without a safety module. `m`: "
+                  "`safety.batch_size`, the samples of each minibatch the lookahead unrolls "
+                  "(an unbiased estimate of the same mean); full = every sample (the paper's "
+                  "and the default). Target: <= +30 %.", "",
+                  "| config | compile | minibatch x steps | none ms | lam 0 | lam 150 full | "
+                  + " | ".join(f"lam 150, m = {m}" for m in SAFETY_SUBSAMPLES)
+                  + " | other cores |",
+                  "|---|---|---|---:|---:|---:|" + "---:|" * len(SAFETY_SUBSAMPLES) + "---:|"]
+        for x in b["direct_ppo_update"].values():
+            med, ov = x["median_seconds"], x["overhead_pct"]
+
+            def cell(k, med=med, ov=ov):
+                return f"{1e3 * med[k]:.1f} ({ov[k]:+.0f} %)"
+            lines.append(
+                f"| {x['config']} | {str(x['compile']).lower()} | {x['minibatch_size']} x "
+                f"{x['minibatch_steps']} | {1e3 * med['none']:.1f} | {cell('lam0')} | "
+                f"{cell('lam150')} | "
+                + " | ".join(cell(f"lam150_m{m}") for m in SAFETY_SUBSAMPLES)
+                + f" | {_cores(x.get('other_cpu_cores'))} |")
+        lines += ["", f"From `progress.csv` of real runs ({p['b_updates']} updates, first "
+                  f"{p['b_skip']} skipped, medians; lambda = 0 measures the lookahead on one "
+                  "minibatch per update, without a graph):", "",
+                  "| run | update s, lam 0 | update s, lam 150 | update overhead | rollout "
+                  "s | rollout+update overhead |", "|---|---:|---:|---:|---:|---:|"]
+        for key, x in b["progress_csv"].items():
+            lines.append(
+                f"| {key.replace('_compile_', ', compile ')} | {x['lam0_update_s']:.4f} | "
+                f"{x['lam150_update_s']:.4f} | {x['update_overhead_pct']:+.0f} % | "
+                f"{x['lam0_rollout_s']:.4f} | {x['total_overhead_pct']:+.0f} % |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -717,28 +612,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None, help="results folder (default bench/results; "
                     "with --quick a temporary folder)")
     ap.add_argument("--threshold", type=float, default=12.0, help="RMSE threshold, deg")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="physafe seeds")
-    ap.add_argument("--compile-variants", default="true,false",
-                    help="physafe compile settings for part A (comma list)")
-    ap.add_argument("--nocompile-seeds", type=int, nargs="+", default=None,
-                    help="seeds for compile=false in part A (default: --seeds)")
-    ap.add_argument("--chunk", type=int, default=5, help="physafe updates per train() call")
-    ap.add_argument("--budget-steps", type=int, default=1_000_000,
-                    help="physafe step budget (the naive config's whole 1M-step run)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                    help="seeds of the physafe runs without compile, and of SB3")
     ap.add_argument("--confirm", type=int, default=3,
-                    help="after the first crossing, train until this many further "
-                    "evaluations in a row are below the threshold too (the 'sustained' time)")
-    ap.add_argument("--sb3-seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--sb3-chunk", type=int, default=2048,
-                    help="SB3 steps per .learn call (2048 = one SB3 rollout)")
-    ap.add_argument("--sb3-steps", type=int, default=1_000_000)
+                    help="evaluations in a row below the threshold after the first crossing "
+                    "(the 'sustained' time)")
+    ap.add_argument("--budget-steps", type=int, default=1_000_000,
+                    help="step budget of each physafe run and of each SB3 run")
     ap.add_argument("--sb3-minutes", type=float, default=12.0)
+    ap.add_argument("--no-compiled", dest="compiled", action="store_false",
+                    help="skip the compile-on runs of part A (a cold compile takes minutes)")
     ap.add_argument("--b-updates", type=int, default=40)
     ap.add_argument("--b-skip", type=int, default=2)
-    ap.add_argument("--direct-repeats", type=int, default=20)
+    ap.add_argument("--direct-repeats", type=int, default=15)
     ap.add_argument("--direct-warmup", type=int, default=3)
-    ap.add_argument("--no-warm-rerun", dest="warm_rerun", action="store_false",
-                    help="skip part A's rerun of the first compile=true seed on a warm cache")
     ap.add_argument("--parts", default="A,B")
     ap.add_argument("--quick", action="store_true", help="tiny budgets (smoke test)")
     ap.add_argument("--render", metavar="JSON", default=None,
@@ -750,78 +637,63 @@ def main(argv=None) -> dict:
         (path.parent / "train.md").write_text(markdown(result))
         return result
     if args.quick:
-        args.seeds, args.sb3_seeds = args.seeds[:1], args.sb3_seeds[:1]
-        args.budget_steps, args.chunk = 4 * 4096, 2
-        args.sb3_steps, args.sb3_chunk, args.sb3_minutes = 4096, 2048, 1.0
-        args.b_updates, args.b_skip, args.direct_repeats, args.direct_warmup = 5, 2, 2, 1
+        args.seeds, args.budget_steps, args.compiled = args.seeds[:1], 8192, False
+        args.b_updates, args.b_skip, args.direct_repeats, args.direct_warmup = 4, 1, 2, 1
     out_dir = Path(args.out) if args.out else (
         Path(tempfile.mkdtemp(prefix="bench_train_quick_")) if args.quick
         else REPO / "bench" / "results")
     parts = {x.strip().upper() for x in args.parts.split(",")}
-    compile_variants = [v.strip().lower() == "true" for v in args.compile_variants.split(",")
-                        if v.strip()]
 
     machine = machine_info()
-    print(f"load average at start {machine['load_average_at_start']}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     physafe_runs, sb3_runs, progress_runs, direct_runs = [], [], [], []
     t_start = time.perf_counter()
+    common = {"threshold": args.threshold, "confirm": args.confirm,
+              "budget_steps": args.budget_steps}
     try:
         if "A" in parts:
-            for compile_ in compile_variants:
-                seeds = args.seeds if compile_ or args.nocompile_seeds is None \
-                    else args.nocompile_seeds
-                # every seed compiles cold (its own empty cache); with compile, the first
-                # seed then runs once more on the cache its first run filled (warm)
-                plan = [(seed, False) for seed in seeds]
-                if compile_ and args.warm_rerun:
-                    plan.append((seeds[0], True))
-                first_cache = work / "inductor_physafe_first"
-                for i, (seed, warm) in enumerate(plan):
-                    run_dir = work / f"physafe_c{int(compile_)}_s{seed}_w{int(warm)}"
-                    cache = first_cache if compile_ and (warm or i == 0) else None
-                    res = run_worker("physafe", {
-                        "seed": seed, "compile": compile_, "run_dir": str(run_dir),
-                        "chunk": args.chunk, "budget_steps": args.budget_steps,
-                        "threshold": args.threshold, "confirm": args.confirm}, work, cache)
-                    res["warm_cache"] = warm
-                    shutil.rmtree(run_dir, ignore_errors=True)
-                    physafe_runs.append(res)
-                    print(f"physafe compile={compile_} seed={seed} warm={warm}: reached="
-                          f"{res['reached']} time={res['time_to_threshold_s']} "
-                          f"steps={res['steps_to_threshold']}", flush=True)
-                shutil.rmtree(first_cache, ignore_errors=True)
-            for seed in args.sb3_seeds:
-                res = run_worker("sb3", {
-                    "seed": seed, "chunk_steps": args.sb3_chunk,
-                    "budget_steps": args.sb3_steps, "budget_seconds": 60 * args.sb3_minutes,
-                    "threshold": args.threshold, "confirm": args.confirm}, work)
+            plan = [("fast", False, False, s) for s in args.seeds]
+            plan += [("naive", False, False, s) for s in args.seeds]
+            if args.compiled:
+                plan += [("naive", True, False, args.seeds[0]),
+                         ("naive", True, True, args.seeds[0])]
+            cache = work / "inductor_a"
+            for config, compile_, warm, seed in plan:
+                run_dir = work / f"{config}_c{int(compile_)}_w{int(warm)}_s{seed}"
+                res = run_worker("physafe", {**common, "config": config, "seed": seed,
+                                             "compile": compile_, "warm_cache": warm,
+                                             "run_dir": str(run_dir)},
+                                 work, cache if compile_ else None)
+                shutil.rmtree(run_dir, ignore_errors=True)
+                physafe_runs.append(res)
+                print(f"physafe {config} compile={compile_} warm={warm} seed={seed}: "
+                      f"time={_fmt(res['time_to_threshold_s'], '.2f')} s steps="
+                      f"{res['steps_to_threshold']}", flush=True)
+            for seed in args.seeds:
+                res = run_worker("sb3", {**common, "seed": seed, "chunk_steps": 2048,
+                                         "budget_seconds": 60 * args.sb3_minutes}, work)
                 sb3_runs.append(res)
-                print(f"sb3 seed={seed}: reached={res['reached']} time="
-                      f"{res['time_to_threshold_s']} clock={res['train_clock_s']:.1f} "
-                      f"best={res['best_rmse_deg']:.2f}", flush=True)
+                print(f"sb3 seed={seed}: time={_fmt(res['time_to_threshold_s'], '.2f')} s "
+                      f"steps={res['steps_to_threshold']}", flush=True)
         if "B" in parts:
-            # one compile cache shared by part B's compiled runs: compile time is not what
-            # part B measures (the first updates are skipped), so pay it cold only once
-            b_cache = work / "inductor_partB"
-            for compile_ in (True, False):
-                for lam in (0.0, 150.0):
-                    run_dir = work / f"progress_c{int(compile_)}_l{int(lam)}"
-                    res = run_worker("progress", {
-                        "compile": compile_, "lam": lam, "run_dir": str(run_dir),
-                        "updates": args.b_updates, "skip": args.b_skip}, work,
-                        b_cache if compile_ else None)
-                    shutil.rmtree(run_dir, ignore_errors=True)
-                    progress_runs.append(res)
-                    print(f"progress compile={compile_} lam={lam}: update "
-                          f"{res['median_update_seconds']:.3f}s rollout "
-                          f"{res['median_rollout_seconds']:.3f}s", flush=True)
-                res = run_worker("direct", {"compile": compile_,
+            cache = work / "inductor_b"
+            for config, compile_ in (("naive", True), ("naive", False), ("fast", False)):
+                res = run_worker("direct", {"config": config, "compile": compile_,
                                             "repeats": args.direct_repeats,
                                             "warmup": args.direct_warmup}, work,
-                                 b_cache if compile_ else None)
+                                 cache if compile_ else None)
                 direct_runs.append(res)
-                print(f"direct compile={compile_}: {res['median_seconds']}", flush=True)
+                print(f"direct {config} compile={compile_}: "
+                      f"{ {k: round(v, 1) for k, v in res['overhead_pct'].items()} }",
+                      flush=True)
+                for lam in (0.0, 150.0):
+                    run_dir = work / f"progress_{config}_c{int(compile_)}_l{int(lam)}"
+                    res = run_worker("progress", {
+                        "config": config, "compile": compile_, "lam": lam,
+                        "run_dir": str(run_dir), "updates": args.b_updates,
+                        "skip": args.b_skip}, work, cache if compile_ else None)
+                    shutil.rmtree(run_dir, ignore_errors=True)
+                    progress_runs.append(res)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     machine["load_average_at_end"] = list(os.getloadavg())
@@ -830,18 +702,10 @@ def main(argv=None) -> dict:
         "command": "python bench/bench_train.py " + " ".join(sys.argv[1:] if argv is None
                                                              else argv),
         "total_wall_s": time.perf_counter() - t_start,
-        "parameters": {"threshold_deg": args.threshold, "physafe_seeds": args.seeds,
-                       "physafe_compile_variants": compile_variants,
-                       "physafe_nocompile_seeds": args.nocompile_seeds or args.seeds,
-                       "physafe_chunk_updates": args.chunk,
-                       "physafe_budget_steps": args.budget_steps,
-                       "sb3_seeds": args.sb3_seeds, "sb3_chunk_steps": args.sb3_chunk,
-                       "sb3_budget_steps": args.sb3_steps,
-                       "sb3_budget_seconds": 60 * args.sb3_minutes,
-                       "b_updates": args.b_updates, "b_skip": args.b_skip,
-                       "direct_repeats": args.direct_repeats,
-                       "direct_warmup": args.direct_warmup, "confirm_chunks": args.confirm,
-                       "warm_rerun": args.warm_rerun, "quick": args.quick},
+        "parameters": {**common, "seeds": args.seeds, "compiled": args.compiled,
+                       "sb3_minutes": args.sb3_minutes, "b_updates": args.b_updates,
+                       "b_skip": args.b_skip, "direct_repeats": args.direct_repeats,
+                       "direct_warmup": args.direct_warmup, "quick": args.quick},
         "summary_a": summarise_a(physafe_runs, sb3_runs, args.threshold) if "A" in parts
         else None,
         "summary_b": summarise_b(progress_runs, direct_runs) if "B" in parts else None,
@@ -850,9 +714,8 @@ def main(argv=None) -> dict:
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "train.json").write_text(json.dumps(result, indent=2) + "\n")
-    if "A" in parts and "B" in parts:
-        (out_dir / "train.md").write_text(markdown(result))
-    print(f"wrote {out_dir / 'train.json'}", flush=True)
+    (out_dir / "train.md").write_text(markdown(result))
+    print(f"wrote {out_dir / 'train.json'} and train.md", flush=True)
     return result
 
 

@@ -135,6 +135,7 @@ class SafetyConfig(_Section):
     theta_max_deg: float | None = _f(None, min=0, min_open=True)  # limit, deg; None: task's
     substeps: int | None = _f(None, min=1)  # RK4 substeps per step; None: the env's (5)
     action_mode: str = _f("sample", choices=("sample", "mean"))  # policy action in lookahead
+    batch_size: int | None = _f(None, min=1)  # samples unrolled per minibatch; None: all
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import csv
 import io
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +80,8 @@ def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
     return SafetyLookahead(env.task, s.lam, s.horizon, theta_max, s.substeps,
-                           s.action_mode, seed=cfg.seed + 7919, compile=cfg.compile)
+                           s.action_mode, seed=cfg.seed + 7919, compile=cfg.compile,
+                           batch_size=s.batch_size)
 
 
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
@@ -160,12 +162,18 @@ def _check_run_dir(cfg: TrainConfig, out: Path) -> None:
         save_config(cfg, path)
 
 
+UpdateCallback = Callable[[dict, ActorCritic], "bool | None"]
+
+
 def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
-          max_updates: int | None = None) -> dict:
+          max_updates: int | None = None, callback: UpdateCallback | None = None) -> dict:
     """Train (or resume) the run of ``cfg`` in ``out_dir``; returns the last progress row.
 
-    ``max_updates`` stops after that many updates in this call (the run stays resumable);
-    it exists for tests of interruption.
+    ``max_updates`` stops after that many updates in this call (the run stays resumable).
+    ``callback(row, policy)`` runs after every update with that update's progress row;
+    returning True stops the run there (a checkpoint is written first, so it can resume).
+    The global torch RNG is restored after it, so a callback does not change the run.
+    Its time is not counted in ``rollout_seconds``/``update_seconds``/``sps``.
     """
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
@@ -278,11 +286,18 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             for key, value in row.items():
                 if key not in ("update", "global_step"):
                     writer.add_scalar(key, value, global_step)
-            if update % cfg.checkpoint_every == 0 or update == num_updates:
+            stop = False
+            if callback is not None:
+                rng = torch.get_rng_state()  # whatever the callback draws, training
+                stop = bool(callback(dict(row), policy))  # continues as without it
+                torch.set_rng_state(rng)
+            if update % cfg.checkpoint_every == 0 or update == num_updates or stop:
                 save_checkpoint()
             bar.update(batch_size)
             bar.set_postfix(ret=f"{row['episode_return_mean']:.1f}",
                             cost=f"{row['cost_rate']:.3f}", refresh=False)
+            if stop:
+                break
     finally:
         bar.close()
         writer.close()

@@ -56,6 +56,9 @@ class SafetyLookahead:
 
     Reads from each minibatch ``physical_state`` (B, 4) and ``reference_window``
     (B, horizon + preview + 1): targets r_t .. r_{t+H+preview} in rad.
+    With ``batch_size`` (m < B), the unroll runs on m samples drawn without replacement
+    from each minibatch: an unbiased estimate of the same mean (and of its gradient) at
+    about m/B of the arithmetic; None (default, the paper's) unrolls every sample.
     With ``lam == 0`` it returns a zero loss, so the update is exactly plain PPO, and measures
     the predicted violations (without a graph) on the first minibatch after each
     :meth:`new_update`, for logging.
@@ -64,7 +67,7 @@ class SafetyLookahead:
     def __init__(self, task: Aero2Task, lam: float, horizon: int = 3,
                  theta_max: float | None = None, substeps: int | None = None,
                  action_mode: str = "sample", model_params: Aero2Params | None = None,
-                 seed: int = 0, compile: bool = False):
+                 seed: int = 0, compile: bool = False, batch_size: int | None = None):
         if not lam >= 0:
             raise ValueError(f"lam = {lam!r}: the safety weight lambda must be >= 0")
         if not isinstance(horizon, int) or horizon < 1:
@@ -73,12 +76,14 @@ class SafetyLookahead:
             raise ValueError(f"theta_max = {theta_max!r}: must be > 0 rad")
         if substeps is not None and (not isinstance(substeps, int) or substeps < 1):
             raise ValueError(f"substeps = {substeps!r}: must be an integer >= 1")
+        if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+            raise ValueError(f"batch_size = {batch_size!r}: must be an integer >= 1 or None")
         if action_mode not in ("sample", "mean"):
             raise ValueError(f"action_mode = {action_mode!r}: allowed 'sample', 'mean'")
         self.task, self.lam, self.horizon = task, float(lam), horizon
         self.theta_max = task.theta_max if theta_max is None else float(theta_max)
         self.substeps = task.substeps if substeps is None else substeps
-        self.action_mode = action_mode
+        self.action_mode, self.batch_size = action_mode, batch_size
         self.params = task.params if model_params is None else model_params
         self.window_length = horizon + task.preview + 1
         self.generator = torch.Generator().manual_seed(int(seed))
@@ -122,6 +127,9 @@ class SafetyLookahead:
 
     def __call__(self, policy, minibatch: dict) -> tuple[torch.Tensor, dict[str, float]]:
         x0, window = minibatch["physical_state"], minibatch["reference_window"]
+        if self.batch_size is not None and x0.shape[0] > self.batch_size:
+            keep = torch.randperm(x0.shape[0], generator=self.generator)[:self.batch_size]
+            x0, window = x0[keep], window[keep]
         if self.lam == 0.0:
             # nothing to optimise: measure once per update (the first minibatch), for logging
             if self._measured:
