@@ -93,6 +93,7 @@ def _done(checkpoints: list[dict], threshold: float, confirm: int) -> bool:
 
 def _setup_torch():
     import torch
+    import torch._dynamo  # noqa: F401 - the direct worker sets its recompile limit
 
     torch.set_num_threads(1)
     return torch
@@ -284,8 +285,6 @@ def worker_direct(args: dict) -> dict:
     )
     from physafe.ppo import RolloutBuffer, ppo_update
     from physafe.safety import SafetyLookahead
-
-    import torch._dynamo
 
     # five lookahead variants x (state without / with grad) are more graphs than dynamo's
     # default limit of 8 per function; a training run needs three

@@ -324,10 +324,26 @@ def test_builtin_configs(name, lam):
 
 
 def test_builtin_config_names_and_unknown_name():
-    assert builtin_config_names() == ["balanced", "balanced_h6", "naive", "overpenalised"]
+    assert builtin_config_names() == ["balanced", "balanced_h6", "fast", "naive",
+                                      "overpenalised"]
     with pytest.raises(ConfigError, match="no built-in config 'nave'; available: balanced, "
-                                          "balanced_h6, naive, overpenalised"):
+                                          "balanced_h6, fast, naive, overpenalised"):
         builtin_config_path("nave")
+
+
+def test_fast_config_changes_only_the_ppo_schedule():
+    fast, naive = load_config(builtin_config_path("fast")), load_config(
+        builtin_config_path("naive"))
+    assert fast.batch_size == 128 * 16 and fast.minibatch_size == 1024
+    assert not fast.compile and fast.safety == naive.safety and fast.task == naive.task
+    assert fast.ppo.normalize_obs and fast.ppo.learning_rate == 1e-3
+    assert load_config(builtin_config_path("fast"), ["safety.lam=150"]).safety.lam == 150
+
+
+def test_safety_subsample_size_is_validated():
+    assert load_config(None, ["safety.batch_size=256"]).safety.batch_size == 256
+    with pytest.raises(ConfigError, match=r"safety\.batch_size = 0"):
+        load_config(None, ["safety.batch_size=0"])
 
 
 def test_extension_config_differs_from_balanced_only_in_horizon():

@@ -347,3 +347,26 @@ def test_params_reject_bad_values():
         Aero2Params(reverse_thrust_ratio=1.5)
     with pytest.raises(ValueError, match=r"unknown Aero2Params field\(s\) \['Jx'\]"):
         P.replace(Jx=1.0)
+
+
+@pytest.mark.slow
+def test_compiled_integrator_is_shared_per_params_and_matches_eager():
+    """torch.compile'd RK4 (what every shipped paper config uses) equals the eager one,
+    end stop and saturation included; equal params share one compiled step."""
+    from physafe.dynamics.model import torch_integrator
+
+    compiled = torch_integrator(Aero2Params(), CONTROL_DT, SUBSTEPS, compile=True)
+    assert torch_integrator(Aero2Params(), CONTROL_DT, SUBSTEPS, compile=True) is compiled
+    assert torch_integrator(P.replace(Jp=2 * P.Jp), compile=True) is not compiled
+    g = torch.Generator().manual_seed(0)
+    n = 32
+    theta = (torch.rand(n, generator=g) * 2 - 1) * 1.3  # up to ~75 deg: the stop is hit
+    state = (theta, torch.randn(n, generator=g) * 3, torch.randn(n, generator=g) * 300,
+             torch.randn(n, generator=g) * 300)
+    volts = (torch.randn(n, generator=g) * 30, torch.randn(n, generator=g) * 30)  # saturate
+    eager = torch_integrator(P, CONTROL_DT, SUBSTEPS)(*state, *volts)
+    with torch.no_grad():
+        got = compiled(*state, *volts)
+    for a, b in zip(got, eager):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert (got[0].abs() >= P.theta_stop - 1e-6).any()

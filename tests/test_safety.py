@@ -316,3 +316,49 @@ def test_lambda_zero_measures_once_per_update_and_ppo_averages_only_reports():
         assert stats["predicted_violation_rate"] == pytest.approx(first_rate)
         assert stats["minibatch_updates"] == 4.0
     assert first_rate > 0
+
+
+# --------------------------------------------------------------------------- subsample
+
+
+def _violating_minibatch(n=64, seed=0):
+    """States spread over +/-40 deg with rates, about a third predicted to violate."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.stack([(torch.rand(n, generator=g) * 2 - 1) * 40 * DEG,
+                      torch.randn(n, generator=g), torch.full((n,), 200.0),
+                      torch.full((n,), 150.0)], dim=1)
+    window = torch.full((n, 3 + TASK.preview + 1), 35 * DEG)
+    return {"physical_state": x0, "reference_window": window}
+
+
+def test_subsample_is_the_full_loss_on_the_drawn_samples():
+    mb = _violating_minibatch()
+    policy = make_policy(torch.float32, scale=50.0)
+    full = SafetyLookahead(TASK, lam=1.0, action_mode="mean")
+    sub = SafetyLookahead(TASK, lam=1.0, action_mode="mean", batch_size=16, seed=5)
+    keep = torch.randperm(64, generator=torch.Generator().manual_seed(5))[:16]
+    got, _ = sub(policy, mb)
+    want, _ = full(policy, {k: v[keep] for k, v in mb.items()})
+    assert torch.equal(got, want)
+    # a batch_size of at least the minibatch unrolls every sample, as without it
+    whole = SafetyLookahead(TASK, lam=1.0, action_mode="mean", batch_size=64)
+    assert torch.equal(whole(policy, mb)[0], full(policy, mb)[0])
+
+
+def test_subsample_estimate_is_unbiased():
+    """The mean over many subsampled losses matches the full-minibatch loss within the
+    standard error of that mean (a fixed seed: deterministic)."""
+    mb = _violating_minibatch()
+    policy = make_policy(torch.float32, scale=50.0)
+    full, stats = SafetyLookahead(TASK, lam=1.0, action_mode="mean")(policy, mb)
+    assert 0.1 < stats["predicted_violation_rate"] < 0.9
+    sub = SafetyLookahead(TASK, lam=1.0, action_mode="mean", batch_size=8, seed=1)
+    draws = np.array([sub(policy, mb)[0].item() for _ in range(400)])
+    assert draws.std() > 0  # the subsets really differ
+    assert abs(draws.mean() - full.item()) < 4 * draws.std() / math.sqrt(len(draws))
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5])
+def test_subsample_size_is_validated(bad):
+    with pytest.raises(ValueError, match=rf"batch_size = {bad!r}: must be an integer >= 1"):
+        SafetyLookahead(TASK, lam=1.0, batch_size=bad)

@@ -21,7 +21,12 @@ import physafe
 from physafe import cli
 from physafe.envs import BatchedAero2Env
 from physafe.experiments import train as train_mod
-from physafe.experiments.config import ConfigError, load_config, to_task_kwargs
+from physafe.experiments.config import (
+    ConfigError,
+    builtin_config_path,
+    load_config,
+    to_task_kwargs,
+)
 from physafe.experiments.evaluation import evaluate
 from physafe.experiments.io import read_csv_rows
 from physafe.experiments.policy import Policy
@@ -82,9 +87,8 @@ def finished_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_training_improves_tracking_on_aero2(tmp_path):
-    cfg = load_config(None, ["total_steps=150000", "ppo.num_envs=64", "ppo.num_steps=64",
-                             "ppo.num_minibatches=4", "ppo.update_epochs=4",
-                             "ppo.learning_rate=1e-3", "safety.lam=0", "seed=0"])
+    """The shipped ``fast`` config, shortened to 60k steps (~3 s of training)."""
+    cfg = load_config(builtin_config_path("fast"), ["total_steps=61440", "seed=0"])
     torch.manual_seed(cfg.seed)  # the same initial policy train() builds
     initial = build_policy(cfg, 10, 2)
     task_kwargs = to_task_kwargs(cfg.task)
@@ -136,6 +140,28 @@ def test_interrupted_run_resumes_bit_for_bit(tmp_path):
     assert_same_progress(full, parts)
     safety = progress_table(full)[:, PROGRESS_COLUMNS.index("safety_loss")]
     assert (safety > 0).any()  # the safety loss was active
+
+
+def test_callback_sees_every_update_and_stops_a_resumable_run(tmp_path):
+    cfg = small("total_steps=3072")  # 6 updates; checkpoints every 10 (the default)
+    full, parts = tmp_path / "full", tmp_path / "parts"
+    train(cfg, full, progress=False)
+    seen = []
+
+    def stop_at_two(row, policy):
+        seen.append((row["update"], row["global_step"]))
+        torch.randn(1000)  # the callback's RNG draws must not change the run
+        Policy(policy)(torch.zeros(policy.actor[0].in_features))
+        return row["update"] == 2
+
+    row = train(cfg, parts, progress=False, callback=stop_at_two)
+    assert seen == [(1, 512), (2, 1024)] and row["update"] == 2
+    assert torch.load(parts / "checkpoint.pt", weights_only=False)["update"] == 2
+    assert not (parts / "policy.pt").exists()
+    row = train(cfg, parts, progress=False, callback=lambda row, policy: None)
+    assert row["update"] == 6
+    assert_same_policy(full, parts)
+    assert_same_progress(full, parts)
 
 
 def test_same_seed_same_progress_other_seed_differs(tmp_path):
