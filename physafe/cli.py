@@ -49,7 +49,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     summary = reproduce(args.out, configs=args.configs or PAPER_CONFIGS, seeds=args.seeds,
                         quick=args.quick, overrides=args.set or [], workers=args.workers,
-                        controllers=tuple(args.controllers), progress=not args.no_progress)
+                        controllers=tuple(c for c in args.controllers if c != "none"),
+                        progress=not args.no_progress)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     for claim in summary["claims"]:
@@ -95,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--workers", type=int, help="processes (default: one per core)")
     rep.add_argument("--controllers", nargs="*", default=["mpc", "lqi"],
                      help="reference controllers evaluated beside the policies (default: mpc "
-                          "lqi; give none to skip)")
+                          "lqi; `--controllers none` or an empty list skips them)")
     rep.add_argument("--no-progress", action="store_true")
     rep.set_defaults(func=_reproduce)
     return parser
