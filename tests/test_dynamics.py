@@ -350,14 +350,12 @@ def test_params_reject_bad_values():
 
 
 @pytest.mark.slow
-def test_compiled_integrator_is_shared_per_params_and_matches_eager():
+def test_compiled_integrator_matches_eager():
     """torch.compile'd RK4 (what every shipped paper config uses) equals the eager one,
-    end stop and saturation included; equal params share one compiled step."""
+    end stop and saturation included."""
     from physafe.dynamics.model import torch_integrator
 
     compiled = torch_integrator(Aero2Params(), CONTROL_DT, SUBSTEPS, compile=True)
-    assert torch_integrator(Aero2Params(), CONTROL_DT, SUBSTEPS, compile=True) is compiled
-    assert torch_integrator(P.replace(Jp=2 * P.Jp), compile=True) is not compiled
     g = torch.Generator().manual_seed(0)
     n = 32
     theta = (torch.rand(n, generator=g) * 2 - 1) * 1.3  # up to ~75 deg: the stop is hit

@@ -165,20 +165,15 @@ def rk4_step(x, u, p: Aero2Params | None = None, dt: float = CONTROL_DT,
     return ops.stack(out)
 
 
-_COMPILED_INTEGRATORS: dict = {}  # (params, dt, substeps) -> compiled step, per process
-
-
 def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
                      compile: bool = False):
     """``step(theta, q, w0, w1, v0, v1) -> (theta, q, w0, w1)`` on (B,) tensors.
 
     The same :func:`rk4_components`; with ``compile=True`` it is wrapped in ``torch.compile``
     (fused forward and backward kernels, ~30x faster here for the differentiable lookahead).
-    The compiled step is shared per (params, dt, substeps) within a process: TorchDynamo
-    keeps one cache per function, and a fresh closure per training run (a reproduction
-    worker trains many) would soon exhaust its recompile limit (8 graphs; it then runs
-    eagerly). Shapes are static (one graph per batch size and grad mode): a dynamic batch
-    size measured 1.7x slower for the lookahead's backward at B = 1024.
+    Shapes are static: one graph per batch size and grad mode (a training run needs three;
+    TorchDynamo keeps at most 8 per function, shared by equal-valued params, and runs
+    eagerly beyond that). ``dynamic=True`` measured 1.7x slower for the lookahead's backward.
     If compilation fails (no C++ compiler, unsupported platform) it warns once and runs
     eagerly.
     """
@@ -188,9 +183,6 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
 
     if not compile:
         return step
-    key = (p, float(dt), int(substeps))
-    if key in _COMPILED_INTEGRATORS:
-        return _COMPILED_INTEGRATORS[key]
     state = {"fn": torch.compile(step, dynamic=False)}
 
     def guarded(*args):
@@ -206,5 +198,4 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
             state["fn"] = step
             return step(*args)
 
-    _COMPILED_INTEGRATORS[key] = guarded
     return guarded
