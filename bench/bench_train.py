@@ -35,7 +35,7 @@ B. Update-time overhead of the safety term, for the ``naive`` config (compile on
 Every measurement runs in its own subprocess (``torch.set_num_threads(1)``), one after
 another, so nothing (compiled code, caches, threads) carries over between them.
 
-Run: ``python bench/bench_train.py [--out bench/results]`` (about 15 minutes on 2 CPU
+Run: ``python bench/bench_train.py [--out bench/results]`` (about 17 minutes on 2 CPU
 cores). ``--quick`` is a minutes-long smoke test with tiny budgets (it does not write into
 ``bench/results`` unless ``--out`` says so). Writes ``train.json`` and ``train.md``.
 """
