@@ -92,8 +92,11 @@ def _done(checkpoints: list[dict], threshold: float, confirm: int) -> bool:
 
 
 def _setup_torch():
+    """One torch thread; torch._dynamo imported before any clock starts (torch.optim pulls
+    it in on the first optimiser, ~1.3 s, for either library; the direct worker also sets
+    its recompile limit)."""
     import torch
-    import torch._dynamo  # noqa: F401 - the direct worker sets its recompile limit
+    import torch._dynamo  # noqa: F401
 
     torch.set_num_threads(1)
     return torch
@@ -103,15 +106,9 @@ def _setup_torch():
 # Each worker runs in a fresh subprocess and prints one JSON line (the last line).
 
 
-def _preimport():
-    """What either library's first optimiser would import inside the clock."""
-    import torch._dynamo  # noqa: F401
-
-
 def worker_physafe(args: dict) -> dict:
     """Part A for physafe: one train() call, evaluated after every update until sustained."""
     torch = _setup_torch()
-    _preimport()
     from physafe.envs.task import make_task
     from physafe.experiments.config import builtin_config_path, load_config, to_task_kwargs
     from physafe.experiments.evaluation import evaluate
@@ -191,7 +188,6 @@ class SB3Controller:
 def worker_sb3(args: dict) -> dict:
     """Part A for SB3: default PPO, chunked .learn until threshold / steps / minutes."""
     _setup_torch()
-    _preimport()
     import gymnasium as gym
     import stable_baselines3
     from stable_baselines3 import PPO
