@@ -85,6 +85,7 @@ def casadi_ops() -> Ops:
         stack=lambda xs: casadi.vertcat(*xs),
         logical_and=casadi.logic_and,
         logical_or=casadi.logic_or,
+        tanh=casadi.tanh,
     )
 
 

@@ -15,6 +15,15 @@ Model (Quanser 1-DoF pitch model with the nonlinear gravity term)::
 
 with F(w) = Kpp w (nominal) and an inelastic end stop at |theta| = theta_stop
 applied after every RK4 micro-step (theta is clamped and the outward rate removed).
+
+Plant effects (fields of :class:`~physafe.dynamics.params.Aero2Params`, neutral by default,
+and skipped in Python when neutral, so the nominal model runs exactly the lines it always
+ran): rotor 1's own gain and time constant (``K1_scale``, ``tau1_scale``), a voltage dead
+zone ``V - clip(V, -v_deadzone, v_deadzone)`` after saturation, Coulomb friction
+``- Dc tanh(q / coulomb_rate)`` in the pitch torque (a smoothed sign: an exact sign makes a
+fixed-step RK4 chatter around q = 0 and has no derivative for identification), and the
+quadratic / asymmetric thrust of :func:`_thrust`. Parameters may also be torch tensors (the
+fit of :mod:`physafe.identification`): a tensor-valued effect always takes the general path.
 """
 
 from __future__ import annotations
@@ -34,11 +43,12 @@ SUBSTEPS = 5  # RK4 micro-steps per control step (paper, Methodology)
 class Ops:
     """The handful of array operations the model needs, for one kind of number."""
 
-    __slots__ = ("sin", "clip", "where", "abs", "stack", "logical_and", "logical_or")
+    __slots__ = ("sin", "clip", "where", "abs", "stack", "logical_and", "logical_or", "tanh")
 
-    def __init__(self, sin, clip, where, abs_, stack, logical_and, logical_or):
+    def __init__(self, sin, clip, where, abs_, stack, logical_and, logical_or, tanh=None):
         self.sin, self.clip, self.where, self.abs, self.stack = sin, clip, where, abs_, stack
         self.logical_and, self.logical_or = logical_and, logical_or
+        self.tanh = tanh  # only the Coulomb friction effect needs it
 
 
 SCALAR_OPS = Ops(
@@ -49,11 +59,13 @@ SCALAR_OPS = Ops(
     tuple,
     lambda a, b: a and b,
     lambda a, b: a or b,
+    math.tanh,
 )
 NUMPY_OPS = Ops(np.sin, np.clip, np.where, np.abs, lambda xs: np.stack(xs, axis=-1),
-                np.logical_and, np.logical_or)
+                np.logical_and, np.logical_or, np.tanh)
 TORCH_OPS = Ops(torch.sin, torch.clamp, torch.where, torch.abs,
-                lambda xs: torch.stack(xs, dim=-1), torch.logical_and, torch.logical_or)
+                lambda xs: torch.stack(xs, dim=-1), torch.logical_and, torch.logical_or,
+                torch.tanh)
 
 
 def ops_for(x: Any) -> Ops:
@@ -65,10 +77,15 @@ def ops_for(x: Any) -> Ops:
     return SCALAR_OPS
 
 
+def _active(value, neutral: float) -> bool:
+    """Whether an effect is on: a tensor parameter (being fitted) always is."""
+    return isinstance(value, torch.Tensor) or value != neutral
+
+
 def _thrust(w, p: Aero2Params, ops: Ops):
     """Rotor thrust in N for rotor speed ``w`` in rad/s."""
     force = p.kf * w * ops.abs(w) if p.thrust_quadratic else p.Kpp * w
-    if p.reverse_thrust_ratio != 1.0:
+    if _active(p.reverse_thrust_ratio, 1.0):
         force = ops.where(w < 0, p.reverse_thrust_ratio * force, force)
     return force
 
@@ -77,9 +94,24 @@ def _derivatives(theta, q, w0, w1, v0, v1, p: Aero2Params, ops: Ops):
     """Time derivatives of the four state components; voltages already saturated."""
     torque = p.Dt * (_thrust(w0, p, ops) - _thrust(w1, p, ops))
     dq = (torque - p.Dp * q - p.Ksp * ops.sin(theta)) / p.Jp
+    if _active(p.Dc, 0.0):
+        dq = dq - p.Dc * ops.tanh(q / p.coulomb_rate) / p.Jp
     dw0 = (p.K * v0 - w0) / p.tau
-    dw1 = (p.K * v1 - w1) / p.tau
+    if _active(p.K1_scale, 1.0) or _active(p.tau1_scale, 1.0):
+        dw1 = (p.K * p.K1_scale * v1 - w1) / (p.tau * p.tau1_scale)
+    else:
+        dw1 = (p.K * v1 - w1) / p.tau
     return q, dq, dw0, dw1
+
+
+def effective_voltages(v0, v1, p: Aero2Params, ops: Ops):
+    """Saturated voltages after the dead zone: what the motors act on, V."""
+    v0 = ops.clip(v0, -p.v_max, p.v_max)
+    v1 = ops.clip(v1, -p.v_max, p.v_max)
+    if _active(p.v_deadzone, 0.0):
+        v0 = v0 - ops.clip(v0, -p.v_deadzone, p.v_deadzone)
+        v1 = v1 - ops.clip(v1, -p.v_deadzone, p.v_deadzone)
+    return v0, v1
 
 
 def _end_stop(theta, q, p: Aero2Params, ops: Ops):
@@ -105,8 +137,7 @@ def rk4_components(
     """
     if ops is None:
         ops = ops_for(state[0])
-    v0 = ops.clip(voltages[0], -p.v_max, p.v_max)
-    v1 = ops.clip(voltages[1], -p.v_max, p.v_max)
+    v0, v1 = effective_voltages(voltages[0], voltages[1], p, ops)
     h = dt / substeps
     half, sixth = 0.5 * h, h / 6.0
     th, q, w0, w1 = state
@@ -140,8 +171,7 @@ def f(x, u, p: Aero2Params | None = None):
     """
     p = p or Aero2Params()
     ops = ops_for(x)
-    v0 = ops.clip(u[..., 0], -p.v_max, p.v_max)
-    v1 = ops.clip(u[..., 1], -p.v_max, p.v_max)
+    v0, v1 = effective_voltages(u[..., 0], u[..., 1], p, ops)
     return ops.stack(
         _derivatives(x[..., 0], x[..., 1], x[..., 2], x[..., 3], v0, v1, p, ops)
     )

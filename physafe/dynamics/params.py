@@ -44,6 +44,24 @@ class Aero2Params:
     reverse_thrust_ratio: float = _p(
         1.0, "-", "Quanser notes reverse thrust is weaker than forward; 1.0 = symmetric"
     )
+    # Plant effects a real rig shows and the nominal model leaves out (all neutral here, so
+    # the nominal model takes exactly the code path it always took).
+    K1_scale: float = _p(
+        1.0, "-", "rotor 1 (back) gain = K * K1_scale; two real rotors are not identical"
+    )
+    tau1_scale: float = _p(1.0, "-", "rotor 1 (back) time constant = tau * tau1_scale")
+    v_deadzone: float = _p(
+        0.0, "V", "motor voltage dead zone: |V| <= v_deadzone drives nothing, beyond it "
+        "V - sign(V) v_deadzone (static friction of the motors; 0 = none)"
+    )
+    Dc: float = _p(
+        0.0, "N m", "Coulomb friction on the pitch axis, Dc tanh(q / coulomb_rate) "
+        "(smoothed sign; 0 = none)"
+    )
+    coulomb_rate: float = _p(
+        0.01, "rad/s", "smoothing rate of the Coulomb friction's sign (0.57 deg/s): keeps "
+        "the RK4 free of chattering at q = 0 and the model differentiable"
+    )
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -52,12 +70,13 @@ class Aero2Params:
                 continue
             if not math.isfinite(value):
                 raise ValueError(f"Aero2Params.{f.name} = {value!r}: must be finite")
-        for name in ("Jp", "Dt", "Kpp", "K", "tau", "v_max", "theta_stop", "kf"):
+        for name in ("Jp", "Dt", "Kpp", "K", "tau", "v_max", "theta_stop", "kf", "K1_scale",
+                     "tau1_scale", "coulomb_rate"):
             if getattr(self, name) <= 0:
                 raise ValueError(
                     f"Aero2Params.{name} = {getattr(self, name)!r}: must be > 0"
                 )
-        for name in ("Dp", "Ksp"):
+        for name in ("Dp", "Ksp", "v_deadzone", "Dc"):
             if getattr(self, name) < 0:
                 raise ValueError(
                     f"Aero2Params.{name} = {getattr(self, name)!r}: must be >= 0"
@@ -77,6 +96,16 @@ class Aero2Params:
                 f"unknown Aero2Params field(s) {unknown}; allowed: {sorted(known)}"
             )
         return dataclasses.replace(self, **changes)
+
+    @property
+    def K1(self) -> float:
+        """Rotor 1's gain, rad/s/V (K * K1_scale)."""
+        return self.K * self.K1_scale
+
+    @property
+    def tau1(self) -> float:
+        """Rotor 1's time constant, s (tau * tau1_scale)."""
+        return self.tau * self.tau1_scale
 
     @property
     def omega_max(self) -> float:

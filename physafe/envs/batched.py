@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from physafe.dynamics.model import torch_integrator
-from physafe.envs.aero2 import check_action
+from physafe.envs.aero2 import NOISE_SEED_OFFSET, check_action
 from physafe.envs.task import Aero2Task, make_task, observe, safety_cost, tracking_reward
 
 
@@ -25,6 +25,9 @@ class BatchedAero2Env:
 
     Tensors: observations (N, obs_dim), actions (N, 2) in [-1, 1] (clipped), rewards,
     costs, truncations (N,). ``compile=True`` wraps the integrator in ``torch.compile``.
+    All environments simulate one plant, ``task.plant`` (:mod:`physafe.envs.plant`): its
+    observation noise and actuation delay are applied by :meth:`_draw_noise` and
+    :meth:`_delayed` (both skipped for a plant without them).
     """
 
     def __init__(self, num_envs: int, task: Aero2Task | dict | None = None, *,
@@ -34,7 +37,8 @@ class BatchedAero2Env:
             raise ValueError(f"num_envs = {num_envs!r}: must be an integer >= 1")
         self.num_envs = num_envs
         self.task = make_task(task, **options)
-        self.params = self.task.params
+        self.plant = self.task.plant
+        self.params = self.plant.params  # the plant's (the model's are task.params)
         self.dtype, self.device = dtype, torch.device(device)
         self.obs_dim = self.task.obs_dim
         self.episode_steps = self.task.episode_steps
@@ -49,12 +53,26 @@ class BatchedAero2Env:
         self._window_offsets = torch.arange(self.task.preview + 1, device=self.device)
         self._return = torch.zeros(n, dtype=dtype, device=self.device)
         self._cost = torch.zeros(n, dtype=dtype, device=self.device)
+        # plant effects at the boundary (None when the plant has none)
+        self._noise_generator = torch.Generator().manual_seed(
+            (0 if seed is None else int(seed)) + NOISE_SEED_OFFSET)
+        self._noise_std = torch.tensor(self.plant.obs_noise_std, dtype=torch.float64) \
+            if self.plant.noisy else None
+        self._noise = torch.zeros(n, 4, dtype=dtype, device=self.device) \
+            if self.plant.noisy else None
+        k = self.plant.delay_steps
+        self._pending = torch.zeros(n, k, 2, dtype=dtype, device=self.device) if k else None
 
     # --- what the safety lookahead and the rollout read ---
     @property
     def physical_state(self) -> torch.Tensor:
         """(N, 4) [theta, theta_dot, omega0, omega1] in SI units (a copy)."""
         return self._x.clone()
+
+    @property
+    def measured_state(self) -> torch.Tensor:
+        """(N, 4) what the sensors report: the physical state plus the plant's noise."""
+        return self._x.clone() if self._noise is None else self._x + self._noise
 
     @property
     def time_index(self) -> torch.Tensor:
@@ -69,24 +87,37 @@ class BatchedAero2Env:
     def observation(self) -> torch.Tensor:
         """(N, obs_dim) current observation."""
         idx = self._t[:, None] + self._window_offsets
-        return observe(self._x, self._ref.gather(1, idx), self.scale)
+        x = self._x if self._noise is None else self._x + self._noise
+        return observe(x, self._ref.gather(1, idx), self.scale)
 
     # --- checkpointing: everything needed to continue bit-for-bit ---
     def state_dict(self) -> dict:
-        return {"x": self._x.clone(), "ref": self._ref.clone(), "t": self._t.clone(),
-                "return": self._return.clone(), "cost": self._cost.clone(),
-                "generator": self._generator.get_state()}
+        state = {"x": self._x.clone(), "ref": self._ref.clone(), "t": self._t.clone(),
+                 "return": self._return.clone(), "cost": self._cost.clone(),
+                 "generator": self._generator.get_state()}
+        if self._noise is not None:
+            state["noise"] = self._noise.clone()
+            state["noise_generator"] = self._noise_generator.get_state()
+        if self._pending is not None:
+            state["pending"] = self._pending.clone()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self._x, self._ref, self._t = state["x"].clone(), state["ref"].clone(), state["t"].clone()
         self._return, self._cost = state["return"].clone(), state["cost"].clone()
         self._generator.set_state(state["generator"])
+        if self._noise is not None:
+            self._noise = state["noise"].clone()
+            self._noise_generator.set_state(state["noise_generator"])
+        if self._pending is not None:
+            self._pending = state["pending"].clone()
 
     # --- API ---
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Reset every environment; returns (N, obs_dim) observations."""
         if seed is not None:
             self._generator = torch.Generator().manual_seed(int(seed))
+            self._noise_generator = torch.Generator().manual_seed(int(seed) + NOISE_SEED_OFFSET)
         self._reset_envs(torch.arange(self.num_envs, device=self.device))
         return self.observation()
 
@@ -99,6 +130,29 @@ class BatchedAero2Env:
         self._t[idx] = 0
         self._return[idx] = 0
         self._cost[idx] = 0
+        if self._pending is not None:
+            self._pending[idx] = 0
+        self._draw_noise(idx)
+
+    def _draw_noise(self, idx: torch.Tensor | None = None) -> None:
+        """New observation noise for environments ``idx`` (all if None); float64 normals."""
+        if self._noise is None:
+            return
+        n = self.num_envs if idx is None else int(idx.numel())
+        z = torch.randn(n, 4, generator=self._noise_generator, dtype=torch.float64)
+        noise = (z * self._noise_std).to(self.device, self.dtype)
+        if idx is None:
+            self._noise = noise
+        else:
+            self._noise[idx] = noise
+
+    def _delayed(self, voltage: torch.Tensor) -> torch.Tensor:
+        """The voltage that reaches the motors now: the command of ``delay_steps`` ago."""
+        if self._pending is None:
+            return voltage
+        applied = self._pending[:, 0]
+        self._pending = torch.cat((self._pending[:, 1:], voltage[:, None]), dim=1)
+        return applied
 
     def _advance(self, x: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
         out = self._integrator(x[:, 0], x[:, 1], x[:, 2], x[:, 3], voltage[:, 0],
@@ -117,8 +171,9 @@ class BatchedAero2Env:
         check_action(actions, self.num_envs)
         a = actions.to(self.device, self.dtype).clamp(-1.0, 1.0)
         voltage = self.params.v_max * a
-        self._x = self._advance(self._x, voltage)
+        self._x = self._advance(self._x, self._delayed(voltage))
         self._t += 1
+        self._draw_noise()
         theta = self._x[:, 0]
         target = self._ref.gather(1, self._t[:, None])[:, 0]
         reward = tracking_reward(theta, target, a.square().mean(dim=1), self.task)

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, as_params
+from physafe.envs.plant import MISMATCH_LEVELS, Plant, make_plant
 from physafe.envs.reference import (
     REFERENCE_KINDS,
     ReferenceSpec,
@@ -66,9 +67,21 @@ class Aero2Task:
     dt: float = CONTROL_DT
     substeps: int = SUBSTEPS
     params: Aero2Params = field(default_factory=Aero2Params)
+    # The plant the environment simulates (physafe.envs.plant): a preset drawn around
+    # ``params`` (which stay the model's), and optional explicit boundary effects.
+    mismatch: str = "none"  # none, mild, moderate, severe
+    mismatch_seed: int = 0  # which plant of the preset
+    obs_noise_std: tuple[float, float, float, float] | None = None  # SI std; None: preset's
+    delay_steps: int | None = None  # actuation delay, control steps; None: preset's
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "params", as_params(self.params))
+        if self.mismatch not in MISMATCH_LEVELS:
+            raise ValueError(f"mismatch = {self.mismatch!r}: allowed {MISMATCH_LEVELS}")
+        # drawn once here: the plant is part of what the task is
+        object.__setattr__(self, "_plant", make_plant(
+            self.params, self.mismatch, self.mismatch_seed, self.obs_noise_std,
+            self.delay_steps))
         stop_deg = math.degrees(self.params.theta_stop)
         _check("theta_max_deg", self.theta_max_deg, 0.0, stop_deg, lo_open=True)
         _check("target_max_deg", self.target_max_deg, 0.0, stop_deg)
@@ -109,6 +122,11 @@ class Aero2Task:
                     f"reference reaches {peak:.3f} rad, beyond the end stop "
                     f"{self.params.theta_stop:.3f} rad: targets are in radians")
             object.__setattr__(self, "reference", arr)
+
+    @property
+    def plant(self) -> Plant:
+        """What the environment simulates (``params`` itself unless a mismatch is set)."""
+        return self._plant
 
     # --- derived quantities (radians) ---
     @property

@@ -33,6 +33,7 @@ from typing import Any, ClassVar
 import yaml
 
 from physafe.dynamics import SUBSTEPS, Aero2Params
+from physafe.envs.plant import MISMATCH_LEVELS
 from physafe.envs.reference import REFERENCE_KINDS
 from physafe.envs.task import INITIAL_STATES, make_task
 from physafe.experiments.io import atomic_write_text
@@ -88,6 +89,12 @@ class TaskConfig(_Section):
     effort_weight: float = _f(0.01, min=0)  # reward weight on mean(action**2), -
     initial_state: str = _f("rest", choices=INITIAL_STATES)  # rest, or random theta/rate
     params: dict[str, float] = _f(factory=dict, aero2_params=True)  # Aero2Params overrides
+    # the simulated plant (physafe.envs.plant): a preset drawn around params, which stay
+    # the model's; noise std (theta rad, theta_dot rad/s, omega0/1 rad/s), None: preset's
+    mismatch: str = _f("none", choices=MISMATCH_LEVELS)  # none, mild, moderate, severe
+    mismatch_seed: int = _f(0, min=0)  # which plant of the preset
+    obs_noise_std: tuple[float, float, float, float] | None = _f(None, min=0)
+    delay_steps: int | None = _f(None, min=0, max=10)  # actuation delay, control steps
 
     def _check(self) -> None:
         try:
@@ -137,6 +144,9 @@ class SafetyConfig(_Section):
     substeps: int | None = _f(None, min=1)  # RK4 substeps per step; None: the env's (5)
     action_mode: str = _f("sample", choices=("sample", "mean"))  # policy action in lookahead
     batch_size: int | None = _f(None, min=1)  # samples unrolled per minibatch; None: all
+    # the lookahead's model: path of a params.yaml (physafe identify), read when training
+    # starts (and copied into the run directory); None: the task's params
+    model_params: str | None = _f(None, min_len=1)
 
 
 @dataclass(frozen=True)

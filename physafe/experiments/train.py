@@ -80,8 +80,21 @@ def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
     return SafetyLookahead(env.task, s.lam, s.horizon, theta_max, s.substeps,
-                           s.action_mode, seed=cfg.seed + 7919, compile=cfg.compile,
-                           batch_size=s.batch_size)
+                           s.action_mode, model_params=lookahead_model(cfg),
+                           seed=cfg.seed + 7919, compile=cfg.compile, batch_size=s.batch_size)
+
+
+def lookahead_model(cfg: TrainConfig):
+    """The lookahead's model: ``safety.model_params`` (a params.yaml), or None (task's)."""
+    if cfg.safety.model_params is None:
+        return None
+    from physafe.identification.params_io import load_params_yaml
+
+    try:
+        return load_params_yaml(cfg.safety.model_params)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"safety.model_params = {cfg.safety.model_params!r}: {exc}") \
+            from None
 
 
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
@@ -184,6 +197,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     env = build_env(cfg)
+    if isinstance(env, BatchedAero2Env):  # the exact plant (and model) this run meets
+        write_plant_record(out, env.plant, lookahead_model(cfg))
     policy = build_policy(cfg, env.obs_dim, 2 if isinstance(env, BatchedAero2Env)
                           else env.act_dim)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
@@ -307,6 +322,17 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         rows = read_csv_rows(progress_path)
         row = rows[-1] if rows else {}
     return row
+
+
+def write_plant_record(out: Path, plant, model) -> None:
+    """``plant.json`` in a run directory: the simulated plant and the lookahead's model."""
+    import dataclasses
+
+    from physafe.experiments.io import atomic_write_json
+
+    atomic_write_json(out / "plant.json", {
+        "plant": plant.to_dict(),
+        "model_params": None if model is None else dataclasses.asdict(model)})
 
 
 def save_policy(policy: ActorCritic, cfg: TrainConfig, obs_dim: int, path: Path) -> None:
