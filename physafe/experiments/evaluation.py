@@ -69,8 +69,10 @@ def rollout(controller: Controller, task: Aero2Task | dict, episodes: int = 1,
         state = env.physical_state
         states.append(state)
         window = env.reference_windows(task.preview + 1)
+        measured = state if env.plant.params is env.task.params and not env.plant.noisy \
+            else env.measured_state  # a controller sees the sensors, not the true state
         with torch.no_grad():
-            a = controller.act(obs, state, window).to(torch.float64)
+            a = controller.act(obs, measured, window).to(torch.float64)
         obs, r, _, _, info = env.step(a)
         theta.append(info["physical_state"][:, 0])
         target.append(info["reference"])
