@@ -37,10 +37,27 @@ def _train(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from physafe.experiments.evaluate_run import evaluate_target, format_table
 
+    plant = {} if args.mismatch is None else {"mismatch": args.mismatch,
+                                               "mismatch_seed": args.mismatch_seed}
     result = evaluate_target(args.target, reference=args.reference, episodes=args.episodes,
-                             out=args.out)
+                             out=args.out, model_params=args.model_params, plant=plant)
     print(f"{args.target} on {result['reference']} ({result['episodes']} episodes)")
     print(format_table(result))
+    return 0
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from physafe.identification.run import run_identify
+
+    fit = tuple(n.strip() for n in args.fit.split(",") if n.strip()) if args.fit else None
+    result = run_identify(args.out, args.data, plant=args.plant,
+                          mismatch_seed=args.mismatch_seed, fit=fit, seconds=args.seconds,
+                          window_seconds=args.window_seconds)
+    for name in result.fitted:
+        print(f"  {name:<22} {result.estimate[name]:.6g} +/- {result.stderr[name]:.2g}")
+    for note in result.warnings:
+        print(f"  warning: {note}")
+    print(f"wrote {args.out}/params.yaml, report.md")
     return 0
 
 
@@ -81,7 +98,27 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=10, help="random-step episodes")
     ev.add_argument("--reference", default="profile", choices=("steps", "scurve", "profile"))
     ev.add_argument("--out", help="directory for eval.json (default: the run directory)")
+    ev.add_argument("--model-params", metavar="PARAMS.yaml",
+                    help="the controller's model (e.g. DIR/params.yaml of physafe identify)")
+    ev.add_argument("--mismatch", choices=("none", "mild", "moderate", "severe"),
+                    help="evaluate on a mismatched plant of this level")
+    ev.add_argument("--mismatch-seed", type=int, default=0, help="which plant (--mismatch)")
     ev.set_defaults(func=_evaluate)
+
+    ide = sub.add_parser("identify", help="fit the model's parameters to recorded data "
+                                          "(CSV) or to an experiment on a simulated plant")
+    ide.add_argument("--data", nargs="+", metavar="FILE.csv", help="recorded experiments")
+    ide.add_argument("--plant", choices=("none", "mild", "moderate", "severe"),
+                     help="run a safe excitation on a simulated plant of this mismatch")
+    ide.add_argument("--mismatch-seed", type=int, default=0, help="which plant (with --plant)")
+    ide.add_argument("--seconds", type=float, default=60.0, help="experiment length (--plant)")
+    ide.add_argument("--fit", help="comma-separated Aero2Params names (default: Kpp,Dp,Ksp,"
+                                   "K,tau,K1_scale,tau1_scale; --plant adds v_deadzone,Dc,"
+                                   "reverse_thrust_ratio)")
+    ide.add_argument("--window-seconds", type=float, default=3.0,
+                     help="multiple-shooting window length")
+    ide.add_argument("--out", required=True, help="directory for params.yaml, report.md")
+    ide.set_defaults(func=_identify)
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")

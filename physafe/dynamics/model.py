@@ -78,8 +78,8 @@ def ops_for(x: Any) -> Ops:
 
 
 def _active(value, neutral: float) -> bool:
-    """Whether an effect is on: a tensor parameter (being fitted) always is."""
-    return isinstance(value, torch.Tensor) or value != neutral
+    """Whether an effect is on: an array parameter (being fitted) always is."""
+    return isinstance(value, (torch.Tensor, np.ndarray)) or value != neutral
 
 
 def _thrust(w, p: Aero2Params, ops: Ops):

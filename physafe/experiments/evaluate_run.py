@@ -36,8 +36,11 @@ def predicted_violation_rate(policy, cfg: TrainConfig, traj: Trajectories) -> fl
     return float((look.penalty(states[..., 0]) > 0).float().mean())
 
 
-def resolve_controller(target: str, task_kwargs: dict | None = None):
-    """(controller, config or None, default task kwargs) for a run dir or a controller name."""
+def resolve_controller(target: str, task_kwargs: dict | None = None,
+                       model_params: str | Path | None = None):
+    """(controller, config or None, default task kwargs) for a run dir or a controller name.
+
+    ``model_params``: a params.yaml (physafe identify) as the controller's model."""
     path = Path(target)
     if (path / "config.yaml").exists():
         from physafe.experiments.policy import load_policy
@@ -52,20 +55,40 @@ def resolve_controller(target: str, task_kwargs: dict | None = None):
         from physafe.envs import make_task
 
         kwargs = task_kwargs or to_task_kwargs(TrainConfig().task)
-        return make_controller(target, make_task(**kwargs)), None, kwargs
+        options = {}
+        if model_params is not None:
+            from physafe.identification.params_io import load_params_yaml
+
+            options["model_params"] = load_params_yaml(model_params)
+        return make_controller(target, make_task(**kwargs), **options), None, kwargs
     raise ValueError(f"{target!r} is neither a run directory (no config.yaml) nor a "
                      f"controller name {tuple(CONTROLLER_NAMES)}")
 
 
 def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 10,
-                    out: str | Path | None = None, seed: int = EVAL_SEED_OFFSET) -> dict:
-    """Evaluate and write ``eval.json`` (into the run directory, or ``out``)."""
+                    out: str | Path | None = None, seed: int = EVAL_SEED_OFFSET,
+                    model_params: str | Path | None = None, plant: dict | None = None
+                    ) -> dict:
+    """Evaluate and write ``eval.json`` (into the run directory, or ``out``).
+
+    ``model_params``: a controller's model (params.yaml); ``plant``: task options of the
+    plant to evaluate on (``mismatch``, ``mismatch_seed``, ...), recorded in the result."""
     if episodes < 1:
         raise ValueError(f"episodes = {episodes!r}: must be >= 1")
-    controller, cfg, task_kwargs = resolve_controller(target)
+    controller, cfg, task_kwargs = resolve_controller(target, model_params=model_params)
+    if model_params is not None and cfg is not None:
+        raise ValueError("--model-params chooses a controller's model (mpc, lqi); a trained "
+                         "policy's lookahead model is its config's safety.model_params")
+    if plant:
+        task_kwargs = {**task_kwargs, **plant}
     metrics, traj = evaluate(controller, task_kwargs, reference=reference,
                              episodes=episodes, seed=seed)
     result = {"target": str(target), **metrics}
+    if plant or model_params is not None:
+        from physafe.envs import make_task
+
+        result["plant"] = make_task(**task_kwargs).plant.to_dict()
+        result["model_params"] = None if model_params is None else str(model_params)
     if cfg is not None:
         result["predicted_violation_rate"] = predicted_violation_rate(controller, cfg, traj)
     out_dir = Path(out) if out is not None else (Path(target) if cfg is not None else None)

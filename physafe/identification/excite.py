@@ -1,0 +1,92 @@
+"""A safe identification experiment on a simulated plant, recorded as a rig records it.
+
+The LQI controller of :mod:`physafe.controllers.lqi` (on the *nominal* model: the plant is
+unknown) holds the pitch near setpoints drawn in +/-``target_deg`` (held 2-5 s), and a
+pseudo-random binary signal (PRBS) of +/-``prbs_volts`` is added to each rotor's command
+independently (switching with probability 0.3 per 0.1 s step): both signs of voltage and
+rotor speed, differential and common mode, are excited. A supervisor drops the PRBS while
+the measured |theta| exceeds ``guard_deg`` (default 20 deg) and the setpoints stay well
+inside, so the pitch keeps inside the 30 deg limit (checked: the record says its peak).
+
+Measurements as a rig makes them (module constants): the pitch encoder's 2880 counts/rev
+(0.125 deg quantisation) and tachometer noise on the rotor speeds (std ``OMEGA_NOISE``
+rad/s, an assumption); ``noise=False`` records the true states.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from physafe.envs import BatchedAero2Env
+from physafe.envs.task import Aero2Task, make_task
+from physafe.identification.data import Experiment
+
+ENCODER_COUNTS = 2880  # pitch encoder counts per revolution (Aero 2 user manual)
+OMEGA_NOISE = 1.0  # rad/s, std of the rotor speed measurement (assumption)
+
+
+def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.0,
+                      seed: int = 0, *, noise: bool = True, prbs_volts: float = 4.0,
+                      target_deg: float = 15.0, guard_deg: float = 20.0,
+                      name: str = "excitation") -> tuple[Experiment, np.ndarray]:
+    """Run the experiment on ``task.plant`` at 10 Hz; returns (record, true states (T, 4)).
+
+    The record's voltage k is the command sent at t_k (held until t_k+1).
+    """
+    from physafe.controllers import make_controller
+
+    task = make_task(task)
+    rng = np.random.default_rng(seed)
+    steps = max(2, round(seconds / task.dt))
+    targets, t = [], 0
+    while t < steps + task.preview + 1:
+        hold = int(rng.integers(20, 51))
+        targets += [math.radians(float(rng.uniform(-target_deg, target_deg)))] * hold
+        t += hold
+    task = make_task(task, reference=np.array(targets[:steps + task.preview + 1]),
+                     episode_seconds=steps * task.dt)
+    env = BatchedAero2Env(1, task, dtype=torch.float64)
+    env.reset(seed=seed)
+    lqi = make_controller("lqi", make_task(task, mismatch="none"))
+    lqi.reset(1)
+    prbs = rng.choice([-1.0, 1.0], size=2)
+    v_max = task.params.v_max
+    true, meas, volts = [], [], []
+    rate, previous = 0.0, None
+    for _ in range(steps):
+        x = env.physical_state[0].numpy()
+        m = measure(x, rng) if noise else x.copy()
+        if noise:  # the rig differentiates its encoder (backward difference, low-passed)
+            if previous is not None:
+                rate = 0.5 * rate + 0.5 * (m[0] - previous) / task.dt
+            previous, m[1] = m[0], rate
+        window = env.reference_windows(task.preview + 1)
+        a = lqi.act(None, torch.as_tensor(m[None]), window).numpy()[0]
+        flip = rng.uniform(size=2) < 0.3
+        prbs = np.where(flip, -prbs, prbs)
+        if abs(m[0]) < math.radians(guard_deg):
+            a = a + prbs * prbs_volts / v_max
+        a = np.clip(a, -1.0, 1.0)
+        true.append(x)
+        meas.append(m)
+        volts.append(a * v_max)
+        env.step(torch.as_tensor(a[None]))
+    meas, true = np.array(meas), np.array(true)
+    record = Experiment(name, task.dt, meas[:, 0], meas[:, 2:], np.array(volts))
+    return record, true
+
+
+def measure(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Encoder-quantised pitch, noisy rotor speeds; the rate is not measured (NaN)."""
+    q = 2.0 * math.pi / ENCODER_COUNTS
+    out = np.array(x, dtype=np.float64)
+    out[0] = q * np.round(x[0] / q)
+    out[1] = np.nan
+    out[2:] = x[2:] + rng.normal(0.0, OMEGA_NOISE, 2)
+    return out
+
+
+__all__ = ["record_excitation", "measure", "ENCODER_COUNTS", "OMEGA_NOISE"]

@@ -1,0 +1,389 @@
+"""Fit the model's parameters to recorded data through the same torch RK4 (multiple shooting).
+
+Each experiment's first ``1 - holdout`` is cut into windows of ``window_seconds``. Every
+window starts from its own free initial state x0 (initialised from the measurements; the
+pitch rate by central differences when it is not measured) and is simulated by
+:func:`physafe.dynamics.model.rk4_components` with the recorded voltages (zero-order hold,
+``ceil(dt / 0.02 s)`` RK4 micro-steps per sample: at 10 Hz the environments' 5). Unknowns:
+the fitted parameters and every window's x0. Residuals: measured minus simulated pitch,
+rotor speeds (and pitch rate, when recorded), each channel divided by its noise level
+(re-estimated from the residuals' median absolute deviation).
+
+* Positivity by construction: a fitted value is ``start * exp(z)`` (``reverse_thrust_ratio``
+  is ``sigmoid(z)``, inside (0, 1)).
+* Robust loss: Huber (threshold 1.345 noise levels), by iteratively reweighted
+  Levenberg-Marquardt steps. The Jacobian: central differences through the torch RK4,
+  every perturbation in one batched pass (one per parameter, and one per initial-state
+  component serving all windows at once, the windows being independent). Forward-mode
+  autodiff (``torch.func.jvp`` / ``torch.autograd.forward_ad``) gives the same columns but
+  ran 35-50x slower in eager PyTorch here; the tests check the columns against autograd.
+* Standard errors: the Gauss-Newton covariance ``s^2 (J^T W J)^-1`` (initial states
+  included, so they are the marginal errors of the parameters).
+* Identifiability: the pitch equation ``Jp q' = Dt (F0 - F1) - Dp q - Ksp sin(theta) - ...``
+  determines ``Dt Kpp / Jp``, ``Dp / Jp``, ``Ksp / Jp`` (``Dc / Jp``), not ``Jp`` or ``Dt``:
+  those stay fixed at their starting (nominal) values, and the fitted ``Kpp``, ``Dp``,
+  ``Ksp`` are right *at that* ``Jp`` and ``Dt`` (the model behaves exactly as the plant).
+  ``v_max``, ``theta_stop`` are not excited and stay fixed.
+* Poor excitation: an :class:`IdentificationWarning` when the parameters' information
+  matrix (initial states eliminated, scaled to a correlation matrix) has a condition number
+  above 1e6, or a relative standard error exceeds 10 %.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from physafe.dynamics import Aero2Params
+from physafe.dynamics.model import TORCH_OPS, rk4_components
+from physafe.identification.data import Experiment
+
+DEFAULT_FIT = ("Kpp", "Dp", "Ksp", "K", "tau", "K1_scale", "tau1_scale")
+EFFECTS = ("v_deadzone", "Dc", "reverse_thrust_ratio", "kf")
+FITTABLE = DEFAULT_FIT + EFFECTS
+FIXED_NOT_IDENTIFIABLE = ("Jp", "Dt")
+START_OF_ZERO = {"v_deadzone": 0.1, "Dc": 1e-4}  # start of fits whose nominal is 0
+MAX_MICROSTEP = 0.02  # s, the environments' 0.1 s / 5
+HUBER = 1.345
+COND_LIMIT = 1e6
+REL_SE_LIMIT = 0.10
+DEBUG = bool(__import__("os").environ.get("PHYSAFE_FIT_DEBUG"))
+FD_STEP = 1e-6  # central-difference step in log-parameter and scaled-state units
+NOISE_FLOOR = {"theta": 1e-7, "theta_dot": 1e-6, "omega": 1e-5}
+
+
+class IdentificationWarning(UserWarning):
+    """The data do not determine some parameters well (poor excitation)."""
+
+
+class _View:
+    """Attribute view of Aero2Params with some fields replaced (tensors being fitted)."""
+
+    def __init__(self, base: Aero2Params, values: dict):
+        self.__dict__.update({f.name: getattr(base, f.name)
+                              for f in dataclasses.fields(base)})
+        self.__dict__.update(values)
+
+
+@dataclass
+class FitResult:
+    """Outcome of :func:`identify`; values in SI units (see Aero2Params)."""
+
+    params: Aero2Params  # the identified model (fixed fields at their start values)
+    start: Aero2Params
+    fitted: tuple[str, ...]
+    estimate: dict[str, float]
+    stderr: dict[str, float]
+    noise: dict[str, float]  # estimated noise std per channel
+    condition_number: float
+    warnings: list[str]
+    iterations: int
+    windows: int
+    validation: dict = field(default_factory=dict)
+
+
+def _map(name: str, z):
+    if name == "reverse_thrust_ratio":
+        return torch.sigmoid(z)
+    return torch.exp(z)
+
+
+def _start_z(name: str, start: Aero2Params) -> tuple[float, float]:
+    """(scale, z0): value = scale * map(z)."""
+    if name == "reverse_thrust_ratio":
+        r = min(max(start.reverse_thrust_ratio, 0.05), 0.95)
+        return 1.0, math.log(r / (1 - r))
+    value = getattr(start, name)
+    return (value if value > 0 else START_OF_ZERO[name]), 0.0
+
+
+def _substeps(dt: float) -> int:
+    return max(1, math.ceil(dt / MAX_MICROSTEP - 1e-9))
+
+
+def _initial_rate(e: Experiment) -> np.ndarray:
+    return e.theta_dot if e.theta_dot is not None else np.gradient(e.theta, e.dt)
+
+
+class _Windows:
+    """Training windows of equal length and sample period, as (W, L) tensors."""
+
+    def __init__(self, experiments: list[Experiment], length: int):
+        dts = {round(e.dt, 9) for e in experiments}
+        if len(dts) != 1:
+            raise ValueError(f"experiments have different sample periods {sorted(dts)} s: "
+                             "record (or resample) them at one rate")
+        self.dt = experiments[0].dt
+        theta, omega, volt, rate, x0, rate_meas = [], [], [], [], [], []
+        for e in experiments:
+            r = _initial_rate(e)
+            for s in range(0, e.samples - length + 1, length):
+                sl = slice(s, s + length)
+                theta.append(e.theta[sl])
+                omega.append(e.omega[sl])
+                volt.append(e.voltage[sl])
+                rate_meas.append(e.theta_dot[sl] if e.theta_dot is not None
+                                 else np.full(length, np.nan))
+                x0.append([e.theta[s], r[s], e.omega[s, 0], e.omega[s, 1]])
+                rate.append(r[sl])
+        if not theta:
+            raise ValueError(f"no complete window of {length} samples in the training data")
+        t = torch.float64
+        self.theta = torch.tensor(np.array(theta), dtype=t)
+        self.omega = torch.tensor(np.array(omega), dtype=t)
+        self.voltage = torch.tensor(np.array(volt), dtype=t)
+        self.theta_dot = torch.tensor(np.array(rate_meas), dtype=t)
+        self.has_rate = not bool(torch.isnan(self.theta_dot).any())
+        self.x0 = torch.tensor(np.array(x0), dtype=t)
+        self.count, self.length = self.theta.shape
+
+
+def simulate(params, x0: torch.Tensor, voltage: torch.Tensor, dt: float) -> torch.Tensor:
+    """States (W, L, 4) from x0 (W, 4) under voltages (W, L, 2) held for dt each.
+
+    Sample k is the state at t_k (k = 0 is x0); ``params`` may hold tensors.
+    """
+    n = _substeps(dt)
+    state = (x0[:, 0], x0[:, 1], x0[:, 2], x0[:, 3])
+    out = [torch.stack(state, dim=-1)]
+    for k in range(voltage.shape[1] - 1):
+        state = rk4_components(state, (voltage[:, k, 0], voltage[:, k, 1]), params, dt, n,
+                               TORCH_OPS)
+        out.append(torch.stack(state, dim=-1))
+    return torch.stack(out, dim=1)
+
+
+def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, *,
+             start: Aero2Params | None = None, window_seconds: float = 3.0,
+             holdout: float = 0.2, max_iterations: int = 40, tol: float = 1e-7) -> FitResult:
+    """Fit ``fit`` (names of :data:`FITTABLE`) to ``experiments``; see the module docstring.
+
+    ``holdout``: the last fraction of every experiment, kept for the free-run validation.
+    """
+    start = start or Aero2Params()
+    fit = tuple(fit)
+    bad = [n for n in fit if n not in FITTABLE]
+    if bad or not fit or len(set(fit)) != len(fit):
+        raise ValueError(f"--fit {','.join(fit)}: allowed names {', '.join(FITTABLE)} "
+                         f"(each once); not identifiable from these signals: "
+                         f"{', '.join(FIXED_NOT_IDENTIFIABLE)}")
+    if "kf" in fit and not start.thrust_quadratic:
+        raise ValueError("fit kf: the start model has linear thrust (set thrust_quadratic "
+                         "in it to fit the quadratic coefficient)")
+    if "Kpp" in fit and start.thrust_quadratic:
+        raise ValueError("fit Kpp: the start model has quadratic thrust (fit kf instead)")
+    if not 0.0 <= holdout < 0.9:
+        raise ValueError(f"holdout = {holdout!r}: allowed range [0, 0.9)")
+    if not window_seconds > 0:
+        raise ValueError(f"window_seconds = {window_seconds!r}: must be > 0")
+    dt = experiments[0].dt
+    length = max(2, round(window_seconds / dt))
+    train = [e.slice(0, e.samples - int(round(holdout * e.samples))) for e in experiments]
+    held = [e.slice(e.samples - int(round(holdout * e.samples)), e.samples)
+            for e in experiments if holdout > 0]
+    win = _Windows(train, length)
+
+    scales, z0 = zip(*(_start_z(n, start) for n in fit))
+    scale = torch.tensor(scales, dtype=torch.float64)
+    z = torch.tensor(z0, dtype=torch.float64)
+    x0 = win.x0.clone()
+    x_scale = torch.tensor([0.1, 1.0, 100.0, 100.0], dtype=torch.float64)  # conditioning
+    channels = ["theta", "omega0", "omega1"] + (["theta_dot"] if win.has_rate else [])
+    sigma = torch.tensor([1e-3, 1.0, 1.0] + ([1e-2] if win.has_rate else []),
+                         dtype=torch.float64)
+    floor = torch.tensor([NOISE_FLOOR["theta"], NOISE_FLOOR["omega"], NOISE_FLOOR["omega"]]
+                         + ([NOISE_FLOOR["theta_dot"]] if win.has_rate else []),
+                         dtype=torch.float64)
+    measured = torch.stack([win.theta, win.omega[..., 0], win.omega[..., 1]]
+                           + ([win.theta_dot] if win.has_rate else []), dim=-1)
+
+    def residual(zv, xv):
+        """Scaled residuals (B, L, C); zv (n_g,) or (B, n_g) per-window parameters."""
+        values = {n: scale[i] * _map(n, zv[..., i]) for i, n in enumerate(fit)}
+        reps = xv.shape[0] // n_w
+        volts = win.voltage if reps == 1 else win.voltage.repeat(reps, 1, 1)
+        states = simulate(_View(start, values), xv * x_scale, volts, win.dt)
+        pred = torch.stack([states[..., 0], states[..., 2], states[..., 3]]
+                           + ([states[..., 1]] if win.has_rate else []), dim=-1)
+        meas = measured if reps == 1 else measured.repeat(reps, 1, 1, 1).reshape(
+            -1, *measured.shape[1:])
+        return (meas - pred) / sigma
+
+    n_g, n_w = len(fit), win.count
+    xv = x0 / x_scale
+
+    def jacobian(zv, xv):
+        """Residuals (W, L, C) and their derivatives (n_g + 4, W, L, C) by central
+        differences, every perturbation in one batched pass of the RK4: the windows are
+        independent, so one perturbation of x0's component j serves all windows at once.
+        (Forward-mode autodiff gives the same numbers; eager PyTorch ran it ~35x slower.)"""
+        d = n_g + 4
+        dz = torch.zeros(2 * d + 1, n_g, dtype=torch.float64)
+        dx = torch.zeros(2 * d + 1, 4, dtype=torch.float64)
+        for j in range(d):
+            target = dz if j < n_g else dx
+            col = j if j < n_g else j - n_g
+            target[1 + 2 * j, col] = FD_STEP
+            target[2 + 2 * j, col] = -FD_STEP
+        z_all = (zv[None] + dz).repeat_interleave(n_w, dim=0)  # (B, n_g)
+        x_all = (xv[None] + dx[:, None]).reshape(-1, 4)
+        r_all = residual(z_all, x_all).reshape(2 * d + 1, n_w, win.length, -1)
+        jac = (r_all[1::2] - r_all[2::2]) / (2 * FD_STEP)
+        return r_all[0], jac
+
+    def dense(jac):
+        """J (R, n_g + 4 W): window w's state columns are block-diagonal."""
+        n_res = n_w * win.length * len(channels)
+        full = torch.zeros(n_res, n_g + 4 * n_w, dtype=torch.float64)
+        per = jac.reshape(n_g + 4, n_w, -1)  # (n_g+4, W, L*C)
+        full[:, :n_g] = per[:n_g].reshape(n_g, -1).T
+        rows = per.shape[2]
+        for j in range(4):
+            for w in range(n_w):
+                full[w * rows:(w + 1) * rows, n_g + 4 * w + j] = per[n_g + j, w]
+        return full
+
+    def huber_weights(r):
+        a = r.abs()
+        return torch.where(a <= HUBER, torch.ones_like(a), HUBER / a)
+
+    def cost_of(r):
+        a = r.abs()
+        return float(torch.where(a <= HUBER, 0.5 * a * a, HUBER * (a - 0.5 * HUBER)).sum())
+
+    mu, iterations = 1e-3, 0
+    with torch.no_grad():
+        for rounds in range(3):  # outer rounds re-estimate the noise levels
+            r = residual(z, xv)
+            cost = cost_of(r)
+            for _ in range(max_iterations):
+                iterations += 1
+                r, jac = jacobian(z, xv)
+                J = dense(jac)
+                w = huber_weights(r).reshape(-1)
+                JtW = J.T * w
+                H = JtW @ J
+                g = JtW @ r.reshape(-1)
+                improved = False
+                for _ in range(12):
+                    A = H + mu * torch.diag(torch.diag(H).clamp_min(1e-12))
+                    step = -torch.linalg.solve(A, g)
+                    z_new = z + step[:n_g]
+                    x_new = xv + step[n_g:].reshape(n_w, 4)
+                    r_new = residual(z_new, x_new)
+                    new_cost = cost_of(r_new) if bool(torch.isfinite(r_new).all()) \
+                        else math.inf
+                    if new_cost < cost:
+                        improved = True
+                        break
+                    mu *= 10.0
+                if not improved:
+                    break
+                decrease = (cost - new_cost) / max(cost, 1e-300)
+                z, xv, cost = z_new, x_new, new_cost
+                mu = max(mu / 10.0, 1e-12)
+                if DEBUG:
+                    print(f"round {rounds} it {iterations} cost {cost:.6g} mu {mu:.1e} "
+                          f"step {float(step.abs().max()):.2e}")
+                if decrease < tol or float(step.abs().max()) < 1e-9:
+                    break
+            r = residual(z, xv)
+            mad = (r * sigma).reshape(-1, len(channels)).abs().median(dim=0).values * 1.4826
+            new_sigma = torch.maximum(mad, floor)
+            if rounds > 0 and bool(((new_sigma / sigma - 1).abs() < 0.05).all()):
+                sigma = new_sigma
+                break
+            sigma = new_sigma
+
+        r, jac = jacobian(z, xv)
+        J = dense(jac)
+        w = huber_weights(r).reshape(-1)
+        H = (J.T * w) @ J
+        dof = max(1, J.shape[0] - J.shape[1])
+        s2 = float((w * r.reshape(-1) ** 2).sum()) / dof
+        try:
+            cov = torch.linalg.inv(H) * s2
+            cov_g = cov[:n_g, :n_g]
+        except RuntimeError:
+            cov_g = torch.full((n_g, n_g), math.inf, dtype=torch.float64)
+        # Schur complement: the information the data hold about the parameters alone
+        Hgg, Hgx, Hxx = H[:n_g, :n_g], H[:n_g, n_g:], H[n_g:, n_g:]
+        info = Hgg - Hgx @ torch.linalg.solve(Hxx + 1e-300 * torch.eye(Hxx.shape[0],
+                                                                     dtype=H.dtype), Hgx.T)
+        d = torch.diag(info).clamp_min(1e-300).rsqrt()  # correlation form: units drop out
+        eig = torch.linalg.eigvalsh(0.5 * (info + info.T) * d[:, None] * d[None, :])
+        cond = float(eig.max() / eig.min()) if float(eig.min()) > 0 else math.inf
+
+    values = {n: float(scale[i] * _map(n, z[i])) for i, n in enumerate(fit)}
+    se = {}
+    for i, n in enumerate(fit):
+        var = float(cov_g[i, i])
+        dz = math.sqrt(var) if math.isfinite(var) and var >= 0 else math.inf
+        v = values[n]
+        se[n] = v * (1 - v) * dz if n == "reverse_thrust_ratio" else v * dz
+    notes = []
+    if not cond < COND_LIMIT:
+        notes.append(f"ill-conditioned information matrix (condition number {cond:.3g} > "
+                     f"{COND_LIMIT:.0e}): the excitation does not separate the parameters")
+    poor = [n for n in fit if not se[n] <= REL_SE_LIMIT * abs(values[n])]
+    if poor:
+        notes.append(f"poorly determined: {', '.join(poor)} (standard error above "
+                     f"{REL_SE_LIMIT:.0%} of the estimate): excite more (larger, richer "
+                     "voltages, both signs, longer records)")
+    for note in notes:
+        warnings.warn(note, IdentificationWarning, stacklevel=2)
+    params = start.replace(**values)
+    noise = dict(zip(channels, (float(s) for s in sigma)))
+    result = FitResult(params, start, fit, values, se, noise, cond, notes, iterations, n_w)
+    if held:
+        result.validation = {
+            "identified": free_run_errors(params, held),
+            "start": free_run_errors(start, held),
+            "seconds": float(sum(e.samples for e in held) * dt),
+        }
+    return result
+
+
+def free_run(params: Aero2Params, e: Experiment) -> np.ndarray:
+    """Open-loop simulation of a whole record from its first sample, (T, 4)."""
+    x0 = torch.tensor([[e.theta[0], _initial_rate(e)[0], e.omega[0, 0], e.omega[0, 1]]],
+                      dtype=torch.float64)
+    v = torch.as_tensor(e.voltage[None], dtype=torch.float64)
+    with torch.no_grad():
+        return simulate(params, x0, v, e.dt)[0].numpy()
+
+
+def free_run_errors(params: Aero2Params, experiments: list[Experiment]) -> dict[str, float]:
+    """RMSE of the free-run simulation: pitch (deg) and rotor speeds (rad/s)."""
+    th, om = [], []
+    for e in experiments:
+        sim = free_run(params, e)
+        th.append(sim[:, 0] - e.theta)
+        om.append(sim[:, 2:] - e.omega)
+    th, om = np.concatenate(th), np.concatenate(om)
+    return {"theta_rmse_deg": math.degrees(float(np.sqrt(np.mean(th ** 2)))),
+            "omega_rmse_rad_s": float(np.sqrt(np.mean(om ** 2)))}
+
+
+def identifiable_values(p: Aero2Params, jp: float | None = None, dt_arm: float | None = None
+                        ) -> dict[str, float]:
+    """The plant's parameters as the fit sees them: ``Kpp``, ``Dp``, ``Ksp``, ``Dc`` rescaled
+    to the fixed ``Jp`` and ``Dt`` (default nominal), so that a plant with another ``Jp``
+    is compared with what its data can determine."""
+    nominal = Aero2Params()
+    jp = nominal.Jp if jp is None else jp
+    dt_arm = nominal.Dt if dt_arm is None else dt_arm
+    ratio = jp / p.Jp
+    out = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+    out.update(Kpp=p.Kpp * p.Dt / p.Jp * jp / dt_arm, Dp=p.Dp * ratio, Ksp=p.Ksp * ratio,
+               Dc=p.Dc * ratio, kf=p.kf * p.Dt / p.Jp * jp / dt_arm, Jp=jp, Dt=dt_arm)
+    return out
+
+
+__all__ = ["identify", "FitResult", "IdentificationWarning", "DEFAULT_FIT", "FITTABLE",
+           "simulate", "free_run", "free_run_errors", "identifiable_values"]

@@ -1,0 +1,178 @@
+"""``physafe identify``: data (CSV files, or an experiment on a simulated plant) -> DIR.
+
+DIR receives ``params.yaml`` (the identified model, every Aero2Params field), ``report.md``
+(estimates, standard errors, nominal and, for a simulated plant, true values; what stayed
+fixed and why; validation; warnings), ``fit.json`` (the same numbers), ``validation.png``
+(held-out record: measured vs simulated by the identified and the nominal model) and, for
+``--plant``, ``experiment.csv`` and ``plant.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from physafe.dynamics import Aero2Params
+from physafe.experiments.io import atomic_write_json, atomic_write_text
+from physafe.identification.data import read_experiments, write_csv
+from physafe.identification.fit import (
+    DEFAULT_FIT,
+    FIXED_NOT_IDENTIFIABLE,
+    FitResult,
+    IdentificationWarning,
+    free_run,
+    identifiable_values,
+    identify,
+)
+from physafe.identification.params_io import save_params_yaml
+
+PLANT_FIT = DEFAULT_FIT + ("v_deadzone", "Dc", "reverse_thrust_ratio")
+
+
+def run_identify(out: str | Path, data=None, *, plant: str | None = None,
+                 mismatch_seed: int = 0, fit: tuple[str, ...] | None = None,
+                 seconds: float = 60.0, noise: bool = True, window_seconds: float = 3.0,
+                 figure: bool = True) -> FitResult:
+    """Identify from ``data`` (CSV paths) or from an experiment on the preset ``plant``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = None
+    if (data is None) == (plant is None):
+        raise ValueError("give either --data FILE.csv [...] or --plant LEVEL")
+    if plant is not None:
+        from physafe.envs.task import make_task
+        from physafe.experiments.io import atomic_write_json as write_json
+        from physafe.identification.excite import record_excitation
+
+        task = make_task(mismatch=plant, mismatch_seed=mismatch_seed)
+        record, true_states = record_excitation(task, seconds, seed=mismatch_seed,
+                                                noise=noise)
+        peak = math.degrees(float(np.abs(true_states[:, 0]).max()))
+        write_csv(out / "experiment.csv", [record])
+        write_json(out / "plant.json", {**task.plant.to_dict(), "experiment_peak_deg": peak})
+        experiments = read_experiments([out / "experiment.csv"])
+        truth = task.plant.params
+        fit = fit or PLANT_FIT
+    else:
+        experiments = read_experiments([Path(p) for p in data])
+        fit = fit or DEFAULT_FIT
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)  # they go into the report
+        result = identify(experiments, tuple(fit), window_seconds=window_seconds)
+    for note in result.warnings:
+        warnings.warn(note, IdentificationWarning, stacklevel=2)
+    header = (f"physafe identify: {', '.join(result.fitted)} fitted to "
+              f"{sum(e.samples for e in experiments)} samples; Jp, Dt fixed (not "
+              "identifiable, see report.md)")
+    save_params_yaml(result.params, out / "params.yaml", header)
+    summary = _summary(result, truth)
+    atomic_write_json(out / "fit.json", summary)
+    atomic_write_text(out / "report.md", _report(result, summary, truth, experiments))
+    if figure:
+        _figure(result, experiments, out / "validation.png")
+    return result
+
+
+def _summary(result: FitResult, truth: Aero2Params | None) -> dict:
+    true = identifiable_values(truth, result.start.Jp, result.start.Dt) if truth else None
+    rows = []
+    for name in result.fitted:
+        row = {"name": name, "estimate": result.estimate[name], "stderr": result.stderr[name],
+               "start": getattr(result.start, name)}
+        if true is not None:
+            row["true"] = true[name]
+            row["error_percent"] = (100.0 * (result.estimate[name] / true[name] - 1.0)
+                                    if true[name] else None)
+        rows.append(row)
+    return {"parameters": rows, "fixed": list(FIXED_NOT_IDENTIFIABLE),
+            "noise": result.noise, "condition_number": result.condition_number,
+            "warnings": result.warnings, "iterations": result.iterations,
+            "windows": result.windows, "validation": result.validation,
+            "params": dataclasses.asdict(result.params)}
+
+
+def _report(result: FitResult, summary: dict, truth, experiments) -> str:
+    has_true = truth is not None
+    head = "| parameter | estimate | std. error | nominal |" + \
+        (" true (at fixed Jp, Dt) | error |" if has_true else "")
+    lines = ["# System identification report", "",
+             f"Data: {len(experiments)} experiment(s), "
+             f"{sum(e.samples for e in experiments)} samples at {experiments[0].dt:g} s; "
+             f"{result.windows} shooting windows; {result.iterations} Levenberg-Marquardt "
+             "iterations (Huber loss).", "", head,
+             "|---|---|---|---|" + ("---|---|" if has_true else "")]
+    for row in summary["parameters"]:
+        line = (f"| {row['name']} | {row['estimate']:.6g} | {row['stderr']:.3g} | "
+                f"{row['start']:.6g} |")
+        if has_true:
+            err = row["error_percent"]
+            line += f" {row['true']:.6g} | {'n/a' if err is None else f'{err:+.2f} %'} |"
+        lines.append(line)
+    v = result.validation
+    lines += ["", "Fixed, not identifiable from pitch, rotor speeds and voltages: **Jp** and "
+              "**Dt**. The pitch equation determines only Dt Kpp / Jp, Dp / Jp and Ksp / Jp "
+              "(and Dc / Jp): Kpp, Dp, Ksp (Dc) are estimated at the nominal Jp = "
+              f"{result.start.Jp:g} kg m^2 and Dt = {result.start.Dt:g} m, so the model "
+              "predicts the plant's motion exactly, but their absolute values are only right "
+              "if Jp and Dt are. Also fixed (not excited): v_max, theta_stop"
+              + "".join(f", {n} (not in the fit list, kept at {getattr(result.start, n):g})"
+                        for n in ("v_deadzone", "Dc", "reverse_thrust_ratio")
+                        if n not in result.fitted) + ".", "",
+              "Noise levels estimated from the residuals: "
+              + ", ".join(f"{k} {val:.3g}" for k, val in result.noise.items())
+              + " (rad, rad/s).", "",
+              f"Condition number of the parameters' information (correlation form): "
+              f"{result.condition_number:.3g}.", ""]
+    if v:
+        lines += [f"Free-run validation on the held-out last 20 % ({v['seconds']:.1f} s), "
+                  "simulated open-loop from its first sample with the recorded voltages:", "",
+                  "| model | pitch RMSE [deg] | rotor speed RMSE [rad/s] |", "|---|---|---|",
+                  f"| identified | {v['identified']['theta_rmse_deg']:.3f} | "
+                  f"{v['identified']['omega_rmse_rad_s']:.3f} |",
+                  f"| nominal | {v['start']['theta_rmse_deg']:.3f} | "
+                  f"{v['start']['omega_rmse_rad_s']:.3f} |", "",
+                  "![validation](validation.png)", ""]
+    lines += ["## Warnings", ""] + ([f"- {w}" for w in result.warnings] or ["none"]) + [""]
+    return "\n".join(lines)
+
+
+def _figure(result: FitResult, experiments, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e = experiments[-1]
+    n = e.samples - int(round(0.2 * e.samples))
+    held = e.slice(n, e.samples) if e.samples - n >= 2 else e
+    t = np.arange(held.samples) * held.dt
+    ident, nominal = free_run(result.params, held), free_run(result.start, held)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(t, np.degrees(held.theta), "k.", ms=3, label="measured")
+    axes[0].plot(t, np.degrees(ident[:, 0]), label="identified model")
+    axes[0].plot(t, np.degrees(nominal[:, 0]), "--", label="nominal model")
+    axes[0].set_ylabel("pitch [deg]")
+    axes[0].legend(fontsize=8)
+    for i, ax in enumerate(axes[1:]):
+        ax.plot(t, held.omega[:, i], "k.", ms=3)
+        ax.plot(t, ident[:, 2 + i])
+        ax.plot(t, nominal[:, 2 + i], "--")
+        ax.set_ylabel(f"omega{i} [rad/s]")
+    axes[-1].set_xlabel("time in the held-out record [s]")
+    fig.suptitle("Free-run simulation vs measurement (held-out data)")
+    fig.tight_layout()
+    import io
+
+    from physafe.experiments.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+__all__ = ["run_identify", "PLANT_FIT"]
