@@ -69,8 +69,8 @@ def rollout(controller: Controller, task: Aero2Task | dict, episodes: int = 1,
         state = env.physical_state
         states.append(state)
         window = env.reference_windows(task.preview + 1)
-        measured = state if env.plant.params is env.task.params and not env.plant.noisy \
-            else env.measured_state  # a controller sees the sensors, not the true state
+        # a controller sees the sensors (noisy on a noisy plant), not the true state
+        measured = env.measured_state if env.plant.noisy else state
         with torch.no_grad():
             a = controller.act(obs, measured, window).to(torch.float64)
         obs, r, _, _, info = env.step(a)
