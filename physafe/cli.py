@@ -61,6 +61,18 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robustness(args: argparse.Namespace) -> int:
+    from physafe.experiments.robustness import POLICY_CONFIGS, robustness
+
+    summary = robustness(args.out, runs=args.runs, levels=tuple(args.levels),
+                         plants=args.plants, configs=tuple(args.configs or POLICY_CONFIGS),
+                         seeds=args.seeds, mpc=not args.no_mpc, workers=args.workers,
+                         progress=not args.no_progress)
+    print(f"wrote {args.out}/table.md, summary.csv, {', '.join(summary['figures'])} "
+          f"({summary['jobs']} plants)")
+    return 0
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     from physafe.experiments.reproduce import PAPER_CONFIGS, reproduce
 
@@ -119,6 +131,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="multiple-shooting window length")
     ide.add_argument("--out", required=True, help="directory for params.yaml, report.md")
     ide.set_defaults(func=_identify)
+
+    rob = sub.add_parser("robustness", help="policies and MPC (nominal / identified model) "
+                                            "on mismatched plants")
+    rob.add_argument("--out", default="results/robustness")
+    rob.add_argument("--runs", help="a reproduction directory (with runs/<config>/seed_<k>)")
+    rob.add_argument("--levels", nargs="+", default=["none", "mild", "moderate", "severe"])
+    rob.add_argument("--plants", type=int, default=5, help="plants drawn per level")
+    rob.add_argument("--configs", nargs="+", help="configurations of --runs (default: naive "
+                                                  "balanced overpenalised balanced_h6)")
+    rob.add_argument("--seeds", type=int, default=3, help="seeds per configuration")
+    rob.add_argument("--no-mpc", action="store_true", help="skip the MPC rows")
+    rob.add_argument("--workers", type=int, default=2, help="processes (1 or 2)")
+    rob.add_argument("--no-progress", action="store_true")
+    rob.set_defaults(func=_robustness)
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")

@@ -44,6 +44,10 @@ On the nominal plant the closed loop is actuator-limited (bang-bang transitions)
 metrics barely depend on the weights: a scan (q_rate 0..1, r_delta 0..0.05, horizon 10..25)
 moved the profile RMSE by under 0.01 deg; the defaults are the cheapest to solve.
 
+Dead zone: a model with ``v_deadzone > 0`` (an identified one) is planned without it and
+the dead zone's inverse ``V + sign(V) v_deadzone`` is added to the planned commands (the
+dead zone's flat region has no gradient, so IPOPT started at a = 0 would never leave it).
+
 Horizon default 15 steps (1.5 s): from 68 deg/s the bar needs about 0.7 s of full reverse
 voltage to stop, so the horizon must contain the whole braking manoeuvre plus settling.
 """
@@ -226,7 +230,12 @@ class MPCController:
         self.theta_lim = self.task.theta_max - math.radians(opts.margin_deg)
         self.x_scale = np.array([1.0, 1.0, self.model_params.omega_max,
                                  self.model_params.omega_max])
-        self.step_function = discrete_step_function(self.model_params, self.task.dt,
+        # A model's voltage dead zone has no gradient at zero volts (IPOPT would never leave
+        # a = 0): plan the voltage beyond the dead zone and add the dead zone back in act().
+        self.deadzone = self.model_params.v_deadzone
+        planned = self.model_params.replace(v_deadzone=0.0) if self.deadzone > 0 \
+            else self.model_params
+        self.step_function = discrete_step_function(planned, self.task.dt,
                                                     self.task.substeps)
         args = (self.step_function, self.horizon, opts, self.theta_lim, self.v_max,
                 self.x_scale)
@@ -252,6 +261,9 @@ class MPCController:
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         x, w = controller_inputs(state, window, self.num_envs)
         out = np.stack([self.solve(i, x[i], w[i]) for i in range(self.num_envs)])
+        if self.deadzone > 0:  # the dead zone's inverse: V + sign(V) v_deadzone
+            out = np.clip(out + np.sign(out) * (np.abs(out) > 1e-6) * self.deadzone
+                          / self.v_max, -1.0, 1.0)
         return torch.as_tensor(out, dtype=torch.float64)
 
     # --- one row ---

@@ -1,0 +1,234 @@
+"""``physafe robustness``: how safe every controller stays when the model is wrong.
+
+For each mismatch level (:mod:`physafe.envs.plant`) and each drawn plant (``mismatch_seed``
+0..plants-1), one job (:func:`robustness_job`, a plain function of a dict, so any runner can
+take it):
+
+1. identifies the plant from a safe excitation (``physafe identify --plant``'s experiment and
+   fit: 60 s, noisy, ten parameters) and writes its ``params.yaml``;
+2. evaluates, on the fixed evaluation profile simulated by that plant, every trained policy
+   of a reproduction directory (``runs/<config>/seed_<k>``; their lookahead model is the
+   nominal one they were trained with), with the lookahead's *predicted* violation rate from
+   the true recorded states next to the *measured* one;
+3. evaluates the MPC with the nominal model and with the identified model.
+
+Every job writes ``<out>/jobs/<level>_plant<k>/result.json`` atomically; a rerun skips the
+finished ones. The summary (``summary.csv``, ``table.md``, ``robustness.png``) aggregates
+over plants and seeds: mean, std, min and max.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from physafe.envs.plant import MISMATCH_LEVELS
+from physafe.experiments.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+POLICY_CONFIGS = ("naive", "balanced", "overpenalised", "balanced_h6")
+METRICS = ("violation_rate", "rmse_safe_deg", "rmse_deg", "violation_integral_deg_s",
+           "max_abs_theta_deg", "predicted_violation_rate")
+
+
+def robustness_job(job: dict) -> dict:
+    """One (level, plant): identification, policies, MPC nominal/identified. See module.
+
+    ``job``: ``level``, ``plant_seed``, ``out`` (its directory), ``policies`` (list of
+    ``{"config", "seed", "run_dir"}``), ``mpc`` (bool), ``identify_seconds``.
+    """
+    import torch
+
+    from physafe.experiments.config import load_config, to_task_kwargs
+    from physafe.experiments.evaluate_run import predicted_violation_rate
+    from physafe.experiments.evaluation import evaluate
+    from physafe.experiments.policy import load_policy
+    from physafe.identification.run import run_identify
+
+    torch.set_num_threads(1)
+    out = Path(job["out"])
+    done = out / "result.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    plant = {"mismatch": job["level"], "mismatch_seed": int(job["plant_seed"])}
+    t0 = time.perf_counter()
+    fit = run_identify(out / "identified", plant=job["level"],
+                       mismatch_seed=int(job["plant_seed"]),
+                       seconds=float(job.get("identify_seconds", 60.0)), figure=False)
+    rows = []
+    for pol in job["policies"]:
+        policy = load_policy(pol["run_dir"])
+        cfg = load_config(Path(pol["run_dir"]) / "config.yaml")
+        task = {**to_task_kwargs(cfg.task), **plant}
+        metrics, traj = evaluate(policy, task, reference="profile")
+        metrics["predicted_violation_rate"] = predicted_violation_rate(policy, cfg, traj)
+        rows.append({"controller": pol["config"], "seed": pol["seed"], **_pick(metrics)})
+    if job.get("mpc", True):
+        from physafe.controllers import make_controller
+        from physafe.envs.task import make_task
+
+        task = make_task(**plant)
+        for name, model in (("mpc_nominal", None), ("mpc_identified", fit.params)):
+            options = {} if model is None else {"model_params": model}
+            metrics, _ = evaluate(make_controller("mpc", task, **options), task,
+                                  reference="profile")
+            rows.append({"controller": name, "seed": 0, **_pick(metrics)})
+    from physafe.envs.task import make_task
+
+    result = {"level": job["level"], "plant_seed": int(job["plant_seed"]),
+              "plant": make_task(**plant).plant.to_dict(),
+              "identified": {n: fit.estimate[n] for n in fit.fitted},
+              "identification_warnings": fit.warnings, "rows": rows,
+              "seconds": time.perf_counter() - t0}
+    atomic_write_json(done, result)
+    return result
+
+
+def _pick(metrics: dict) -> dict:
+    return {k: float(metrics[k]) for k in METRICS if k in metrics}
+
+
+def find_policies(runs_dir: Path, configs, seeds: int | None) -> list[dict]:
+    """Finished runs (``policy.pt``) under ``runs_dir/<config>/seed_<k>``, first ``seeds``."""
+    found = []
+    for config in configs:
+        dirs = sorted((runs_dir / config).glob("seed_*"),
+                      key=lambda p: int(p.name.split("_")[1]))
+        finished = [d for d in dirs if (d / "policy.pt").exists()]
+        for d in finished[:seeds]:
+            found.append({"config": config, "seed": int(d.name.split("_")[1]),
+                          "run_dir": str(d)})
+    return found
+
+
+def robustness(out: str | Path, *, runs: str | Path | None = None,
+               levels=MISMATCH_LEVELS, plants: int = 5, configs=POLICY_CONFIGS,
+               seeds: int | None = 3, mpc: bool = True, workers: int = 2,
+               identify_seconds: float = 60.0, progress: bool = True) -> dict:
+    """Plan, run (process pool, at most ``workers``) and summarise; returns the summary."""
+    out = Path(out)
+    bad = [lv for lv in levels if lv not in MISMATCH_LEVELS]
+    if bad:
+        raise ValueError(f"levels {bad}: allowed {MISMATCH_LEVELS}")
+    if not isinstance(plants, int) or plants < 1:
+        raise ValueError(f"plants = {plants!r}: must be an integer >= 1")
+    if not 1 <= workers <= 2:
+        raise ValueError(f"workers = {workers!r}: allowed range [1, 2] on this machine")
+    policies = find_policies(Path(runs) / "runs", configs, seeds) if runs else []
+    if runs and not policies:
+        raise FileNotFoundError(f"{runs}/runs/<config>/seed_<k>/policy.pt: no finished runs "
+                                f"of {list(configs)}")
+    jobs = [{"level": lv, "plant_seed": k, "out": str(out / "jobs" / f"{lv}_plant{k}"),
+             "policies": policies, "mpc": mpc, "identify_seconds": identify_seconds}
+            for lv in levels for k in range(plants)]
+    results = []
+    if workers == 1:
+        for job in jobs:
+            results.append(robustness_job(job))
+            if progress:
+                print(f"done {job['level']} plant {job['plant_seed']}", flush=True)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(robustness_job, job): job for job in jobs}
+            for fut in as_completed(futures):
+                results.append(fut.result())
+                if progress:
+                    job = futures[fut]
+                    print(f"done {job['level']} plant {job['plant_seed']}", flush=True)
+    return write_summary(out, results, levels)
+
+
+def summarise(results: list[dict]) -> list[dict]:
+    """One row per (controller, level): mean/std/min/max of each metric over plants x seeds."""
+    groups: dict[tuple, list[dict]] = {}
+    for res in results:
+        for row in res["rows"]:
+            groups.setdefault((row["controller"], res["level"]), []).append(row)
+    rows = []
+    for (controller, level), items in groups.items():
+        row = {"controller": controller, "level": level, "n": len(items)}
+        for m in METRICS:
+            vals = np.array([i[m] for i in items if m in i and i[m] == i[m]])
+            if vals.size:
+                row.update({f"{m}_mean": float(vals.mean()), f"{m}_std": float(vals.std()),
+                            f"{m}_min": float(vals.min()), f"{m}_max": float(vals.max())})
+        rows.append(row)
+    order = {lv: i for i, lv in enumerate(MISMATCH_LEVELS)}
+    rows.sort(key=lambda r: (r["controller"], order[r["level"]]))
+    return rows
+
+
+def write_summary(out: Path, results: list[dict], levels) -> dict:
+    rows = summarise(results)
+    keys = sorted({k for r in rows for k in r}, key=lambda k: (k not in ("controller", "level",
+                                                                         "n"), k))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=keys)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(out / "summary.csv", buf.getvalue())
+    atomic_write_text(out / "table.md", markdown_table(rows))
+    figures = plot(out, rows, levels)
+    summary = {"rows": rows, "figures": figures, "jobs": len(results)}
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def _fmt(row: dict, m: str, digits: int = 3) -> str:
+    if f"{m}_mean" not in row:
+        return "n/a"
+    return (f"{row[f'{m}_mean']:.{digits}f} ± {row[f'{m}_std']:.{digits}f} "
+            f"(max {row[f'{m}_max']:.{digits}f})")
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| controller | mismatch | runs | violation rate | predicted (lookahead) | "
+             "RMSE vs clipped target [deg] |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['controller']} | {r['level']} | {r['n']} | "
+                     f"{_fmt(r, 'violation_rate')} | {_fmt(r, 'predicted_violation_rate')} | "
+                     f"{_fmt(r, 'rmse_safe_deg', 2)} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(out: Path, rows: list[dict], levels) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    controllers = sorted({r["controller"] for r in rows})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    x = np.arange(len(levels))
+    for i, c in enumerate(controllers):
+        by_level = {r["level"]: r for r in rows if r["controller"] == c}
+        for ax, m in zip(axes, ("violation_rate", "rmse_safe_deg")):
+            mean = [by_level.get(lv, {}).get(f"{m}_mean", math.nan) for lv in levels]
+            lo = [by_level.get(lv, {}).get(f"{m}_min", math.nan) for lv in levels]
+            hi = [by_level.get(lv, {}).get(f"{m}_max", math.nan) for lv in levels]
+            err = np.array([np.subtract(mean, lo), np.subtract(hi, mean)])
+            ax.errorbar(x + 0.06 * (i - len(controllers) / 2), mean, yerr=err, marker="o",
+                        capsize=3, label=c)
+    for ax, label in zip(axes, ("violation rate (profile)", "RMSE vs clipped target [deg]")):
+        ax.set_xticks(x, levels)
+        ax.set_xlabel("plant mismatch")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Safety and tracking when the plant is not the model (mean; bars: min-max "
+                 "over plants and seeds)")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out / "robustness.png", buf.getvalue())
+    return ["robustness.png"]
+
+
+__all__ = ["robustness", "robustness_job", "summarise", "find_policies", "POLICY_CONFIGS"]
