@@ -165,6 +165,7 @@ class TrainConfig(_Section):
     torch_threads: int = _f(1, min=1)  # torch.set_num_threads
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
     compile: bool = _f(False)  # torch.compile the RK4 (env rollout and safety lookahead)
+    init_from: str | None = _f(None, min_len=1)  # run dir whose policy.pt starts this run
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty

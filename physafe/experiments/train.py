@@ -201,6 +201,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         write_plant_record(out, env.plant, lookahead_model(cfg))
     policy = build_policy(cfg, env.obs_dim, 2 if isinstance(env, BatchedAero2Env)
                           else env.act_dim)
+    if cfg.init_from is not None:  # a checkpoint below overrides it when resuming
+        init_policy_from(policy, cfg.init_from)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
     safety = build_safety(cfg, env)
     hp = _hyperparameters(cfg)
@@ -322,6 +324,21 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         rows = read_csv_rows(progress_path)
         row = rows[-1] if rows else {}
     return row
+
+
+def init_policy_from(policy: ActorCritic, run_dir: str | Path) -> None:
+    """Load the final policy of ``run_dir`` (weights, log-std, observation statistics)."""
+    path = Path(run_dir) / "policy.pt"
+    if not path.exists():
+        raise ConfigError(f"init_from = {str(run_dir)!r}: no policy.pt there (a finished "
+                          "run directory is needed)")
+    saved = torch.load(path, weights_only=False)
+    try:
+        policy.load_state_dict(saved["state_dict"])
+    except RuntimeError as exc:
+        raise ConfigError(f"init_from = {str(run_dir)!r}: its policy does not fit this "
+                          f"config's network (ppo.hidden_sizes, task.preview): "
+                          f"{str(exc).splitlines()[0]}") from None
 
 
 def write_plant_record(out: Path, plant, model) -> None:

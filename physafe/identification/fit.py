@@ -24,6 +24,9 @@ rotor speeds (and pitch rate, when recorded), each channel divided by its noise 
   those stay fixed at their starting (nominal) values, and the fitted ``Kpp``, ``Dp``,
   ``Ksp`` are right *at that* ``Jp`` and ``Dt`` (the model behaves exactly as the plant).
   ``v_max``, ``theta_stop`` are not excited and stay fixed.
+* An effect the data show to be absent (dead zone < 1 mV, Coulomb < 1e-7 N m, reverse
+  thrust ratio > 0.999) ends at its bound, where it has no sensitivity: it is set to the
+  bound (0, or 1) and left out of the statistics (``FitResult.at_bound``).
 * Poor excitation: an :class:`IdentificationWarning` when the parameters' information
   matrix (initial states eliminated, scaled to a correlation matrix) has a condition number
   above 1e6, or a relative standard error exceeds 10 %.
@@ -54,6 +57,11 @@ COND_LIMIT = 1e6
 REL_SE_LIMIT = 0.10
 DEBUG = bool(__import__("os").environ.get("PHYSAFE_FIT_DEBUG"))
 FD_STEP = 1e-6  # central-difference step in log-parameter and scaled-state units
+BOUND = {  # an effect this small is absent: it is fixed at 0 (ratio: 1)
+    "v_deadzone": lambda v: v < 1e-3,  # V
+    "Dc": lambda v: v < 1e-7,  # N m (0.02 % of the gravity torque at 30 deg)
+    "reverse_thrust_ratio": lambda v: v > 0.999,
+}
 NOISE_FLOOR = {"theta": 1e-7, "theta_dot": 1e-6, "omega": 1e-5}
 
 
@@ -85,6 +93,7 @@ class FitResult:
     iterations: int
     windows: int
     validation: dict = field(default_factory=dict)
+    at_bound: list[str] = field(default_factory=list)  # effects found absent (0, or 1)
 
 
 def _map(name: str, z):
@@ -306,23 +315,31 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         H = (J.T * w) @ J
         dof = max(1, J.shape[0] - J.shape[1])
         s2 = float((w * r.reshape(-1) ** 2).sum()) / dof
+        # an effect the data show to be absent ends at its bound (value 0, or ratio 1),
+        # where it has no sensitivity: fix it there and leave it out of the statistics
+        values = {n: float(scale[i] * _map(n, z[i])) for i, n in enumerate(fit)}
+        at_bound = [n for n in fit if n in BOUND and BOUND[n](values[n])]
+        for n in at_bound:
+            values[n] = 1.0 if n == "reverse_thrust_ratio" else 0.0
+        keep = [i for i, n in enumerate(fit) if n not in at_bound]
+        cols = torch.tensor(keep + list(range(n_g, H.shape[0])), dtype=torch.long)
+        H = H[cols][:, cols]
+        k = len(keep)
         try:
-            cov = torch.linalg.inv(H) * s2
-            cov_g = cov[:n_g, :n_g]
+            cov_g = (torch.linalg.inv(H) * s2)[:k, :k]
         except RuntimeError:
-            cov_g = torch.full((n_g, n_g), math.inf, dtype=torch.float64)
+            cov_g = torch.full((k, k), math.inf, dtype=torch.float64)
         # Schur complement: the information the data hold about the parameters alone
-        Hgg, Hgx, Hxx = H[:n_g, :n_g], H[:n_g, n_g:], H[n_g:, n_g:]
-        info = Hgg - Hgx @ torch.linalg.solve(Hxx + 1e-300 * torch.eye(Hxx.shape[0],
-                                                                     dtype=H.dtype), Hgx.T)
+        Hgg, Hgx, Hxx = H[:k, :k], H[:k, k:], H[k:, k:]
+        info = Hgg - Hgx @ torch.linalg.solve(Hxx, Hgx.T)
         d = torch.diag(info).clamp_min(1e-300).rsqrt()  # correlation form: units drop out
         eig = torch.linalg.eigvalsh(0.5 * (info + info.T) * d[:, None] * d[None, :])
         cond = float(eig.max() / eig.min()) if float(eig.min()) > 0 else math.inf
 
-    values = {n: float(scale[i] * _map(n, z[i])) for i, n in enumerate(fit)}
-    se = {}
-    for i, n in enumerate(fit):
-        var = float(cov_g[i, i])
+    se = {n: math.nan for n in at_bound}
+    for j, i in enumerate(keep):
+        n = fit[i]
+        var = float(cov_g[j, j])
         dz = math.sqrt(var) if math.isfinite(var) and var >= 0 else math.inf
         v = values[n]
         se[n] = v * (1 - v) * dz if n == "reverse_thrust_ratio" else v * dz
@@ -330,7 +347,7 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
     if not cond < COND_LIMIT:
         notes.append(f"ill-conditioned information matrix (condition number {cond:.3g} > "
                      f"{COND_LIMIT:.0e}): the excitation does not separate the parameters")
-    poor = [n for n in fit if not se[n] <= REL_SE_LIMIT * abs(values[n])]
+    poor = [n for n in fit if n not in at_bound and not se[n] <= REL_SE_LIMIT * abs(values[n])]
     if poor:
         notes.append(f"poorly determined: {', '.join(poor)} (standard error above "
                      f"{REL_SE_LIMIT:.0%} of the estimate): excite more (larger, richer "
@@ -339,7 +356,8 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         warnings.warn(note, IdentificationWarning, stacklevel=2)
     params = start.replace(**values)
     noise = dict(zip(channels, (float(s) for s in sigma)))
-    result = FitResult(params, start, fit, values, se, noise, cond, notes, iterations, n_w)
+    result = FitResult(params, start, fit, values, se, noise, cond, notes, iterations, n_w,
+                       at_bound=at_bound)
     if held:
         result.validation = {
             "identified": free_run_errors(params, held),

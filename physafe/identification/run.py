@@ -106,8 +106,9 @@ def _report(result: FitResult, summary: dict, truth, experiments) -> str:
              "iterations (Huber loss).", "", head,
              "|---|---|---|---|" + ("---|---|" if has_true else "")]
     for row in summary["parameters"]:
-        line = (f"| {row['name']} | {row['estimate']:.6g} | {row['stderr']:.3g} | "
-                f"{row['start']:.6g} |")
+        se = "at bound (effect absent)" if row["name"] in result.at_bound \
+            else f"{row['stderr']:.3g}"
+        line = f"| {row['name']} | {row['estimate']:.6g} | {se} | {row['start']:.6g} |"
         if has_true:
             err = row["error_percent"]
             line += f" {row['true']:.6g} | {'n/a' if err is None else f'{err:+.2f} %'} |"

@@ -1,0 +1,111 @@
+"""Model vs plant in the experiments: safety.model_params, --init-from, plant records,
+physafe evaluate --model-params/--mismatch and the robustness job (tiny budgets).
+
+Independent checks: the lookahead's model read back against the params.yaml written by
+hand; a fine-tuned run's starting weights compared tensor by tensor with the source run;
+the robustness summary's mean/std recomputed from the per-plant results by hand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from physafe.cli import main
+from physafe.dynamics import Aero2Params
+from physafe.experiments.config import ConfigError, load_config
+from physafe.experiments.train import build_env, build_policy, build_safety, train
+from physafe.identification import save_params_yaml
+
+SMALL = ["ppo.num_envs=16", "ppo.num_steps=32", "ppo.num_minibatches=2",
+         "ppo.update_epochs=2", "task.episode_seconds=2.0", "safety.lam=150",
+         "total_steps=1024"]
+
+
+@pytest.fixture(scope="module")
+def source_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("src") / "run"
+    train(load_config(None, SMALL + ["ppo.normalize_obs=true"]), run, progress=False)
+    return run
+
+
+def test_model_params_choose_the_lookahead_model_not_the_plant(tmp_path):
+    model = Aero2Params().replace(Kpp=3e-4, Dp=2e-3)
+    save_params_yaml(model, tmp_path / "params.yaml")
+    cfg = load_config(None, SMALL + [f"safety.model_params={tmp_path / 'params.yaml'}",
+                                     "task.mismatch=mild", "task.mismatch_seed=4"])
+    env = build_env(cfg)
+    look = build_safety(cfg, env)
+    assert look.params == model
+    assert env.params != model and env.params != Aero2Params()  # the drawn plant
+    bad = load_config(None, SMALL + [f"safety.model_params={tmp_path / 'nope.yaml'}"])
+    with pytest.raises(ConfigError, match="safety.model_params.*not found"):
+        build_safety(bad, env)
+
+
+def test_run_directory_records_plant_and_model(tmp_path):
+    save_params_yaml(Aero2Params().replace(K=18.0), tmp_path / "m.yaml")
+    cfg = load_config(None, SMALL + ["task.mismatch=moderate", "task.mismatch_seed=2",
+                                     f"safety.model_params={tmp_path / 'm.yaml'}"])
+    train(cfg, tmp_path / "run", progress=False)
+    record = json.loads((tmp_path / "run" / "plant.json").read_text())
+    assert record["plant"]["mismatch"] == "moderate"
+    assert record["plant"]["params"] == dataclasses.asdict(build_env(cfg).plant.params)
+    assert record["model_params"]["K"] == 18.0
+
+
+def test_init_from_starts_from_the_source_policy(tmp_path, source_run):
+    cfg = load_config(None, SMALL + ["ppo.normalize_obs=true", f"init_from={source_run}",
+                                     "seed=3"])
+    from physafe.experiments.train import init_policy_from
+
+    policy = build_policy(cfg, 10, 2)
+    init_policy_from(policy, source_run)
+    saved = torch.load(source_run / "policy.pt", weights_only=False)["state_dict"]
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+    assert main(["train", "--out", str(tmp_path / "ft"), "--no-progress", "--init-from",
+                 str(source_run)] + sum((["--set", s] for s in SMALL + [
+                     "ppo.normalize_obs=true"]), [])) == 0
+    assert load_config(tmp_path / "ft" / "config.yaml").init_from == str(source_run)
+    wrong = load_config(None, SMALL + ["ppo.hidden_sizes=[8]", f"init_from={source_run}"])
+    with pytest.raises(ConfigError, match="init_from.*does not fit"):
+        train(wrong, tmp_path / "wrong", progress=False)
+    with pytest.raises(ConfigError, match="no policy.pt"):
+        train(load_config(None, SMALL + [f"init_from={tmp_path}"]), tmp_path / "x",
+              progress=False)
+
+
+def test_evaluate_lqi_with_model_params_on_a_plant(tmp_path):
+    save_params_yaml(Aero2Params(), tmp_path / "params.yaml")
+    out = tmp_path / "ev"
+    assert main(["evaluate", "lqi", "--reference", "steps", "--episodes", "1", "--out",
+                 str(out), "--model-params", str(tmp_path / "params.yaml"), "--mismatch",
+                 "mild", "--mismatch-seed", "1"]) == 0
+    result = json.loads((out / "eval.json").read_text())
+    assert result["plant"]["mismatch"] == "mild" and result["plant"]["mismatch_seed"] == 1
+    assert result["model_params"].endswith("params.yaml")
+
+
+def test_robustness_job_and_summary(tmp_path, source_run):
+    from physafe.experiments.robustness import robustness_job, summarise
+
+    policies = [{"config": "small", "seed": 0, "run_dir": str(source_run)}]
+    job = {"level": "mild", "plant_seed": 0, "policies": policies, "mpc": False,
+           "identify_seconds": 20.0, "out": str(tmp_path / "mild")}
+    results = [robustness_job(job)]
+    assert (tmp_path / "mild" / "identified" / "params.yaml").exists()
+    again = robustness_job({**job, "policies": []})
+    assert again == results[0]  # finished jobs are skipped
+    fake = json.loads(json.dumps(results[0]))  # a second plant, by hand
+    fake["rows"][0]["violation_rate"] = results[0]["rows"][0]["violation_rate"] + 0.2
+    (row,) = summarise([results[0], fake])
+    v = results[0]["rows"][0]["violation_rate"]
+    assert row["violation_rate_mean"] == pytest.approx(v + 0.1)
+    assert row["violation_rate_std"] == pytest.approx(0.1) and row["n"] == 2
+    assert row["violation_rate_max"] == pytest.approx(v + 0.2)
+    assert 0.0 <= results[0]["rows"][0]["predicted_violation_rate"] <= 1.0
+    assert results[0]["plant"]["mismatch"] == "mild"
