@@ -64,7 +64,9 @@ def test_noise_free_recovery_to_half_a_percent():
 
 
 def test_realistic_noise_recovery_to_a_few_percent():
-    task = _plant_task("moderate", 5)
+    # a rig's noise: encoder quantisation and 1 rad/s tachometer noise (the preset's own,
+    # larger observation noise switched off)
+    task = make_task(mismatch="moderate", mismatch_seed=5, obs_noise_std=(0, 0, 0, 0))
     record, _ = record_excitation(task, 60.0, seed=5, noise=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)

@@ -61,7 +61,8 @@ def finetune_job(job: dict) -> dict:
         result["nominal_plant"] = _profile_metrics(policy, base, task)
         result["mismatched_plant"] = _profile_metrics(policy, base, {**task, **plant})
     else:
-        overrides = [f"init_from={source}", f"total_steps={int(job['steps'])}",
+        overrides = [*job.get("overrides", []), f"init_from={source}",
+                     f"total_steps={int(job['steps'])}",
                      f"ppo.learning_rate={float(job['learning_rate'])}",
                      f"task.mismatch={plant['mismatch']}",
                      f"task.mismatch_seed={plant['mismatch_seed']}"]
@@ -78,7 +79,7 @@ def finetune_job(job: dict) -> dict:
 
 def finetune_study(out: str | Path, runs: list[str], *, level: str = "moderate",
                    plant_seed: int = 0, steps: int = 300_000, learning_rate: float = 1e-4,
-                   workers: int = 2, progress: bool = True) -> dict:
+                   overrides=(), workers: int = 2, progress: bool = True) -> dict:
     """Identify the plant, then every run x (before, identified, nominal); summarise."""
     from physafe.identification.run import run_identify
 
@@ -90,7 +91,7 @@ def finetune_study(out: str | Path, runs: list[str], *, level: str = "moderate",
         run_identify(ident, plant=level, mismatch_seed=plant_seed, figure=False)
     jobs = [{"init_from": r, "variant": v, "level": level, "plant_seed": plant_seed,
              "model_params": str((ident / "params.yaml").resolve()), "steps": steps,
-             "learning_rate": learning_rate,
+             "learning_rate": learning_rate, "overrides": list(overrides),
              "out": str(out / f"{Path(r).parent.name}_{Path(r).name}" / v)}
             for r in runs for v in ("before", *VARIANTS)]
     results = []

@@ -10,7 +10,9 @@ take it):
    of a reproduction directory (``runs/<config>/seed_<k>``; their lookahead model is the
    nominal one they were trained with), with the lookahead's *predicted* violation rate from
    the true recorded states next to the *measured* one;
-3. evaluates the MPC with the nominal model and with the identified model.
+3. evaluates the MPC with the nominal model (default margin 0.05 deg) and with the identified
+   model and a constraint margin of 3 identified pitch-noise std (the identification also
+   measures the sensor noise; at least 0.05 deg).
 
 Every job writes ``<out>/jobs/<level>_plant<k>/result.json`` atomically; a rerun skips the
 finished ones. The summary (``summary.csv``, ``table.md``, ``robustness.png``) aggregates
@@ -74,8 +76,10 @@ def robustness_job(job: dict) -> dict:
         from physafe.envs.task import make_task
 
         task = make_task(**plant)
-        for name, model in (("mpc_nominal", None), ("mpc_identified", fit.params)):
-            options = {} if model is None else {"model_params": model}
+        # the identified MPC also knows the identified pitch noise: a margin of 3 std
+        margin = max(0.05, 3.0 * math.degrees(fit.noise["theta"]))
+        for name, options in (("mpc_nominal", {}), ("mpc_identified", {
+                "model_params": fit.params, "margin_deg": margin})):
             metrics, _ = evaluate(make_controller("mpc", task, **options), task,
                                   reference="profile")
             rows.append({"controller": name, "seed": 0, **_pick(metrics)})

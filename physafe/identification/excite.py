@@ -8,9 +8,10 @@ rotor speed, differential and common mode, are excited. A supervisor drops the P
 the measured |theta| exceeds ``guard_deg`` (default 20 deg) and the setpoints stay well
 inside, so the pitch keeps inside the 30 deg limit (checked: the record says its peak).
 
-Measurements as a rig makes them (module constants): the pitch encoder's 2880 counts/rev
-(0.125 deg quantisation) and tachometer noise on the rotor speeds (std ``OMEGA_NOISE``
-rad/s, an assumption); ``noise=False`` records the true states.
+Measurements as a rig makes them: the pitch encoder's 2880 counts/rev (0.125 deg
+quantisation) on top of the plant's own pitch noise (``obs_noise_std[0]``), and the plant's
+rotor speed noise (``obs_noise_std[2:]``; ``OMEGA_NOISE`` rad/s, an assumption, for a
+noise-free plant); ``noise=False`` records the true states.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
     rate, previous = 0.0, None
     for _ in range(steps):
         x = env.physical_state[0].numpy()
-        m = measure(x, rng) if noise else x.copy()
+        m = measure(x, rng, task.plant.obs_noise_std) if noise else x.copy()
         if noise:  # the rig differentiates its encoder (backward difference, low-passed)
             if previous is not None:
                 rate = 0.5 * rate + 0.5 * (m[0] - previous) / task.dt
@@ -79,13 +80,19 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
     return record, true
 
 
-def measure(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Encoder-quantised pitch, noisy rotor speeds; the rate is not measured (NaN)."""
+def measure(x: np.ndarray, rng: np.random.Generator, noise_std=(0.0, 0.0, 0.0, 0.0)
+            ) -> np.ndarray:
+    """Encoder-quantised noisy pitch, noisy rotor speeds; the rate is not measured (NaN).
+
+    noise_std: the plant's (4,) observation noise std, SI (rotors: OMEGA_NOISE if zero).
+    """
     q = 2.0 * math.pi / ENCODER_COUNTS
     out = np.array(x, dtype=np.float64)
-    out[0] = q * np.round(x[0] / q)
+    theta = x[0] + (rng.normal(0.0, noise_std[0]) if noise_std[0] > 0 else 0.0)
+    out[0] = q * np.round(theta / q)
     out[1] = np.nan
-    out[2:] = x[2:] + rng.normal(0.0, OMEGA_NOISE, 2)
+    omega_std = [s if s > 0 else OMEGA_NOISE for s in noise_std[2:]]
+    out[2:] = x[2:] + rng.normal(0.0, 1.0, 2) * omega_std
     return out
 
 
