@@ -28,8 +28,8 @@ import torch
 from physafe.dynamics import Aero2Params
 from physafe.envs.task import make_task
 from physafe.identification.excite import record_excitation
-from physafe.identification.fit import identifiable_values, identify, simulate
 from physafe.identification.fit import _View as View  # noqa: PLC2701 - the fit's own view
+from physafe.identification.fit import identifiable_values, identify, simulate
 from physafe.identification.run import PLANT_FIT
 
 
@@ -95,7 +95,7 @@ def time_jacobians(repeats: int = 3) -> dict:
             times.append(time.perf_counter() - t0)
         timings[name] = float(np.median(times))
     a, b = results["central_differences"], results["forward_mode_jvp"]
-    rel = float(((a - b).abs().max() / b.abs().max()))
+    rel = float((a - b).abs().max() / b.abs().max())
     return {**timings, "speedup": timings["forward_mode_jvp"] / timings["central_differences"],
             "max_relative_difference": rel}
 

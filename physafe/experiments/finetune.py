@@ -141,7 +141,7 @@ def markdown_table(rows: list[dict], level: str, steps: int) -> str:
         if not r["n"]:
             continue
 
-        def f(m, d=3):
+        def f(m, d=3, r=r):
             return f"{r[f'{m}_mean']:.{d}f} ± {r[f'{m}_std']:.{d}f}"
         lines.append(f"| {r['row']} | {r['n']} | {f('violation_rate')} | "
                      f"{f('predicted_violation_rate')} | {f('rmse_safe_deg', 2)} | "
