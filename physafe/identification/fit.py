@@ -17,8 +17,11 @@ rotor speeds (and pitch rate, when recorded), each channel divided by its noise 
   component serving all windows at once, the windows being independent). Forward-mode
   autodiff (``torch.func.jvp`` / ``torch.autograd.forward_ad``) gives the same columns but
   ran 35-50x slower in eager PyTorch here; the tests check the columns against autograd.
-* Standard errors: the Gauss-Newton covariance ``s^2 (J^T W J)^-1`` (initial states
-  included, so they are the marginal errors of the parameters).
+* Standard errors: the Gauss-Newton covariance ``s^2 (J^T W J + P)^-1`` (initial states
+  included, so they are the marginal errors of the parameters). ``P``: a weak log-normal
+  prior (one e-fold around the start) on the parameters with a non-zero start, which keeps
+  what the data cannot determine finite; it moves well-determined estimates by far less
+  than their standard errors. Effects starting at zero have none.
 * Identifiability: the pitch equation ``Jp q' = Dt (F0 - F1) - Dp q - Ksp sin(theta) - ...``
   determines ``Dt Kpp / Jp``, ``Dp / Jp``, ``Ksp / Jp`` (``Dc / Jp``), not ``Jp`` or ``Dt``:
   those stay fixed at their starting (nominal) values, and the fitted ``Kpp``, ``Dp``,
@@ -56,6 +59,7 @@ HUBER = 1.345
 COND_LIMIT = 1e6
 REL_SE_LIMIT = 0.10
 DEBUG = bool(__import__("os").environ.get("PHYSAFE_FIT_DEBUG"))
+PRIOR_SIGMA = 1.0  # log units: the start value times e^(+/-1) at one standard deviation
 FD_STEP = 1e-6  # central-difference step in log-parameter and scaled-state units
 BOUND = {  # an effect this small is absent: it is fixed at 0 (ratio: 1)
     "v_deadzone": lambda v: v < 1e-3,  # V
@@ -261,23 +265,37 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         a = r.abs()
         return torch.where(a <= HUBER, torch.ones_like(a), HUBER / a)
 
-    def cost_of(r):
+    # weak log-normal prior around the start (one e-fold) on the parameters whose start is
+    # not zero: keeps what the data cannot determine finite (Dp trades against Dc under
+    # noise and would run to 0); well-determined estimates move by far less than their
+    # standard errors. Effects starting at zero (dead zone, Coulomb) and the thrust ratio
+    # have none, so an absent effect can reach its bound.
+    prior = torch.tensor([1.0 / PRIOR_SIGMA if n in DEFAULT_FIT + ("kf",) else 0.0
+                          for n in fit], dtype=torch.float64)
+    z_start = z.clone()
+
+    def cost_of(r, zv):
         a = r.abs()
-        return float(torch.where(a <= HUBER, 0.5 * a * a, HUBER * (a - 0.5 * HUBER)).sum())
+        data = torch.where(a <= HUBER, 0.5 * a * a, HUBER * (a - 0.5 * HUBER)).sum()
+        return float(data + 0.5 * (prior * (zv - z_start)).square().sum())
+
+    def with_prior(H, g, zv):
+        H = H.clone()
+        H[:n_g, :n_g] += torch.diag(prior.square())
+        return H, g + torch.cat([prior.square() * (zv - z_start), g.new_zeros(4 * n_w)])
 
     mu, iterations = 1e-3, 0
     with torch.no_grad():
         for rounds in range(3):  # outer rounds re-estimate the noise levels
             r = residual(z, xv)
-            cost = cost_of(r)
+            cost = cost_of(r, z)
             for _ in range(max_iterations):
                 iterations += 1
                 r, jac = jacobian(z, xv)
                 J = dense(jac)
                 w = huber_weights(r).reshape(-1)
                 JtW = J.T * w
-                H = JtW @ J
-                g = JtW @ r.reshape(-1)
+                H, g = with_prior(JtW @ J, JtW @ r.reshape(-1), z)
                 improved = False
                 for _ in range(12):
                     A = H + mu * torch.diag(torch.diag(H).clamp_min(1e-12))
@@ -285,7 +303,7 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
                     z_new = z + step[:n_g]
                     x_new = xv + step[n_g:].reshape(n_w, 4)
                     r_new = residual(z_new, x_new)
-                    new_cost = cost_of(r_new) if bool(torch.isfinite(r_new).all()) \
+                    new_cost = cost_of(r_new, z_new) if bool(torch.isfinite(r_new).all()) \
                         else math.inf
                     if new_cost < cost:
                         improved = True
@@ -312,7 +330,7 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         r, jac = jacobian(z, xv)
         J = dense(jac)
         w = huber_weights(r).reshape(-1)
-        H = (J.T * w) @ J
+        H, _ = with_prior((J.T * w) @ J, J.new_zeros(J.shape[1]), z)
         dof = max(1, J.shape[0] - J.shape[1])
         s2 = float((w * r.reshape(-1) ** 2).sum()) / dof
         # an effect the data show to be absent ends at its bound (value 0, or ratio 1),
@@ -367,9 +385,20 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
     return result
 
 
+def _start_rate(e: Experiment) -> float:
+    """Pitch rate at the first sample: measured, else the slope of a quadratic fitted to
+    the first 7 samples (a plain difference of noisy angles would start the free run
+    with a rate error that the lightly damped pendulum keeps for tens of seconds)."""
+    if e.theta_dot is not None:
+        return float(e.theta_dot[0])
+    n = min(7, e.samples)
+    coef = np.polyfit(np.arange(n) * e.dt, e.theta[:n], 2 if n >= 3 else 1)
+    return float(coef[-2])
+
+
 def free_run(params: Aero2Params, e: Experiment) -> np.ndarray:
     """Open-loop simulation of a whole record from its first sample, (T, 4)."""
-    x0 = torch.tensor([[e.theta[0], _initial_rate(e)[0], e.omega[0, 0], e.omega[0, 1]]],
+    x0 = torch.tensor([[e.theta[0], _start_rate(e), e.omega[0, 0], e.omega[0, 1]]],
                       dtype=torch.float64)
     v = torch.as_tensor(e.voltage[None], dtype=torch.float64)
     with torch.no_grad():
