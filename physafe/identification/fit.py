@@ -17,7 +17,7 @@ rotor speeds (and pitch rate, when recorded), each channel divided by its noise 
   component serving all windows at once, the windows being independent). Forward-mode
   autodiff (``torch.func.jvp`` / ``torch.autograd.forward_ad``) gives the same columns but
   ran 35-50x slower in eager PyTorch here; the tests check the columns against autograd.
-* Standard errors: the Gauss-Newton covariance ``s^2 (J^T W J + P)^-1`` (initial states
+* Standard errors: the Gauss-Newton covariance ``(J^T W J / s^2 + P)^-1`` (initial states
   included, so they are the marginal errors of the parameters). ``P``: a weak log-normal
   prior (one e-fold around the start) on the parameters with a non-zero start, which keeps
   what the data cannot determine finite; it moves well-determined estimates by far less
@@ -30,9 +30,9 @@ rotor speeds (and pitch rate, when recorded), each channel divided by its noise 
 * An effect the data show to be absent (dead zone < 1 mV, Coulomb < 1e-7 N m, reverse
   thrust ratio > 0.999) ends at its bound, where it has no sensitivity: it is set to the
   bound (0, or 1) and left out of the statistics (``FitResult.at_bound``).
-* Poor excitation: an :class:`IdentificationWarning` when the parameters' information
-  matrix (initial states eliminated, scaled to a correlation matrix) has a condition number
-  above 1e6, or a relative standard error exceeds 10 %.
+* Poor excitation: an :class:`IdentificationWarning` when the data's information about the
+  parameters (initial states eliminated, no prior, scaled to a correlation matrix) has a
+  condition number above 1e6, or a relative standard error exceeds 10 %.
 """
 
 from __future__ import annotations
@@ -330,9 +330,10 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         r, jac = jacobian(z, xv)
         J = dense(jac)
         w = huber_weights(r).reshape(-1)
-        H, _ = with_prior((J.T * w) @ J, J.new_zeros(J.shape[1]), z)
         dof = max(1, J.shape[0] - J.shape[1])
-        s2 = float((w * r.reshape(-1) ** 2).sum()) / dof
+        s2 = max(float((w * r.reshape(-1) ** 2).sum()) / dof, 1e-300)
+        # the data's information in noise units (the residuals' scale is estimated, s2)
+        H = ((J.T * w) @ J) / s2
         # an effect the data show to be absent ends at its bound (value 0, or ratio 1),
         # where it has no sensitivity: fix it there and leave it out of the statistics
         values = {n: float(scale[i] * _map(n, z[i])) for i, n in enumerate(fit)}
@@ -343,11 +344,13 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         cols = torch.tensor(keep + list(range(n_g, H.shape[0])), dtype=torch.long)
         H = H[cols][:, cols]
         k = len(keep)
+        posterior = H.clone()
+        posterior[:k, :k] += torch.diag(prior[keep].square())
         try:
-            cov_g = (torch.linalg.inv(H) * s2)[:k, :k]
+            cov_g = torch.linalg.inv(posterior)[:k, :k]
         except RuntimeError:
             cov_g = torch.full((k, k), math.inf, dtype=torch.float64)
-        # Schur complement: the information the data hold about the parameters alone
+        # Schur complement: what the data alone (no prior) hold about the parameters
         Hgg, Hgx, Hxx = H[:k, :k], H[:k, k:], H[k:, k:]
         info = Hgg - Hgx @ torch.linalg.solve(Hxx, Hgx.T)
         d = torch.diag(info).clamp_min(1e-300).rsqrt()  # correlation form: units drop out
