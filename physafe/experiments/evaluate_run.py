@@ -15,7 +15,8 @@ from physafe.experiments.metrics import METRIC_NAMES
 
 def predicted_violation_rate(policy, cfg: TrainConfig, traj: Trajectories) -> float:
     """Fraction of the lookahead's predicted states beyond theta_max, from every recorded
-    state of ``traj``, with the policy's mean actions (as in deterministic evaluation)."""
+    state of ``traj``, with the policy's mean actions (as in deterministic evaluation), on
+    the run's lookahead model (``safety.model_params``, else the task's parameters)."""
     import torch
 
     from physafe.envs import make_task
@@ -24,7 +25,10 @@ def predicted_violation_rate(policy, cfg: TrainConfig, traj: Trajectories) -> fl
     task = make_task(**to_task_kwargs(cfg.task))
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
-    look = SafetyLookahead(task, 0.0, s.horizon, theta_max, s.substeps, "mean")
+    from physafe.experiments.train import lookahead_model
+
+    look = SafetyLookahead(task, 0.0, s.horizon, theta_max, s.substeps, "mean",
+                           model_params=lookahead_model(cfg))  # the run's own model
     episodes, steps = traj.state.shape[:2]
     idx = np.arange(steps)[:, None] + np.arange(look.window_length)[None, :]
     idx = np.minimum(idx, traj.reference.shape[1] - 1)
