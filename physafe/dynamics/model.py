@@ -166,7 +166,7 @@ def rk4_step(x, u, p: Aero2Params | None = None, dt: float = CONTROL_DT,
 
 
 def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
-                     compile: bool = False):
+                     compile: bool = False, dynamic: bool = False):
     """``step(theta, q, w0, w1, v0, v1) -> (theta, q, w0, w1)`` on (B,) tensors.
 
     The same :func:`rk4_components`; with ``compile=True`` it is wrapped in ``torch.compile``
@@ -174,6 +174,8 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
     Shapes are static: one graph per batch size and grad mode (a training run needs three;
     TorchDynamo keeps at most 8 per function, shared by equal-valued params, and runs
     eagerly beyond that). ``dynamic=True`` measured 1.7x slower for the lookahead's backward.
+    ``dynamic=True`` compiles one graph for every batch size (the screened lookahead,
+    whose batch changes from minibatch to minibatch).
     If compilation fails (no C++ compiler, unsupported platform) it warns once and runs
     eagerly.
     """
@@ -181,9 +183,14 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
     def step(theta, q, w0, w1, v0, v1):
         return rk4_components((theta, q, w0, w1), (v0, v1), p, dt, substeps, TORCH_OPS)
 
+    def step_any_batch(theta, q, w0, w1, v0, v1):
+        # a code object of its own: dynamo's graphs (and their limit) are per code object,
+        # so the static graphs of ``step`` never meet the dynamic ones
+        return rk4_components((theta, q, w0, w1), (v0, v1), p, dt, substeps, TORCH_OPS)
+
     if not compile:
         return step
-    state = {"fn": torch.compile(step, dynamic=False)}
+    state = {"fn": torch.compile(step_any_batch if dynamic else step, dynamic=dynamic)}
 
     def guarded(*args):
         try:

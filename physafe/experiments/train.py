@@ -250,11 +250,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             advantages, value_targets = buffer.compute_advantages(
                 last_value, start, p.gamma, p.gae_lambda)
             t1 = time.perf_counter()
+            batch = buffer.flatten(advantages, value_targets)
             if safety is not None:
                 safety.new_update()
+                # once per rollout (it does not depend on the policy): who could violate
+                batch["could_violate"] = safety.screen(batch["physical_state"])
             try:
-                stats = ppo_update(policy, optimizer, buffer.flatten(advantages, value_targets),
-                                   hp, shuffle, safety)
+                stats = ppo_update(policy, optimizer, batch, hp, shuffle, safety)
             except NonFiniteLossError as err:
                 raise TrainingDiverged(f"update {update + 1}: {err}") from err
             bad = [name for name, value in policy.state_dict().items()

@@ -11,7 +11,9 @@ from torch import nn
 
 from physafe.ppo.policy import ActorCritic
 
-# aux_actor_loss(policy, minibatch) -> (loss added to the actor loss, stats to log)
+# aux_actor_loss(policy, minibatch) -> (loss added to the actor loss, stats to log); the
+# minibatch also carries "actor_mean" and "actor_std" (B, act_dim): the policy's action
+# distribution on minibatch["obs"], in the update's graph (a loss may reuse it)
 AuxActorLoss = Callable[[ActorCritic, dict], tuple[torch.Tensor, dict[str, float]]]
 
 
@@ -85,7 +87,8 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
                      "entropy": entropy.item(), "approx_kl": approx_kl.item(),
                      "clip_fraction": clip_frac.item()}
             if aux_actor_loss is not None:
-                aux, aux_stats = aux_actor_loss(policy, mb)
+                aux, aux_stats = aux_actor_loss(
+                    policy, {**mb, "actor_mean": dist.loc, "actor_std": dist.scale})
                 loss = loss + aux
                 stats.update(aux_stats)
                 stats["aux_actor_loss"] = aux.item()

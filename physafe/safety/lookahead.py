@@ -28,6 +28,7 @@ import torch
 from physafe.dynamics import Aero2Params
 from physafe.dynamics.model import torch_integrator
 from physafe.envs.task import Aero2Task, observe
+from physafe.safety.screen import could_violate
 
 
 class _ClipStraightThrough(torch.autograd.Function):
@@ -67,7 +68,8 @@ class SafetyLookahead:
     def __init__(self, task: Aero2Task, lam: float, horizon: int = 3,
                  theta_max: float | None = None, substeps: int | None = None,
                  action_mode: str = "sample", model_params: Aero2Params | None = None,
-                 seed: int = 0, compile: bool = False, batch_size: int | None = None):
+                 seed: int = 0, compile: bool = False, batch_size: int | None = None,
+                 screen: bool = True):
         if not lam >= 0:
             raise ValueError(f"lam = {lam!r}: the safety weight lambda must be >= 0")
         if not isinstance(horizon, int) or horizon < 1:
@@ -88,15 +90,22 @@ class SafetyLookahead:
         self.window_length = horizon + task.preview + 1
         self.generator = torch.Generator().manual_seed(int(seed))
         self._scale = torch.as_tensor(task.obs_scale(), dtype=torch.float32)
-        self._integrate = torch_integrator(self.params, task.dt, self.substeps, compile)
+        # one dynamic-shape graph: the screened batch changes size from minibatch to minibatch
+        self._integrate = torch_integrator(self.params, task.dt, self.substeps, compile,
+                                           dynamic=True)
         self._measured = False  # lam == 0: measured already in this update?
+        self.use_screen = bool(screen)
+        self.screened = [0, 0]  # samples skipped by the screen, samples seen (for reports)
 
     def unroll(self, policy, x0: torch.Tensor, window: torch.Tensor,
-               noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               noise: torch.Tensor | None = None, first: tuple | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
         """Predicted states (B, H, 4) and the observations the policy saw (B, H, obs_dim).
 
         x0: (B, 4) SI; window: (B, H + preview + 1) rad; noise: (B, H, 2) standard normal
-        for ``action_mode == "sample"`` (drawn from this module's generator if None).
+        for ``action_mode == "sample"`` (drawn from this module's generator if None);
+        first: ``(mean, std)`` (B, 2) of the policy on the h = 0 observation, if the caller
+        has them already (PPO computes them on the same observation).
         """
         p, preview = self.params, self.task.preview
         scale = self._scale.to(x0.dtype)
@@ -104,7 +113,10 @@ class SafetyLookahead:
         states, observations = [], []
         for h in range(self.horizon):
             obs = observe(torch.stack(state, dim=1), window[:, h:h + preview + 1], scale)
-            mean, std = policy.actor_params(obs)
+            if h == 0 and first is not None:
+                mean, std = first
+            else:
+                mean, std = policy.actor_params(obs)
             if self.action_mode == "sample":
                 eps = noise[:, h] if noise is not None else torch.randn(
                     mean.shape, generator=self.generator, dtype=mean.dtype)
@@ -117,6 +129,16 @@ class SafetyLookahead:
             observations.append(obs)
         return torch.stack(states, dim=1), torch.stack(observations, dim=1)
 
+    def screen(self, x0: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: the samples that could violate within H steps under *some* admissible
+        voltages (:mod:`physafe.safety.screen`); the others contribute exactly zero loss
+        and gradient whatever the policy does. x0: (B, 4) SI. All True with
+        ``screen=False``."""
+        if not self.use_screen:
+            return torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
+        return could_violate(x0, self.params, self.task.dt, self.substeps, self.horizon,
+                             self.theta_max)
+
     def penalty(self, theta: torch.Tensor) -> torch.Tensor:
         """Per-state ReLU(|theta| / theta_max - 1); theta (B, H) rad -> (B, H)."""
         return torch.relu(theta.abs() / self.theta_max - 1.0)
@@ -126,22 +148,73 @@ class SafetyLookahead:
         self._measured = False
 
     def __call__(self, policy, minibatch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        """``(lam * L_Safety, stats)`` for one minibatch.
+
+        Reads ``physical_state`` and ``reference_window``; optionally ``could_violate``
+        (B,) bool from :meth:`screen` (computed once per rollout by the trainer; computed
+        here when absent) and ``actor_mean`` (B, 2), the policy's mean on ``obs`` (PPO's own
+        forward pass, reused for h = 0 where ``obs`` is the lookahead's first observation).
+        Only the samples that could violate are unrolled; the others enter the mean as the
+        exact zeros they are, so the loss and its gradient are the full computation's.
+        """
         x0, window = minibatch["physical_state"], minibatch["reference_window"]
+        active = minibatch.get("could_violate")
+        obs, mean0 = minibatch.get("obs"), minibatch.get("actor_mean")
+        std0 = minibatch.get("actor_std")
+        if std0 is None:
+            mean0 = None
         if self.batch_size is not None and x0.shape[0] > self.batch_size:
             keep = torch.randperm(x0.shape[0], generator=self.generator)[:self.batch_size]
             x0, window = x0[keep], window[keep]
+            active = None if active is None else active[keep]
+            obs = None if obs is None else obs[keep]
+            mean0 = None if mean0 is None else mean0[keep]
+            std0 = None if std0 is None else std0[keep]
         if self.lam == 0.0:
             # nothing to optimise: measure once per update (the first minibatch), for logging
             if self._measured:
                 return x0.new_zeros(()), {}
             self._measured = True
             with torch.no_grad():
-                states, _ = self.unroll(policy, x0, window)
+                excess = self._excess(policy, x0, window, active, obs, mean0, std0)
         else:
-            states, _ = self.unroll(policy, x0, window)
-        excess = self.penalty(states[..., 0])
+            excess = self._excess(policy, x0, window, active, obs, mean0, std0)
         safety_loss = excess.mean()
         stats = {"safety_loss": safety_loss.item(),
                  "predicted_violation_rate": (excess > 0).float().mean().item()}
         loss = self.lam * safety_loss if self.lam > 0 else safety_loss.new_zeros(())
         return loss, stats
+
+    def _excess(self, policy, x0, window, active, obs, mean0, std0) -> torch.Tensor:
+        """(B, H) penalty terms; unrolls only the rows ``active`` (or :meth:`screen`) marks,
+        the others are exact zeros (placed, not computed, so the mean is the same sum)."""
+        n = x0.shape[0]
+        if active is None:
+            active = self.screen(x0)
+        idx = active.nonzero()[:, 0]
+        self.screened[0] += n - int(idx.numel())
+        self.screened[1] += n
+        noise = None
+        if self.action_mode == "sample":
+            # the same draws, in the same order, as unrolling every sample: (B, 2) per step
+            dtype = next(iter(policy.parameters())).dtype if mean0 is None else mean0.dtype
+            noise = torch.stack([torch.randn((n, 2), generator=self.generator, dtype=dtype)
+                                 for _ in range(self.horizon)], dim=1)[idx]
+        if idx.numel() == 0:
+            # exactly the full computation's zeros, still attached to the policy so that a
+            # caller's backward() finds a graph (its gradient is zero, as before)
+            anchor = next(iter(policy.parameters()), None)
+            zeros = x0.new_zeros((n, self.horizon))
+            if anchor is None or not torch.is_grad_enabled():
+                return zeros
+            return zeros + 0.0 * anchor.view(-1)[0].to(zeros.dtype)
+        xs, ws = x0[idx], window[idx]
+        first = None
+        if mean0 is not None and obs is not None:
+            # reuse PPO's h = 0 mean only where its observation is exactly the lookahead's
+            first_obs = observe(xs, ws[:, :self.task.preview + 1], self._scale.to(xs.dtype))
+            if torch.equal(first_obs, obs[idx]):
+                first = (mean0[idx], std0[idx])
+        states, _ = self.unroll(policy, xs, ws, noise, first=first)
+        pen = self.penalty(states[..., 0])
+        return pen.new_zeros((n, self.horizon)).index_put((idx,), pen)
