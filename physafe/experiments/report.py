@@ -240,6 +240,22 @@ def _versions() -> str:
             f"{matplotlib.__version__}; {platform.platform()}")
 
 
+def _quick_note(meta: dict) -> list[str]:
+    """What --quick changes and what it cannot show (nothing outside quick mode)."""
+    if not meta.get("quick"):
+        return []
+    full = meta.get("quick_full_length", [])
+    return [f"- QUICK mode: the first {meta['seeds']} seeds only; "
+            f"{', '.join(full) or 'no configuration'} kept the full training budget "
+            "(with the safety term PPO first destabilises and needs ~300-400k steps to "
+            "recover), the others ran the shortened budget of the overrides. It cannot "
+            "show: the spread over 10 seeds (a std of 2 runs is no error bar), the "
+            f"random-step rates to better than ~1/{meta['eval_episodes']} of the episodes' "
+            "variation, the lambda = 0 runs' final tracking after 1M steps, or the "
+            "balanced_h6 extension unless asked for. Run without --quick for the paper's "
+            "protocol."]
+
+
 def write_outputs(out: Path, results: list[dict], meta: dict, jobs: list[dict]) -> dict:
     """summary.csv, table.md, the three figures (PNG+PDF) and report.md."""
     import matplotlib
@@ -271,6 +287,7 @@ def write_outputs(out: Path, results: list[dict], meta: dict, jobs: list[dict]) 
         f"- Configurations: {', '.join(meta['configs'])}; seeds 0..{meta['seeds'] - 1} "
         f"({meta['seeds']} per configuration){'; QUICK mode' if meta['quick'] else ''}.",
         f"- Overrides: {meta['overrides'] or 'none'}.",
+        *_quick_note(meta),
         f"- Reference controllers evaluated on the same episodes: {controllers} "
         "(constrained nonlinear MPC with a perfect model; LQI, unaware of the limit).",
         f"- Evaluation: deterministic (mean action); the fixed profile (1 episode) and "

@@ -32,7 +32,10 @@ from physafe.experiments.metrics import METRIC_NAMES
 PAPER_CONFIGS = ("naive", "balanced", "overpenalised")
 PAPER_SEEDS = 10
 EVAL_EPISODES = 10
-QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=409600"]}  # ~2 min
+# --quick: 2 seeds; configurations without the safety term (lam = 0) shortened to 400k
+# steps, those with it keep their full budget: the penalty first destabilises the policy and
+# PPO needs ~300-400k steps to recover, so a shortened run shows the wrong picture
+QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=409600"]}
 REFERENCES = ("profile", "steps")
 REFERENCE_CONTROLLERS = ("mpc", "lqi")
 SUMMARY_METRICS = (*METRIC_NAMES, "predicted_violation_rate")
@@ -174,9 +177,14 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
     seeds = seeds if seeds is not None else (QUICK["seeds"] if quick else PAPER_SEEDS)
     if seeds < 1:
         raise ValueError(f"seeds = {seeds!r}: must be >= 1")
+    user_overrides = list(overrides)
     overrides = [*(QUICK["overrides"] if quick else []), *overrides]
     episodes = QUICK["eval_episodes"] if quick else EVAL_EPISODES
-    jobs = plan_jobs(out, configs, seeds, overrides, episodes)
+    full_length = [config_key(c) for c in configs if quick and load_config(
+        resolve_config_path(c), user_overrides).safety.lam > 0]
+    jobs = [job for c in configs for job in plan_jobs(
+        out, [c], seeds, user_overrides if config_key(c) in full_length else overrides,
+        episodes)]
     task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"], overrides).task)
     controller_jobs = [{"controller": name, "task_kwargs": task_kwargs,
                         "eval_episodes": episodes, "run_dir": str(out / "controllers" / name)}
@@ -208,7 +216,7 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
     bar.close()
     wall = time.perf_counter() - t0
     meta = {"configs": [config_key(c) for c in configs], "controllers": list(controllers),
-            "seeds": seeds, "quick": quick,
+            "seeds": seeds, "quick": quick, "quick_full_length": full_length,
             "overrides": overrides, "eval_episodes": episodes, "workers": workers,
             "wall_seconds_this_call": wall, "runs_trained_this_call": len(todo)}
     previous = out / "meta.json"
