@@ -184,8 +184,8 @@ def test_ppo_update_with_reused_first_mean_equals_recomputing_it():
                                                             if k != "actor_mean"}))
         else:
             original = look.unroll
-            look.unroll = lambda *a, **k: (calls.append(k.get("first") is not None),
-                                           original(*a, **k))[1]
+            look.unroll = (lambda *a, original=original, calls=calls, **k: (
+                calls.append(k.get("first") is not None), original(*a, **k))[1])
         opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
         stats = ppo_update(policy, opt, batch, hp, torch.Generator().manual_seed(0), look)
         results.append((stats, [p.detach().clone() for p in policy.parameters()]))
