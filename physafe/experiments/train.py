@@ -253,8 +253,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             batch = buffer.flatten(advantages, value_targets)
             if safety is not None:
                 safety.new_update()
-                # once per rollout (it does not depend on the policy): who could violate
-                batch["could_violate"] = safety.screen(batch["physical_state"])
+                if safety.lam > 0:  # once per rollout (it does not depend on the policy);
+                    # at lam = 0 the one measured minibatch screens itself, which is cheaper
+                    batch["could_violate"] = safety.screen(batch["physical_state"])
             try:
                 stats = ppo_update(policy, optimizer, batch, hp, shuffle, safety)
             except NonFiniteLossError as err:
