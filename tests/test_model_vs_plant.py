@@ -109,3 +109,13 @@ def test_robustness_job_and_summary(tmp_path, source_run):
     assert row["violation_rate_max"] == pytest.approx(v + 0.2)
     assert 0.0 <= results[0]["rows"][0]["predicted_violation_rate"] <= 1.0
     assert results[0]["plant"]["mismatch"] == "mild"
+
+
+def test_screen_skips_nothing_for_effects_it_does_not_cover():
+    from physafe.safety.screen import could_violate
+
+    x0 = torch.zeros(3, 4, dtype=torch.float64)  # at rest: the nominal screen skips these
+    p = Aero2Params()
+    assert not could_violate(x0, p, 0.1, 5, 3, 0.5).any()
+    for change in ({"K1_scale": 1.1}, {"tau1_scale": 0.9}, {"Dc": 1e-4}):
+        assert could_violate(x0, p.replace(**change), 0.1, 5, 3, 0.5).all()

@@ -40,8 +40,10 @@ from a state known up to radii ``|theta - th_c| <= r_th``, ``|q - q_c| <= r_q``,
   ReLU(|theta| / theta_max - 1) is exactly 0, with gradient exactly 0, for
   ``|theta| < theta_max``. Non-finite states are never skipped.
 
-Quadratic thrust (``thrust_quadratic``) has no global Lipschitz constant: the screen
-then skips nothing (every sample is unrolled, as without it).
+Quadratic thrust (``thrust_quadratic``) has no global Lipschitz constant, and two rotors
+that differ (``K1_scale``, ``tau1_scale`` != 1) or Coulomb friction (``Dc`` > 0) are not
+covered by the argument above (a dead zone is: it only shrinks |V|): the screen then skips
+nothing (every sample is unrolled, as without it).
 """
 
 from __future__ import annotations
@@ -112,7 +114,9 @@ def could_violate(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int, ho
                   theta_max: float) -> torch.Tensor:
     """(B,) bool: False only where no admissible voltage sequence brings |theta| above
     ``theta_max`` within ``horizon`` control steps (proof in the module docstring)."""
-    if p.thrust_quadratic:
+    if p.thrust_quadratic or p.K1_scale != 1.0 or p.tau1_scale != 1.0 or p.Dc != 0.0:
+        # effects the proof does not cover (issue 9's plant effects in an identified
+        # model): skip nothing rather than risk an unsound skip
         return torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
     bounds, peak = theta_bound(x0, p, dt, substeps, horizon)
     safe = (bounds < theta_max - MARGIN).all(dim=1) & (peak < p.theta_stop)
