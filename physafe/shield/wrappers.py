@@ -1,0 +1,167 @@
+"""The filter in front of an environment (Gymnasium wrappers) or of a controller.
+
+* :class:`SafetyShield` wraps ``physafe/Aero2Tracking-v0`` (single) and
+  :class:`ShieldedVectorEnv` its vector form; :func:`shield_env` picks the right one.
+  ``info["shield_intervened"]``, ``info["shield_action_change"]`` (executed minus proposed,
+  both clipped to [-1, 1]) and ``info["shield_recovering"]`` report every step.
+* :class:`ShieldedController` wraps any :class:`~physafe.experiments.evaluation.Controller`
+  (a policy, ``mpc``, ``lqi``) for ``physafe evaluate TARGET --shield``.
+
+A start state outside the certified set (e.g. beyond the limit) cannot be made safe in the
+first steps by any action. ``on_unsafe_start="raise"`` (default) refuses it at ``reset``;
+``"recover"`` starts anyway: the filter then applies its backup controller, which brakes and
+returns the bar, until the state is certified again, and reports ``shield_recovering``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from physafe.shield.filter import SafetyFilter
+
+UNSAFE_START = ("raise", "recover")
+
+
+def _check_start(shield: SafetyFilter, x: np.ndarray, mode: str) -> bool:
+    """Whether x (4,) is certified; raise or warn (mode) when it is not."""
+    if shield.is_certified_state(x):
+        return True
+    msg = (f"start state theta = {math.degrees(x[0]):.2f} deg, theta_dot = "
+           f"{math.degrees(x[1]):.1f} deg/s is outside the shield's certified set (limit "
+           f"{math.degrees(shield.theta_max):.2f} deg, margin {shield.margin_deg} deg): no "
+           "action can be certified there. With on_unsafe_start='recover' the shield applies "
+           "its backup controller until the state is certified again and reports "
+           "info['shield_recovering']")
+    if mode == "raise":
+        raise ValueError(msg)
+    warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    return False
+
+
+def _make_filter(env_task, shield: SafetyFilter | None, options: dict) -> SafetyFilter:
+    if shield is not None:
+        if options:
+            raise ValueError(f"pass either a SafetyFilter or its options, not both: {options}")
+        return shield
+    opts = {"theta_max_deg": env_task.theta_max_deg, "dt": env_task.dt,
+            "substeps": env_task.substeps, **options}
+    return SafetyFilter(**opts)
+
+
+class SafetyShield(gym.Wrapper):
+    """Shield a single Aero 2 environment: every action passes the filter first.
+
+    ``SafetyShield(env, margin_deg=..., horizon=..., model=...)`` builds the filter from the
+    environment's limit, dt and substeps (the model stays nominal unless ``model`` is given:
+    model and plant are different things), or takes one as ``shield=SafetyFilter(...)``.
+    A vector environment is handed to :class:`ShieldedVectorEnv` by :func:`shield_env`.
+    """
+
+    def __init__(self, env: gym.Env, shield: SafetyFilter | None = None, *,
+                 on_unsafe_start: str = "raise", **filter_options):
+        super().__init__(env)
+        if on_unsafe_start not in UNSAFE_START:
+            raise ValueError(f"on_unsafe_start = {on_unsafe_start!r}: allowed {UNSAFE_START}")
+        self.on_unsafe_start = on_unsafe_start
+        self.shield = _make_filter(env.unwrapped.task, shield, filter_options)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        ok = _check_start(self.shield, self.env.unwrapped.physical_state, self.on_unsafe_start)
+        info["shield_start_certified"] = ok
+        return obs, info
+
+    def step(self, action):
+        proposed = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        safe, report = self.shield.filter(self.env.unwrapped.physical_state, action)
+        obs, reward, terminated, truncated, info = self.env.step(safe)
+        info["shield_intervened"] = report["intervened"]
+        info["shield_recovering"] = report["recovering"]
+        info["shield_action_change"] = np.clip(np.asarray(safe, dtype=np.float64), -1, 1) \
+            - proposed
+        return obs, reward, terminated, truncated, info
+
+
+class ShieldedVectorEnv(gym.vector.VectorWrapper):
+    """Shield :class:`~physafe.envs.batched.Aero2VectorEnv` (``gym.make_vec``): per-env
+    reports are (num_envs,) arrays under the same ``info`` keys as :class:`SafetyShield`."""
+
+    def __init__(self, env: gym.vector.VectorEnv, shield: SafetyFilter | None = None, *,
+                 on_unsafe_start: str = "raise", **filter_options):
+        super().__init__(env)
+        if on_unsafe_start not in UNSAFE_START:
+            raise ValueError(f"on_unsafe_start = {on_unsafe_start!r}: allowed {UNSAFE_START}")
+        self.on_unsafe_start = on_unsafe_start
+        self._batched = env.unwrapped.batched
+        self.shield = _make_filter(self._batched.task, shield, filter_options)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        states = self._batched.physical_state.numpy()
+        info["shield_start_certified"] = np.array(
+            [_check_start(self.shield, x, self.on_unsafe_start) for x in states])
+        return obs, info
+
+    def step(self, actions):
+        actions = np.asarray(actions, dtype=np.float64)
+        states = self._batched.physical_state.numpy()
+        safe, intervened, recovering = self.shield.filter_batch(states, actions)
+        obs, reward, terminated, truncated, info = self.env.step(safe)
+        info["shield_intervened"] = intervened
+        info["shield_recovering"] = recovering
+        info["shield_action_change"] = np.clip(safe, -1, 1) - np.clip(actions, -1, 1)
+        return obs, reward, terminated, truncated, info
+
+
+def shield_env(env, shield: SafetyFilter | None = None, **options):
+    """:class:`SafetyShield` or :class:`ShieldedVectorEnv`, whichever fits ``env``."""
+    if isinstance(env, gym.vector.VectorEnv):
+        return ShieldedVectorEnv(env, shield, **options)
+    return SafetyShield(env, shield, **options)
+
+
+class ShieldedController:
+    """Any controller (``act(obs, state, window) -> (N, 2)``) behind the filter.
+
+    Counts steps and interventions (:attr:`intervention_rate`) and the mean absolute action
+    change per intervened step over everything since :meth:`reset`.
+    """
+
+    def __init__(self, controller, shield: SafetyFilter):
+        self.controller, self.shield = controller, shield
+        self.steps = self.interventions = self.recoveries = 0
+        self.change_sum = 0.0
+
+    def reset(self, num_envs: int) -> None:
+        self.controller.reset(num_envs)
+        self.steps = self.interventions = self.recoveries = 0
+        self.change_sum = 0.0
+
+    def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor):
+        proposed = torch.as_tensor(self.controller.act(obs, state, window))
+        safe, intervened, recovering = self.shield.filter_batch(state, proposed)
+        self.steps += int(intervened.numel())
+        self.interventions += int(intervened.sum())
+        self.recoveries += int(recovering.sum())
+        self.change_sum += float((safe.clamp(-1, 1) - proposed.clamp(-1, 1)).abs().sum())
+        return safe
+
+    @property
+    def intervention_rate(self) -> float:
+        """Fraction of (env, step) pairs where the action was changed."""
+        return self.interventions / self.steps if self.steps else float("nan")
+
+    def report(self) -> dict:
+        """Intervention statistics for eval.json."""
+        return {"shield_intervention_rate": self.intervention_rate,
+                "shield_recovery_rate": self.recoveries / self.steps if self.steps
+                else float("nan"),
+                "shield_mean_abs_action_change": self.change_sum / (2 * self.steps)
+                if self.steps else float("nan"),
+                "shield_margin_deg": self.shield.margin_deg,
+                "shield_horizon": self.shield.horizon}
