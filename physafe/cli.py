@@ -37,8 +37,13 @@ def _train(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from physafe.experiments.evaluate_run import evaluate_target, format_table
 
+    shield = None
+    if args.shield:
+        shield = {k: v for k, v in (("margin_deg", args.shield_margin),
+                                    ("horizon", args.shield_horizon),
+                                    ("model", args.shield_model)) if v is not None}
     result = evaluate_target(args.target, reference=args.reference, episodes=args.episodes,
-                             out=args.out)
+                             out=args.out, shield=shield)
     print(f"{args.target} on {result['reference']} ({result['episodes']} episodes)")
     print(format_table(result))
     return 0
@@ -81,6 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=10, help="random-step episodes")
     ev.add_argument("--reference", default="profile", choices=("steps", "scurve", "profile"))
     ev.add_argument("--out", help="directory for eval.json (default: the run directory)")
+    ev.add_argument("--shield", action="store_true",
+                    help="act through the runtime safety shield (writes eval_shield.json)")
+    ev.add_argument("--shield-margin", type=float, metavar="DEG",
+                    help="shield margin below the limit, deg (default 0.1)")
+    ev.add_argument("--shield-horizon", type=int, metavar="STEPS",
+                    help="backup steps the shield simulates (default 30)")
+    ev.add_argument("--shield-model", metavar="YAML",
+                    help="the shield's model: a YAML file of Aero2Params fields (default "
+                         "nominal)")
     ev.set_defaults(func=_evaluate)
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "

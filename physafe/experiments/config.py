@@ -140,6 +140,19 @@ class SafetyConfig(_Section):
 
 
 @dataclass(frozen=True)
+class ShieldConfig(_Section):
+    """The runtime safety shield in training rollouts (:mod:`physafe.shield`)."""
+
+    _prefix: ClassVar[str] = "shield."
+
+    enabled: bool = _f(False)  # filter every rollout action through the shield
+    margin_deg: float = _f(0.1, min=0)  # certified bound theta_max - margin, deg (< limit)
+    horizon: int | None = _f(None, min=1)  # backup steps simulated; None: the default (30)
+    candidates: int = _f(8, min=1)  # line-search resolution between proposal and backup
+    model_params: dict[str, float] = _f(factory=dict, aero2_params=True)  # model overrides
+
+
+@dataclass(frozen=True)
 class TrainConfig(_Section):
     """One training run."""
 
@@ -158,6 +171,7 @@ class TrainConfig(_Section):
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty
+    shield: ShieldConfig = _f(factory=ShieldConfig)  # the runtime shield in rollouts
 
     def _check(self) -> None:
         ppo = self.ppo
@@ -552,7 +566,8 @@ def builtin_config_path(name: str) -> Path:
     return path
 
 
-__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "TrainConfig",
+__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "ShieldConfig",
+           "TrainConfig",
            "config_from_dict", "config_to_dict", "apply_overrides", "load_config",
            "save_config", "config_to_yaml", "read_config_file", "yaml_load",
            "to_task_kwargs", "CONFIG_DIR", "builtin_config_path", "builtin_config_names"]

@@ -57,26 +57,51 @@ def resolve_controller(target: str, task_kwargs: dict | None = None):
                      f"controller name {tuple(CONTROLLER_NAMES)}")
 
 
+def shield_controller(controller, task_kwargs: dict, shield_options: dict | None):
+    """``controller`` behind a :class:`physafe.shield.SafetyFilter` built for the task (its
+    limit, dt, substeps; the model is nominal unless ``shield_options["model"]`` says)."""
+    from physafe.envs import make_task
+    from physafe.shield import SafetyFilter, ShieldedController
+
+    task = make_task(**task_kwargs)
+    options = {"theta_max_deg": task.theta_max_deg, "dt": task.dt, "substeps": task.substeps,
+               **(shield_options or {})}
+    return ShieldedController(controller, SafetyFilter(**options))
+
+
 def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 10,
-                    out: str | Path | None = None, seed: int = EVAL_SEED_OFFSET) -> dict:
-    """Evaluate and write ``eval.json`` (into the run directory, or ``out``)."""
+                    out: str | Path | None = None, seed: int = EVAL_SEED_OFFSET,
+                    shield: dict | None = None) -> dict:
+    """Evaluate and write ``eval.json`` (into the run directory, or ``out``).
+
+    ``shield``: None, or :class:`physafe.shield.SafetyFilter` options (``{}`` for the
+    defaults) to evaluate the controller behind the shield; the intervention statistics join
+    the result and the file is ``eval_shield.json``.
+    """
     if episodes < 1:
         raise ValueError(f"episodes = {episodes!r}: must be >= 1")
     controller, cfg, task_kwargs = resolve_controller(target)
-    metrics, traj = evaluate(controller, task_kwargs, reference=reference,
+    acting = controller if shield is None else shield_controller(controller, task_kwargs,
+                                                                 shield)
+    metrics, traj = evaluate(acting, task_kwargs, reference=reference,
                              episodes=episodes, seed=seed)
     result = {"target": str(target), **metrics}
+    if shield is not None:
+        result.update(acting.report())
     if cfg is not None:
         result["predicted_violation_rate"] = predicted_violation_rate(controller, cfg, traj)
     out_dir = Path(out) if out is not None else (Path(target) if cfg is not None else None)
     if out_dir is None:
         raise ValueError("evaluating a controller needs --out DIR for eval.json")
-    atomic_write_json(Path(out_dir) / "eval.json", result)
+    name = "eval.json" if shield is None else "eval_shield.json"
+    atomic_write_json(Path(out_dir) / name, result)
     return result
 
 
 def format_table(result: dict) -> str:
     keys = [*METRIC_NAMES, *(["predicted_violation_rate"] if "predicted_violation_rate" in result
                              else [])]
+    keys += [k for k in ("shield_intervention_rate", "shield_recovery_rate",
+                         "shield_action_change_mean") if k in result]
     rows = [f"{'metric':<26} value"] + [f"{k:<26} {result[k]:.4g}" for k in keys]
     return "\n".join(rows)

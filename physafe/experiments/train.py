@@ -5,6 +5,18 @@ A run directory holds ``config.yaml`` (resolved), ``progress.csv``, TensorBoard 
 environment state, every RNG) and, once finished, ``policy.pt``. Restarting the same
 command on the same directory resumes from the last checkpoint (bit-for-bit on the Aero 2;
 a Gymnasium environment cannot be saved, so it resumes from a fresh reset).
+
+With ``shield.enabled`` every sampled action passes the runtime shield
+(:class:`physafe.shield.SafetyFilter`) before it reaches the environment, and the buffer
+stores the *executed* action with its log-probability under the rollout policy, computed for
+that executed action. Why: the reward, the cost and the next state are consequences of the
+executed action; storing the proposal would credit an unsafe proposal with the outcome of
+its safe replacement, and the policy would never learn to propose what the shield lets
+through. Where the shield passes the proposal it is stored bit for bit (exactly on-policy);
+where it corrected it, the sample is mildly off-policy (the executed action was not drawn
+from the policy), and PPO's clipped ratio bounds how far such samples move the policy.
+``progress.csv`` counts the violating steps of the whole run so far (``violating_steps``)
+and the fraction of rollout actions the shield changed (``shield_intervention_rate``).
 """
 
 from __future__ import annotations
@@ -51,6 +63,7 @@ PROGRESS_COLUMNS = (
     "policy_gradient_loss", "value_loss", "entropy", "safety_loss",
     "predicted_violation_rate", "approx_kl", "clip_fraction", "explained_variance",
     "learning_rate", "rollout_seconds", "update_seconds", "sps",
+    "violating_steps", "shield_intervention_rate",
 )
 EPISODE_WINDOW = 100  # episode statistics are means over the last this-many episodes
 
@@ -84,6 +97,23 @@ def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
                            batch_size=s.batch_size)
 
 
+def build_shield(cfg: TrainConfig, env):
+    """The runtime shield of the rollouts (``shield.enabled``), else None."""
+    sh = cfg.shield
+    if not sh.enabled:
+        return None
+    if not isinstance(env, BatchedAero2Env):
+        raise ConfigError("shield.enabled = true: the shield needs physafe's Aero 2 "
+                          f"environment (env = {cfg.env!r})")
+    from physafe.shield import SafetyFilter
+
+    try:
+        return SafetyFilter(cfg.task.theta_max_deg, sh.margin_deg, sh.horizon, sh.candidates,
+                            dict(sh.model_params), env.task.dt, env.task.substeps)
+    except ValueError as exc:
+        raise ConfigError(f"shield.{exc}") from None
+
+
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
     p = cfg.ppo
     return PPOHyperparameters(p.num_minibatches, p.update_epochs, p.clip_coef, p.clip_vloss,
@@ -109,13 +139,17 @@ def _truncate_progress(path: Path, last_update: int) -> None:
 
 def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.Tensor,
                     start: torch.Tensor, gamma: float, window_length: int | None = None,
-                    returns: list | None = None, costs: list | None = None):
+                    returns: list | None = None, costs: list | None = None,
+                    shield=None, shield_counts: dict | None = None):
     """Fill ``buffer`` with ``buffer.num_steps`` steps of ``env`` under ``policy`` (sampled).
 
     obs: (N, obs_dim) current observations; start: (N,) 1 where obs begins an episode.
     With ``window_length`` it also stores the privileged ``physical_state`` (N, 4) and the
     ``reference_window`` (N, window_length) of each sample for the safety lookahead.
     Finished episodes' return and cost are appended to ``returns`` / ``costs``.
+    With a ``shield`` (:class:`physafe.shield.SafetyFilter`) the executed action and its
+    log-probability are stored (module docstring); ``shield_counts["interventions"]``
+    counts the changed actions.
     Returns the observations and episode-start flags to continue from.
     """
     for t in range(buffer.num_steps):
@@ -127,6 +161,9 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
         with torch.no_grad():
             dist = policy.distribution(obs)
             action = dist.sample()
+            if shield is not None:
+                action, changed, _ = shield.filter_batch(env.physical_state, action)
+                shield_counts["interventions"] += int(changed.sum())
             buffer.logprobs[t] = dist.log_prob(action).sum(-1)
             buffer.values[t] = policy.value(obs)
         buffer.actions[t] = action
@@ -188,6 +225,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                           else env.act_dim)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
     safety = build_safety(cfg, env)
+    shield = build_shield(cfg, env)
+    counts = {"interventions": 0, "violating_steps": 0}
     hp = _hyperparameters(cfg)
     shuffle = torch.Generator().manual_seed(cfg.seed + 104729)
     p = cfg.ppo
@@ -219,6 +258,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         update, global_step = ck["update"], ck["global_step"]
         returns.extend(ck["returns"])
         costs.extend(ck["costs"])
+        counts["violating_steps"] = ck.get("violating_steps", 0)
         _truncate_progress(progress_path, update)
 
     def save_checkpoint() -> None:
@@ -229,6 +269,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             "env": env.state_dict() if isinstance(env, BatchedAero2Env) else None,
             "obs": obs, "start": start, "update": update, "global_step": global_step,
             "returns": list(returns), "costs": list(costs),
+            "violating_steps": counts["violating_steps"],
         }, ckpt_path)
 
     writer = SummaryWriter(str(out / "tb"), purge_step=global_step if update else None)
@@ -242,9 +283,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             for group in optimizer.param_groups:
                 group["lr"] = lr
             t0 = time.perf_counter()
+            counts["interventions"] = 0
             obs, start = collect_rollout(
                 env, policy, buffer, obs, start, p.gamma,
-                None if safety is None else safety.window_length, returns, costs)
+                None if safety is None else safety.window_length, returns, costs,
+                shield, counts)
+            counts["violating_steps"] += int((buffer.costs > 0).sum())
             with torch.no_grad():
                 last_value = policy.value(obs)
             advantages, value_targets = buffer.compute_advantages(
@@ -277,6 +321,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                                                       float("nan")),
                 "learning_rate": lr, "rollout_seconds": t1 - t0, "update_seconds": t2 - t1,
                 "sps": batch_size / (t2 - t0),
+                "violating_steps": counts["violating_steps"],
+                "shield_intervention_rate": counts["interventions"] / batch_size
+                if shield is not None else float("nan"),
             }
             for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
                         "clip_fraction", "explained_variance"):

@@ -11,8 +11,7 @@ from physafe.shield.wrappers import (
     SafetyShield,
     ShieldedController,
     ShieldedVectorEnv,
-    shield_env,
 )
 
 __all__ = ["SafetyFilter", "BackupController", "SafetyShield", "ShieldedVectorEnv",
-           "ShieldedController", "shield_env", "resolve_model"]
+           "ShieldedController", "resolve_model"]

@@ -59,8 +59,13 @@ class SafetyShield(gym.Wrapper):
     ``SafetyShield(env, margin_deg=..., horizon=..., model=...)`` builds the filter from the
     environment's limit, dt and substeps (the model stays nominal unless ``model`` is given:
     model and plant are different things), or takes one as ``shield=SafetyFilter(...)``.
-    A vector environment is handed to :class:`ShieldedVectorEnv` by :func:`shield_env`.
+    Given a vector environment (``gym.make_vec``) it returns a :class:`ShieldedVectorEnv`.
     """
+
+    def __new__(cls, env, *args, **kwargs):
+        if isinstance(env, gym.vector.VectorEnv):
+            return ShieldedVectorEnv(env, *args, **kwargs)
+        return super().__new__(cls)
 
     def __init__(self, env: gym.Env, shield: SafetyFilter | None = None, *,
                  on_unsafe_start: str = "raise", **filter_options):
@@ -118,13 +123,6 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
         return obs, reward, terminated, truncated, info
 
 
-def shield_env(env, shield: SafetyFilter | None = None, **options):
-    """:class:`SafetyShield` or :class:`ShieldedVectorEnv`, whichever fits ``env``."""
-    if isinstance(env, gym.vector.VectorEnv):
-        return ShieldedVectorEnv(env, shield, **options)
-    return SafetyShield(env, shield, **options)
-
-
 class ShieldedController:
     """Any controller (``act(obs, state, window) -> (N, 2)``) behind the filter.
 
@@ -161,7 +159,7 @@ class ShieldedController:
         return {"shield_intervention_rate": self.intervention_rate,
                 "shield_recovery_rate": self.recoveries / self.steps if self.steps
                 else float("nan"),
-                "shield_mean_abs_action_change": self.change_sum / (2 * self.steps)
+                "shield_action_change_mean": self.change_sum / (2 * self.steps)
                 if self.steps else float("nan"),
                 "shield_margin_deg": self.shield.margin_deg,
                 "shield_horizon": self.shield.horizon}
