@@ -13,7 +13,6 @@ The plant is the task's (nominal unless a mismatch row), the shield's model alwa
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 
