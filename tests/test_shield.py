@@ -255,8 +255,13 @@ def _tiny_cfg(**sets):
 
 def test_training_with_shield_has_no_violations_and_stores_executed_actions(tmp_path):
     from physafe.experiments.io import read_csv_rows
-    from physafe.experiments.train import build_env, build_policy, build_shield, collect_rollout
-    from physafe.experiments.train import train
+    from physafe.experiments.train import (
+        build_env,
+        build_policy,
+        build_shield,
+        collect_rollout,
+        train,
+    )
     from physafe.ppo import RolloutBuffer
 
     cfg = _tiny_cfg(**{"shield.enabled": "true"})

@@ -33,7 +33,7 @@ MISMATCH = [  # plant parameter overrides (the shield's model stays nominal)
     ("reverse thrust 0.8", {"reverse_thrust_ratio": 0.8}),
     ("quadratic thrust", {"thrust_quadratic": True}),
 ]
-MARGINS_DEG = (0.1, 0.5, 1.0, 2.0, 3.0, 5.0)
+MARGINS_DEG = (0.1, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
 
 
 class RandomActions:
@@ -102,24 +102,29 @@ def nominal_rows(runs: Path | None, episodes: int, margin_deg: float, with_mpc: 
     return rows
 
 
-def mismatch_rows(runs: Path | None, episodes: int):
-    """Per mismatch level and controller (random actions, LQI, the first naive policy): the
-    violation rate at each margin up to the first with zero violations on both references."""
+def mismatch_rows(runs: Path | None, episodes: int, names=("naive",),
+                  margins=MARGINS_DEG):
+    """Per mismatch level and controller (``names`` among naive = the first naive policy,
+    random, lqi): the violation rate at each margin up to the first with zero violations on
+    both references."""
     from physafe import load_policy
     from physafe.controllers import make_controller
     from physafe.envs import make_task
 
-    ctrls = [("random", RandomActions())]
+    ctrls = []
     naive = None if runs is None else sorted(runs.glob("naive/seed_*/policy.pt"))
-    if naive:
+    if "naive" in names and naive:
         ctrls.append(("naive", load_policy(naive[0].parent)))
+    if "random" in names:
+        ctrls.append(("random", RandomActions()))
+    if "lqi" in names:  # designed on the nominal model, like the shield
+        ctrls.append(("lqi", make_controller("lqi", make_task(**TASK))))
     rows = []
     for label, params in MISMATCH:
         task = {**TASK, "params": params}
-        ctrls_here = ctrls + [("lqi", make_controller("lqi", make_task(**TASK)))]
-        for name, ctrl in ctrls_here:
+        for name, ctrl in ctrls:
             found = None
-            for margin in MARGINS_DEG:
+            for margin in margins:
                 viol = {}
                 for reference in ("profile", "steps"):
                     shielded = shield_controller(ctrl, task, {"margin_deg": margin})
@@ -170,7 +175,7 @@ def summary_markdown(rows: list[dict], mismatch: list[dict]) -> str:
             if "zero_at_margin_deg" in r:
                 z = r["zero_at_margin_deg"]
                 lines.append(f"| {r['mismatch']} | {r['controller']} | "
-                             f"{'> ' + str(MARGINS_DEG[-1]) if z is None else z} |")
+                             f"{'> largest tried' if z is None else z} |")
     return "\n".join(lines) + "\n"
 
 
@@ -183,10 +188,14 @@ def main(argv=None) -> int:
     parser.add_argument("--no-mpc", action="store_true")
     parser.add_argument("--mismatch", action="store_true", help="also the mismatch study")
     parser.add_argument("--mismatch-episodes", type=int, default=5)
+    parser.add_argument("--mismatch-controllers", nargs="+", default=["naive"],
+                        choices=("naive", "random", "lqi"))
+    parser.add_argument("--margins", type=float, nargs="+", default=list(MARGINS_DEG))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     rows = nominal_rows(args.runs, args.episodes, args.margin, not args.no_mpc)
-    mismatch = mismatch_rows(args.runs, args.mismatch_episodes) if args.mismatch else []
+    mismatch = mismatch_rows(args.runs, args.mismatch_episodes, args.mismatch_controllers,
+                             args.margins) if args.mismatch else []
     result = {"margin_deg": args.margin, "episodes": args.episodes, "rows": rows,
               "mismatch": mismatch}
     atomic_write_json(args.out / "shield_study.json", result)
