@@ -325,3 +325,12 @@ def test_shield_config_is_validated():
         cfg = _tiny_cfg(**{"shield.enabled": "true", "env": "Pendulum-v1"})
         with pytest.raises(ConfigError, match="shield needs physafe's Aero 2"):
             build_shield(cfg, build_env(cfg))
+
+
+def test_certificate_needs_the_terminal_set_within_the_horizon(shield):
+    # from rest at 20 deg the backup enters C_T after exactly 10 steps (pinned); a rollout
+    # that stays inside the limit but has not reached C_T certifies nothing
+    x = (math.radians(20.0), 0.0, 0.0, 0.0)
+    assert shield._backup_reaches_terminal(x, 10) == 10
+    assert shield._backup_reaches_terminal(x, 9) is None
+    assert shield._backup_reaches_terminal((math.radians(29.95), 0.0, 0.0, 0.0), 50) is None
