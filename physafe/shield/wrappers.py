@@ -141,7 +141,8 @@ class ShieldedController:
         self.change_sum = 0.0
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor):
-        proposed = torch.as_tensor(self.controller.act(obs, state, window))
+        # float64: a corrected action is executed exactly as it was certified
+        proposed = torch.as_tensor(self.controller.act(obs, state, window)).to(torch.float64)
         safe, intervened, recovering = self.shield.filter_batch(state, proposed)
         self.steps += int(intervened.numel())
         self.interventions += int(intervened.sum())
