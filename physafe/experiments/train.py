@@ -7,14 +7,19 @@ command on the same directory resumes from the last checkpoint (bit-for-bit on t
 a Gymnasium environment cannot be saved, so it resumes from a fresh reset).
 
 With ``shield.enabled`` every sampled action passes the runtime shield
-(:class:`physafe.shield.SafetyFilter`) before it reaches the environment, and the buffer
-stores the *executed* action with its log-probability under the rollout policy, computed for
-that executed action. Why: the reward, the cost and the next state are consequences of the
-executed action; storing the proposal would credit an unsafe proposal with the outcome of
-its safe replacement, and the policy would never learn to propose what the shield lets
-through. Where the shield passes the proposal it is stored bit for bit (exactly on-policy);
-where it corrected it, the sample is mildly off-policy (the executed action was not drawn
-from the policy), and PPO's clipped ratio bounds how far such samples move the policy.
+(:class:`physafe.shield.SafetyFilter`) before it reaches the environment. By default
+(``shield.stored_action: executed``) the buffer stores the *executed* action with its
+log-probability under the rollout policy, computed for that executed action. Why: the
+reward, the cost and the next state are consequences of the executed action; storing the
+proposal would credit an unsafe proposal with the outcome of its safe replacement, and the
+policy would not learn to propose what the shield lets through. Where the shield passes the
+proposal it is stored bit for bit (exactly on-policy); where it corrected it, the sample is
+off-policy (the executed action was not drawn from the policy) and, when the policy's mean
+lies far outside [-1, 1], its score (a - mu) / sigma^2 is large; PPO's clipped ratio bounds
+how far such samples move the policy. ``stored_action: proposed`` stores the proposal and
+its log-probability instead: the shield is then a deterministic part of the environment
+(the MDP s, a -> shield(s, a) -> s'), so PPO is exactly on-policy in that MDP, but the
+policy learns to lean on the shield. The closing note of issue 10 compares both.
 ``progress.csv`` counts the violating steps of the whole run so far (``violating_steps``)
 and the fraction of rollout actions the shield changed (``shield_intervention_rate``).
 """
@@ -140,16 +145,18 @@ def _truncate_progress(path: Path, last_update: int) -> None:
 def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.Tensor,
                     start: torch.Tensor, gamma: float, window_length: int | None = None,
                     returns: list | None = None, costs: list | None = None,
-                    shield=None, shield_counts: dict | None = None):
+                    shield=None, shield_counts: dict | None = None,
+                    store_executed: bool = True):
     """Fill ``buffer`` with ``buffer.num_steps`` steps of ``env`` under ``policy`` (sampled).
 
     obs: (N, obs_dim) current observations; start: (N,) 1 where obs begins an episode.
     With ``window_length`` it also stores the privileged ``physical_state`` (N, 4) and the
     ``reference_window`` (N, window_length) of each sample for the safety lookahead.
     Finished episodes' return and cost are appended to ``returns`` / ``costs``.
-    With a ``shield`` (:class:`physafe.shield.SafetyFilter`) the executed action and its
-    log-probability are stored (module docstring); ``shield_counts["interventions"]``
-    counts the changed actions.
+    With a ``shield`` (:class:`physafe.shield.SafetyFilter`) the environment gets the
+    filtered action; the buffer stores it and its log-probability if ``store_executed``,
+    else the proposal and its log-probability (module docstring);
+    ``shield_counts["interventions"]`` counts the changed actions.
     Returns the observations and episode-start flags to continue from.
     """
     for t in range(buffer.num_steps):
@@ -161,13 +168,16 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
         with torch.no_grad():
             dist = policy.distribution(obs)
             action = dist.sample()
+            executed = action
             if shield is not None:
-                action, changed, _ = shield.filter_batch(env.physical_state, action)
+                executed, changed, _ = shield.filter_batch(env.physical_state, action)
                 shield_counts["interventions"] += int(changed.sum())
+                if store_executed:
+                    action = executed
             buffer.logprobs[t] = dist.log_prob(action).sum(-1)
             buffer.values[t] = policy.value(obs)
         buffer.actions[t] = action
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(executed)
         done = terminated | truncated
         bootstrap = truncated & ~terminated
         if bool(bootstrap.any()):
@@ -287,7 +297,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             obs, start = collect_rollout(
                 env, policy, buffer, obs, start, p.gamma,
                 None if safety is None else safety.window_length, returns, costs,
-                shield, counts)
+                shield, counts, cfg.shield.stored_action == "executed")
             counts["violating_steps"] += int((buffer.costs > 0).sum())
             with torch.no_grad():
                 last_value = policy.value(obs)
