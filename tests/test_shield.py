@@ -275,7 +275,7 @@ def test_training_with_shield_has_no_violations_and_stores_executed_actions(tmp_
     torch.manual_seed(0)
     policy = build_policy(cfg, env.obs_dim, 2)
     sh = build_shield(cfg, env)
-    buf = RolloutBuffer(16, 8, env.obs_dim, 2)
+    buf = RolloutBuffer(40, 8, env.obs_dim, 2)
     counts = {"interventions": 0}
     obs = env.reset(seed=0)
     x_before = []
@@ -296,6 +296,20 @@ def test_training_with_shield_has_no_violations_and_stores_executed_actions(tmp_
             buf.actions.reshape(-1, 2)).sum(-1)
     assert torch.allclose(lp, buf.logprobs.reshape(-1))
     assert counts["interventions"] > 0
+
+    # stored_action: proposed keeps the sampled proposals (and their log-probabilities)
+    x_before.clear()
+    torch.manual_seed(0)
+    env.reset(seed=0)
+    collect_rollout(Spy(), policy, buf, obs, torch.ones(8), 0.99, None, None, None, sh,
+                    counts, store_executed=False)
+    executed = torch.stack(x_before)
+    changed = (buf.actions != executed).any(-1)
+    assert changed.any() and (executed[changed].abs() <= 1).all()
+    with torch.no_grad():
+        lp = policy.distribution(buf.obs.reshape(-1, env.obs_dim)).log_prob(
+            buf.actions.reshape(-1, 2)).sum(-1)
+    assert torch.allclose(lp, buf.logprobs.reshape(-1))
 
 
 def test_unshielded_training_counts_violating_steps(tmp_path):
