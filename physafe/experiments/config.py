@@ -150,9 +150,9 @@ class ShieldConfig(_Section):
     horizon: int | None = _f(None, min=1)  # backup steps simulated; None: the default (30)
     candidates: int = _f(8, min=1)  # line-search resolution between proposal and backup
     model_params: dict[str, float] = _f(factory=dict, aero2_params=True)  # model overrides
-    # which action PPO learns from: the executed one (with its log-probability), or the
-    # proposal (the shield then counts as part of the environment); see train.py
-    stored_action: str = _f("executed", choices=("executed", "proposed"))
+    # which action PPO learns from: the proposal (the shield is part of the environment;
+    # default, on-policy) or the executed one with its log-probability; see train.py
+    stored_action: str = _f("proposed", choices=("proposed", "executed"))
 
 
 @dataclass(frozen=True)

@@ -7,19 +7,26 @@ command on the same directory resumes from the last checkpoint (bit-for-bit on t
 a Gymnasium environment cannot be saved, so it resumes from a fresh reset).
 
 With ``shield.enabled`` every sampled action passes the runtime shield
-(:class:`physafe.shield.SafetyFilter`) before it reaches the environment. By default
-(``shield.stored_action: executed``) the buffer stores the *executed* action with its
-log-probability under the rollout policy, computed for that executed action. Why: the
-reward, the cost and the next state are consequences of the executed action; storing the
-proposal would credit an unsafe proposal with the outcome of its safe replacement, and the
-policy would not learn to propose what the shield lets through. Where the shield passes the
-proposal it is stored bit for bit (exactly on-policy); where it corrected it, the sample is
-off-policy (the executed action was not drawn from the policy) and, when the policy's mean
-lies far outside [-1, 1], its score (a - mu) / sigma^2 is large; PPO's clipped ratio bounds
-how far such samples move the policy. ``stored_action: proposed`` stores the proposal and
-its log-probability instead: the shield is then a deterministic part of the environment
-(the MDP s, a -> shield(s, a) -> s'), so PPO is exactly on-policy in that MDP, but the
-policy learns to lean on the shield. The closing note of issue 10 compares both.
+(:class:`physafe.shield.SafetyFilter`) before it reaches the environment. Which action PPO
+learns from (``shield.stored_action``):
+
+* ``proposed`` (default): the buffer stores the sampled proposal and its log-probability;
+  the executed action is shield(s, proposal). The shield is a deterministic function of the
+  state and the proposal, so "environment behind the shield" is itself an MDP
+  (s, a -> s' via shield(s, a)), and PPO on it is exactly on-policy: the ratio
+  pi_new(a) / pi_old(a) is the ratio of the distributions that actually drew a. The reward,
+  cost and next state are those of the executed action, as the MDP's transition defines
+  them. The policy learns to do well *with* the shield (which also runs at deployment).
+* ``executed``: the buffer stores the executed action and its log-probability under the
+  rollout policy, computed for that executed action, so the policy is credited with what was
+  done. Where the shield intervened the sample is off-policy (the executed action was not
+  drawn from the policy), and with a saturating policy (mean beyond [-1, 1]) the score
+  (a - mu) / sigma^2 of such samples is large. Measured on the ``fast`` config (issue 10's
+  closing note): ``executed`` training collapsed (return -327, the policy leans on the
+  shield harder each update, interventions rising to 0.47), ``proposed`` learned as well as
+  unshielded training (return -48 vs -53 at 100k steps) with zero violating steps.
+
+Where the shield passes the proposal, both store the same action bit for bit.
 ``progress.csv`` counts the violating steps of the whole run so far (``violating_steps``)
 and the fraction of rollout actions the shield changed (``shield_intervention_rate``).
 """
