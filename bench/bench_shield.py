@@ -41,14 +41,16 @@ class TimedFilter:
         self.inner = inner
         self.passed: list[float] = []
         self.intervened: list[float] = []
+        self.cpu: list[float] = []  # thread CPU time: the work itself, without preemption
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
     def filter_batch(self, states, actions):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         out = self.inner.filter_batch(states, actions)
         seconds = time.perf_counter() - start
+        self.cpu.append(time.thread_time() - cpu)
         (self.intervened if bool(out[1].any()) else self.passed).append(seconds)
         return out
 
@@ -82,12 +84,13 @@ def run(out_dir: Path, policy_dir: str | None) -> dict:
         from physafe import load_policy
 
         guarded.insert(0, (f"policy {Path(policy_dir).parent.name}", load_policy(policy_dir)))
-    every = []
+    every, every_cpu = [], []
     for name, controller in guarded:
         timed = TimedFilter(shield)
         metrics, _ = evaluate(ShieldedController(controller, timed), task, reference="profile")
         steps = timed.passed + timed.intervened
         every += steps
+        every_cpu += timed.cpu
         result["shield"][name] = {
             "all": summary(steps, period), "passed": summary(timed.passed, period),
             "intervened": summary(timed.intervened, period) if timed.intervened else None,
@@ -98,6 +101,7 @@ def run(out_dir: Path, policy_dir: str | None) -> dict:
     evaluate(mpc, task, reference="profile")
     result["mpc_solve"] = summary(mpc.solve_times, period)
     result["shield_all"] = summary(every, period)
+    result["shield_all_cpu"] = summary(every_cpu, period)
     result["median_ratio_mpc_over_shield"] = result["mpc_solve"]["median_ms"] / \
         result["shield_all"]["median_ms"]
     result["machine"]["load_average_at_end"] = os.getloadavg()
@@ -125,7 +129,8 @@ def markdown(r: dict) -> str:
              f"(minimum {o['min_horizon']}), {o['candidates']} candidates.", "",
              "| what | steps | median ms | p95 ms | max ms |", "|---|---|---|---|---|",
              row("MPC IPOPT solve (same run)", r["mpc_solve"]),
-             row("shield, every step of every controller below", r["shield_all"])]
+             row("shield, every step of every controller below", r["shield_all"]),
+             row("the same, thread CPU time (no waiting for the CPU)", r["shield_all_cpu"])]
     for name, s in r["shield"].items():
         lines += [row(f"shield before {name}: all (intervention rate "
                       f"{s['intervention_rate']:.3f}, violations {s['violation_rate']:.3f})",
