@@ -55,6 +55,22 @@ class TimedFilter:
         return out
 
 
+class CPUTimed:
+    """A controller whose ``act`` calls are timed in thread CPU time."""
+
+    def __init__(self, inner):
+        self.inner, self.cpu = inner, []
+
+    def reset(self, num_envs: int) -> None:
+        self.inner.reset(num_envs)
+
+    def act(self, obs, state, window):
+        start = time.thread_time()
+        out = self.inner.act(obs, state, window)
+        self.cpu.append(time.thread_time() - start)
+        return out
+
+
 class FullThrust:
     """Always full differential thrust towards +theta_max (the adversarial proposal)."""
 
@@ -98,8 +114,10 @@ def run(out_dir: Path, policy_dir: str | None) -> dict:
             "violation_rate": metrics["violation_rate"]}
         print(name, json.dumps(result["shield"][name]["all"]), flush=True)
     mpc = make_controller("mpc", task)
-    evaluate(mpc, task, reference="profile")
+    cpu_mpc = CPUTimed(mpc)
+    evaluate(cpu_mpc, task, reference="profile")
     result["mpc_solve"] = summary(mpc.solve_times, period)
+    result["mpc_act_cpu"] = summary(cpu_mpc.cpu, period)
     result["shield_all"] = summary(every, period)
     result["shield_all_cpu"] = summary(every_cpu, period)
     result["median_ratio_mpc_over_shield"] = result["mpc_solve"]["median_ms"] / \
@@ -129,6 +147,7 @@ def markdown(r: dict) -> str:
              f"(minimum {o['min_horizon']}), {o['candidates']} candidates.", "",
              "| what | steps | median ms | p95 ms | max ms |", "|---|---|---|---|---|",
              row("MPC IPOPT solve (same run)", r["mpc_solve"]),
+             row("MPC act, thread CPU time", r["mpc_act_cpu"]),
              row("shield, every step of every controller below", r["shield_all"]),
              row("the same, thread CPU time (no waiting for the CPU)", r["shield_all_cpu"])]
     for name, s in r["shield"].items():
@@ -137,7 +156,10 @@ def markdown(r: dict) -> str:
                       s["all"]),
                   row(f"shield before {name}: passed steps", s["passed"]),
                   row(f"shield before {name}: intervened steps", s["intervened"])]
-    lines += ["", f"MPC median / shield median: {r['median_ratio_mpc_over_shield']:.1f}x.", ""]
+    cpu_ratio = r["mpc_act_cpu"]["median_ms"] / r["shield_all_cpu"]["median_ms"]
+    lines += ["", f"MPC median / shield median: {r['median_ratio_mpc_over_shield']:.1f}x wall "
+              f"clock, {cpu_ratio:.1f}x in thread CPU time. Wall-clock times include waiting "
+              "for a CPU on the shared machine; the thread CPU time is the work itself.", ""]
     return "\n".join(lines)
 
 
