@@ -41,8 +41,14 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     plant = {} if args.mismatch is None else {"mismatch": args.mismatch,
                                                "mismatch_seed": args.mismatch_seed}
+    shield = None
+    if args.shield:
+        shield = {k: v for k, v in (("margin_deg", args.shield_margin),
+                                    ("horizon", args.shield_horizon),
+                                    ("model", args.shield_model)) if v is not None}
     result = evaluate_target(args.target, reference=args.reference, episodes=args.episodes,
-                             out=args.out, model_params=args.model_params, plant=plant)
+                             out=args.out, shield=shield, model_params=args.model_params,
+                             plant=plant)
     print(f"{args.target} on {result['reference']} ({result['episodes']} episodes)")
     print(format_table(result))
     return 0
@@ -119,6 +125,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--mismatch", choices=("none", "mild", "moderate", "severe"),
                     help="evaluate on a mismatched plant of this level")
     ev.add_argument("--mismatch-seed", type=int, default=0, help="which plant (--mismatch)")
+    ev.add_argument("--shield", action="store_true",
+                    help="act through the runtime safety shield (writes eval_shield.json)")
+    ev.add_argument("--shield-margin", type=float, metavar="DEG",
+                    help="shield margin below the limit, deg (default 0.1)")
+    ev.add_argument("--shield-horizon", type=int, metavar="STEPS",
+                    help="backup steps the shield simulates (default 30)")
+    ev.add_argument("--shield-model", metavar="YAML",
+                    help="the shield's model: a YAML file of Aero2Params fields (default "
+                         "nominal)")
     ev.set_defaults(func=_evaluate)
 
     ide = sub.add_parser("identify", help="fit the model's parameters to recorded data "
