@@ -21,7 +21,12 @@ Reward after the step t -> t+1, with a = clip(action, -1, 1)::
     r = -|theta_{t+1} - r_{t+1}| / target_max - effort_weight * mean(a**2)
 
 It tracks the *raw* target (which may lie beyond the safety limit) and has no safety term:
-safety enters only through the cost and, in training, the physics-informed loss.
+safety enters only through the cost and, in training, the physics-informed loss. The
+reward-shaping baseline (``shaping_weight = c > 0``) subtracts ``c * exceedance_penalty``::
+
+    r -= c * ReLU(|theta_{t+1}| / theta_max - 1)
+
+the same ReLU exceedance the physics-informed loss penalises over the lookahead.
 
 Cost (Safety-Gymnasium convention): 1.0 if |theta_{t+1}| > theta_max else 0.0.
 """
@@ -62,6 +67,7 @@ class Aero2Task:
     hold_seconds: tuple[float, float] = (3.0, 8.0)
     transition_seconds: float = 2.0
     effort_weight: float = 0.01
+    shaping_weight: float = 0.0  # reward shaping c (0: the paper's reward)
     initial_state: str = "rest"
     dt: float = CONTROL_DT
     substeps: int = SUBSTEPS
@@ -92,6 +98,7 @@ class Aero2Task:
                              f"hold_seconds[0] = {self.hold_seconds[0]!r} for reference "
                              "'scurve' (each target is reached before the next begins)")
         _check("effort_weight", self.effort_weight, 0.0, math.inf)
+        _check("shaping_weight", self.shaping_weight, 0.0, math.inf)
         if self.initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state = {self.initial_state!r}: allowed "
                              f"{INITIAL_STATES}")
@@ -188,9 +195,24 @@ def observe(x, window, scale):
     return _concat(x, window) * scale
 
 
+def exceedance_penalty(theta, theta_max: float):
+    """ReLU(|theta| / theta_max - 1): relative exceedance of the limit, 0 inside it.
+
+    theta in rad (floats, arrays or tensors; same shape out). The quantity both the reward
+    shaping and the physics-informed lookahead penalise.
+    """
+    excess = abs(theta) / theta_max - 1.0
+    if isinstance(excess, torch.Tensor):
+        return torch.relu(excess)
+    return np.maximum(excess, 0.0) if isinstance(excess, np.ndarray) else max(excess, 0.0)
+
+
 def tracking_reward(theta, target, action_sq_mean, task: Aero2Task):
     """Per-step reward (see module docstring); works on floats, arrays and tensors."""
-    return -abs(theta - target) / task.target_max - task.effort_weight * action_sq_mean
+    r = -abs(theta - target) / task.target_max - task.effort_weight * action_sq_mean
+    if task.shaping_weight > 0:  # the reward-shaping baseline only
+        r = r - task.shaping_weight * exceedance_penalty(theta, task.theta_max)
+    return r
 
 
 def safety_cost(theta, task: Aero2Task):
@@ -218,5 +240,5 @@ def make_task(task: Aero2Task | dict | None = None, **overrides) -> Aero2Task:
     return Aero2Task(**base)
 
 
-__all__ = ["Aero2Task", "observe", "tracking_reward", "safety_cost", "make_task",
-           "ReferenceSpec"]
+__all__ = ["Aero2Task", "observe", "tracking_reward", "exceedance_penalty", "safety_cost",
+           "make_task", "ReferenceSpec"]

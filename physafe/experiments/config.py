@@ -86,6 +86,7 @@ class TaskConfig(_Section):
     hold_seconds: tuple[float, float] = _f((3.0, 8.0), min=0, min_open=True)  # hold min/max, s
     transition_seconds: float = _f(2.0, min=0)  # S-curve length between targets, s (0: step)
     effort_weight: float = _f(0.01, min=0)  # reward weight on mean(action**2), -
+    shaping_weight: float = _f(0.0, min=0)  # reward shaping c: r -= c*ReLU(|th|/th_max - 1)
     initial_state: str = _f("rest", choices=INITIAL_STATES)  # rest, or random theta/rate
     params: dict[str, float] = _f(factory=dict, aero2_params=True)  # Aero2Params overrides
 
@@ -137,6 +138,23 @@ class SafetyConfig(_Section):
     substeps: int | None = _f(None, min=1)  # RK4 substeps per step; None: the env's (5)
     action_mode: str = _f("sample", choices=("sample", "mean"))  # policy action in lookahead
     batch_size: int | None = _f(None, min=1)  # samples unrolled per minibatch; None: all
+    # "braking": add the terminal braking-feasibility term (physafe.safety.braking)
+    terminal: str = _f("none", choices=("none", "braking"))
+    brake_steps: int = _f(10, min=1)  # control steps of full braking after step H
+
+
+@dataclass(frozen=True)
+class LagrangianConfig(_Section):
+    """PPO-Lagrangian (physafe.ppo.lagrangian): a cost critic and a multiplier lambda."""
+
+    _prefix: ClassVar[str] = "lagrangian."
+
+    enabled: bool = _f(False)  # train on (A_r - lambda A_c) / (1 + lambda)
+    cost_limit: float = _f(5.0, min=0)  # d: allowed cost (steps beyond the limit) per episode
+    ki: float = _f(0.05, min=0)  # integral gain = learning rate of lambda, per unit cost
+    kp: float = _f(0.0, min=0)  # proportional gain (PID-Lagrangian; 0: classic)
+    kd: float = _f(0.0, min=0)  # derivative gain (PID-Lagrangian; 0: classic)
+    init: float = _f(0.0, min=0)  # lambda before the first update
 
 
 @dataclass(frozen=True)
@@ -158,6 +176,7 @@ class TrainConfig(_Section):
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty
+    lagrangian: LagrangianConfig = _f(factory=LagrangianConfig)  # PPO-Lagrangian baseline
 
     def _check(self) -> None:
         ppo = self.ppo
@@ -552,7 +571,8 @@ def builtin_config_path(name: str) -> Path:
     return path
 
 
-__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "TrainConfig",
+__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "LagrangianConfig",
+           "TrainConfig",
            "config_from_dict", "config_to_dict", "apply_overrides", "load_config",
            "save_config", "config_to_yaml", "read_config_file", "yaml_load",
            "to_task_kwargs", "CONFIG_DIR", "builtin_config_path", "builtin_config_names"]

@@ -38,19 +38,21 @@ from physafe.experiments.io import (
 )
 from physafe.ppo import (
     ActorCritic,
+    LagrangeMultiplier,
     NonFiniteLossError,
     PPOHyperparameters,
     RolloutBuffer,
     ppo_update,
 )
 from physafe.ppo.vec import GymVectorAdapter
-from physafe.safety import SafetyLookahead
+from physafe.safety import BrakingLookahead, SafetyLookahead
 
 PROGRESS_COLUMNS = (
     "update", "global_step", "episode_return_mean", "episode_cost_mean", "cost_rate",
     "policy_gradient_loss", "value_loss", "entropy", "safety_loss",
     "predicted_violation_rate", "approx_kl", "clip_fraction", "explained_variance",
     "learning_rate", "rollout_seconds", "update_seconds", "sps",
+    "lagrange_multiplier", "cost_value_loss",
 )
 EPISODE_WINDOW = 100  # episode statistics are means over the last this-many episodes
 
@@ -62,7 +64,7 @@ class TrainingDiverged(RuntimeError):
 def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorCritic:
     p = cfg.ppo
     return ActorCritic(obs_dim, act_dim, p.hidden_sizes, p.activation, p.init_log_std,
-                       p.normalize_obs)
+                       p.normalize_obs, cost_critic=cfg.lagrangian.enabled)
 
 
 def build_env(cfg: TrainConfig):
@@ -79,9 +81,20 @@ def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
         return None
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
+    kwargs = {"seed": cfg.seed + 7919, "compile": cfg.compile, "batch_size": s.batch_size}
+    if s.terminal == "braking":
+        return BrakingLookahead(env.task, s.lam, s.horizon, theta_max, s.substeps,
+                                s.action_mode, brake_steps=s.brake_steps, **kwargs)
     return SafetyLookahead(env.task, s.lam, s.horizon, theta_max, s.substeps,
-                           s.action_mode, seed=cfg.seed + 7919, compile=cfg.compile,
-                           batch_size=s.batch_size)
+                           s.action_mode, **kwargs)
+
+
+def build_multiplier(cfg: TrainConfig) -> LagrangeMultiplier | None:
+    """The Lagrange multiplier of PPO-Lagrangian (None unless ``lagrangian.enabled``)."""
+    lg = cfg.lagrangian
+    if not lg.enabled:
+        return None
+    return LagrangeMultiplier(lg.cost_limit, lg.ki, lg.kp, lg.kd, lg.init)
 
 
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
@@ -124,19 +137,27 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
         if window_length is not None:
             buffer.extras["physical_state"][t] = env.physical_state
             buffer.extras["reference_window"][t] = env.reference_windows(window_length)
+        with_costs = buffer.cost_values is not None  # PPO-Lagrangian
         with torch.no_grad():
             dist = policy.distribution(obs)
             action = dist.sample()
             buffer.logprobs[t] = dist.log_prob(action).sum(-1)
             buffer.values[t] = policy.value(obs)
+            if with_costs:
+                buffer.cost_values[t] = policy.cost_value(obs)
         buffer.actions[t] = action
         obs, reward, terminated, truncated, info = env.step(action)
         done = terminated | truncated
         bootstrap = truncated & ~terminated
+        if with_costs:
+            buffer.cost_bootstrap[t] = 0.0
         if bool(bootstrap.any()):
             # a time limit is not a terminal state: bootstrap from the final obs
             with torch.no_grad():
                 final_value = policy.value(info["final_obs"])
+                if with_costs:
+                    buffer.cost_bootstrap[t] = (gamma * policy.cost_value(info["final_obs"])
+                                                * bootstrap.to(reward.dtype))
             reward = reward + gamma * final_value * bootstrap.to(reward.dtype)
         buffer.rewards[t] = reward
         buffer.costs[t] = info["cost"]
@@ -188,6 +209,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                           else env.act_dim)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
     safety = build_safety(cfg, env)
+    multiplier = build_multiplier(cfg)
     hp = _hyperparameters(cfg)
     shuffle = torch.Generator().manual_seed(cfg.seed + 104729)
     p = cfg.ppo
@@ -195,7 +217,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     extras = {} if safety is None else {"physical_state": (4,),
                                         "reference_window": (safety.window_length,)}
     buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, policy.log_std.numel(),
-                           extras)
+                           extras, cost_critic=multiplier is not None)
 
     ckpt_path, progress_path = out / "checkpoint.pt", out / "progress.csv"
     update, global_step = 0, 0
@@ -211,6 +233,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         shuffle.set_state(ck["shuffle_rng"])
         if safety is not None:
             safety.generator.set_state(ck["safety_rng"])
+        if multiplier is not None:
+            multiplier.load_state_dict(ck["multiplier"])
         if isinstance(env, BatchedAero2Env):
             env.load_state_dict(ck["env"])
             obs, start = ck["obs"], ck["start"]
@@ -229,6 +253,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             "env": env.state_dict() if isinstance(env, BatchedAero2Env) else None,
             "obs": obs, "start": start, "update": update, "global_step": global_step,
             "returns": list(returns), "costs": list(costs),
+            "multiplier": None if multiplier is None else multiplier.state_dict(),
         }, ckpt_path)
 
     writer = SummaryWriter(str(out / "tb"), purge_step=global_step if update else None)
@@ -242,19 +267,31 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             for group in optimizer.param_groups:
                 group["lr"] = lr
             t0 = time.perf_counter()
+            ended_costs: list[float] = []  # costs of the episodes that end in this rollout
             obs, start = collect_rollout(
                 env, policy, buffer, obs, start, p.gamma,
-                None if safety is None else safety.window_length, returns, costs)
+                None if safety is None else safety.window_length, returns, ended_costs)
+            costs.extend(ended_costs)
             with torch.no_grad():
                 last_value = policy.value(obs)
             advantages, value_targets = buffer.compute_advantages(
                 last_value, start, p.gamma, p.gae_lambda)
+            cost_fields = ()
+            if multiplier is not None:
+                if ended_costs:  # the dual step needs measured episodes
+                    multiplier.update(float(np.mean(ended_costs)))
+                with torch.no_grad():
+                    last_cost_value = policy.cost_value(obs)
+                cost_fields = buffer.compute_cost_advantages(last_cost_value, start, p.gamma,
+                                                             p.gae_lambda)
             t1 = time.perf_counter()
             if safety is not None:
                 safety.new_update()
             try:
-                stats = ppo_update(policy, optimizer, buffer.flatten(advantages, value_targets),
-                                   hp, shuffle, safety)
+                stats = ppo_update(policy, optimizer,
+                                   buffer.flatten(advantages, value_targets, *cost_fields),
+                                   hp, shuffle, safety,
+                                   None if multiplier is None else multiplier.value)
             except NonFiniteLossError as err:
                 raise TrainingDiverged(f"update {update + 1}: {err}") from err
             bad = [name for name, value in policy.state_dict().items()
@@ -277,6 +314,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                                                       float("nan")),
                 "learning_rate": lr, "rollout_seconds": t1 - t0, "update_seconds": t2 - t1,
                 "sps": batch_size / (t2 - t0),
+                "lagrange_multiplier": float("nan") if multiplier is None
+                else multiplier.value,
+                "cost_value_loss": stats.get("cost_value_loss", float("nan")),
             }
             for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
                         "clip_fraction", "explained_variance"):

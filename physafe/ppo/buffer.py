@@ -10,11 +10,13 @@ class RolloutBuffer:
 
     Besides the usual PPO fields it keeps any ``extras`` (for example the privileged
     physical state and the reference window ahead of each sample, for the safety loss).
+    With ``cost_critic`` it also keeps the cost values V_c and the truncation bootstrap of
+    the cost (PPO-Lagrangian); ``costs`` itself always holds the raw per-step costs.
     """
 
     def __init__(self, num_steps: int, num_envs: int, obs_dim: int, act_dim: int,
                  extras: dict[str, tuple[int, ...]] | None = None,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, cost_critic: bool = False):
         t, n = num_steps, num_envs
         self.num_steps, self.num_envs = t, n
         self.obs = torch.zeros(t, n, obs_dim, dtype=dtype)
@@ -24,6 +26,9 @@ class RolloutBuffer:
         self.starts = torch.zeros(t, n, dtype=dtype)  # 1 where obs[t] begins an episode
         self.values = torch.zeros(t, n, dtype=dtype)
         self.costs = torch.zeros(t, n, dtype=dtype)
+        # PPO-Lagrangian only: V_c(obs[t]) and gamma * V_c(final obs) at truncations
+        self.cost_values = torch.zeros(t, n, dtype=dtype) if cost_critic else None
+        self.cost_bootstrap = torch.zeros(t, n, dtype=dtype) if cost_critic else None
         self.extras = {k: torch.zeros(t, n, *shape, dtype=dtype)
                        for k, shape in (extras or {}).items()}
 
@@ -34,20 +39,34 @@ class RolloutBuffer:
         Truncated episodes are bootstrapped by the caller, who adds gamma * V(final_obs)
         to the last reward of the episode; an episode boundary cuts the recursion.
         """
-        adv = torch.zeros_like(self.rewards)
+        return self._gae(self.rewards, self.values, last_value, last_start, gamma, gae_lambda)
+
+    def compute_cost_advantages(self, last_cost_value: torch.Tensor, last_start: torch.Tensor,
+                                gamma: float, gae_lambda: float
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same GAE on the costs (plus their truncation bootstrap) and V_c; (T, N) each."""
+        if self.cost_values is None:
+            raise RuntimeError("this RolloutBuffer keeps no cost values (cost_critic=False)")
+        return self._gae(self.costs + self.cost_bootstrap, self.cost_values, last_cost_value,
+                         last_start, gamma, gae_lambda)
+
+    def _gae(self, rewards, values, last_value, last_start, gamma, gae_lambda):
+        adv = torch.zeros_like(rewards)
         last = torch.zeros_like(last_value)
         for t in reversed(range(self.num_steps)):
             if t == self.num_steps - 1:
                 next_nonterminal, next_value = 1.0 - last_start, last_value
             else:
-                next_nonterminal, next_value = 1.0 - self.starts[t + 1], self.values[t + 1]
-            delta = self.rewards[t] + gamma * next_value * next_nonterminal - self.values[t]
+                next_nonterminal, next_value = 1.0 - self.starts[t + 1], values[t + 1]
+            delta = rewards[t] + gamma * next_value * next_nonterminal - values[t]
             last = delta + gamma * gae_lambda * next_nonterminal * last
             adv[t] = last
-        return adv, adv + self.values
+        return adv, adv + values
 
-    def flatten(self, advantages: torch.Tensor, returns: torch.Tensor) -> dict:
-        """The rollout as a dict of (T * N, ...) tensors."""
+    def flatten(self, advantages: torch.Tensor, returns: torch.Tensor,
+                cost_advantages: torch.Tensor | None = None,
+                cost_returns: torch.Tensor | None = None) -> dict:
+        """The rollout as a dict of (T * N, ...) tensors (with the cost fields if given)."""
         def flat(x):
             return x.reshape(self.num_steps * self.num_envs, *x.shape[2:])
 
@@ -55,4 +74,8 @@ class RolloutBuffer:
                  "logprobs": flat(self.logprobs), "values": flat(self.values),
                  "advantages": flat(advantages), "returns": flat(returns)}
         batch.update({k: flat(v) for k, v in self.extras.items()})
+        if cost_advantages is not None:
+            batch.update({"cost_values": flat(self.cost_values),
+                          "cost_advantages": flat(cost_advantages),
+                          "cost_returns": flat(cost_returns)})
         return batch

@@ -57,11 +57,13 @@ class ActorCritic(nn.Module):
     """pi(a | o) = N(mu(o), diag(exp(log_std))^2) and V(o).
 
     obs: (B, obs_dim) raw observations (normalised inside when ``normalize_obs``).
+    With ``cost_critic`` it also has V_c(o), the expected discounted cost (PPO-Lagrangian);
+    without it (the default) the module and its state dict are those of plain PPO.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_sizes=(64, 64),
                  activation: str = "tanh", init_log_std: float = -0.5,
-                 normalize_obs: bool = False):
+                 normalize_obs: bool = False, cost_critic: bool = False):
         super().__init__()
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation = {activation!r}: allowed {sorted(ACTIVATIONS)}")
@@ -70,6 +72,7 @@ class ActorCritic(nn.Module):
         self.actor = _mlp([obs_dim, *sizes, act_dim], activation, 0.01)
         self.critic = _mlp([obs_dim, *sizes, 1], activation, 1.0)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+        self.cost_critic = _mlp([obs_dim, *sizes, 1], activation, 1.0) if cost_critic else None
 
     def actor_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean (B, act_dim) and std (act_dim,) of the action distribution."""
@@ -84,6 +87,12 @@ class ActorCritic(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """(B,) state values."""
         return self.critic(self.obs_norm(obs)).squeeze(-1)
+
+    def cost_value(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B,) expected discounted cost V_c(o); only with ``cost_critic``."""
+        if self.cost_critic is None:
+            raise RuntimeError("this ActorCritic has no cost critic (cost_critic=False)")
+        return self.cost_critic(self.obs_norm(obs)).squeeze(-1)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:

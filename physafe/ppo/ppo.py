@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from physafe.ppo.lagrangian import combined_advantage
 from physafe.ppo.policy import ActorCritic
 
 # aux_actor_loss(policy, minibatch) -> (loss added to the actor loss, stats to log)
@@ -42,11 +43,16 @@ def explained_variance(y_pred: torch.Tensor, y_true: torch.Tensor) -> float:
 
 def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dict,
                hp: PPOHyperparameters, generator: torch.Generator,
-               aux_actor_loss: AuxActorLoss | None = None) -> dict[str, float]:
+               aux_actor_loss: AuxActorLoss | None = None,
+               cost_multiplier: float | None = None) -> dict[str, float]:
     """Several epochs of minibatch updates on one rollout; returns mean statistics.
 
     batch: dict of (B, ...) tensors with obs, actions, logprobs, values, advantages,
     returns (plus whatever the auxiliary loss reads). ``generator`` shuffles minibatches.
+    ``cost_multiplier`` (PPO-Lagrangian, lambda >= 0): the surrogate uses
+    :func:`~physafe.ppo.lagrangian.combined_advantage` of ``advantages`` and
+    ``cost_advantages``, and ``vf_coef * cost_value_loss`` (V_c against ``cost_returns``)
+    joins the loss; None (default) is plain PPO.
     Raises :class:`NonFiniteLossError` before any step that would apply a NaN/inf.
     """
     size = batch["obs"].shape[0]
@@ -68,7 +74,10 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
                 approx_kl = ((ratio - 1) - log_ratio).mean()
                 clip_frac = ((ratio - 1.0).abs() > hp.clip_coef).float().mean()
             adv = mb["advantages"]
-            if hp.norm_adv and adv.numel() > 1:
+            if cost_multiplier is not None:
+                adv = combined_advantage(adv, mb["cost_advantages"], cost_multiplier,
+                                         hp.norm_adv)
+            elif hp.norm_adv and adv.numel() > 1:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             pg_loss = torch.max(-adv * ratio,
                                 -adv * ratio.clamp(1 - hp.clip_coef, 1 + hp.clip_coef)).mean()
@@ -84,6 +93,10 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
             stats = {"policy_gradient_loss": pg_loss.item(), "value_loss": v_loss.item(),
                      "entropy": entropy.item(), "approx_kl": approx_kl.item(),
                      "clip_fraction": clip_frac.item()}
+            if cost_multiplier is not None:
+                c_loss = 0.5 * (policy.cost_value(mb["obs"]) - mb["cost_returns"]).square().mean()
+                loss = loss + hp.vf_coef * c_loss
+                stats["cost_value_loss"] = c_loss.item()
             if aux_actor_loss is not None:
                 aux, aux_stats = aux_actor_loss(policy, mb)
                 loss = loss + aux

@@ -27,7 +27,7 @@ import torch
 
 from physafe.dynamics import Aero2Params
 from physafe.dynamics.model import torch_integrator
-from physafe.envs.task import Aero2Task, observe
+from physafe.envs.task import Aero2Task, exceedance_penalty, observe
 
 
 class _ClipStraightThrough(torch.autograd.Function):
@@ -119,7 +119,7 @@ class SafetyLookahead:
 
     def penalty(self, theta: torch.Tensor) -> torch.Tensor:
         """Per-state ReLU(|theta| / theta_max - 1); theta (B, H) rad -> (B, H)."""
-        return torch.relu(theta.abs() / self.theta_max - 1.0)
+        return exceedance_penalty(theta, self.theta_max)
 
     def new_update(self) -> None:
         """Mark the start of a PPO update (with lam == 0, the next minibatch is measured)."""
