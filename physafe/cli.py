@@ -1,4 +1,4 @@
-"""physafe command line: train, evaluate, reproduce, demo. Thin: parses and delegates."""
+"""physafe command line: train, evaluate, reproduce, sweep, demo. Thin: parses and delegates."""
 
 from __future__ import annotations
 
@@ -50,12 +50,40 @@ def _reproduce(args: argparse.Namespace) -> int:
     summary = reproduce(args.out, configs=args.configs or PAPER_CONFIGS, seeds=args.seeds,
                         quick=args.quick, overrides=args.set or [], workers=args.workers,
                         controllers=tuple(c for c in args.controllers if c != "none"),
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, address=args.address,
+                        eval_every=args.eval_every)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     for claim in summary["claims"]:
         print(f"  [{'holds' if claim['holds'] else 'DOES NOT HOLD'}] {claim['claim']}")
     return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from physafe.experiments.pareto import front_members
+    from physafe.experiments.sweep import sweep
+
+    summary = sweep(args.out, configs=args.config, grid=args.grid or [], seeds=args.seeds,
+                    overrides=args.set or [], eval_episodes=args.episodes,
+                    eval_every=args.eval_every,
+                    controllers=tuple(c for c in args.controllers if c != "none"),
+                    address=args.address, workers=args.workers,
+                    progress=not args.no_progress)
+    print(f"wrote {args.out}/report.md, summary.csv, table.md, "
+          f"{', '.join(summary['figures'])}")
+    print(f"  Pareto front (safe RMSE vs violation rate): "
+          f"{', '.join(front_members(summary['rows'])) or 'none'}")
+    return 0
+
+
+def _add_runner_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT "
+                                     "(default: start a local Ray on this machine)")
+    p.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all; 1: run "
+                                               "in this process, without Ray)")
+    p.add_argument("--eval-every", type=int, metavar="UPDATES",
+                   help="evaluate the profile every this many updates during training "
+                        "(safety over training, time to a safe policy)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train one run (resumes if DIR holds a checkpoint)")
     tr.add_argument("--config", help="YAML file, or a built-in name: naive, balanced, "
-                                     "overpenalised, balanced_h6, fast")
+                                     "overpenalised, balanced_h6, fast, ppo_lagrangian, "
+                                     "reward_shaping, balanced_braking")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config key (repeatable), e.g. --set safety.lam=150")
     tr.add_argument("--env", help="train on a Gymnasium id instead of the Aero 2")
@@ -93,12 +122,31 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--quick", action="store_true", help="a minutes-long first look")
     rep.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override a config key in every run (repeatable)")
-    rep.add_argument("--workers", type=int, help="processes (default: one per core)")
     rep.add_argument("--controllers", nargs="*", default=["mpc", "lqi"],
                      help="reference controllers evaluated beside the policies (default: mpc "
                           "lqi; `--controllers none` or an empty list skips them)")
     rep.add_argument("--no-progress", action="store_true")
+    _add_runner_options(rep)
     rep.set_defaults(func=_reproduce)
+
+    sw = sub.add_parser("sweep", help="configs x a grid of config values x seeds on Ray; "
+                                      "summary, Pareto figure, report (resumes)")
+    sw.add_argument("--config", action="append", required=True,
+                    help="built-in name or YAML file (repeatable: several configs at once)")
+    sw.add_argument("--grid", action="append", metavar="KEY=V1,V2,...",
+                    help="values of one config key (repeatable; the grid is their product), "
+                         "e.g. --grid safety.lam=0,10,150 --grid safety.horizon=3,6")
+    sw.add_argument("--seeds", type=int, default=1, help="seeds per setting (default 1)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config key in every run (repeatable)")
+    sw.add_argument("--episodes", type=int, default=10,
+                    help="random-step evaluation episodes per run (default 10)")
+    sw.add_argument("--controllers", nargs="*", default=["mpc", "lqi"],
+                    help="reference controllers (default: mpc lqi; `none` skips them)")
+    sw.add_argument("--out", required=True, help="output directory")
+    sw.add_argument("--no-progress", action="store_true")
+    _add_runner_options(sw)
+    sw.set_defaults(func=_sweep)
     return parser
 
 

@@ -12,14 +12,16 @@ import numpy as np
 
 from physafe.experiments.config import config_to_yaml, load_config
 from physafe.experiments.io import atomic_write_text, read_csv_rows
+from physafe.experiments.pareto import front_members, plot_pareto, plot_safety_curves
+from physafe.experiments.plotting import STYLES, save_figure
+from physafe.experiments.summary import (
+    SAFE_RMSE_FACTOR,
+    SAFE_VIOLATION_RATE,
+    collect_results,
+    summarise,
+    summarise_training,
+)
 
-STYLES = [  # black-and-white readable: line style + marker + grey level per configuration
-    {"ls": "-", "marker": "o", "color": "0.0"},
-    {"ls": "--", "marker": "s", "color": "0.35"},
-    {"ls": ":", "marker": "^", "color": "0.4"},
-    {"ls": "-.", "marker": "D", "color": "0.2"},
-    {"ls": (0, (5, 1, 1, 1, 1, 1)), "marker": "v", "color": "0.45"},
-]
 TABLE_METRICS = (
     ("rmse_deg", "RMSE [deg]", 2), ("rmse_safe_deg", "RMSE safe [deg]", 2),
     ("rmse_inband_deg", "RMSE in-band [deg]", 2), ("violation_rate", "violation rate", 3),
@@ -30,7 +32,8 @@ TABLE_METRICS = (
 CURVES = (("episode_return_mean", "episode return"), ("cost_rate", "cost rate"),
           ("value_loss", "value loss"), ("policy_gradient_loss", "policy loss"),
           ("safety_loss", "safety loss"), ("predicted_violation_rate", "pred. violation rate"))
-FIGURES = ("profile", "training_curves", "tradeoff")
+FIGURES = ("profile", "training_curves", "tradeoff", "pareto")  # safety_curves: if evaluated
+PROFILE_PANELS = 12  # the profile figure draws at most this many configurations
 
 
 def _label(result_or_row: dict) -> str:
@@ -66,15 +69,7 @@ def markdown_table(rows: list[dict], reference: str) -> str:
     return "\n".join(lines)
 
 
-def _save(fig, out: Path, stem: str) -> list[str]:
-    paths = []
-    for ext in ("png", "pdf"):
-        path = out / f"{stem}.{ext}"
-        tmp = out / f".{stem}.tmp.{ext}"
-        fig.savefig(tmp, dpi=200 if ext == "png" else None, bbox_inches="tight")
-        tmp.replace(path)
-        paths.append(path.name)
-    return paths
+_save = save_figure
 
 
 def plot_profile(out: Path, results: list[dict], theta_max_deg: float) -> list[str]:
@@ -120,7 +115,7 @@ def plot_profile(out: Path, results: list[dict], theta_max_deg: float) -> list[s
     return paths
 
 
-def plot_training_curves(out: Path, jobs: list[dict], results: list[dict]) -> list[str]:
+def plot_training_curves(out: Path, results: list[dict]) -> list[str]:
     """Mean +/- std over seeds of the logged training scalars against environment steps."""
     import matplotlib.pyplot as plt
 
@@ -129,8 +124,8 @@ def plot_training_curves(out: Path, jobs: list[dict], results: list[dict]) -> li
     labels = {r["config"]: _label(r) for r in results}
     fig, axes = plt.subplots(2, 3, figsize=(10, 5.2), constrained_layout=True)
     for i, config in enumerate(configs):
-        logs = [read_csv_rows(Path(j["run_dir"]) / "progress.csv") for j in jobs
-                if j["config"] == config]
+        logs = [read_csv_rows(Path(r["run_dir"]) / "progress.csv") for r in results
+                if r["config"] == config]
         length = min(len(rows) for rows in logs)
         steps = np.array([float(row["global_step"]) for row in logs[0][:length]])
         style = STYLES[i % len(STYLES)]
@@ -240,63 +235,118 @@ def _versions() -> str:
             f"{matplotlib.__version__}; {platform.platform()}")
 
 
-def write_outputs(out: Path, results: list[dict], meta: dict, jobs: list[dict]) -> dict:
-    """summary.csv, table.md, the three figures (PNG+PDF) and report.md."""
+def training_table(rows: list[dict]) -> str:
+    """Markdown: summed training cost, time and steps to a safe policy, safety at the end."""
+    head = ["configuration", "n", "violating steps in training", "evaluated", "reached safe",
+            "median time to safe [s]", "median steps to safe", "safe at the end"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cost = f"{r['train_cost_mean']:.0f}" + (f" ± {r['train_cost_std']:.0f}"
+                                                if r["n_seeds"] > 1 else "")
+        t = "n/a" if not np.isfinite(r["time_to_safe_s_median"]) else \
+            f"{r['time_to_safe_s_median']:.0f}"
+        steps = "n/a" if not np.isfinite(r["steps_to_safe_median"]) else \
+            f"{r['steps_to_safe_median']:.0f}"
+        evaluated = r["n_evaluated"]
+        lines.append("| " + " | ".join([
+            r["config"], str(r["n_seeds"]), cost, str(evaluated),
+            f"{r['n_reached_safe']}/{evaluated}" if evaluated else "n/a", t, steps,
+            f"{r['n_safe_at_end']}/{evaluated}" if evaluated else "n/a"]) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, meta: dict) -> dict:
+    """summary.csv, training.csv, table.md, the figures (PNG+PDF) and report.md, of every
+    finished run in ``out`` (whichever call trained it)."""
     import matplotlib
 
     matplotlib.use("Agg")
-    from physafe.experiments.reproduce import summarise
-
+    out = Path(out)
+    results = collect_results(out)
+    if not results:
+        raise ValueError(f"{out}: no finished run (runs/*/seed_*/result.json) to report on")
     rows = summarise(results)
     write_summary_csv(out / "summary.csv", rows)
+    trained = [r for r in results if not r.get("reference_controller")]
+    training_rows = summarise_training(results) if trained else []
+    if training_rows:
+        write_summary_csv(out / "training.csv", training_rows)
     tables = {ref: markdown_table(rows, ref) for ref in ("profile", "steps")}
     atomic_write_text(out / "table.md", "## Evaluation profile\n\n" + tables["profile"]
                       + "\n\n## Random steps\n\n" + tables["steps"] + "\n")
-    first = {}
-    for job in jobs:
-        if "controller" not in job:
-            first.setdefault(job["config"], job)
-    cfg0 = load_config(Path(next(iter(first.values()))["run_dir"]) / "config.yaml")
-    theta_max = cfg0.task.theta_max_deg
-    figures = plot_profile(out, results, theta_max) + plot_training_curves(out, jobs, results)
+    first: dict[str, dict] = {}
+    for r in trained:
+        first.setdefault(r["config"], r)
+    grid_configs = {r["config"] for r in trained if r.get("grid")}
+    figures: list[str] = []
+    if trained:
+        cfg0 = load_config(Path(next(iter(first.values()))["run_dir"]) / "config.yaml")
+        drawn = sorted(first, key=lambda c: c in grid_configs)[:PROFILE_PANELS]
+        figures += plot_profile(out, [r for r in trained if r["config"] in drawn],
+                                cfg0.task.theta_max_deg)
+        figures += plot_training_curves(out, trained)
     figures += plot_tradeoff(out, results)
+    figures += plot_pareto(out, rows, grid_configs)
+    limit = training_rows[0]["safe_rmse_limit_deg"] if training_rows else float("nan")
+    figures += plot_safety_curves(out, results, limit, SAFE_VIOLATION_RATE)
     claims = evaluate_claims(rows)
     train_total = sum(r["train_seconds"] for r in results)
-    controllers = ", ".join(meta.get("controllers", [])) or "none"
+    controllers = [r["config"] for r in results if r.get("reference_controller")]
+    seeds = {c: sum(r["config"] == c for r in trained) for c in first}
     lines = [
         "# Reproduction: physics-informed safety penalty for PPO on the Aero 2", "",
-        "Generated by `physafe reproduce`; every number below is computed from the runs in "
-        "`runs/`.", "",
+        "Generated by `physafe reproduce` / `physafe sweep`; every number below is computed "
+        "from the finished runs in `runs/` and `controllers/` (all of them, whichever call "
+        "trained them).", "",
         "## Setup", "",
-        f"- Configurations: {', '.join(meta['configs'])}; seeds 0..{meta['seeds'] - 1} "
-        f"({meta['seeds']} per configuration){'; QUICK mode' if meta['quick'] else ''}.",
-        f"- Overrides: {meta['overrides'] or 'none'}.",
-        f"- Reference controllers evaluated on the same episodes: {controllers} "
+        "- Configurations (seeds): " + (", ".join(f"{c} ({n})" for c, n in seeds.items())
+                                        or "none") + ".",
+        f"- Last call: configurations {', '.join(meta.get('configs', [])) or 'none'}; grid "
+        f"{meta.get('grid') or 'none'}; overrides {meta.get('overrides') or 'none'}"
+        f"{'; QUICK mode' if meta.get('quick') else ''}.",
+        f"- Reference controllers evaluated on the same episodes: "
+        f"{', '.join(controllers) or 'none'} "
         "(constrained nonlinear MPC with a perfect model; LQI, unaware of the limit).",
         f"- Evaluation: deterministic (mean action); the fixed profile (1 episode) and "
-        f"{meta['eval_episodes']} random-step episodes from seed 1000000 (training seeds "
-        "are < 1000).",
-        f"- Wall-clock of this call: {meta['wall_seconds_this_call']:.0f} s with "
-        f"{meta['workers']} worker process(es); training time summed over runs: "
+        f"{meta.get('eval_episodes', 'the')} random-step episodes from seed 1000000 "
+        "(training seeds are < 1000).",
+        f"- Wall-clock of the last call: {meta.get('wall_seconds_this_call', float('nan')):.0f}"
+        f" s on {meta.get('address') or 'a local Ray'} "
+        f"({meta.get('workers') or 'all'} worker CPU(s)); training time summed over runs: "
         f"{train_total:.0f} s.",
         f"- Software: {_versions()}.", "",
         "Resolved configuration of each configuration's first seed (every hyperparameter; "
         "the plant parameters are `physafe.dynamics.Aero2Params` with the task's "
         "`params` overrides):", "",
     ]
-    for config, job in first.items():
-        text = config_to_yaml(load_config(Path(job["run_dir"]) / "config.yaml"))
+    for config, r in first.items():
+        text = config_to_yaml(load_config(Path(r["run_dir"]) / "config.yaml"))
         lines += [f"<details><summary>{config}</summary>", "", "```yaml", text.rstrip(),
                   "```", "</details>", ""]
+    front = {key: front_members(rows, key) for key in ("violation_rate",
+                                                       "violation_integral_deg_s")}
     lines += ["## Results (mean ± std over seeds)", "", "### Evaluation profile", "",
               tables["profile"], "", "### Random steps", "", tables["steps"], "",
               "RMSE: against the raw target; RMSE safe: against clip(target, ±theta_max); "
               "RMSE in-band: only where |target| <= theta_max; violation rate: fraction of "
               "steps with |theta| > theta_max; failure rate: episodes with any violation; "
               "pred. violation: fraction of lookahead states beyond the limit.", "",
-              "## Figures", "", "![profile](profile.png)", "",
-              "![training curves](training_curves.png)", "", "![trade-off](tradeoff.png)",
-              "", "## The paper's claims against the measurements", ""]
+              "### Pareto front (profile; safe-target RMSE against violations)", "",
+              f"- Against the violation rate: {', '.join(front['violation_rate']) or 'none'}.",
+              "- Against the violation integral: "
+              f"{', '.join(front['violation_integral_deg_s']) or 'none'}.", ""]
+    if training_rows:
+        lines += ["### During training", "", training_table(training_rows), "",
+                  "Violating steps in training: the summed cost over the whole run (steps "
+                  "beyond the limit, all environments). Safe: profile violation rate <= "
+                  f"{SAFE_VIOLATION_RATE} and safe-target RMSE <= {SAFE_RMSE_FACTOR} x the "
+                  f"MPC's ({limit:.2f} deg), on evaluations during training (runs with "
+                  "`eval_every`); time: training wall-clock (rollouts and updates, evaluation "
+                  "excluded) until the first safe evaluation.", ""]
+    lines += ["## Figures", ""]
+    lines += [f"![{stem}]({stem}.png)\n" for stem in dict.fromkeys(
+        f.rsplit(".", 1)[0] for f in figures)]
+    lines += ["## The paper's claims against the measurements", ""]
     claims_by_reference = {ref: evaluate_claims(rows, ref) for ref in ("profile", "steps")}
     if claims:
         for ref, title in (("profile", "Evaluation profile"), ("steps", "Random steps")):
@@ -310,5 +360,5 @@ def write_outputs(out: Path, results: list[dict], meta: dict, jobs: list[dict]) 
     else:
         lines.append("- (the claims need the naive, balanced and overpenalised configurations)")
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    return {"rows": rows, "claims": claims, "claims_steps": claims_by_reference["steps"],
-            "figures": figures}
+    return {"rows": rows, "training": training_rows, "claims": claims,
+            "claims_steps": claims_by_reference["steps"], "figures": figures}

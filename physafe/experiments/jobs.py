@@ -1,0 +1,137 @@
+"""The job functions the runner executes: train-and-evaluate one run, evaluate a controller.
+
+Each is a plain top-level function of a job dict (see :mod:`physafe.experiments.runner`),
+returns the result dict the runner writes to ``run_dir/result.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from physafe.experiments.config import builtin_config_path, load_config, to_task_kwargs
+from physafe.experiments.evaluation import EVAL_SEED_OFFSET, evaluate
+from physafe.experiments.io import append_csv_row, atomic_write_json
+from physafe.experiments.summary import EVAL_CURVE, EVAL_CURVE_COLUMNS, REFERENCES
+
+
+def resolve_config_path(name: str) -> Path:
+    """A built-in configuration name (``balanced``) or a YAML path."""
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml"):
+        if not path.exists():
+            raise FileNotFoundError(f"configuration file {path} does not exist")
+        return path
+    return builtin_config_path(name)
+
+
+def config_key(name: str) -> str:
+    """Directory-safe key of a configuration (file stem)."""
+    return Path(name).stem
+
+
+def profile_callback(cfg, run_dir: Path, every: int):
+    """A ``train`` callback that evaluates the policy on the profile every ``every`` updates
+    (and after the last one) and appends the metrics to ``run_dir/eval_curve.csv``."""
+    from physafe.experiments.policy import Policy
+
+    task_kwargs = to_task_kwargs(cfg.task)
+    path = run_dir / EVAL_CURVE
+
+    def callback(row: dict, policy) -> None:
+        update = int(row["update"])
+        if update % every and update != cfg.num_updates:
+            return
+        metrics, _ = evaluate(Policy(copy.deepcopy(policy)), task_kwargs, reference="profile")
+        curve = {"update": update, "global_step": int(row["global_step"])}
+        curve.update({k: metrics[k] for k in EVAL_CURVE_COLUMNS[2:]})
+        append_csv_row(path, curve)
+
+    return callback
+
+
+def run_one(job: dict) -> dict:
+    """Train (or resume) and evaluate one (configuration, seed); returns its result.
+
+    Job keys: ``run_dir``, ``config`` (label), ``config_path``, ``overrides`` (``--set``
+    items), ``seed``, ``eval_episodes`` and optionally ``eval_every`` (updates between
+    profile evaluations during training, for the safety-over-training curves) and ``grid``
+    (the swept values, recorded in the result). The result is also written atomically to
+    ``result.json``; its presence marks the run complete.
+    """
+    from physafe.experiments.evaluate_run import predicted_violation_rate
+    from physafe.experiments.policy import load_policy
+    from physafe.experiments.train import train
+
+    run_dir = Path(job["run_dir"])
+    result_path = run_dir / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    cfg = load_config(job["config_path"], [*job["overrides"], f"seed={job['seed']}"])
+    every = job.get("eval_every")
+    callback = profile_callback(cfg, run_dir, int(every)) if every else None
+    t0 = time.perf_counter()
+    train(cfg, run_dir, progress=False, callback=callback)
+    train_seconds = time.perf_counter() - t0
+    policy = load_policy(run_dir)
+    task_kwargs = to_task_kwargs(cfg.task)
+    result = {"config": job["config"], "name": cfg.name, "lam": cfg.safety.lam,
+              "seed": job["seed"], "train_seconds": train_seconds}
+    if job.get("grid"):
+        result["grid"] = dict(job["grid"])
+    result.update(_evaluate_all(policy, task_kwargs, job["eval_episodes"],
+                                lambda traj: predicted_violation_rate(policy, cfg, traj)))
+    atomic_write_json(result_path, result)
+    return result
+
+
+def _evaluate_all(controller, task_kwargs: dict, episodes: int, predicted) -> dict:
+    """Metrics on every evaluation reference, plus the profile trace for the figure.
+
+    ``predicted(traj)`` gives the lookahead's predicted violation rate along ``traj``.
+    """
+    out = {}
+    for reference in REFERENCES:
+        metrics, traj = evaluate(controller, task_kwargs, reference=reference,
+                                 episodes=episodes, seed=EVAL_SEED_OFFSET)
+        metrics["predicted_violation_rate"] = predicted(traj)
+        out[reference] = metrics
+        if reference == "profile":
+            out["profile_trace"] = {
+                "time": traj.time.tolist(),
+                "theta_deg": np.degrees(traj.theta[0]).round(4).tolist(),
+                "target_deg": np.degrees(traj.target[0]).round(4).tolist(),
+            }
+    return out
+
+
+def run_controller(job: dict) -> dict:
+    """Evaluate one reference controller (MPC, LQI) on the same episodes as the policies."""
+    from physafe.controllers import make_controller
+    from physafe.envs import make_task
+
+    result_path = Path(job["run_dir"]) / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    task_kwargs = job["task_kwargs"]
+    controller = make_controller(job["controller"], make_task(**task_kwargs))
+    result = {"config": job["controller"], "name": job["controller"].upper(),
+              "lam": float("nan"), "seed": 0, "train_seconds": 0.0, "reference_controller": True}
+    # no policy to look ahead with: the predicted violation rate is undefined
+    result.update(_evaluate_all(controller, task_kwargs, job["eval_episodes"],
+                                lambda traj: float("nan")))
+    atomic_write_json(result_path, result)
+    return result
+
+
+def run_job(job: dict) -> dict:
+    """The runner's function for reproductions and sweeps: a controller or a training run."""
+    return run_controller(job) if "controller" in job else run_one(job)
+
+
+__all__ = ["run_one", "run_controller", "run_job", "resolve_config_path", "config_key",
+           "profile_callback"]

@@ -1,0 +1,191 @@
+"""``physafe sweep``: configurations x a grid of config values x seeds, on the runner.
+
+``--grid safety.lam=0,10,30 --grid safety.horizon=3,6`` crosses every value of every key
+(3 x 2 settings) with every configuration and seed. A setting's runs live in
+``runs/<config>__<key>=<value>__.../seed_<k>/`` (the configuration's own name when the grid
+is empty, as in ``physafe reproduce``, which is this sweep over the paper's
+configurations). Every key and value is checked on every configuration before any run
+starts; the output directory's summary, report and figures (the Pareto front among them)
+describe every run in it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from pathlib import Path
+
+from physafe.experiments.config import (
+    ConfigError,
+    config_to_dict,
+    load_config,
+    to_task_kwargs,
+)
+from physafe.experiments.jobs import config_key, resolve_config_path, run_job
+from physafe.experiments.runner import is_finished, run_jobs
+
+REFERENCE_CONTROLLERS = ("mpc", "lqi")
+RESERVED_KEYS = ("seed", "name")  # seeds come from --seeds; the name labels the config
+
+
+def _split_values(text: str) -> list[str]:
+    """``0,10,[64, 64]`` -> ['0', '10', '[64, 64]'] (commas inside brackets kept)."""
+    values, depth, current = [], 0, ""
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        if ch == "," and depth == 0:
+            values.append(current.strip())
+            current = ""
+        else:
+            current += ch
+    values.append(current.strip())
+    return values
+
+
+def parse_grid(items) -> dict[str, list[str]]:
+    """``["safety.lam=0,10", ...]`` -> {"safety.lam": ["0", "10"], ...} (values as text).
+
+    Raises :class:`ConfigError` on a malformed item, an empty value, a repeated key or
+    value, or a reserved key (``seed``: use ``--seeds``).
+    """
+    grid: dict[str, list[str]] = {}
+    for item in items or ():
+        key, sep, text = str(item).partition("=")
+        key = key.strip()
+        if not sep or not key or not text.strip():
+            raise ConfigError(f"--grid {item!r}: expected KEY=V1,V2,... with a dotted config "
+                              "key, e.g. safety.lam=0,10,150")
+        if key in RESERVED_KEYS:
+            raise ConfigError(f"--grid {key}: not a grid key (seeds: --seeds; the name "
+                              "labels the configuration)")
+        if key in grid:
+            raise ConfigError(f"--grid {key}: given twice")
+        values = _split_values(text)
+        if any(not v for v in values) or len(set(values)) != len(values):
+            raise ConfigError(f"--grid {item!r}: values must be non-empty and distinct")
+        grid[key] = values
+    return grid
+
+
+def grid_settings(grid: dict[str, list[str]]) -> list[dict[str, str]]:
+    """Every combination of the grid's values ([{}] for an empty grid)."""
+    keys = list(grid)
+    return [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
+
+
+def setting_label(config: str, setting: dict[str, str]) -> str:
+    """Directory name of a setting: ``balanced__safety.lam=10__safety.horizon=3``."""
+    parts = [config] + [f"{k}={v}" for k, v in setting.items()]
+    label = "__".join(parts)
+    bad = sorted(set(label) & set('/\\:*?"<>| '))
+    if bad:
+        raise ConfigError(f"setting {label!r}: characters {bad} cannot be used in a "
+                          "directory name; give the value another way")
+    return label
+
+
+def _check_existing_run(run_dir: Path, cfg) -> None:
+    """Refuse to reuse (or resume) a run trained with another configuration.
+
+    Without this, a completed run (``result.json``) would be skipped whatever the
+    configuration asked for now, e.g. after a change of ``--set`` or ``--quick``.
+    """
+    path = run_dir / "config.yaml"
+    if path.exists() and config_to_dict(load_config(path)) != config_to_dict(cfg):
+        raise ConfigError(f"{run_dir} holds a run with a different configuration than the "
+                          "one asked for now; rerun with the same configurations and --set "
+                          "items, or choose another --out")
+
+
+def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int = 10,
+              grid: dict[str, list[str]] | None = None,
+              eval_every: int | None = None) -> list[dict]:
+    """One job per (configuration, grid setting, seed); every config is validated first.
+
+    Raises :class:`ConfigError` (naming the key) before anything is written if any
+    combination is invalid.
+    """
+    if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:
+        raise ValueError(f"seeds = {seeds!r}: must be an integer >= 1")
+    if eval_every is not None and (not isinstance(eval_every, int) or eval_every < 1):
+        raise ValueError(f"eval_every = {eval_every!r}: must be an integer >= 1 (updates)")
+    settings = grid_settings(grid or {})
+    jobs = []
+    for name in configs:
+        path = resolve_config_path(name)
+        for setting in settings:
+            items = [*overrides, *(f"{k}={v}" for k, v in setting.items())]
+            try:
+                load_config(path, items)
+            except ConfigError as err:
+                where = f" (grid setting {setting})" if setting else ""
+                raise ConfigError(f"{config_key(name)}{where}: {err}") from None
+            label = setting_label(config_key(name), setting)
+            for seed in range(seeds):
+                run_dir = out / "runs" / label / f"seed_{seed}"
+                _check_existing_run(run_dir, load_config(path, [*items, f"seed={seed}"]))
+                job = {"config": label, "config_path": str(path), "seed": seed,
+                       "overrides": items, "eval_episodes": eval_episodes,
+                       "run_dir": str(run_dir)}
+                if setting:
+                    job["grid"] = dict(setting)
+                if eval_every:
+                    job["eval_every"] = eval_every
+                jobs.append(job)
+    return jobs
+
+
+def controller_jobs(out: Path, controllers, task_kwargs: dict, eval_episodes: int) -> list:
+    unknown = sorted(set(controllers) - set(REFERENCE_CONTROLLERS))
+    if unknown:
+        raise ValueError(f"controllers {unknown}: allowed {REFERENCE_CONTROLLERS}")
+    return [{"controller": name, "task_kwargs": task_kwargs, "eval_episodes": eval_episodes,
+             "run_dir": str(out / "controllers" / name)} for name in controllers]
+
+
+def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
+          eval_episodes: int = 10, eval_every: int | None = None,
+          controllers=REFERENCE_CONTROLLERS, address: str | None = None,
+          workers: int | None = None, progress: bool = True, meta: dict | None = None) -> dict:
+    """Plan, run (skipping finished runs) and summarise into ``out``; returns the summary.
+
+    ``grid``: {key: [values as text]} or ``--grid`` items; ``controllers`` are evaluated on
+    the task of the first configuration; ``address``/``workers``: see
+    :func:`physafe.experiments.runner.run_jobs`. ``meta`` entries are added to meta.json.
+    """
+    from physafe.experiments.report import write_outputs
+
+    out = Path(out)
+    grid = parse_grid(grid) if not isinstance(grid, dict) else grid
+    overrides = list(overrides)
+    jobs = plan_jobs(out, configs, seeds, overrides, eval_episodes, grid, eval_every)
+    task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"],
+                                             jobs[0]["overrides"]).task)
+    jobs_all = jobs + controller_jobs(out, controllers, task_kwargs, eval_episodes)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = sum(not is_finished(j) for j in jobs_all)
+    t0 = time.perf_counter()
+    run_jobs(jobs_all, run_job, address=address, workers=workers, progress=progress,
+             desc=out.name)
+    wall = time.perf_counter() - t0
+    info = {"configs": list(dict.fromkeys(config_key(c) for c in configs)),
+            "controllers": list(controllers), "grid": grid, "seeds": seeds,
+            "overrides": overrides, "eval_episodes": eval_episodes, "eval_every": eval_every,
+            "address": address, "workers": workers, "wall_seconds_this_call": wall,
+            "runs_trained_this_call": todo, **(meta or {})}
+    previous = out / "meta.json"
+    if previous.exists() and not todo:  # nothing ran: keep the wall-clock of the real run
+        info["wall_seconds_this_call"] = json.loads(previous.read_text()).get(
+            "wall_seconds_this_call", wall)
+    from physafe.experiments.io import atomic_write_json
+
+    atomic_write_json(previous, info)
+    return write_outputs(out, info)
+
+
+__all__ = ["sweep", "plan_jobs", "parse_grid", "grid_settings", "setting_label",
+           "REFERENCE_CONTROLLERS"]
