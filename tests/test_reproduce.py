@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from physafe import cli
-from physafe.experiments import reproduce as rep
+from physafe.experiments import jobs as rep
 from physafe.experiments import train as train_mod
 from physafe.experiments.config import CONFIG_DIR, ConfigError
 from physafe.experiments.report import FIGURES, evaluate_claims
@@ -225,6 +225,11 @@ def test_quick_reproduction_end_to_end_then_resume(tmp_path, monkeypatch):
         reproduce(out, overrides=[*TINY, "safety.horizon=2"], configs=configs, **QUICK)
     assert run_files(out) == done
 
+    # --- a call for one configuration still reports every run of the directory
+    summary = reproduce(out, overrides=TINY, configs=["naive"], **QUICK)
+    check_outputs(out, summary, config_keys, 2)
+    assert "mild (2)" in (out / "report.md").read_text()
+
 
 # --------------------------------------------------------------------------- bad input
 
@@ -241,7 +246,8 @@ def test_unknown_config_name_lists_the_available_ones(tmp_path, monkeypatch):
     forbid_training(monkeypatch)
     with pytest.raises(ConfigError, match="no built-in config 'balanced2'") as err:
         reproduce(tmp_path, configs=["naive", "balanced2"], seeds=1, progress=False)
-    assert "available: balanced, balanced_h6, fast, naive, overpenalised" in str(err.value)
+    assert ("available: balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
+            "ppo_lagrangian, reward_shaping") in str(err.value)
     with pytest.raises(FileNotFoundError, match="missing.yaml"):
         reproduce(tmp_path, configs=[str(tmp_path / "missing.yaml")], seeds=1,
                   progress=False)
@@ -274,7 +280,8 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, monkeypatch, capsys):
     assert cli.main(["reproduce", "--configs", "nope", "--out", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "no built-in config 'nope'" in err
-    assert "balanced, balanced_h6, fast, naive, overpenalised" in err
+    assert ("balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
+            "ppo_lagrangian, reward_shaping") in err
 
 
 # --------------------------------------------------------------------------- claims
