@@ -114,6 +114,26 @@ def test_ppo_lagrangian_objective_by_hand():
     assert "cost_value_loss" not in stats
 
 
+def test_cost_critic_learns_the_cost_returns_only_with_a_multiplier():
+    hp = PPOHyperparameters(num_minibatches=1, update_epochs=20, norm_adv=False)
+    policy = ActorCritic(3, 1, (8,), cost_critic=True)
+    batch = _two_sample_batch(policy, [1.0, 1.0], cost_adv=[0.0, 0.0])
+
+    def cost_value_loss():
+        with torch.no_grad():
+            err = policy.cost_value(batch["obs"]) - batch["cost_returns"]
+        return 0.5 * float((err ** 2).mean())
+
+    before = cost_value_loss()
+    ppo_update(policy, torch.optim.Adam(policy.parameters(), lr=1e-2), batch, hp,
+               torch.Generator(), cost_multiplier=0.0)  # lambda = 0: still fits V_c
+    assert before > 1e-2 and cost_value_loss() < 0.1 * before
+    plain = [p.detach().clone() for p in policy.cost_critic.parameters()]
+    ppo_update(policy, torch.optim.Adam(policy.parameters(), lr=1e-2), batch, hp,
+               torch.Generator())  # plain PPO never touches the cost critic
+    assert all(torch.equal(a, b) for a, b in zip(plain, policy.cost_critic.parameters()))
+
+
 def test_plain_policy_carries_no_cost_critic():
     torch.manual_seed(0)
     plain = ActorCritic(4, 2)
@@ -221,7 +241,7 @@ def test_braking_trajectory_matches_solve_ivp():
         sign = np.sign(x[0])
         u = np.array([-sign, sign]) * TASK.params.v_max  # full braking, back towards 0
         times = TASK.dt * np.arange(1, 9)
-        sol = solve_ivp(lambda t, s: model_f(s, u), (0, times[-1]), x, t_eval=times,
+        sol = solve_ivp(lambda t, s, u=u: model_f(s, u), (0, times[-1]), x, t_eval=times,
                         rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(theta[i], sol.y[0], atol=2e-5)
     # T is the peak exceedance of that path
