@@ -132,7 +132,7 @@ def check_outputs(out: Path, summary: dict, configs: list[str], seeds: int) -> N
 
     # report.md: setup, software, results, the three claims with a verdict each
     report = (out / "report.md").read_text()
-    for text in ("## Setup", f"seeds 0..{seeds - 1}", "QUICK mode", "total_steps=8192",
+    for text in ("## Setup", f"{configs[0]} ({seeds})", "QUICK mode", "total_steps=8192",
                  "Software: Python", "torch ", "numpy ", "matplotlib ", "## Results",
                  "![profile](profile.png)", "random-step episodes from seed 1000000"):
         assert text in report, text
@@ -227,8 +227,11 @@ def test_quick_reproduction_end_to_end_then_resume(tmp_path, monkeypatch):
 
     # --- a call for one configuration still reports every run of the directory
     summary = reproduce(out, overrides=TINY, configs=["naive"], **QUICK)
-    check_outputs(out, summary, config_keys, 2)
+    assert [r["config"] for r in read_summary(out)] == [c for c in config_keys
+                                                        for _ in REFERENCES]
+    assert len(summary["rows"]) == 2 * len(config_keys)
     assert "mild (2)" in (out / "report.md").read_text()
+    assert run_files(out) == done
 
 
 # --------------------------------------------------------------------------- bad input

@@ -39,7 +39,9 @@ PROFILE_PANELS = 12  # the profile figure draws at most this many configurations
 def _label(result_or_row: dict) -> str:
     if result_or_row.get("reference_controller"):
         return f"{result_or_row['name']} (reference controller)"
-    return f"{result_or_row['name']} (lambda={result_or_row['lam']:g})"
+    # a sweep's settings share the config's name: their directory label tells them apart
+    name, config = result_or_row["name"], result_or_row.get("config", result_or_row["name"])
+    return f"{name if '__' not in config else config} (lambda={result_or_row['lam']:g})"
 
 
 def write_summary_csv(path: Path, rows: list[dict]) -> None:

@@ -112,7 +112,12 @@ def _run_on_ray(jobs, todo, fn, results, failures, address, workers, bar) -> Non
         if address is None:
             ray.init(num_cpus=workers, **kwargs)
         else:
-            ray.init(address=address, **kwargs)
+            try:
+                ray.init(address=address, **kwargs)
+            except ConnectionError as err:
+                raise ValueError(f"address = {address!r}: no Ray cluster reachable there "
+                                 f"({err}); start one with `ray start --head`, or leave "
+                                 "--address out for a local Ray") from None
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(execute)
         pending = {task.remote(fn, jobs[i]): i for i in todo}
