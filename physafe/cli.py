@@ -1,4 +1,5 @@
-"""physafe command line: train, evaluate, reproduce, sweep, demo. Thin: parses and delegates."""
+"""physafe command line: train, evaluate, reproduce, sweep, report, demo. Thin: parses and
+delegates."""
 
 from __future__ import annotations
 
@@ -76,6 +77,20 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from physafe.experiments.report import write_outputs
+
+    meta_path = Path(args.out) / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    summary = write_outputs(Path(args.out), meta)
+    print(f"wrote {args.out}/report.md, summary.csv, table.md, "
+          f"{', '.join(summary['figures'])}")
+    return 0
+
+
 def _add_runner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT "
                                      "(default: start a local Ray on this machine)")
@@ -147,6 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--no-progress", action="store_true")
     _add_runner_options(sw)
     sw.set_defaults(func=_sweep)
+
+    rp = sub.add_parser("report", help="redraw the summary, figures and report of an output "
+                                       "directory from its finished runs (trains nothing)")
+    rp.add_argument("--out", required=True, help="output directory of reproduce or sweep")
+    rp.set_defaults(func=_report)
     return parser
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from physafe import cli
 from physafe.experiments import jobs as jobs_mod
 from physafe.experiments import train as train_mod
 from physafe.experiments.config import ConfigError, load_config, save_config
@@ -82,6 +83,11 @@ def test_bad_grid_key_or_value_is_refused_before_any_run(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="--seeds"):
         sweep(out, configs=["naive"], grid=["seed=0,1"], seeds=1, progress=False)
     assert not out.exists()
+
+
+def test_report_of_an_empty_directory_is_refused(tmp_path, capsys):
+    assert cli.main(["report", "--out", str(tmp_path)]) == 2
+    assert "no finished run" in capsys.readouterr().err
 
 
 def test_plan_jobs_layout(tmp_path):
@@ -220,3 +226,7 @@ def test_sweep_on_local_ray_survives_a_killed_driver(tmp_path):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["grid"] == {"total_steps": ["2048", "16384"]}
     assert meta["runs_trained_this_call"] == 1
+    # `physafe report` redraws the same summary from the directory alone
+    (out / "summary.csv").unlink()
+    assert cli.main(["report", "--out", str(out)]) == 0
+    assert _read_summary(out) == rows
