@@ -271,7 +271,7 @@ def test_braking_term_sees_what_the_short_lookahead_cannot():
     base_loss, base_stats = base(policy, batch)
     assert base_stats["predicted_violation_rate"] == 0.0 and float(base_loss.detach()) == 0.0
     loss, stats = variant(policy, batch)
-    assert stats["braking_violation_rate"] == 1.0 and float(loss) > 0
+    assert stats["braking_violation_rate"] == 1.0 and float(loss.detach()) > 0
     loss.backward()
     grad = policy.actor[-1].bias.grad
     assert grad is not None and bool(torch.isfinite(grad).all()) and grad.abs().sum() > 0

@@ -85,6 +85,21 @@ def test_bad_grid_key_or_value_is_refused_before_any_run(tmp_path, monkeypatch):
     assert not out.exists()
 
 
+def test_results_are_ordered_paper_first_then_by_name_with_numbers_by_value(tmp_path):
+    from physafe.experiments.summary import collect_results
+
+    names = ["x__lam=300", "balanced", "x__lam=30", "naive", "x__lam=4.5", "a"]
+    for name in names:
+        for seed in (1, 0):
+            atomic_write_json(tmp_path / "runs" / name / f"seed_{seed}" / "result.json",
+                              {"config": name, "seed": seed})
+    atomic_write_json(tmp_path / "controllers" / "lqi" / "result.json", {"config": "lqi"})
+    atomic_write_json(tmp_path / "controllers" / "mpc" / "result.json", {"config": "mpc"})
+    got = [(r["config"], r.get("seed")) for r in collect_results(tmp_path)]
+    order = ["naive", "balanced", "a", "x__lam=4.5", "x__lam=30", "x__lam=300"]
+    assert got == [(c, s) for c in order for s in (0, 1)] + [("mpc", None), ("lqi", None)]
+
+
 def test_report_of_an_empty_directory_is_refused(tmp_path, capsys):
     assert cli.main(["report", "--out", str(tmp_path)]) == 2
     assert "no finished run" in capsys.readouterr().err

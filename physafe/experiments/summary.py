@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +42,13 @@ TRAINING_COLUMNS = ("train_cost", "time_to_safe_s", "steps_to_safe", "safe_at_en
 
 
 def _order(config: str) -> tuple:
-    """Paper configurations first (in the paper's order), then the others by name."""
+    """Paper configurations first (in the paper's order), then the others by name, numbers
+    in names by value (``lam=30`` before ``lam=300``, ``2048`` before ``16384``)."""
     if config in PAPER_CONFIGS:
-        return (0, PAPER_CONFIGS.index(config), "")
-    return (1, 0, config)
+        return (0, PAPER_CONFIGS.index(config), ())
+    parts = re.split(r"(\d+(?:\.\d+)?)", config)
+    return (1, 0, tuple((0, float(p), "") if i % 2 else (1, 0.0, p)
+                        for i, p in enumerate(parts)))
 
 
 def collect_results(out: str | Path) -> list[dict]:
