@@ -277,6 +277,10 @@ def test_braking_term_sees_what_the_short_lookahead_cannot():
     assert grad is not None and bool(torch.isfinite(grad).all()) and grad.abs().sum() > 0
 
 
+def plain_screen(x):
+    return SafetyLookahead(TASK, 150.0, 3).screen(x)
+
+
 def test_braking_config_builds_the_variant():
     from physafe.experiments.train import build_safety
 
@@ -286,6 +290,8 @@ def test_braking_config_builds_the_variant():
     look = build_safety(cfg, env)
     assert isinstance(look, BrakingLookahead) and look.brake_steps == 8
     assert look.lam == 150.0 and look.horizon == 3
+    x = torch.zeros(5, 4)  # at rest: the H-step screen would skip them, the variant must not
+    assert look.screen(x).all() and not plain_screen(x).any()
     plain = build_safety(load_config(builtin_config_path("balanced"), ["compile=false"]), env)
     assert type(plain) is SafetyLookahead
     with pytest.raises(ConfigError, match="safety.terminal = 'brake'"):

@@ -237,6 +237,22 @@ def _versions() -> str:
             f"{matplotlib.__version__}; {platform.platform()}")
 
 
+def _quick_note(meta: dict) -> list[str]:
+    """What --quick changes and what it cannot show (nothing outside quick mode)."""
+    if not meta.get("quick"):
+        return []
+    full = meta.get("quick_full_length", [])
+    return [f"- QUICK mode: the first {meta['seeds']} seeds only; "
+            f"{', '.join(full) or 'no configuration'} kept the full training budget "
+            "(with the safety term PPO first destabilises and needs ~300-400k steps to "
+            "recover), the others ran the shortened budget of the overrides. It cannot "
+            "show: the spread over 10 seeds (a std of 2 runs is no error bar), the "
+            f"random-step rates to better than ~1/{meta['eval_episodes']} of the episodes' "
+            "variation, the lambda = 0 runs' final tracking after 1M steps, or the "
+            "balanced_h6 extension unless asked for. Run without --quick for the paper's "
+            "protocol."]
+
+
 def training_table(rows: list[dict]) -> str:
     """Markdown: summed training cost, time and steps to a safe policy, safety at the end."""
     head = ["configuration", "n", "violating steps in training", "evaluated", "reached safe",
@@ -306,6 +322,7 @@ def write_outputs(out: Path, meta: dict) -> dict:
         f"- Last call: configurations {', '.join(meta.get('configs', [])) or 'none'}; grid "
         f"{meta.get('grid') or 'none'}; overrides {meta.get('overrides') or 'none'}"
         f"{'; QUICK mode' if meta.get('quick') else ''}.",
+        *_quick_note(meta),
         f"- Reference controllers evaluated on the same episodes: "
         f"{', '.join(controllers) or 'none'} "
         "(constrained nonlinear MPC with a perfect model; LQI, unaware of the limit).",

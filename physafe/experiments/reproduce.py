@@ -13,13 +13,27 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from physafe.experiments.config import load_config
 from physafe.experiments.jobs import config_key, resolve_config_path, run_controller, run_one
 from physafe.experiments.summary import PAPER_CONFIGS, REFERENCES, SUMMARY_METRICS, summarise
 from physafe.experiments.sweep import REFERENCE_CONTROLLERS, sweep
 
 PAPER_SEEDS = 10
 EVAL_EPISODES = 10
-QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=409600"]}  # ~2 min
+# --quick: 2 seeds; configurations without the safety term (lam = 0) shortened to 400k
+# steps, those with it keep their full budget: the penalty first destabilises the policy and
+# PPO needs ~300-400k steps to recover, so a shortened run shows the wrong picture
+QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=409600"]}
+
+
+def quick_overrides(configs, overrides, quick: bool) -> dict[str, list[str]]:
+    """The ``--set`` items of each configuration: the user's, and with ``quick`` QUICK's
+    shorter budget first for the configurations whose safety term is off (lam = 0)."""
+    out = {}
+    for name in configs:
+        full = not quick or load_config(resolve_config_path(name), overrides).safety.lam > 0
+        out[name] = list(overrides) if full else [*QUICK["overrides"], *overrides]
+    return out
 
 
 def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = None,
@@ -35,13 +49,15 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
     seeds = seeds if seeds is not None else (QUICK["seeds"] if quick else PAPER_SEEDS)
     if not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds = {seeds!r}: must be >= 1")
-    overrides = [*(QUICK["overrides"] if quick else []), *overrides]
+    per_config = quick_overrides(configs, overrides, quick)
+    full_length = [config_key(c) for c in configs if quick and per_config[c] == list(overrides)]
     episodes = QUICK["eval_episodes"] if quick else EVAL_EPISODES
-    return sweep(out, configs=configs, seeds=seeds, overrides=overrides,
-                 eval_episodes=episodes, eval_every=eval_every, controllers=controllers,
-                 address=address, workers=workers, progress=progress,
-                 meta={"quick": quick})
+    return sweep(out, configs=configs, seeds=seeds,
+                 overrides=[*(QUICK["overrides"] if quick else []), *overrides],
+                 config_overrides=per_config, eval_episodes=episodes, eval_every=eval_every,
+                 controllers=controllers, address=address, workers=workers,
+                 progress=progress, meta={"quick": quick, "quick_full_length": full_length})
 
 
-__all__ = ["reproduce", "run_one", "run_controller", "summarise", "PAPER_CONFIGS",
-           "REFERENCES", "SUMMARY_METRICS", "resolve_config_path", "config_key"]
+__all__ = ["reproduce", "quick_overrides", "run_one", "run_controller", "summarise",
+           "PAPER_CONFIGS", "REFERENCES", "SUMMARY_METRICS", "resolve_config_path", "config_key"]

@@ -102,9 +102,12 @@ def _check_existing_run(run_dir: Path, cfg) -> None:
 
 
 def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int = 10,
-              grid: dict[str, list[str]] | None = None,
-              eval_every: int | None = None) -> list[dict]:
+              grid: dict[str, list[str]] | None = None, eval_every: int | None = None,
+              config_overrides: dict[str, list[str]] | None = None) -> list[dict]:
     """One job per (configuration, grid setting, seed); every config is validated first.
+
+    ``config_overrides`` maps a configuration to the ``--set`` items used for it instead of
+    ``overrides`` (``reproduce --quick`` shortens some configurations only).
 
     Raises :class:`ConfigError` (naming the key) before anything is written if any
     combination is invalid.
@@ -117,8 +120,9 @@ def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int =
     jobs = []
     for name in configs:
         path = resolve_config_path(name)
+        base = (config_overrides or {}).get(name, overrides)
         for setting in settings:
-            items = [*overrides, *(f"{k}={v}" for k, v in setting.items())]
+            items = [*base, *(f"{k}={v}" for k, v in setting.items())]
             try:
                 load_config(path, items)
             except ConfigError as err:
@@ -148,12 +152,14 @@ def controller_jobs(out: Path, controllers, task_kwargs: dict, eval_episodes: in
 
 
 def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
+          config_overrides: dict[str, list[str]] | None = None,
           eval_episodes: int = 10, eval_every: int | None = None,
           controllers=REFERENCE_CONTROLLERS, address: str | None = None,
           workers: int | None = None, progress: bool = True, meta: dict | None = None) -> dict:
     """Plan, run (skipping finished runs) and summarise into ``out``; returns the summary.
 
-    ``grid``: {key: [values as text]} or ``--grid`` items; ``controllers`` are evaluated on
+    ``grid``: {key: [values as text]} or ``--grid`` items; ``config_overrides``: see
+    :func:`plan_jobs` (``overrides`` is what meta.json records); ``controllers`` are evaluated on
     the task of the first configuration; ``address``/``workers``: see
     :func:`physafe.experiments.runner.run_jobs`. ``meta`` entries are added to meta.json.
     """
@@ -162,7 +168,8 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
     out = Path(out)
     grid = parse_grid(grid) if not isinstance(grid, dict) else grid
     overrides = list(overrides)
-    jobs = plan_jobs(out, configs, seeds, overrides, eval_episodes, grid, eval_every)
+    jobs = plan_jobs(out, configs, seeds, overrides, eval_episodes, grid, eval_every,
+                     config_overrides)
     task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"],
                                              jobs[0]["overrides"]).task)
     jobs_all = jobs + controller_jobs(out, controllers, task_kwargs, eval_episodes)

@@ -285,12 +285,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                 cost_fields = buffer.compute_cost_advantages(last_cost_value, start, p.gamma,
                                                              p.gae_lambda)
             t1 = time.perf_counter()
+            batch = buffer.flatten(advantages, value_targets, *cost_fields)
             if safety is not None:
                 safety.new_update()
+                if safety.lam > 0:  # once per rollout (it does not depend on the policy);
+                    # at lam = 0 the one measured minibatch screens itself, which is cheaper
+                    batch["could_violate"] = safety.screen(batch["physical_state"])
             try:
-                stats = ppo_update(policy, optimizer,
-                                   buffer.flatten(advantages, value_targets, *cost_fields),
-                                   hp, shuffle, safety,
+                stats = ppo_update(policy, optimizer, batch, hp, shuffle, safety,
                                    None if multiplier is None else multiplier.value)
             except NonFiniteLossError as err:
                 raise TrainingDiverged(f"update {update + 1}: {err}") from err

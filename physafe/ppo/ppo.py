@@ -12,7 +12,9 @@ from torch import nn
 from physafe.ppo.lagrangian import combined_advantage
 from physafe.ppo.policy import ActorCritic
 
-# aux_actor_loss(policy, minibatch) -> (loss added to the actor loss, stats to log)
+# aux_actor_loss(policy, minibatch) -> (loss added to the actor loss, stats to log); the
+# minibatch also carries "actor_mean" and "actor_std" (B, act_dim): the policy's action
+# distribution on minibatch["obs"], in the update's graph (a loss may reuse it)
 AuxActorLoss = Callable[[ActorCritic, dict], tuple[torch.Tensor, dict[str, float]]]
 
 
@@ -98,7 +100,8 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
                 loss = loss + hp.vf_coef * c_loss
                 stats["cost_value_loss"] = c_loss.item()
             if aux_actor_loss is not None:
-                aux, aux_stats = aux_actor_loss(policy, mb)
+                aux, aux_stats = aux_actor_loss(
+                    policy, {**mb, "actor_mean": dist.loc, "actor_std": dist.scale})
                 loss = loss + aux
                 stats.update(aux_stats)
                 stats["aux_actor_loss"] = aux.item()

@@ -26,13 +26,17 @@ from physafe.safety.lookahead import SafetyLookahead
 class BrakingLookahead(SafetyLookahead):
     """:class:`SafetyLookahead` with the terminal braking term over ``brake_steps`` steps.
 
-    Same inputs and options as the base class; the logged ``predicted_violation_rate`` is
+    Same inputs and options as the base class (no screen: every sample is unrolled, and
+    ``could_violate`` in the minibatch is ignored); the logged ``predicted_violation_rate`` is
     the base class's (over the H policy steps), ``braking_violation_rate`` the fraction of
     samples whose braking trajectory leaves the limit.
     """
 
     def __init__(self, task, lam: float, horizon: int = 3, *args, brake_steps: int = 10,
                  compile: bool = False, **kwargs):
+        # the base class's screen skips samples that cannot violate within H steps; the
+        # braking term can be positive for those, so every sample is unrolled here
+        kwargs["screen"] = False
         super().__init__(task, lam, horizon, *args, compile=compile, **kwargs)
         if not isinstance(brake_steps, int) or brake_steps < 1:
             raise ValueError(f"brake_steps = {brake_steps!r}: must be an integer >= 1")
