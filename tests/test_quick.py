@@ -3,8 +3,6 @@ safety term at their full budget (they first destabilise, then recover), user --
 
 from __future__ import annotations
 
-import pytest
-
 from physafe.experiments import reproduce as rep
 from physafe.experiments.config import load_config
 from physafe.experiments.report import _quick_note
@@ -13,24 +11,24 @@ from physafe.experiments.report import _quick_note
 def test_quick_keeps_the_full_budget_where_the_safety_term_is_on(tmp_path, monkeypatch):
     planned = {}
 
-    def record(out, configs, seeds, overrides, episodes):
+    def record(out, *, configs, seeds, overrides, config_overrides, eval_episodes, meta,
+               **kwargs):
         for c in configs:
-            planned[c] = (seeds, list(overrides), episodes)
-        return []
+            planned[c] = (seeds, list(config_overrides[c]), eval_episodes)
+        planned["meta"] = meta
+        return {}
 
-    monkeypatch.setattr(rep, "plan_jobs", record)
-    with pytest.raises(IndexError):  # nothing planned: it stops before any work
-        rep.reproduce(tmp_path, quick=True, overrides=["ppo.learning_rate=1e-3"],
-                      progress=False)
+    monkeypatch.setattr(rep, "sweep", record)  # reproduce is a sweep: record its plan
+    rep.reproduce(tmp_path, quick=True, overrides=["ppo.learning_rate=1e-3"], progress=False)
     assert planned["naive"] == (2, ["total_steps=409600", "ppo.learning_rate=1e-3"], 3)
     for name in ("balanced", "overpenalised"):
         assert planned[name] == (2, ["ppo.learning_rate=1e-3"], 3)
         cfg = load_config(rep.resolve_config_path(name), planned[name][1])
         assert cfg.total_steps == 1_000_000  # the paper configuration's own budget
+    assert planned["meta"]["quick_full_length"] == ["balanced", "overpenalised"]
     planned.clear()
-    with pytest.raises(IndexError):  # without --quick nothing is shortened
-        rep.reproduce(tmp_path, progress=False)
-    assert all(v == (10, [], 10) for v in planned.values()) and len(planned) == 3
+    rep.reproduce(tmp_path, progress=False)  # without --quick nothing is shortened
+    assert all(planned[c] == (10, [], 10) for c in rep.PAPER_CONFIGS) and len(planned) == 4
 
 
 def test_quick_report_says_what_it_cannot_show():
