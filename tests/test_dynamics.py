@@ -353,9 +353,14 @@ def test_params_reject_bad_values():
 def test_compiled_integrator_matches_eager():
     """torch.compile'd RK4 (what every shipped paper config uses) equals the eager one,
     end stop and saturation included."""
+    import warnings
+
+    from torch._dynamo.utils import counters
+
     from physafe.dynamics.model import torch_integrator
 
     compiled = torch_integrator(Aero2Params(), CONTROL_DT, SUBSTEPS, compile=True)
+    counters.clear()
     g = torch.Generator().manual_seed(0)
     n = 32
     theta = (torch.rand(n, generator=g) * 2 - 1) * 1.3  # up to ~75 deg: the stop is hit
@@ -363,8 +368,11 @@ def test_compiled_integrator_matches_eager():
              torch.randn(n, generator=g) * 300)
     volts = (torch.randn(n, generator=g) * 30, torch.randn(n, generator=g) * 30)  # saturate
     eager = torch_integrator(P, CONTROL_DT, SUBSTEPS)(*state, *volts)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # a failed compile falls back to eager with this warning: here it must fail the test
+        warnings.filterwarnings("error", message="torch.compile failed")
         got = compiled(*state, *volts)
+    assert counters["stats"]["unique_graphs"] >= 1  # dynamo really compiled a graph
     for a, b in zip(got, eager):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     assert (got[0].abs() >= P.theta_stop - 1e-6).any()

@@ -63,7 +63,9 @@ def test_registered_and_gymnasium_check_env():
     env.close()
 
 
-def test_sb3_check_env_and_ppo_learns_without_error():
+def test_sb3_check_env_and_sb3_ppo_trains_on_it():
+    """SB3's checker passes and SB3's PPO runs on the env and updates its policy (a smoke
+    test: learning itself is checked by tests/test_train.py on physafe's PPO)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -73,8 +75,12 @@ def test_sb3_check_env_and_ppo_learns_without_error():
     env = gym.make(ENV_ID, episode_seconds=10.0)
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, device="cpu",
                 verbose=0)
+    before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(2048)
     assert model.num_timesteps >= 2048
+    after = list(model.policy.parameters())
+    assert all(torch.isfinite(p).all() for p in after)
+    assert any(not torch.equal(a, b) for a, b in zip(after, before))  # it did update
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert action.shape == (2,)
     env.close()
@@ -161,8 +167,11 @@ def run_pair(options, dtype=torch.float64, seed=4, episodes=2.3, action_scale=1.
     o_s, info_s = single.reset(seed=seed)
     o_b = batched.reset(seed=seed)
     dev = dict(obs=np.abs(o_s - o_b[0].numpy()).max(), reward=0.0, state=np.zeros(4))
-    np.testing.assert_array_equal(info_s["physical_state"], batched.physical_state[0].numpy()
-                                  if dtype == torch.float64 else info_s["physical_state"])
+    x0_b = batched.physical_state[0].numpy()
+    if dtype == torch.float64:
+        np.testing.assert_array_equal(info_s["physical_state"], x0_b)
+    else:  # the float32 env holds the same initial state, rounded to float32
+        np.testing.assert_array_equal(info_s["physical_state"].astype(np.float32), x0_b)
     n = int(single.task.episode_steps * episodes)
     actions = np.random.default_rng(seed).uniform(-action_scale, action_scale, (n, 2))
     resets = 0
