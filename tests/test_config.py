@@ -286,7 +286,11 @@ def test_task_cross_checks_come_from_the_task():
     with pytest.raises(ConfigError, match=r"task\.hold_seconds"):
         _from(task={"hold_seconds": [8.0, 3.0]})
     # the end stop moves with the parameters
-    assert _from(task={"theta_max_deg": 75, "params": {"theta_stop": 1.4}}).task
+    task = _from(task={"theta_max_deg": 75, "params": {"theta_stop": 1.4}}).task
+    assert task.theta_max_deg == 75.0 and task.params["theta_stop"] == 1.4
+    # ... and with the default end stop (~70 deg) the same limit is refused
+    with pytest.raises(ConfigError, match=r"theta_max"):
+        _from(task={"theta_max_deg": 75})
 
 
 def test_direct_construction_validates_too():

@@ -281,3 +281,44 @@ def test_entropy_bonus_by_hand(ent_coef):
     assert stats["entropy"] == pytest.approx(entropy, abs=1e-12)
     # d(-ent_coef * H)/d log_std_j = -ent_coef: SGD raises each log_std by ent_coef
     assert delta["log_std"].tolist() == pytest.approx([ent_coef, ent_coef], abs=1e-12)
+
+
+# ------------------------------------------------ details found by mutation testing
+
+
+def test_clip_straight_through_boundaries():
+    """Outward gradients are cut only strictly outside [-1, 1]; at exactly +/-1, and for a
+    zero gradient, everything passes."""
+    a = torch.tensor([1.5, -1.5, 1.0, -1.0, 1.5, -1.5, 1.5, -1.5], requires_grad=True)
+    lookahead_mod.clip_straight_through(a).backward(
+        torch.tensor([-1.0, 1.0, -1.0, 1.0, 1.0, -1.0, 0.0, 0.0]))
+    assert a.grad.tolist() == [0.0, 0.0, -1.0, 1.0, 1.0, -1.0, 0.0, 0.0]
+
+
+def test_sample_mode_action_is_mean_plus_std_times_noise(monkeypatch):
+    calls = []
+    monkeypatch.setattr(lookahead_mod, "torch_integrator", drift_integrator(calls))
+    look = SafetyLookahead(TASK, lam=1.0, horizon=2, action_mode="sample")
+    x0 = torch.zeros(1, 4, dtype=torch.float64)
+    noise = torch.tensor([[[1.0, -1.0], [0.5, 2.0]]], dtype=torch.float64)
+    look.unroll(FixedPolicy([0.25, -0.25], std=[0.5, 0.25]), x0, torch.zeros(1, 8), noise)
+    # a = mean + std * eps: (0.75, -0.5) then (0.5, 0.25); volts = 24 a
+    assert [(v0.item(), v1.item()) for v0, v1 in calls] == [(18.0, -12.0), (12.0, 6.0)]
+
+
+def test_default_seed_is_zero():
+    x0, w = torch.zeros(3, 4), torch.zeros(3, 9)
+    policy = FixedPolicy([0.0, 0.0])
+    draw = lambda look: look.unroll(policy, x0.double(), w.double())[0]  # noqa: E731
+    a = draw(SafetyLookahead(TASK, lam=1.0))
+    assert torch.equal(a, draw(SafetyLookahead(TASK, lam=1.0, seed=0)))
+    assert not torch.equal(a, draw(SafetyLookahead(TASK, lam=1.0, seed=1)))
+
+
+def test_lambda_zero_loss_is_exactly_zero_even_when_the_prediction_is_not_finite():
+    """lam = 0 is plain PPO: a lookahead that overflows only shows in the logged stats."""
+    look = SafetyLookahead(TASK, lam=0.0, action_mode="mean")
+    x0 = torch.tensor([[float("nan"), 0.0, 0.0, 0.0]], dtype=torch.float64)
+    loss, stats = look(FixedPolicy([0.0, 0.0]),
+                       {"physical_state": x0, "reference_window": torch.zeros(1, 9)})
+    assert loss.item() == 0.0 and math.isnan(stats["safety_loss"])
