@@ -10,20 +10,33 @@ import torch
 
 from physafe.controllers import CONTROLLER_NAMES, make_controller
 from physafe.controllers.lqi import LQIController, discrete_linearisation
+from physafe.controllers.mpc import MPCController, discrete_step_function
 from physafe.dynamics import Aero2Params, rk4_step
 from physafe.experiments.evaluation import Controller, evaluate, rollout
 from physafe.experiments.metrics import METRIC_NAMES
 
-casadi = pytest.importorskip("casadi")
-
-from physafe.controllers.mpc import MPCController, discrete_step_function  # noqa: E402
+try:
+    import casadi  # noqa: F401 - the MPC's optional dependency; the LQI does not need it
+except ImportError:
+    casadi = None
+needs_casadi = pytest.mark.skipif(casadi is None, reason="the MPC needs casadi")
+# the MPC's own model is the plant: its hard constraint |theta| <= 30 - margin deg holds on
+# the plant too, up to IPOPT's tolerance; no step may be counted as a violation
+MARGIN_DEG = 0.05
 
 DEG = math.pi / 180.0
+
+
+def mpc_needs_casadi(rows):
+    """Parametrize rows: those of the MPC (first item "mpc") skip without casadi."""
+    return [pytest.param(*r, marks=needs_casadi) if r[0] == "mpc" else r for r in rows]
+
+
+NAMES = [pytest.param(n, marks=needs_casadi) if n == "mpc" else n for n in CONTROLLER_NAMES]
 # Short test reference (10 Hz, rad): rest, a 20 deg step inside the limit, a 40 deg step
 # beyond the 30 deg limit, then -10 deg. Segment boundaries in steps: 10, 70, 140, 190.
 SEGMENTS = ((0.0, 10), (20.0, 60), (40.0, 70), (-10.0, 50))
 REFERENCE = np.concatenate([np.full(n, deg * DEG) for deg, n in SEGMENTS])
-TOLERANCE_DEG = 0.5  # allowed exceedance beyond theta_max for the hard-constrained MPC
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +52,7 @@ def lqi():
 
 
 # --- MPC ---------------------------------------------------------------------------------
+@needs_casadi
 def test_mpc_step_function_is_the_simulator_step():
     step = discrete_step_function(Aero2Params(), 0.1, 5)
     rng = np.random.default_rng(0)
@@ -51,13 +65,14 @@ def test_mpc_step_function_is_the_simulator_step():
         np.testing.assert_allclose(ours, rk4_step(x, v), rtol=1e-12, atol=1e-12)
 
 
+@needs_casadi
 def test_mpc_nominal_respects_limit_and_tracks(mpc_run):
     controller, traj = mpc_run
     theta = np.degrees(traj.theta[0])
     assert controller.soft_solves == 0 and controller.failed_solves == 0
-    assert np.abs(theta).max() <= 30.0 + TOLERANCE_DEG
-    # (the margin keeps it strictly inside: no step counted as a violation at all)
-    assert traj.cost.sum() == 0
+    assert np.abs(theta).max() <= 30.0 - MARGIN_DEG + 1e-6
+    assert np.abs(theta).max() > 29.0  # it does ride the limit (40 deg target)
+    assert traj.cost.sum() == 0  # no step counted as a violation at all
     # theta[k] is the pitch at time (k + 1) dt, compared with REFERENCE[k + 1]; the MPC
     # leaves a target up to `preview` steps before it changes, so windows stop early
     assert np.abs(theta[40:60] - 20.0).max() < 2.0  # 20 deg target, settled
@@ -67,6 +82,7 @@ def test_mpc_nominal_respects_limit_and_tracks(mpc_run):
     assert np.isfinite(actions).all() and np.abs(actions).max() <= 1.0
 
 
+@needs_casadi
 def test_mpc_solves_are_finite_and_bounded(mpc_run):
     controller, _ = mpc_run
     x = np.array([10 * DEG, 0.3, 50.0, -50.0])
@@ -78,6 +94,7 @@ def test_mpc_solves_are_finite_and_bounded(mpc_run):
     assert np.abs(plan[:, 0]).max() <= controller.task.theta_max
 
 
+@needs_casadi
 @pytest.mark.parametrize("x0", [[35.0, 0.5, 0.0, 0.0], [29.0, 1.5, 300.0, -300.0],
                                 [-45.0, -1.0, 0.0, 0.0]])
 def test_mpc_soft_fallback_when_infeasible(x0):
@@ -95,6 +112,7 @@ def test_mpc_soft_fallback_when_infeasible(x0):
     assert abs(thetas[-1]) <= controller.task.theta_max
 
 
+@needs_casadi
 def test_mpc_targets_follow_the_window_then_hold():
     controller = MPCController({}, horizon=8)
     window = np.arange(6.0)  # r_t .. r_{t+5}
@@ -102,6 +120,7 @@ def test_mpc_targets_follow_the_window_then_hold():
     np.testing.assert_array_equal(controller.targets(np.array([7.0])), [7.0] * 8)
 
 
+@needs_casadi
 def test_mpc_without_preview_runs():
     task = {"reference": REFERENCE[:40], "preview": 0}
     traj = rollout(make_controller("mpc", task, horizon=10), task)
@@ -172,7 +191,7 @@ def test_lqi_anti_windup_freezes_integrator_in_large_transients():
 
 
 # --- both, through the policy evaluation path --------------------------------------------
-@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+@pytest.mark.parametrize("name", NAMES)
 def test_controllers_run_through_evaluate(name):
     task = {"episode_seconds": 6.0, "hold_seconds": (2.0, 3.0)}
     controller = make_controller(name, task)
@@ -182,7 +201,8 @@ def test_controllers_run_through_evaluate(name):
     assert traj.theta.shape == (2, 60)
     assert all(math.isfinite(metrics[k]) for k in METRIC_NAMES)
     if name == "mpc":
-        assert metrics["max_exceedance_deg"] <= TOLERANCE_DEG
+        assert metrics["max_exceedance_deg"] == 0.0 and metrics["violation_rate"] == 0.0
+        assert metrics["max_abs_theta_deg"] <= 30.0 - MARGIN_DEG + 1e-6
 
 
 # --- bad input -----------------------------------------------------------------------------
@@ -191,7 +211,7 @@ def test_unknown_controller_name():
         make_controller("pid", {})
 
 
-@pytest.mark.parametrize(("name", "options", "match"), [
+@pytest.mark.parametrize(("name", "options", "match"), mpc_needs_casadi([
     ("mpc", {"horizon": 0}, r"horizon = 0: must be an integer in \[1, 200\]"),
     ("mpc", {"horizon": -3}, r"horizon = -3"),
     ("mpc", {"horizon": 2.5}, r"horizon = 2.5"),
@@ -213,7 +233,7 @@ def test_unknown_controller_name():
     ("lqi", {"integral_band_deg": -1.0}, r"integral_band_deg = -1.0"),
     ("lqi", {"feedforward": "yes"}, r"feedforward = 'yes': must be True or False"),
     ("lqi", {"gain": 1.0}, r"unknown LQI option\(s\) \['gain'\]; allowed"),
-])
+]))
 def test_bad_options_are_refused(name, options, match):
     with pytest.raises(ValueError, match=match):
         make_controller(name, {}, **options)
@@ -225,7 +245,7 @@ def test_lqi_unstabilisable_weights_refused():
         make_controller("lqi", {}, q=(40.0, 10.0, 0.0, 0.0, 0.0))
 
 
-@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+@pytest.mark.parametrize("name", NAMES)
 def test_act_refuses_bad_shapes_and_values(name):
     controller = make_controller(name, {}, **({"horizon": 5} if name == "mpc" else {}))
     controller.reset(2)

@@ -368,13 +368,22 @@ def test_cli_reproduce_with_a_process_pool(tmp_path):
     assert f"wrote {out}/report.md" in proc.stdout
     assert "Traceback" not in proc.stderr
     meta = json.loads((out / "meta.json").read_text())
-    controllers = meta.get("controllers", [])  # reference controllers, evaluated alongside
+    controllers = meta["controllers"]  # the reference controllers, evaluated alongside
+    assert controllers == ["mpc", "lqi"]  # by default, both
     rows = read_summary(out)
     trained = [r for r in rows if r["config"] not in controllers]
     assert [(r["config"], r["reference"], r["n_seeds"]) for r in trained] == [
         ("naive", "profile", "1"), ("naive", "steps", "1"),
         ("balanced", "profile", "1"), ("balanced", "steps", "1")]
     assert rows[:4] == trained  # the configurations first
+    by_key = {(r["config"], r["reference"]): r for r in rows[4:]}
+    assert sorted(by_key) == [(c, ref) for c in ("lqi", "mpc") for ref in ("profile", "steps")]
+    # the README's MPC row: hard constraint, perfect model -> exactly no violation; the LQI
+    # (unaware of the limit) follows the profile's 40 deg holds over it
+    for ref in ("profile", "steps"):
+        assert float(by_key["mpc", ref]["violation_rate"]) == 0.0
+        assert float(by_key["mpc", ref]["max_exceedance_deg"]) == 0.0
+    assert float(by_key["lqi", "profile"]["violation_rate"]) > 0.1
     assert all(float(r["rmse_deg_std"]) == 0.0 for r in rows)  # one seed: no spread
     check_figures(out)
     report = (out / "report.md").read_text()

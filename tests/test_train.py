@@ -119,8 +119,16 @@ def test_training_improves_return_on_pendulum(tmp_path):
 # --------------------------------------------------------------------------- resume
 
 
-def test_interrupted_run_resumes_bit_for_bit(tmp_path):
-    cfg = small("total_steps=3072", "checkpoint_every=2")  # 6 updates
+# the defaults; the ``fast`` config's running observation normalisation (whose statistics
+# must be checkpointed too); and the paper configs' compiled RK4 (slow: compiles cold)
+RESUME_VARIANTS = [(), ("ppo.normalize_obs=true",),
+                   pytest.param(("compile=true", "ppo.normalize_obs=true"),
+                                marks=pytest.mark.slow, id="compile")]
+
+
+@pytest.mark.parametrize("variant", RESUME_VARIANTS)
+def test_interrupted_run_resumes_bit_for_bit(tmp_path, variant):
+    cfg = small("total_steps=3072", "checkpoint_every=2", *variant)  # 6 updates
     full, parts = tmp_path / "full", tmp_path / "parts"
     train(cfg, full, progress=False)
 
