@@ -8,7 +8,7 @@ PIP := $(VENV)/bin/pip
 OUT ?= results/reproduce
 ARGS ?=
 
-.PHONY: venv reproduce test lint bench clean
+.PHONY: venv reproduce test lint bench mutation clean
 
 $(VENV)/.installed: pyproject.toml requirements/constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -28,8 +28,16 @@ lint: venv
 test: lint
 	$(PY) -m pytest -q -n 2 $(ARGS)
 
+# Mutation testing (mutmut; not part of `make test`: ~1 s of CPU per mutant, ~1,500 mutants).
+# The files it mutates and the tests it runs are in pyproject.toml [tool.mutmut]; MUTATE
+# picks mutants by name, e.g. make mutation MUTATE='physafe.safety*'.
+MUTATE ?= physafe.dynamics* physafe.safety* physafe.ppo* physafe.experiments.metrics*
+mutation: venv
+	OMP_NUM_THREADS=1 nice -n 10 $(VENV)/bin/mutmut run $(MUTATE)
+	$(VENV)/bin/mutmut results
+
 bench: venv
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache mutants

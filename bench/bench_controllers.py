@@ -1,10 +1,12 @@
 """Benchmark of the reference controllers (issue 5): compute time per control step and metrics.
 
-* MPC (CasADi + IPOPT) solve time per control step over the evaluation-profile episode
-  (760 solves), median / 95th percentile / max, against the 0.1 s control period;
-* LQI ``act`` time per control step (batch of 1) over the same episode;
-* a small MLP policy forward pass (10 -> 64 -> 64 -> 2, tanh; batch of 1) as the stand-in
-  for a trained policy;
+* time per control step of the MPC (CasADi + IPOPT), the LQI and an MLP policy (the
+  default actor-critic, 10 -> 64 -> 64 -> 2 tanh, untrained: a trained one costs the same,
+  wrapped in :class:`physafe.experiments.policy.Policy` as ``load_policy`` returns it), all
+  three timed the same way: the wall time of each ``act(obs, state, window)`` call (batch
+  of 1, conversions included) over the evaluation-profile episode (760 calls), after the
+  same warm-up (one untimed profile episode); median / 95th percentile / max, against the
+  0.1 s control period; for the MPC also its IPOPT solve time alone;
 * metrics of MPC and LQI on the evaluation profile and on 10 random-step episodes, through
   :func:`physafe.experiments.evaluation.evaluate` (the same path as a policy).
 
@@ -29,6 +31,8 @@ from physafe.controllers import make_controller
 from physafe.envs.task import make_task
 from physafe.experiments.evaluation import evaluate
 from physafe.experiments.metrics import METRIC_NAMES
+from physafe.experiments.policy import Policy
+from physafe.ppo import ActorCritic
 
 
 class TimedController:
@@ -61,21 +65,19 @@ def summary(seconds, period: float) -> dict:
     }
 
 
-def mlp_forward_times(repeats: int = 5000) -> list[float]:
+def mlp_policy(task) -> Policy:
+    """The default actor-critic (untrained), as ``load_policy`` wraps a trained one."""
     torch.manual_seed(0)
-    policy = torch.nn.Sequential(torch.nn.Linear(10, 64), torch.nn.Tanh(),
-                                 torch.nn.Linear(64, 64), torch.nn.Tanh(),
-                                 torch.nn.Linear(64, 2))
-    obs = torch.randn(1, 10)
-    times = []
-    with torch.no_grad():
-        for _ in range(200):  # warm-up
-            policy(obs)
-        for _ in range(repeats):
-            start = time.perf_counter()
-            policy(obs)
-            times.append(time.perf_counter() - start)
-    return times
+    return Policy(ActorCritic(task.obs_dim, 2))
+
+
+def timed_profile(controller, task) -> tuple[TimedController, dict, float]:
+    """One untimed warm-up episode on the profile, then the timed one (same for all)."""
+    evaluate(controller, task, reference="profile")
+    timed = TimedController(controller)
+    start = time.perf_counter()
+    profile, _ = evaluate(timed, task, reference="profile")
+    return timed, profile, time.perf_counter() - start
 
 
 def rounded(metrics: dict) -> dict:
@@ -104,14 +106,13 @@ def run(out_dir: Path) -> dict:
 
     for name in ("mpc", "lqi"):
         controller = make_controller(name, task)
-        timed = TimedController(controller)
-        start = time.perf_counter()
-        profile, _ = evaluate(timed, task, reference="profile")
-        profile_wall = time.perf_counter() - start
+        timed, profile, profile_wall = timed_profile(controller, task)
         entry = {"act_per_step": summary(timed.times, period),
                  "profile_episode_wall_s": round(profile_wall, 2)}
         if name == "mpc":
-            entry["solve_per_step"] = summary(controller.solve_times, period)
+            # the solves of the timed episode (the warm-up's come first)
+            entry["solve_per_step"] = summary(controller.solve_times[-len(timed.times):],
+                                              period)
             entry["soft_solves"] = controller.soft_solves
             entry["failed_solves"] = controller.failed_solves
             entry["options"] = {k: v for k, v in vars(controller.options).items()
@@ -136,9 +137,12 @@ def run(out_dir: Path) -> dict:
         print(f"{name}: profile {rounded(profile)}\n{name}: steps {rounded(steps)}", flush=True)
 
     result["machine"]["load_average_at_end"] = os.getloadavg()
-    result["timing"]["mlp_policy"] = {"forward": summary(mlp_forward_times(), period),
-                                      "architecture": "Linear(10,64)-Tanh-Linear(64,64)-Tanh-"
-                                                      "Linear(64,2), batch 1, no_grad"}
+    timed, _, wall = timed_profile(mlp_policy(task), task)
+    result["timing"]["mlp_policy"] = {"act_per_step": summary(timed.times, period),
+                                      "profile_episode_wall_s": round(wall, 2),
+                                      "architecture": "ActorCritic(10, 2): actor "
+                                      "Linear(10,64)-Tanh-Linear(64,64)-Tanh-Linear(64,2), "
+                                      "through Policy.act (deterministic)"}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "controllers.json").write_text(json.dumps(result, indent=2) + "\n")
     (out_dir / "controllers.md").write_text(markdown(result))
@@ -148,7 +152,7 @@ def run(out_dir: Path) -> dict:
 def markdown(r: dict) -> str:
     t = r["timing"]
     mpc_s, mpc_a = t["mpc"]["solve_per_step"], t["mpc"]["act_per_step"]
-    lqi_a, mlp = t["lqi"]["act_per_step"], t["mlp_policy"]["forward"]
+    lqi_a, mlp = t["lqi"]["act_per_step"], t["mlp_policy"]["act_per_step"]
 
     def row(label, s):
         return (f"| {label} | {s['n']} | {s['median_ms']:.3f} | {s['p95_ms']:.3f} | "
@@ -167,15 +171,16 @@ def markdown(r: dict) -> str:
         "",
         f"## Time per control step (control period {1e3 * r['control_period_s']:.0f} ms)",
         "",
-        "MPC and LQI over the evaluation-profile episode (76 s, one environment); the MLP "
-        "is a batch-1 forward pass repeated.",
+        "Each `act()` call of the MPC, the LQI and the MLP policy over the evaluation-profile "
+        "episode (76 s, one environment, conversions included), after the same untimed "
+        "warm-up episode; the IPOPT solve alone for the MPC.",
         "",
         "| what | calls | median ms | p95 ms | max ms | p95 / period | calls over period |",
         "|---|---|---|---|---|---|---|",
         row(f"MPC IPOPT solve (N = {t['mpc']['options']['horizon']})", mpc_s),
         row("MPC act (solve + conversions)", mpc_a),
         row("LQI act", lqi_a),
-        row("MLP policy forward", mlp),
+        row("MLP policy act", mlp),
         "",
         f"MPC soft-constraint fallbacks: {t['mpc']['soft_solves']} on the profile, "
         f"{t['mpc']['soft_solves_total']} in total with the random steps; failed solves: "

@@ -91,6 +91,17 @@ def _done(checkpoints: list[dict], threshold: float, confirm: int) -> bool:
     return len(last) == confirm + 1 and all(c["rmse_deg"] < threshold for c in last)
 
 
+def steady_sps(checkpoints: list[dict]) -> float | None:
+    """Steady training speed, the same for both libraries: the median over the training
+    units after the first (a physafe update; an SB3 2,048-step ``.learn`` chunk, i.e. one of
+    its rollouts + updates) of steps / wall seconds between consecutive evaluations
+    (evaluation excluded). The first unit (construction, compile) is left out."""
+    rates = [(b["global_step"] - a["global_step"]) / (b["train_clock_s"] - a["train_clock_s"])
+             for a, b in zip(checkpoints, checkpoints[1:])
+             if b["train_clock_s"] > a["train_clock_s"]]
+    return _median(rates) if rates else None
+
+
 def _setup_torch():
     """One torch thread; torch._dynamo imported before any clock starts (torch.optim pulls
     it in on the first optimiser, ~1.3 s, for either library; the direct worker also sets
@@ -164,7 +175,7 @@ def worker_physafe(args: dict) -> dict:
         "sustained_compile_free_time_s": minus_compile(sustained),
         "best_rmse_deg": best["rmse_deg"], "train_clock_s": clock,
         "eval_seconds_excluded": excluded[0], "in_loop_seconds": float(sum(per_update)),
-        "first_update_excess_s": first_excess, "steady_sps": cfg.batch_size / steady,
+        "first_update_excess_s": first_excess, "steady_sps": steady_sps(checkpoints),
         "checkpoints": checkpoints,
     }
 
@@ -243,7 +254,8 @@ def worker_sb3(args: dict) -> dict:
         "sustained_steps": sustained["global_step"] if sustained else None,
         "best_rmse_deg": best["rmse_deg"], "best_at_step": best["global_step"],
         "train_clock_s": clock, "steps_trained": int(model.num_timesteps),
-        "sps": model.num_timesteps / clock, "eval_seconds_excluded": eval_seconds,
+        "sps": model.num_timesteps / clock, "steady_sps": steady_sps(checkpoints),
+        "eval_seconds_excluded": eval_seconds,
         "checkpoints": checkpoints,
     }
 
@@ -322,6 +334,8 @@ def worker_direct(args: dict) -> dict:
             optimizer = torch.optim.Adam(policy.parameters(), lr=p.learning_rate, eps=1e-5)
             shuffle = torch.Generator().manual_seed(104729)
             t0 = time.perf_counter()
+            if aux is not None:
+                aux.new_update()  # as train.py does: lam = 0 measures once per update
             ppo_update(policy, optimizer, batch, hp, shuffle, aux)
             if rep >= args["warmup"]:
                 times[name].append(time.perf_counter() - t0)
@@ -536,13 +550,13 @@ def markdown(r: dict) -> str:
                 f"{_fmt(x['compile_free_time_s'])} | {_fmt(x['steps_to_threshold'], ',.0f')} "
                 f"| {_fmt(x['sustained_time_s'])} | {_fmt(x['sustained_steps'], ',.0f')} | "
                 f"{x['best_rmse_deg']:.2f} | {x['untrained_rmse_deg']:.2f} | "
-                f"{x['steady_sps']:,.0f} | {_cores(x.get('other_cpu_cores'))} |")
+                f"{_fmt(x['steady_sps'], ',.0f')} | {_cores(x.get('other_cpu_cores'))} |")
         for x in r["sb3_runs"]:
             lines.append(
                 f"| SB3 PPO defaults | {x['seed']} | {_fmt(x['time_to_threshold_s'])} | - | "
                 f"{_fmt(x['steps_to_threshold'], ',.0f')} | {_fmt(x['sustained_time_s'])} | "
                 f"{_fmt(x['sustained_steps'], ',.0f')} | {x['best_rmse_deg']:.2f} | "
-                f"{x['untrained_rmse_deg']:.2f} | {x['sps']:,.0f} | "
+                f"{x['untrained_rmse_deg']:.2f} | {_fmt(x.get('steady_sps'), ',.0f')} | "
                 f"{_cores(x.get('other_cpu_cores'))} |")
         sb = a["sb3"]
         lines += ["", "Medians over seeds, and SB3 / physafe ratios of the medians (> 1: "
@@ -563,7 +577,13 @@ def markdown(r: dict) -> str:
                   f"{_fmt(sb['time_to_threshold_s'])} | "
                   f"{_fmt(sb['steps_to_threshold'], ',.0f')} | "
                   f"{_fmt(sb['sustained_time_s'])} | 1x | - | 1x | 1x | |", "",
-                  f"SB3 trains at {sb['sps']:,.0f} steps/s (median).", ""]
+                  f"SB3 trains at {sb['sps']:,.0f} steps/s (median; whole clock, "
+                  "construction included). \"steady steps/s\" is defined the same for both "
+                  "libraries: median steps / second between consecutive evaluations after the "
+                  "first (bench_train.steady_sps).", ""]
+        if r.get("part_a_from"):
+            lines += [f"Part A is the run of {r['part_a_from']} (not rerun); its steady "
+                      "steps/s were recomputed from the stored checkpoints.", ""]
     b = r.get("summary_b")
     if b:
         lines += ["## B. Update-time overhead of the safety term (lambda = 150 vs none)", "",
@@ -623,6 +643,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--direct-warmup", type=int, default=3)
     ap.add_argument("--parts", default="A,B")
     ap.add_argument("--quick", action="store_true", help="tiny budgets (smoke test)")
+    ap.add_argument("--keep-a", metavar="JSON", default=None,
+                    help="with --parts B: take part A's runs from an earlier train.json "
+                    "(derived figures such as steady steps/s recomputed from its checkpoints)")
     ap.add_argument("--render", metavar="JSON", default=None,
                     help="only rewrite train.md (next to JSON) from an existing train.json")
     args = ap.parse_args(argv)
@@ -642,11 +665,20 @@ def main(argv=None) -> dict:
     machine = machine_info()
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     physafe_runs, sb3_runs, progress_runs, direct_runs = [], [], [], []
+    kept = None
+    if args.keep_a:
+        if "A" in parts:
+            raise SystemExit("--keep-a replaces part A: use it with --parts B")
+        kept = json.loads(Path(args.keep_a).read_text())
+        physafe_runs, sb3_runs = kept["physafe_runs"], kept["sb3_runs"]
+        for run in physafe_runs + sb3_runs:
+            run["steady_sps"] = steady_sps(run["checkpoints"])
+        parts.add("A")
     t_start = time.perf_counter()
     common = {"threshold": args.threshold, "confirm": args.confirm,
               "budget_steps": args.budget_steps}
     try:
-        if "A" in parts:
+        if "A" in parts and kept is None:
             plan = [("fast", False, False, s) for s in args.seeds]
             plan += [("naive", False, False, s) for s in args.seeds]
             if args.compiled:
@@ -697,6 +729,7 @@ def main(argv=None) -> dict:
         "command": "python bench/bench_train.py " + " ".join(sys.argv[1:] if argv is None
                                                              else argv),
         "total_wall_s": time.perf_counter() - t_start,
+        "part_a_from": None if kept is None else kept["machine"]["date"],
         "parameters": {**common, "seeds": args.seeds, "compiled": args.compiled,
                        "sb3_minutes": args.sb3_minutes, "b_updates": args.b_updates,
                        "b_skip": args.b_skip, "direct_repeats": args.direct_repeats,
