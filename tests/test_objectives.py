@@ -197,7 +197,7 @@ VSQ_CLIPPED = [0.64, 0.25, 0.64, 0.81, 0.01, 1.0]
 VGRAD_CLIPPED = [False, True, False, True, False, True]
 
 
-def ppo_case(norm_adv, clip_vloss, ent_coef=0.01, vf_coef=0.5, adv=ADV):
+def ppo_case(norm_adv, clip_vloss, ent_coef=0.01, vf_coef=0.5, adv=ADV, **hp_overrides):
     """Runs one minibatch step (SGD, lr 1, no grad clipping) of ppo_update on the table;
     returns (stats, parameter change = -gradient of the total loss)."""
     n = len(RATIOS)
@@ -214,9 +214,10 @@ def ppo_case(norm_adv, clip_vloss, ent_coef=0.01, vf_coef=0.5, adv=ADV):
              "advantages": torch.tensor(adv, dtype=torch.float64),
              "returns": torch.tensor(RETURNS, dtype=torch.float64)}
     before = {k: v.detach().clone() for k, v in policy.named_parameters()}
-    hp = PPOHyperparameters(num_minibatches=1, update_epochs=1, clip_coef=0.2,
-                            clip_vloss=clip_vloss, ent_coef=ent_coef, vf_coef=vf_coef,
-                            max_grad_norm=1e9, norm_adv=norm_adv)
+    hp = PPOHyperparameters(**{"num_minibatches": 1, "update_epochs": 1, "clip_coef": 0.2,
+                               "clip_vloss": clip_vloss, "ent_coef": ent_coef,
+                               "vf_coef": vf_coef, "max_grad_norm": 1e9,
+                               "norm_adv": norm_adv, **hp_overrides})
     stats = ppo_update(policy, torch.optim.SGD(policy.parameters(), lr=1.0), batch, hp,
                        torch.Generator().manual_seed(0))
     delta = {k: (v.detach() - before[k]) for k, v in policy.named_parameters()}
@@ -322,3 +323,13 @@ def test_lambda_zero_loss_is_exactly_zero_even_when_the_prediction_is_not_finite
     loss, stats = look(FixedPolicy([0.0, 0.0]),
                        {"physical_state": x0, "reference_window": torch.zeros(1, 9)})
     assert loss.item() == 0.0 and math.isnan(stats["safety_loss"])
+
+
+@pytest.mark.parametrize("num_minibatches,epochs,steps", [
+    (1, 1, 1), (2, 2, 4), (4, 1, 6), (5, 3, 18), (12, 1, 6)])
+def test_minibatch_count_by_hand(num_minibatches, epochs, steps):
+    """6 samples: minibatches of max(1, 6 // n) samples, a partial last one dropped:
+    n = 2 -> 2 of 3; n = 4 or 5 -> 6 of 1 (6 // 4 = 1); n = 12 -> 6 of 1."""
+    stats, _ = ppo_case(True, False, num_minibatches=num_minibatches, update_epochs=epochs)
+    assert stats["minibatch_updates"] == steps
+
