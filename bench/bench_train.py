@@ -581,6 +581,11 @@ def markdown(r: dict) -> str:
                   "construction included). \"steady steps/s\" is defined the same for both "
                   "libraries: median steps / second between consecutive evaluations after the "
                   "first (bench_train.steady_sps).", ""]
+        kept_b = sorted({f"{x['config']} compile={str(x['compile']).lower()}"
+                         for x in r.get("direct_runs", []) if x.get("kept_from")})
+        if kept_b:
+            lines += [f"Part B rows kept from the run of {r['part_a_from']} (not rerun): "
+                      f"{', '.join(kept_b)}.", ""]
         if r.get("part_a_from"):
             lines += [f"Part A is the run of {r['part_a_from']} (not rerun); its steady "
                       "steps/s were recomputed from the stored checkpoints.", ""]
@@ -636,7 +641,8 @@ def main(argv=None) -> dict:
                     help="step budget of each physafe run and of each SB3 run")
     ap.add_argument("--sb3-minutes", type=float, default=12.0)
     ap.add_argument("--no-compiled", dest="compiled", action="store_false",
-                    help="skip the compile-on runs of part A (a cold compile takes minutes)")
+                    help="skip the compile-on runs of parts A and B (a cold compile takes "
+                    "minutes)")
     ap.add_argument("--b-updates", type=int, default=40)
     ap.add_argument("--b-skip", type=int, default=2)
     ap.add_argument("--direct-repeats", type=int, default=15)
@@ -704,7 +710,8 @@ def main(argv=None) -> dict:
                       f"steps={res['steps_to_threshold']}", flush=True)
         if "B" in parts:
             cache = work / "inductor_b"
-            for config, compile_ in (("naive", True), ("naive", False), ("fast", False)):
+            b_plan = [("naive", True)] if args.compiled else []
+            for config, compile_ in b_plan + [("naive", False), ("fast", False)]:
                 res = run_worker("direct", {"config": config, "compile": compile_,
                                             "repeats": args.direct_repeats,
                                             "warmup": args.direct_warmup}, work,
@@ -723,6 +730,12 @@ def main(argv=None) -> dict:
                     progress_runs.append(res)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    if kept is not None and "B" in parts:  # part-B runs skipped here: the earlier run's
+        done = {(r["config"], r["compile"]) for r in direct_runs}
+        for new, old in ((direct_runs, kept["direct_runs"]),
+                         (progress_runs, kept["progress_runs"])):
+            new += [{**r, "kept_from": kept["machine"]["date"]} for r in old
+                    if (r["config"], r["compile"]) not in done]
     machine["load_average_at_end"] = list(os.getloadavg())
     result = {
         "machine": machine,

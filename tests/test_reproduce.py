@@ -363,7 +363,8 @@ def test_cli_reproduce_with_a_process_pool(tmp_path):
     for item in ["total_steps=4096", *TINY[1:]]:
         cmd += ["--set", item]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=900)  # a hang guard: ~1 min idle, >4 min at load 15
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"wrote {out}/report.md" in proc.stdout
     assert "Traceback" not in proc.stderr
@@ -380,10 +381,13 @@ def test_cli_reproduce_with_a_process_pool(tmp_path):
     assert sorted(by_key) == [(c, ref) for c in ("lqi", "mpc") for ref in ("profile", "steps")]
     # the README's MPC row: hard constraint, perfect model -> exactly no violation; the LQI
     # (unaware of the limit) follows the profile's 40 deg holds over it
+    assert all(r["reference_controller"] == "True" for r in by_key.values())
     for ref in ("profile", "steps"):
-        assert float(by_key["mpc", ref]["violation_rate"]) == 0.0
-        assert float(by_key["mpc", ref]["max_exceedance_deg"]) == 0.0
-    assert float(by_key["lqi", "profile"]["violation_rate"]) > 0.1
+        mpc = by_key["mpc", ref]
+        assert float(mpc["violation_rate_mean"]) == 0.0
+        assert float(mpc["max_exceedance_deg_mean"]) == 0.0
+        assert float(mpc["max_abs_theta_deg_mean"]) <= 30.0 - 0.05 + 1e-6  # the margin
+    assert float(by_key["lqi", "profile"]["violation_rate_mean"]) > 0.1
     assert all(float(r["rmse_deg_std"]) == 0.0 for r in rows)  # one seed: no spread
     check_figures(out)
     report = (out / "report.md").read_text()
