@@ -585,7 +585,9 @@ def markdown(r: dict) -> str:
                          for x in r.get("direct_runs", []) if x.get("kept_from")})
         if kept_b:
             lines += [f"Part B rows kept from the run of {r['part_a_from']} (not rerun): "
-                      f"{', '.join(kept_b)}.", ""]
+                      f"{', '.join(kept_b)}; their lam 0 cell is n/a (that run never "
+                      "called new_update(), so it timed no lookahead after the first call).",
+                      ""]
         if r.get("part_a_from"):
             lines += [f"Part A is the run of {r['part_a_from']} (not rerun); its steady "
                       "steps/s were recomputed from the stored checkpoints.", ""]
@@ -603,9 +605,11 @@ def markdown(r: dict) -> str:
                   + " | other cores |",
                   "|---|---|---|---:|---:|---:|" + "---:|" * len(SAFETY_SUBSAMPLES) + "---:|"]
         for x in b["direct_ppo_update"].values():
-            med, ov = x["median_seconds"], x["overhead_pct"]
+            med, ov, kept_row = x["median_seconds"], x["overhead_pct"], bool(x.get("kept_from"))
 
-            def cell(k, med=med, ov=ov):
+            def cell(k, med=med, ov=ov, old=kept_row):
+                if old and k == "lam0":  # measured before new_update() was called per update
+                    return "n/a"
                 return f"{1e3 * med[k]:.1f} ({ov[k]:+.0f} %)"
             lines.append(
                 f"| {x['config']} | {str(x['compile']).lower()} | {x['minibatch_size']} x "
