@@ -54,6 +54,9 @@ class FixedPolicy:
         self.std = torch.tensor(std, dtype=torch.float64)
         self.seen = []
 
+    def parameters(self):
+        return iter([self.mean])
+
     def actor_params(self, obs):
         self.seen.append(obs)
         return self.mean.expand(obs.shape[0], -1), self.std
@@ -63,7 +66,7 @@ def drift_integrator(calls):
     """A hand-integrable plant: theta advances by its rate q (rad per step), the rate and
     the rotor speeds stay; records the voltages it was given."""
 
-    def make(params, dt, substeps, compile=False):
+    def make(params, dt, substeps, compile=False, **options):
         def step(theta, q, w0, w1, v0, v1):
             calls.append((v0.clone(), v1.clone()))
             return theta + q, q, w0, w1
@@ -89,7 +92,8 @@ def test_safety_loss_by_hand(monkeypatch, lam, horizon):
     """lam * mean over samples and h = 1..H of the penalty, on the drift plant."""
     calls = []
     monkeypatch.setattr(lookahead_mod, "torch_integrator", drift_integrator(calls))
-    look = SafetyLookahead(TASK, lam=lam, horizon=horizon, action_mode="mean")
+    # no screen: it bounds the real plant's reach, not the stub's
+    look = SafetyLookahead(TASK, lam=lam, horizon=horizon, action_mode="mean", screen=False)
     x0 = torch.tensor([[t * DEG, q * DEG, 100.0, -100.0] for t, q in DRIFT_X0],
                       dtype=torch.float64)
     window = torch.zeros(3, horizon + TASK.preview + 1, dtype=torch.float64)
@@ -114,7 +118,7 @@ def test_safety_loss_horizon_three_numbers():
     assert expected == pytest.approx(10.5555555555, abs=1e-9)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(lookahead_mod, "torch_integrator", drift_integrator([]))
-        look = SafetyLookahead(TASK, lam=150.0, horizon=3, action_mode="mean")
+        look = SafetyLookahead(TASK, lam=150.0, horizon=3, action_mode="mean", screen=False)
         x0 = torch.tensor([[t * DEG, q * DEG, 0.0, 0.0] for t, q in DRIFT_X0],
                           dtype=torch.float64)
         loss, _ = look(FixedPolicy([0.0, 0.0]),
