@@ -99,7 +99,7 @@ def plot_pareto(out: Path, rows: list[dict], grid_configs: set[str]) -> list[str
         ax.set_xlabel(x_title)
         ax.set_ylabel("safe-target RMSE on the profile [deg]")
         ax.set_xlim(left=0)
-    axes[0].legend(fontsize=7, frameon=False)
+    axes[0].legend(fontsize=7, frameon=False, loc="center right")  # clear of the corners
     paths = save_figure(fig, out, "pareto")
     plt.close(fig)
     return paths
