@@ -19,7 +19,7 @@ from physafe.experiments.summary import eval_curve
 
 PARETO_AXES = (("violation_rate", "profile violation rate (fraction of steps)"),
                ("violation_integral_deg_s", "profile violation integral [deg s]"))
-BASELINE_MARKERS = ("s", "D", "^", "v", "P", "X", "h", "<", ">")
+BASELINE_MARKERS = ("s", "D", "^", "v", "X", "h", "<", ">", "p")  # "*", "P": MPC, LQI
 
 
 def pareto_front(points: list[tuple[float, float]]) -> list[int]:
@@ -50,10 +50,10 @@ def front_members(rows: list[dict], x_key: str = "violation_rate") -> list[str]:
 
 
 def _short(label: str) -> str:
-    """``balanced__safety.lam=10__safety.horizon=3`` -> ``lam=10 horizon=3``."""
+    """``balanced__safety.lam=10__safety.horizon=3`` -> ``balanced lam=10 horizon=3``."""
     parts = label.split("__")
-    return " ".join(p.split("=")[0].rsplit(".", 1)[-1] + "=" + p.split("=", 1)[1]
-                    for p in parts[1:]) or label
+    return " ".join([parts[0]] + [p.split("=")[0].rsplit(".", 1)[-1] + "=" + p.split("=", 1)[1]
+                                  for p in parts[1:]])
 
 
 def plot_pareto(out: Path, rows: list[dict], grid_configs: set[str]) -> list[str]:
