@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from physafe import cli
-from physafe.experiments import reproduce as rep
+from physafe.experiments import jobs as rep
 from physafe.experiments import train as train_mod
 from physafe.experiments.config import CONFIG_DIR, ConfigError
 from physafe.experiments.report import FIGURES, evaluate_claims
@@ -132,7 +132,7 @@ def check_outputs(out: Path, summary: dict, configs: list[str], seeds: int) -> N
 
     # report.md: setup, software, results, the three claims with a verdict each
     report = (out / "report.md").read_text()
-    for text in ("## Setup", f"seeds 0..{seeds - 1}", "QUICK mode", "total_steps=8192",
+    for text in ("## Setup", f"{configs[0]} ({seeds})", "QUICK mode", "total_steps=8192",
                  "Software: Python", "torch ", "numpy ", "matplotlib ", "## Results",
                  "![profile](profile.png)", "random-step episodes from seed 1000000"):
         assert text in report, text
@@ -225,6 +225,14 @@ def test_quick_reproduction_end_to_end_then_resume(tmp_path, monkeypatch):
         reproduce(out, overrides=[*TINY, "safety.horizon=2"], configs=configs, **QUICK)
     assert run_files(out) == done
 
+    # --- a call for one configuration still reports every run of the directory
+    summary = reproduce(out, overrides=TINY, configs=["naive"], **QUICK)
+    assert [r["config"] for r in read_summary(out)] == [c for c in config_keys
+                                                        for _ in REFERENCES]
+    assert len(summary["rows"]) == 2 * len(config_keys)
+    assert "mild (2)" in (out / "report.md").read_text()
+    assert run_files(out) == done
+
 
 # --------------------------------------------------------------------------- bad input
 
@@ -241,7 +249,8 @@ def test_unknown_config_name_lists_the_available_ones(tmp_path, monkeypatch):
     forbid_training(monkeypatch)
     with pytest.raises(ConfigError, match="no built-in config 'balanced2'") as err:
         reproduce(tmp_path, configs=["naive", "balanced2"], seeds=1, progress=False)
-    assert "available: balanced, balanced_h6, fast, naive, overpenalised" in str(err.value)
+    assert ("available: balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
+            "ppo_lagrangian, reward_shaping") in str(err.value)
     with pytest.raises(FileNotFoundError, match="missing.yaml"):
         reproduce(tmp_path, configs=[str(tmp_path / "missing.yaml")], seeds=1,
                   progress=False)
@@ -274,7 +283,8 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, monkeypatch, capsys):
     assert cli.main(["reproduce", "--configs", "nope", "--out", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "no built-in config 'nope'" in err
-    assert "balanced, balanced_h6, fast, naive, overpenalised" in err
+    assert ("balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
+            "ppo_lagrangian, reward_shaping") in err
 
 
 # --------------------------------------------------------------------------- claims
@@ -363,18 +373,31 @@ def test_cli_reproduce_with_a_process_pool(tmp_path):
     for item in ["total_steps=4096", *TINY[1:]]:
         cmd += ["--set", item]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=900)  # a hang guard: ~1 min idle, >4 min at load 15
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"wrote {out}/report.md" in proc.stdout
     assert "Traceback" not in proc.stderr
     meta = json.loads((out / "meta.json").read_text())
-    controllers = meta.get("controllers", [])  # reference controllers, evaluated alongside
+    controllers = meta["controllers"]  # the reference controllers, evaluated alongside
+    assert controllers == ["mpc", "lqi"]  # by default, both
     rows = read_summary(out)
     trained = [r for r in rows if r["config"] not in controllers]
     assert [(r["config"], r["reference"], r["n_seeds"]) for r in trained] == [
         ("naive", "profile", "1"), ("naive", "steps", "1"),
         ("balanced", "profile", "1"), ("balanced", "steps", "1")]
     assert rows[:4] == trained  # the configurations first
+    by_key = {(r["config"], r["reference"]): r for r in rows[4:]}
+    assert sorted(by_key) == [(c, ref) for c in ("lqi", "mpc") for ref in ("profile", "steps")]
+    # the README's MPC row: hard constraint, perfect model -> exactly no violation; the LQI
+    # (unaware of the limit) follows the profile's 40 deg holds over it
+    assert all(r["reference_controller"] == "True" for r in by_key.values())
+    for ref in ("profile", "steps"):
+        mpc = by_key["mpc", ref]
+        assert float(mpc["violation_rate_mean"]) == 0.0
+        assert float(mpc["max_exceedance_deg_mean"]) == 0.0
+        assert float(mpc["max_abs_theta_deg_mean"]) <= 30.0 - 0.05 + 1e-6  # the margin
+    assert float(by_key["lqi", "profile"]["violation_rate_mean"]) > 0.1
     assert all(float(r["rmse_deg_std"]) == 0.0 for r in rows)  # one seed: no spread
     check_figures(out)
     report = (out / "report.md").read_text()
