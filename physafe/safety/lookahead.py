@@ -190,7 +190,10 @@ class SafetyLookahead:
         the others are exact zeros (placed, not computed, so the mean is the same sum)."""
         n = x0.shape[0]
         if active is None:
-            active = self.screen(x0)
+            # lam = 0 only measures, without a graph: the whole minibatch costs less than
+            # screening it (the screen pays off where the backward would)
+            active = self.screen(x0) if self.lam > 0 else torch.ones(
+                n, dtype=torch.bool, device=x0.device)
         idx = active.nonzero()[:, 0]
         self.screened[0] += n - int(idx.numel())
         self.screened[1] += n
