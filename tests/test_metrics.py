@@ -262,3 +262,30 @@ def test_evaluate_random_steps_runs_the_requested_episodes():
     _, again = evaluate(Constant([0.0, 0.0]), task, reference="steps", episodes=3)
     np.testing.assert_array_equal(traj.target, again.target)
     assert not np.array_equal(traj.target[0], traj.target[1])
+
+
+def test_maxima_of_an_empty_trajectory_are_zero():
+    # "0 when always inside": an episode with no steps never left the limit
+    empty = np.empty((1, 0))
+    assert M.max_exceedance_deg(empty, math.radians(30.0)) == 0.0
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        metrics = compute_metrics(empty, empty, empty, math.radians(30.0), 0.1)
+    assert metrics["max_exceedance_deg"] == 0.0
+    assert metrics["max_abs_theta_deg"] == 0.0
+
+
+def test_metrics_are_computed_in_float64_whatever_the_input_dtype():
+    # float32 recordings (the batched env's dtype) must give the float64 figures of the same
+    # values, not float32 arithmetic (which differs in the 7th digit over 1000 steps)
+    rng = np.random.default_rng(3)
+    theta = rng.uniform(-0.8, 0.8, size=(2, 1000)).astype(np.float32)
+    target = rng.uniform(-0.7, 0.7, size=(2, 1000)).astype(np.float32)
+    reward = rng.uniform(-3.0, 0.0, size=(2, 1000)).astype(np.float32)
+    theta_max = math.radians(30.0)
+    got = compute_metrics(theta, target, reward, theta_max, 0.1)
+    want = compute_metrics(*(a.astype(np.float64) for a in (theta, target, reward)),
+                           theta_max, 0.1)
+    assert got == want
+    assert got["return_mean"] == float(reward.astype(np.float64).sum(axis=-1).mean())
+    float32_return = float(reward.sum(axis=-1, dtype=np.float32).mean(dtype=np.float32))
+    assert got["return_mean"] != float32_return  # the check above can tell the two apart
