@@ -76,7 +76,7 @@ def _robustness(args: argparse.Namespace) -> int:
     summary = robustness(args.out, runs=args.runs, levels=tuple(args.levels),
                          plants=args.plants, configs=tuple(args.configs or POLICY_CONFIGS),
                          seeds=args.seeds, mpc=not args.no_mpc, workers=args.workers,
-                         progress=not args.no_progress)
+                         address=args.address, progress=not args.no_progress)
     print(f"wrote {args.out}/table.md, summary.csv, {', '.join(summary['figures'])} "
           f"({summary['jobs']} plants)")
     return 0
@@ -205,7 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "balanced overpenalised balanced_h6)")
     rob.add_argument("--seeds", type=int, default=3, help="seeds per configuration")
     rob.add_argument("--no-mpc", action="store_true", help="skip the MPC rows")
-    rob.add_argument("--workers", type=int, default=2, help="processes (1 or 2)")
+    rob.add_argument("--workers", type=int, default=None,
+                     help="local Ray CPUs (default: all; 1 runs in this process without Ray)")
+    rob.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")
     rob.add_argument("--no-progress", action="store_true")
     rob.set_defaults(func=_robustness)
 

@@ -91,14 +91,23 @@ def test_evaluate_lqi_with_model_params_on_a_plant(tmp_path):
 
 
 def test_robustness_job_and_summary(tmp_path, source_run):
-    from physafe.experiments.robustness import robustness_job, summarise
+    from physafe.experiments.robustness import robustness, robustness_job, summarise
 
-    policies = [{"config": "small", "seed": 0, "run_dir": str(source_run)}]
-    job = {"level": "mild", "plant_seed": 0, "policies": policies, "mpc": False,
-           "identify_seconds": 20.0, "out": str(tmp_path / "mild")}
-    results = [robustness_job(job)]
-    assert (tmp_path / "mild" / "identified" / "params.yaml").exists()
-    again = robustness_job({**job, "policies": []})
+    runs = tmp_path / "reproduction"
+    (runs / "runs" / "small").mkdir(parents=True)
+    (runs / "runs" / "small" / "seed_0").symlink_to(source_run)
+    out = tmp_path / "robustness"
+    # through the one runner, in this process (workers=1: no Ray start-up in the suite)
+    summary = robustness(out, runs=runs, levels=("mild",), plants=1, configs=("small",),
+                         seeds=1, mpc=False, workers=1, identify_seconds=20.0,
+                         progress=False)
+    job_dir = out / "jobs" / "mild_plant0"
+    results = [json.loads((job_dir / "result.json").read_text())]
+    assert (job_dir / "identified" / "params.yaml").exists()
+    assert summary["jobs"] == 1 and (out / "table.md").exists()
+    job = {"level": "mild", "plant_seed": 0, "policies": [], "mpc": False,
+           "identify_seconds": 20.0, "out": str(job_dir), "run_dir": str(job_dir)}
+    again = robustness_job(job)
     assert again == results[0]  # finished jobs are skipped
     fake = json.loads(json.dumps(results[0]))  # a second plant, by hand
     fake["rows"][0]["violation_rate"] = results[0]["rows"][0]["violation_rate"] + 0.2

@@ -14,8 +14,10 @@ take it):
    model and a constraint margin of 3 identified pitch-noise std (the identification also
    measures the sensor noise; at least 0.05 deg).
 
-Every job writes ``<out>/jobs/<level>_plant<k>/result.json`` atomically; a rerun skips the
-finished ones. The summary (``summary.csv``, ``table.md``, ``robustness.png``) aggregates
+The jobs go to the one runner of multi-run work (:func:`physafe.experiments.runner.run_jobs`:
+a local Ray by default, a cluster with ``address``, in-process with ``workers=1``). Every job
+writes ``<out>/jobs/<level>_plant<k>/result.json`` atomically; a rerun skips the finished
+ones. The summary (``summary.csv``, ``table.md``, ``robustness.png``) aggregates
 over plants and seeds: mean, std, min and max.
 """
 
@@ -26,7 +28,6 @@ import io
 import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -113,38 +114,32 @@ def find_policies(runs_dir: Path, configs, seeds: int | None) -> list[dict]:
 
 def robustness(out: str | Path, *, runs: str | Path | None = None,
                levels=MISMATCH_LEVELS, plants: int = 5, configs=POLICY_CONFIGS,
-               seeds: int | None = 3, mpc: bool = True, workers: int = 2,
-               identify_seconds: float = 60.0, progress: bool = True) -> dict:
-    """Plan, run (process pool, at most ``workers``) and summarise; returns the summary."""
+               seeds: int | None = 3, mpc: bool = True, workers: int | None = None,
+               address: str | None = None, identify_seconds: float = 60.0,
+               progress: bool = True) -> dict:
+    """Plan, run on the runner (``workers`` local CPUs, or the Ray cluster at ``address``)
+    and summarise; returns the summary."""
+    from physafe.experiments.runner import run_jobs
+
     out = Path(out)
     bad = [lv for lv in levels if lv not in MISMATCH_LEVELS]
     if bad:
         raise ValueError(f"levels {bad}: allowed {MISMATCH_LEVELS}")
     if not isinstance(plants, int) or plants < 1:
         raise ValueError(f"plants = {plants!r}: must be an integer >= 1")
-    if not 1 <= workers <= 2:
-        raise ValueError(f"workers = {workers!r}: allowed range [1, 2] on this machine")
     policies = find_policies(Path(runs) / "runs", configs, seeds) if runs else []
     if runs and not policies:
         raise FileNotFoundError(f"{runs}/runs/<config>/seed_<k>/policy.pt: no finished runs "
                                 f"of {list(configs)}")
-    jobs = [{"level": lv, "plant_seed": k, "out": str(out / "jobs" / f"{lv}_plant{k}"),
-             "policies": policies, "mpc": mpc, "identify_seconds": identify_seconds}
-            for lv in levels for k in range(plants)]
-    results = []
-    if workers == 1:
-        for job in jobs:
-            results.append(robustness_job(job))
-            if progress:
-                print(f"done {job['level']} plant {job['plant_seed']}", flush=True)
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(robustness_job, job): job for job in jobs}
-            for fut in as_completed(futures):
-                results.append(fut.result())
-                if progress:
-                    job = futures[fut]
-                    print(f"done {job['level']} plant {job['plant_seed']}", flush=True)
+    jobs = []
+    for lv in levels:
+        for k in range(plants):
+            job_dir = str(out / "jobs" / f"{lv}_plant{k}")
+            jobs.append({"level": lv, "plant_seed": k, "out": job_dir, "run_dir": job_dir,
+                         "policies": policies, "mpc": mpc,
+                         "identify_seconds": identify_seconds})
+    results = run_jobs(jobs, robustness_job, address=address, workers=workers,
+                       progress=progress, desc="robustness")
     return write_summary(out, results, levels)
 
 
