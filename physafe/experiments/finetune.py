@@ -7,13 +7,13 @@ training (``init_from``) on that plant for ``steps`` environment steps at ``lear
 (annealed to 0), twice: ``safety.model_params`` = the identified ``params.yaml``, and the
 nominal model. Each fine-tuned policy, and the run's own policy before fine-tuning (on the
 nominal plant and on the mismatched one), is evaluated on the profile. Every job
-(:func:`finetune_job`, a plain function of a dict) writes its own run directory.
+(:func:`finetune_job`, a plain function of a dict) writes its own run directory; the jobs go
+to the one runner (:func:`physafe.experiments.runner.run_jobs`).
 """
 
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -79,29 +79,28 @@ def finetune_job(job: dict) -> dict:
 
 def finetune_study(out: str | Path, runs: list[str], *, level: str = "moderate",
                    plant_seed: int = 0, steps: int = 300_000, learning_rate: float = 1e-4,
-                   overrides=(), workers: int = 2, progress: bool = True) -> dict:
-    """Identify the plant, then every run x (before, identified, nominal); summarise."""
+                   overrides=(), workers: int | None = None, address: str | None = None,
+                   progress: bool = True) -> dict:
+    """Identify the plant, then every run x (before, identified, nominal) on the runner
+    (``workers`` local CPUs or the Ray cluster at ``address``); summarise."""
+    from physafe.experiments.runner import run_jobs
     from physafe.identification.run import run_identify
 
     out = Path(out)
-    if not 1 <= workers <= 2:
-        raise ValueError(f"workers = {workers!r}: allowed range [1, 2] on this machine")
     ident = out / "identified"
     if not (ident / "params.yaml").exists():
         run_identify(ident, plant=level, mismatch_seed=plant_seed, figure=False)
-    jobs = [{"init_from": r, "variant": v, "level": level, "plant_seed": plant_seed,
-             "model_params": str((ident / "params.yaml").resolve()), "steps": steps,
-             "learning_rate": learning_rate, "overrides": list(overrides),
-             "out": str(out / f"{Path(r).parent.name}_{Path(r).name}" / v)}
-            for r in runs for v in ("before", *VARIANTS)]
-    results = []
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(finetune_job, job): job for job in jobs}
-        for fut in as_completed(futures):
-            results.append(fut.result())
-            if progress:
-                job = futures[fut]
-                print(f"done {job['out']}", flush=True)
+    jobs = []
+    for r in runs:
+        for v in ("before", *VARIANTS):
+            job_dir = str(out / f"{Path(r).parent.name}_{Path(r).name}" / v)
+            jobs.append({"init_from": r, "variant": v, "level": level,
+                         "plant_seed": plant_seed,
+                         "model_params": str((ident / "params.yaml").resolve()),
+                         "steps": steps, "learning_rate": learning_rate,
+                         "overrides": list(overrides), "out": job_dir, "run_dir": job_dir})
+    results = run_jobs(jobs, finetune_job, address=address, workers=workers,
+                       progress=progress, desc="finetune")
     summary = summarise(results)
     atomic_write_json(out / "summary.json", {"rows": summary, "level": level,
                                              "plant_seed": plant_seed, "steps": steps,
