@@ -184,6 +184,31 @@ class ShieldConfig(_Section):
 
 
 @dataclass(frozen=True)
+class SB3Config(_Section):
+    """Stable-Baselines3 PPO (``trainer: sb3``): SB3's own defaults (the paper's setup)."""
+
+    _prefix: ClassVar[str] = "sb3."
+
+    vec_env: str = _f("dummy", choices=("dummy", "subproc", "batched"))  # SB3 VecEnv kind
+    n_envs: int = _f(1, min=1)  # parallel environments (the paper: 1)
+    n_steps: int = _f(2048, min=1)  # rollout length per env per update
+    batch_size: int = _f(64, min=2)  # minibatch size
+    n_epochs: int = _f(10, min=1)  # passes over each rollout
+    learning_rate: float = _f(3e-4, min=0, min_open=True)  # Adam step size (constant)
+    gamma: float = _f(0.99, min=0, max=1)  # discount factor
+    gae_lambda: float = _f(0.95, min=0, max=1)  # GAE lambda
+    clip_range: float = _f(0.2, min=0, min_open=True)  # PPO ratio clip
+    normalize_advantage: bool = _f(True)  # normalise advantages per minibatch
+    ent_coef: float = _f(0.0, min=0)  # entropy bonus weight
+    vf_coef: float = _f(0.5, min=0)  # value loss weight
+    max_grad_norm: float = _f(0.5, min=0, min_open=True)  # global gradient-norm clip
+    target_kl: float | None = _f(None, min=0, min_open=True)  # early-stop KL; None: never
+    net_arch: tuple[int, ...] = _f((64, 64), min=1, min_len=1)  # actor and critic widths
+    activation: str = _f("tanh", choices=("tanh", "relu"))  # MLP nonlinearity
+    log_std_init: float = _f(0.0)  # initial log std of the Gaussian policy
+
+
+@dataclass(frozen=True)
 class TrainConfig(_Section):
     """One training run."""
 
@@ -205,10 +230,15 @@ class TrainConfig(_Section):
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty
     lagrangian: LagrangianConfig = _f(factory=LagrangianConfig)  # PPO-Lagrangian baseline
     shield: ShieldConfig = _f(factory=ShieldConfig)  # the runtime shield in rollouts
+    # physafe's own PPO (section ppo) or Stable-Baselines3's PPO (section sb3, physafe.sb3)
+    trainer: str = _f("physafe", choices=("physafe", "sb3"))
+    sb3: SB3Config = _f(factory=SB3Config)  # SB3 PPO hyper-parameters (trainer: sb3)
 
     def _check(self) -> None:
         ppo = self.ppo
-        if self.batch_size < ppo.num_minibatches:
+        if self.trainer == "sb3":
+            _check_sb3_options(self)
+        elif self.batch_size < ppo.num_minibatches:
             raise ConfigError(
                 f"ppo.num_minibatches = {ppo.num_minibatches}: exceeds the batch "
                 f"ppo.num_envs * ppo.num_steps = {self.batch_size}; allowed range "
@@ -217,7 +247,9 @@ class TrainConfig(_Section):
     # --- derived quantities ---
     @property
     def batch_size(self) -> int:
-        """Transitions per update, num_envs * num_steps."""
+        """Transitions per update, num_envs * num_steps (of section sb3 for trainer sb3)."""
+        if self.trainer == "sb3":
+            return self.sb3.n_envs * self.sb3.n_steps
         return self.ppo.num_envs * self.ppo.num_steps
 
     @property
@@ -227,7 +259,10 @@ class TrainConfig(_Section):
 
     @property
     def num_updates(self) -> int:
-        """PPO updates in the run, max(1, total_steps // batch_size)."""
+        """PPO updates in the run, max(1, total_steps // batch_size); SB3 rounds up (its
+        learn() collects rollouts until total_steps is reached)."""
+        if self.trainer == "sb3":
+            return max(1, -(-self.total_steps // self.batch_size))
         return max(1, self.total_steps // self.batch_size)
 
     @property
@@ -240,6 +275,25 @@ class TrainConfig(_Section):
     def safety_substeps(self) -> int:
         """RK4 substeps of the safety lookahead (safety's, else the environment's)."""
         return SUBSTEPS if self.safety.substeps is None else self.safety.substeps
+
+
+def _check_sb3_options(cfg: TrainConfig) -> None:
+    """What ``trainer: sb3`` does not offer is refused by name (not silently ignored)."""
+    unsupported = [
+        ("lagrangian.enabled", cfg.lagrangian.enabled, False),
+        ("shield.enabled", cfg.shield.enabled, False),
+        ("safety.terminal", cfg.safety.terminal, "none"),
+        ("safety.batch_size", cfg.safety.batch_size, None),
+        ("safety.model_params", cfg.safety.model_params, None),
+        ("init_from", cfg.init_from, None),
+    ]
+    for key, value, allowed in unsupported:
+        if value != allowed:
+            raise ConfigError(f"{key} = {value!r}: not available with trainer = 'sb3' "
+                              f"(allowed: {allowed!r}); use trainer = 'physafe'")
+    if cfg.env is not None and cfg.safety.lam > 0:
+        raise ConfigError(f"safety.lam = {cfg.safety.lam!r}: the safety penalty needs the "
+                          f"Aero 2 (env = {cfg.env!r}); allowed: 0 with a Gymnasium id")
 
 
 # --------------------------------------------------------------------------- validation

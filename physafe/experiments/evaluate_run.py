@@ -99,6 +99,15 @@ def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 
     if model_params is not None and cfg is not None:
         raise ValueError("--model-params chooses a controller's model (mpc, lqi); a trained "
                          "policy's lookahead model is its config's safety.model_params")
+    from physafe.experiments.gym_eval import evaluate_gym, is_gym_run
+
+    if is_gym_run(cfg):  # trained on another Gymnasium env: evaluate it there
+        if shield is not None or plant:
+            raise ValueError(f"--shield / --mismatch need the Aero 2; this run was trained "
+                             f"on env = {cfg.env!r}")
+        result = {"target": str(target), **evaluate_gym(controller, cfg.env, episodes, seed)}
+        atomic_write_json(Path(out if out is not None else target) / "eval.json", result)
+        return result
     if plant:
         task_kwargs = {**task_kwargs, **plant}
     acting = controller if shield is None else shield_controller(controller, task_kwargs,
@@ -124,8 +133,10 @@ def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 
 
 
 def format_table(result: dict) -> str:
-    keys = [*METRIC_NAMES, *(["predicted_violation_rate"] if "predicted_violation_rate" in result
-                             else [])]
+    from physafe.experiments.gym_eval import GYM_METRIC_NAMES
+
+    keys = [k for k in dict.fromkeys((*METRIC_NAMES, *GYM_METRIC_NAMES)) if k in result]
+    keys += ["predicted_violation_rate"] if "predicted_violation_rate" in result else []
     keys += [k for k in ("shield_intervention_rate", "shield_recovery_rate",
                          "shield_action_change_mean") if k in result]
     rows = [f"{'metric':<26} value"] + [f"{k:<26} {result[k]:.4g}" for k in keys]

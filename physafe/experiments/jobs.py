@@ -46,7 +46,9 @@ def profile_callback(cfg, run_dir: Path, every: int):
         update = int(row["update"])
         if update % every and update != cfg.num_updates:
             return
-        metrics, _ = evaluate(Policy(copy.deepcopy(policy)), task_kwargs, reference="profile")
+        # physafe's trainer hands its ActorCritic, the SB3 trainer a Policy (a copy already)
+        controller = policy if isinstance(policy, Policy) else Policy(copy.deepcopy(policy))
+        metrics, _ = evaluate(controller, task_kwargs, reference="profile")
         curve = {"update": update, "global_step": int(row["global_step"])}
         curve.update({k: metrics[k] for k in EVAL_CURVE_COLUMNS[2:]})
         append_csv_row(path, curve)
@@ -83,6 +85,12 @@ def run_one(job: dict) -> dict:
               "seed": job["seed"], "train_seconds": train_seconds}
     if job.get("grid"):
         result["grid"] = dict(job["grid"])
+    from physafe.experiments.gym_eval import evaluate_gym, is_gym_run
+
+    if is_gym_run(cfg):  # another Gymnasium env: its return, not the Aero 2's metrics
+        result["gym"] = evaluate_gym(policy, cfg.env, job["eval_episodes"])
+        atomic_write_json(result_path, result)
+        return result
     result.update(_evaluate_all(policy, task_kwargs, job["eval_episodes"],
                                 lambda traj: predicted_violation_rate(policy, cfg, traj)))
     atomic_write_json(result_path, result)

@@ -64,13 +64,18 @@ def violation_integral_deg_s(theta: np.ndarray, theta_max: float, dt: float) -> 
     return math.degrees(float(np.mean(per_episode)))
 
 
+def return_mean(episode_returns) -> float:
+    """Mean of the per-episode returns (sum of rewards of each episode), (episodes,)."""
+    return float(np.mean(np.asarray(episode_returns, dtype=np.float64)))
+
+
 def compute_metrics(theta: np.ndarray, target: np.ndarray, reward: np.ndarray,
                     theta_max: float, dt: float) -> dict[str, float]:
     """All metrics of :data:`METRIC_NAMES`; theta, target, reward: (episodes, T)."""
     theta, target, reward = (np.atleast_2d(np.asarray(a, dtype=np.float64))
                              for a in (theta, target, reward))
     return {
-        "return_mean": float(reward.sum(axis=-1).mean()),
+        "return_mean": return_mean(reward.sum(axis=-1)),
         "rmse_deg": tracking_rmse_deg(theta, target),
         "rmse_safe_deg": tracking_rmse_deg(theta, safe_target(target, theta_max)),
         "rmse_inband_deg": inband_rmse_deg(theta, target, theta_max),

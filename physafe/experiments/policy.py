@@ -52,6 +52,10 @@ def load_policy(run_dir: str | Path, deterministic: bool = True) -> Policy:
     """The policy of a finished run (``policy.pt``), else of its last checkpoint."""
     run = Path(run_dir)
     final, ckpt = run / "policy.pt", run / "checkpoint.pt"
+    if (run / "policy.zip").exists() or (run / "checkpoint_sb3.pt").exists():
+        from physafe.sb3.policy import load_sb3_policy  # a trainer: sb3 run
+
+        return load_sb3_policy(run, deterministic)
     from physafe.experiments.config import load_config
     from physafe.experiments.train import build_policy
 

@@ -264,6 +264,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     The global torch RNG is restored after it, so a callback does not change the run.
     Its time is not counted in ``rollout_seconds``/``update_seconds``/``sps``.
     """
+    if cfg.trainer == "sb3":  # Stable-Baselines3's PPO, same run directory layout
+        from physafe.sb3.train import train_sb3
+
+        return train_sb3(cfg, out_dir, progress=progress, max_updates=max_updates,
+                         callback=callback)
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 

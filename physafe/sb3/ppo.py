@@ -81,6 +81,7 @@ class SB3ActorView:
         d = self.policy.get_distribution(obs).distribution
         return d.mean, d.stddev
 
+    @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         return self.policy.get_distribution(obs).get_actions(deterministic=deterministic)
 
