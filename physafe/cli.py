@@ -122,7 +122,7 @@ def _report(args: argparse.Namespace) -> int:
 
     meta_path = Path(args.out) / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    summary = write_outputs(Path(args.out), meta)
+    summary = write_outputs(Path(args.out), meta, sb3_dir=args.sb3)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     return 0
@@ -250,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="redraw the summary, figures and report of an output "
                                        "directory from its finished runs (trains nothing)")
     rp.add_argument("--out", required=True, help="output directory of reproduce or sweep")
+    rp.add_argument("--sb3", metavar="DIR", help="a reproduction trained with trainer=sb3: add "
+                    "its fidelity section (final metrics, curves, early destabilisation)")
     rp.set_defaults(func=_report)
     return parser
 

@@ -46,7 +46,7 @@ def profile_callback(cfg, run_dir: Path, every: int):
         update = int(row["update"])
         if update % every and update != cfg.num_updates:
             return
-        # physafe's trainer hands its ActorCritic, the SB3 trainer a Policy (a copy already)
+        # physafe's trainer hands its ActorCritic, the SB3 trainer a Policy (evaluated at once)
         controller = policy if isinstance(policy, Policy) else Policy(copy.deepcopy(policy))
         metrics, _ = evaluate(controller, task_kwargs, reference="profile")
         curve = {"update": update, "global_step": int(row["global_step"])}

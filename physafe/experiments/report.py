@@ -273,9 +273,11 @@ def training_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(out: Path, meta: dict) -> dict:
+def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> dict:
     """summary.csv, training.csv, table.md, the figures (PNG+PDF) and report.md, of every
-    finished run in ``out`` (whichever call trained it)."""
+    finished run in ``out`` (whichever call trained it). ``sb3_dir``: a reproduction
+    trained with ``trainer: sb3``; report.md then ends with its fidelity section
+    (:mod:`physafe.experiments.fidelity`), the tables above keep ``out``'s runs only."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -378,6 +380,16 @@ def write_outputs(out: Path, meta: dict) -> dict:
             lines.append("")
     else:
         lines.append("- (the claims need the naive, balanced and overpenalised configurations)")
+    if sb3_dir is not None:
+        from physafe.experiments.fidelity import compare, fidelity_markdown, plot_fidelity
+
+        fidelity_rows = compare(out, sb3_dir)
+        if fidelity_rows:
+            figures += plot_fidelity(out, fidelity_rows)
+        lines += ["## Stable-Baselines3's PPO at its defaults (the paper's trainer)", "",
+                  f"The same configurations trained by SB3 PPO (`trainer: sb3`, runs in "
+                  f"`{sb3_dir}`) next to this reproduction's.", "",
+                  fidelity_markdown(fidelity_rows), ""]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return {"rows": rows, "training": training_rows, "claims": claims,
             "claims_steps": claims_by_reference["steps"], "figures": figures}

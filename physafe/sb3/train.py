@@ -22,7 +22,6 @@ section ``safety`` (lam, horizon, theta_max_deg, substeps, action_mode) and ``co
 from __future__ import annotations
 
 import collections
-import copy
 import io
 import math
 import time
@@ -200,8 +199,9 @@ class _RunRecorder(BaseCallback):
             from physafe.sb3.policy import SB3Policy
 
             rng = torch.get_rng_state()  # whatever the callback draws, training continues
-            stop = bool(self.user_callback(dict(self.row),
-                                           SB3Policy(copy.deepcopy(self.model.policy))))
+            # the live policy (SB3's distribution object holds graph tensors, so it does not
+            # deepcopy); SB3 sets train/eval mode itself before every rollout and update
+            stop = bool(self.user_callback(dict(self.row), SB3Policy(self.model.policy)))
             torch.set_rng_state(rng)
         done = state["global_step"] >= self.cfg.total_steps
         if stop or done or state["update"] % self.cfg.checkpoint_every == 0:
