@@ -249,7 +249,8 @@ def train_sb3(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                                        device=cfg.device)
         state.update(saved)
         _truncate_progress(out / "progress.csv", state["update"])
-    else:
+    else:  # a fresh start: rows of an attempt killed before its first checkpoint go
+        _truncate_progress(out / "progress.csv", 0)
         model = build_sb3_model(cfg, env)
     model.set_logger(configure(str(out / "tb"), ["tensorboard"]))
     remaining = cfg.total_steps - int(model.num_timesteps)
