@@ -123,6 +123,17 @@ def test_append_csv_row_writes_header_once(tmp_path):
                                    {"step": 2.0, "loss": 0.25, "tag": "b"}]
 
 
+def test_append_csv_row_extends_an_older_header(tmp_path):
+    # A run logged before a column existed resumes: the header grows, old rows get blanks.
+    path = tmp_path / "progress.csv"
+    path.write_text("step,loss\n1,0.5\n2,0.25\n")
+    append_csv_row(path, {"step": 3, "loss": 0.1, "kl": 0.01}, extend_header=True)
+    assert path.read_text() == "step,loss,kl\n1,0.5,\n2,0.25,\n3,0.1,0.01\n"
+    append_csv_row(path, {"step": 4, "kl": 0.02}, extend_header=True)  # no change needed
+    assert path.read_text().splitlines()[-1] == "4,,0.02"
+    assert _entries(tmp_path) == ["progress.csv"]  # no temporary file left behind
+
+
 def test_append_csv_row_missing_and_extra_keys(tmp_path):
     path = tmp_path / "m.csv"
     append_csv_row(path, {"step": 1, "loss": 0.5})

@@ -121,6 +121,23 @@ def _drop_torn_tail(f: IO[bytes]) -> None:
     f.truncate(0)
 
 
+def _extend_csv_header(path: Path, columns: list[str]) -> None:
+    """Rewrite ``path`` atomically with the ``columns`` it lacks appended to its header."""
+    with open(path, "rb+") as f:
+        _drop_torn_tail(f)
+        header = _read_header(f)
+        if header is None:
+            return
+        missing = [c for c in columns if c not in header]
+        if not missing:
+            return
+        f.seek(0)
+        lines = f.read().decode("utf-8").splitlines()
+    pad = "," * len(missing)
+    body = [",".join(header + missing)] + [line + pad for line in lines[1:] if line]
+    atomic_write_text(path, "\n".join(body) + "\n")
+
+
 def _read_header(f: IO[bytes]) -> list[str] | None:
     f.seek(0)
     first = f.readline()
@@ -129,16 +146,22 @@ def _read_header(f: IO[bytes]) -> list[str] | None:
     return next(csv.reader([first.decode("utf-8")]))
 
 
-def append_csv_row(path: str | os.PathLike, row: Mapping[str, Any]) -> Path:
+def append_csv_row(path: str | os.PathLike, row: Mapping[str, Any],
+                   extend_header: bool = False) -> Path:
     """Append ``row`` to the CSV file ``path``, writing the header if the file is new.
 
     The header is fixed by the first row; a later row may omit columns (left empty) but a
-    key that is not in the header raises ``ValueError``. The file is flushed after the row.
+    key that is not in the header raises ``ValueError``, unless ``extend_header``: then the
+    file is first rewritten atomically with the new columns appended to its header (earlier
+    rows get empty cells), so a run logged by an older version can resume. The file is
+    flushed after the row.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not row:
         raise ValueError("append_csv_row: empty row")
+    if extend_header and path.exists():
+        _extend_csv_header(path, [str(k) for k in row])
     with open(path, "ab+") as f:  # creates the file; "b+" so a torn tail can be cut
         _drop_torn_tail(f)
         header = _read_header(f)

@@ -406,7 +406,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                         "clip_fraction", "explained_variance"):
                 row[key] = stats[key]
             row = {k: row[k] for k in PROGRESS_COLUMNS}
-            append_csv_row(progress_path, row)
+            append_csv_row(progress_path, row, extend_header=True)  # resume older runs
             for key, value in row.items():
                 if key not in ("update", "global_step"):
                     writer.add_scalar(key, value, global_step)
