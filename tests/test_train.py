@@ -150,6 +150,30 @@ def test_interrupted_run_resumes_bit_for_bit(tmp_path, variant):
     assert (safety > 0).any()  # the safety loss was active
 
 
+def test_run_saved_by_an_older_version_resumes(tmp_path):
+    """A checkpoint without ``violating_steps`` and a progress.csv without the newer columns
+    (as physafe wrote them before those existed) resume to the same run: the counter is
+    rebuilt from the logged cost rates, the header grows."""
+    cfg = small("total_steps=2048", "checkpoint_every=2", "task.theta_max_deg=5")  # 4 updates
+    full, parts = tmp_path / "full", tmp_path / "parts"
+    train(cfg, full, progress=False)
+    train(cfg, parts, progress=False, max_updates=2)
+    ck = torch.load(parts / "checkpoint.pt", weights_only=False)
+    del ck["violating_steps"]
+    torch.save(ck, parts / "checkpoint.pt")
+    newer = ["lagrange_multiplier", "cost_value_loss", "violating_steps",
+             "shield_intervention_rate"]
+    lines = [line.split(",") for line in (parts / "progress.csv").read_text().splitlines()]
+    keep = [i for i, c in enumerate(lines[0]) if c not in newer]
+    (parts / "progress.csv").write_text("".join(",".join(f[i] for i in keep) + "\n"
+                                                for f in lines))
+    train(cfg, parts, progress=False)
+    a, b = read_csv_rows(full / "progress.csv"), read_csv_rows(parts / "progress.csv")
+    assert [r["violating_steps"] for r in b[:2]] == [None, None]  # not logged back then
+    assert b[-1]["violating_steps"] == a[-1]["violating_steps"] > 0
+    assert_same_policy(full, parts)
+
+
 def test_callback_sees_every_update_and_stops_a_resumable_run(tmp_path):
     cfg = small("total_steps=3072")  # 6 updates; checkpoints every 10 (the default)
     full, parts = tmp_path / "full", tmp_path / "parts"

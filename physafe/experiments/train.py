@@ -317,8 +317,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         update, global_step = ck["update"], ck["global_step"]
         returns.extend(ck["returns"])
         costs.extend(ck["costs"])
-        counts["violating_steps"] = ck.get("violating_steps", 0)
         _truncate_progress(progress_path, update)
+        if "violating_steps" in ck:
+            counts["violating_steps"] = ck["violating_steps"]
+        else:  # saved before the counter existed: the logged rollout cost rates give it
+            counts["violating_steps"] = sum(round(r["cost_rate"] * batch_size)
+                                            for r in read_csv_rows(progress_path))
 
     def save_checkpoint() -> None:
         atomic_torch_save({
