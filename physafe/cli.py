@@ -24,6 +24,8 @@ def _train(args: argparse.Namespace) -> int:
     overrides = list(args.set or [])
     if args.env is not None:
         overrides.append(f"env={args.env}")
+    if args.trainer is not None:
+        overrides.append(f"trainer={args.trainer}")
     if args.init_from is not None:
         overrides.append(f"init_from={args.init_from}")
     cfg = load_config(path, overrides)
@@ -153,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config key (repeatable), e.g. --set safety.lam=150")
     tr.add_argument("--env", help="train on a Gymnasium id instead of the Aero 2")
+    tr.add_argument("--trainer", choices=("physafe", "sb3"),
+                    help="physafe's PPO (default) or Stable-Baselines3's (config key trainer)")
     tr.add_argument("--init-from", metavar="RUN_DIR",
                     help="start from the final policy of a finished run (fine-tuning)")
     tr.add_argument("--out", required=True, help="run directory")

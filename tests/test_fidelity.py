@@ -11,6 +11,7 @@ import pytest
 from physafe.experiments.fidelity import (
     DESTABILISATION_MARGIN,
     binned,
+    claims_by_trainer,
     compare,
     early_peak_cost_rate,
     fidelity_markdown,
@@ -68,5 +69,8 @@ def test_destabilisation_verdict_against_the_same_trainers_naive(tmp_path):
     row = next(r for r in rows if r["trainer"] == "sb3" and r["config"] == "balanced")
     assert row["n"] == 2 and row["steps"] == 16 * 2048
     assert row["profile/violation_rate"] == pytest.approx((0.05, 0.05))  # mean, std
-    text = fidelity_markdown(rows)
+    claims = claims_by_trainer(a, b)  # the claims need all three paper configurations
+    assert claims == {t: {"profile": [], "steps": []} for t in ("physafe", "sb3")}
+    text = fidelity_markdown(rows, claims=claims)
     assert "| balanced | physafe |" in text and "YES" in text
+    assert "needs naive, balanced and overpenalised" in text

@@ -29,8 +29,9 @@ TINY = ["trainer=sb3", "total_steps=256", "sb3.n_steps=64", "sb3.batch_size=32",
 
 def test_cli_trains_sb3_into_the_physafe_run_layout_and_evaluates(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "--config", "balanced", "--out", str(out), "--no-progress"]
-    assert main([*args, *sum((["--set", s] for s in TINY), [])]) == 0
+    args = ["train", "--config", "balanced", "--trainer", "sb3", "--out", str(out),
+            "--no-progress"]
+    assert main([*args, *sum((["--set", s] for s in TINY[1:]), [])]) == 0
     for name in ("config.yaml", "progress.csv", "plant.json", "policy.zip",
                  "checkpoint_sb3.pt"):
         assert (out / name).exists(), name

@@ -159,8 +159,39 @@ def plot_fidelity(out: Path, rows: list[dict]) -> list[str]:
     return paths
 
 
-def fidelity_markdown(rows: list[dict], figure: str | None = "fidelity_curves.png") -> str:
-    """The report section: final metrics, curves at equal steps, the destabilisation test."""
+def claims_by_trainer(physafe_dir: str | Path, sb3_dir: str | Path) -> dict:
+    """The paper's three claims (:func:`physafe.experiments.report.evaluate_claims`) on each
+    trainer's runs: ``{trainer: {reference: [claim dicts]}}``."""
+    from physafe.experiments.report import evaluate_claims
+    from physafe.experiments.summary import summarise
+
+    out = {}
+    for trainer, path in (("physafe", physafe_dir), ("sb3", sb3_dir)):
+        results = [r for r in collect_results(Path(path)) if not r.get("reference_controller")]
+        rows = summarise(results) if results else []
+        out[trainer] = {ref: evaluate_claims(rows, ref) for ref in ("profile", "steps")}
+    return out
+
+
+def _claims_table(claims: dict) -> list[str]:
+    lines = ["### The paper's claims under each trainer", "",
+             "| claim | reference | physafe | sb3 |", "|---|---|---|---|"]
+    for ref in ("profile", "steps"):
+        ours, theirs = claims["physafe"].get(ref, []), claims["sb3"].get(ref, [])
+        for a, b in zip(ours, theirs):
+            def verdict(c):
+                return f"{'HOLDS' if c['holds'] else 'does not hold'} ({c['measured']})"
+
+            lines.append(f"| {a['claim']} | {ref} | {verdict(a)} | {verdict(b)} |")
+    if len(lines) == 4:
+        lines.append("| (needs naive, balanced and overpenalised in both) | | | |")
+    return lines + [""]
+
+
+def fidelity_markdown(rows: list[dict], figure: str | None = "fidelity_curves.png",
+                      claims: dict | None = None) -> str:
+    """The report section: final metrics, curves at equal steps, the destabilisation test,
+    and (``claims``, from :func:`claims_by_trainer`) the paper's claims per trainer."""
     if not rows:
         return "(no configuration trained by both trainers)"
     head = ["configuration", "trainer", "n", "steps", *(
@@ -193,6 +224,8 @@ def fidelity_markdown(rows: list[dict], figure: str | None = "fidelity_curves.pn
               f"{EARLY_STEPS:,} steps, mean ± std over seeds."]
     if figure:
         lines += ["", f"![fidelity curves]({figure})"]
+    if claims is not None:
+        lines += ["", *_claims_table(claims)]
     return "\n".join(lines)
 
 
@@ -210,7 +243,7 @@ def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path
     figures = plot_fidelity(out, rows)
     text = ("# Fidelity: physafe's PPO against SB3's PPO (the paper's trainer)\n\n"
             f"physafe runs: `{physafe_dir}`; SB3 runs: `{sb3_dir}`.\n\n"
-            + fidelity_markdown(rows) + "\n")
+            + fidelity_markdown(rows, claims=claims_by_trainer(physafe_dir, sb3_dir)) + "\n")
     atomic_write_text(out / "fidelity.md", text)
     cols = ["config", "trainer", "n", "lam", "steps", "destabilised"]
     lines = [",".join([*cols, "early_peak_cost_rate_mean", "early_peak_cost_rate_std",
@@ -226,4 +259,5 @@ def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path
 
 
 __all__ = ["binned", "early_peak_cost_rate", "compare", "at_step", "fidelity_markdown",
+           "claims_by_trainer",
            "write_fidelity", "plot_fidelity", "BIN_STEPS", "EARLY_STEPS"]

@@ -381,7 +381,12 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
     else:
         lines.append("- (the claims need the naive, balanced and overpenalised configurations)")
     if sb3_dir is not None:
-        from physafe.experiments.fidelity import compare, fidelity_markdown, plot_fidelity
+        from physafe.experiments.fidelity import (
+            claims_by_trainer,
+            compare,
+            fidelity_markdown,
+            plot_fidelity,
+        )
 
         fidelity_rows = compare(out, sb3_dir)
         if fidelity_rows:
@@ -389,7 +394,8 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
         lines += ["## Stable-Baselines3's PPO at its defaults (the paper's trainer)", "",
                   f"The same configurations trained by SB3 PPO (`trainer: sb3`, runs in "
                   f"`{sb3_dir}`) next to this reproduction's.", "",
-                  fidelity_markdown(fidelity_rows), ""]
+                  fidelity_markdown(fidelity_rows, claims=claims_by_trainer(out, sb3_dir)),
+                  ""]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return {"rows": rows, "training": training_rows, "claims": claims,
             "claims_steps": claims_by_reference["steps"], "figures": figures}
