@@ -45,10 +45,11 @@ def _write_run(root, config, seed, lam, costs, batch):
         append_csv_row(run / "progress.csv", {"update": k + 1, "global_step": (k + 1) * batch,
                                               "episode_return_mean": -10.0 + k,
                                               "cost_rate": c})
-    metrics = {"return_mean": -1.0, "rmse_deg": 2.0, "rmse_safe_deg": 3.0,
-               "violation_rate": 0.1 * seed, "failure_rate": 1.0}
+    from physafe.experiments.summary import SUMMARY_METRICS
+
+    metrics = {**dict.fromkeys(SUMMARY_METRICS, 0.5), "violation_rate": 0.1 * seed}
     (run / "result.json").write_text(json.dumps({
-        "config": config, "seed": seed, "lam": lam, "train_seconds": 1.0,
+        "config": config, "name": config, "seed": seed, "lam": lam, "train_seconds": 1.0,
         "profile": metrics, "steps": metrics}))
 
 
