@@ -179,8 +179,9 @@ def _claims_table(claims: dict) -> list[str]:
     for ref in ("profile", "steps"):
         ours, theirs = claims["physafe"].get(ref, []), claims["sb3"].get(ref, [])
         for a, b in zip(ours, theirs):
-            def verdict(c):
-                return f"{'HOLDS' if c['holds'] else 'does not hold'} ({c['measured']})"
+            def verdict(c):  # "|theta|" would end a table cell
+                measured = c["measured"].replace("|", "\\|")
+                return f"{'HOLDS' if c['holds'] else 'does not hold'} ({measured})"
 
             lines.append(f"| {a['claim']} | {ref} | {verdict(a)} | {verdict(b)} |")
     if len(lines) == 4:
