@@ -31,9 +31,10 @@ def test_binning_by_hand():
     np.testing.assert_array_equal(b["step"], [10, 20, 40])
     np.testing.assert_allclose(b["cost_rate"], [0.3, 0.1, 0.9])
     np.testing.assert_array_equal(b["episode_return_mean"], [-4.0, -3.0, -1.0])
-    assert early_peak_cost_rate(rows, early_steps=20, bin_steps=10) == pytest.approx(0.3)
+    # the first bin (the untrained policy's rollouts) is left out of the early peak
+    assert early_peak_cost_rate(rows, early_steps=20, bin_steps=10) == pytest.approx(0.1)
     assert early_peak_cost_rate(rows, early_steps=40, bin_steps=10) == pytest.approx(0.9)
-    assert math.isnan(early_peak_cost_rate(rows, early_steps=5, bin_steps=10))
+    assert math.isnan(early_peak_cost_rate(rows, early_steps=10, bin_steps=10))
     with pytest.raises(ValueError, match="bin_steps = 0"):
         binned(rows, 0)
 

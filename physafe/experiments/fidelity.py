@@ -10,7 +10,8 @@ its defaults (``trainer: sb3``, the paper's setup). For every configuration both
   averaged over the bin, the episode return (already a mean of the last 100 episodes) taken
   at the bin's last row;
 * the early destabilisation test: the *early peak cost rate*, the highest binned training
-  cost rate within the first ``EARLY_STEPS`` steps. The destabilisation seen with physafe's
+  cost rate within the first ``EARLY_STEPS`` steps (the first bin, the untrained policy's
+  rollouts, left out). The destabilisation seen with physafe's
   PPO (lambda >= 150: the penalty's push-back makes the bar oscillate across the limit) is
   an early peak *above the naive run's* of the same trainer; a configuration is called
   destabilised when its seed-mean early peak exceeds naive's seed-mean early peak by more
@@ -58,10 +59,12 @@ def binned(rows: list[dict], bin_steps: int = BIN_STEPS) -> dict[str, np.ndarray
 
 def early_peak_cost_rate(rows: list[dict], early_steps: int = EARLY_STEPS,
                          bin_steps: int = BIN_STEPS) -> float:
-    """Highest binned training cost rate among the bins ending at or before
-    ``early_steps`` (NaN without such a bin)."""
+    """Highest binned training cost rate among the bins after the first one and ending at
+    or before ``early_steps`` (NaN without such a bin). The first bin is left out: its
+    rollouts come from the (nearly) untrained policy, whatever the training does."""
     curve = binned(rows, bin_steps)
-    early = curve["cost_rate"][curve["step"] <= early_steps]
+    keep = (curve["step"] > bin_steps) & (curve["step"] <= early_steps)
+    early = curve["cost_rate"][keep]
     return float(early.max()) if early.size else math.nan
 
 
@@ -222,7 +225,8 @@ def fidelity_markdown(rows: list[dict], figure: str | None = "fidelity_curves.pn
     lines += ["", f"Curves binned into {BIN_STEPS:,}-step bins (cost rate: the bin's mean; "
               "return: mean of the last 100 episodes at the bin's end), then averaged over "
               "seeds. Early peak: the highest binned cost rate in the first "
-              f"{EARLY_STEPS:,} steps, mean ± std over seeds."]
+              f"{EARLY_STEPS:,} steps after the first bin (the untrained policy's rollouts), "
+              "mean ± std over seeds."]
     if figure:
         lines += ["", f"![fidelity curves]({figure})"]
     if claims is not None:
