@@ -76,7 +76,8 @@ def _robustness(args: argparse.Namespace) -> int:
     summary = robustness(args.out, runs=args.runs, levels=tuple(args.levels),
                          plants=args.plants, configs=tuple(args.configs or POLICY_CONFIGS),
                          seeds=args.seeds, mpc=not args.no_mpc, workers=args.workers,
-                         address=args.address, progress=not args.no_progress)
+                         address=args.address, mpc_plants=args.mpc_plants,
+                         progress=not args.no_progress)
     print(f"wrote {args.out}/table.md, summary.csv, {', '.join(summary['figures'])} "
           f"({summary['jobs']} plants)")
     return 0
@@ -205,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "balanced overpenalised balanced_h6)")
     rob.add_argument("--seeds", type=int, default=3, help="seeds per configuration")
     rob.add_argument("--no-mpc", action="store_true", help="skip the MPC rows")
+    rob.add_argument("--mpc-plants", type=int, default=None, metavar="N",
+                     help="identification and MPC on the first N plants per level only "
+                          "(default: all)")
     rob.add_argument("--workers", type=int, default=None,
                      help="local Ray CPUs (default: all; 1 runs in this process without Ray)")
     rob.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")

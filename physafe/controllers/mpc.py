@@ -48,6 +48,20 @@ Dead zone: a model with ``v_deadzone > 0`` (an identified one) is planned withou
 the dead zone's inverse ``V + sign(V) v_deadzone`` is added to the planned commands (the
 dead zone's flat region has no gradient, so IPOPT started at a = 0 would never leave it).
 
+Noisy sensors (``noise_std``, the sensors' std, SI; e.g. from
+:func:`physafe.identification.excite.rest_noise_std`): the MPC then starts each solve not
+from the raw measurement but from an extended Kalman filter's estimate on its own model
+(:mod:`physafe.controllers.estimator`; ``process_std``: the model's one-step error, default
+``DEFAULT_PROCESS_STD``), and tightens the constraint by the estimate's uncertainty::
+
+    |theta_k| <= theta_max - margin - backoff_sigmas * sqrt(P_theta_theta)
+
+(``P``: the filter's posterior covariance, default 3 std). Why: at ``moderate`` mismatch
+(pitch-rate noise 1 deg/s) the raw-measurement MPC misjudged when to brake and rode up to
+1.5 deg past the limit, with the identified *and* with the true plant as model; without the
+noise both kept zero violations (issue 9 note). ``noise_std=None`` (default): measurements
+are taken as the state (a noise-free plant), exactly the previous behaviour.
+
 Horizon default 15 steps (1.5 s): from 68 deg/s the bar needs about 0.7 s of full reverse
 voltage to stop, so the horizon must contain the whole braking manoeuvre plus settling.
 """
@@ -62,6 +76,7 @@ import numpy as np
 import torch
 
 from physafe.controllers._checks import check_float, check_int, controller_inputs
+from physafe.controllers.estimator import DEFAULT_PROCESS_STD, KalmanEstimator
 from physafe.dynamics import Aero2Params, as_params
 from physafe.dynamics.model import Ops, rk4_components
 from physafe.envs.task import Aero2Task, make_task
@@ -125,6 +140,9 @@ class MPCOptions:
     max_iter: int = 100
     tol: float = 1e-6
     model_params: Aero2Params | dict | None = None  # None: the task's (nominal) parameters
+    noise_std: tuple[float, float, float, float] | None = None  # sensors' std, SI; None: exact
+    process_std: tuple[float, float, float, float] | None = None  # model's one-step error std
+    backoff_sigmas: float = 3.0  # with an estimator: limit tightened by this x its pitch std
 
     def validate(self, task: Aero2Task) -> MPCOptions:
         check_int("horizon", self.horizon, 1, 200)
@@ -132,6 +150,7 @@ class MPCOptions:
         for name in ("q_rate", "r_voltage", "r_delta"):
             check_float(name, getattr(self, name), 0.0)
         check_float("margin_deg", self.margin_deg, 0.0, task.theta_max_deg, hi_open=True)
+        check_float("backoff_sigmas", self.backoff_sigmas, 0.0, 10.0)
         check_float("soft_l1", self.soft_l1, 0.0, lo_open=True)
         check_float("soft_l2", self.soft_l2, 0.0)
         check_int("max_iter", self.max_iter, 1, 100_000)
@@ -140,7 +159,25 @@ class MPCOptions:
                                                             (Aero2Params, dict)):
             raise ValueError(f"model_params = {self.model_params!r}: must be None, a dict of "
                              "Aero2Params overrides or an Aero2Params")
+        _check_std("noise_std", self.noise_std, positive=True)
+        _check_std("process_std", self.process_std)
         return self
+
+
+def _check_std(name: str, value, positive: bool = False) -> None:
+    """None or four finite stds >= 0 (> 0 if ``positive``; SI: theta rad, theta_dot rad/s,
+    omega0/1 rad/s)."""
+    if value is None:
+        return
+    try:
+        vals = [float(v) for v in value]
+    except (TypeError, ValueError):
+        vals = []
+    bound = "> 0" if positive else ">= 0"
+    if len(vals) != 4 or not all(math.isfinite(v) and (v > 0 if positive else v >= 0)
+                                 for v in vals):
+        raise ValueError(f"{name} = {value!r}: need None or 4 finite values {bound} (theta rad, "
+                         "theta_dot rad/s, omega0 rad/s, omega1 rad/s)")
 
 
 def option_names(cls) -> tuple[str, ...]:
@@ -152,7 +189,7 @@ class _Problem:
 
     def __init__(self, step, n: int, opts: MPCOptions, theta_lim: float, v_max: float,
                  x_scale: np.ndarray, soft: bool):
-        self.n, self.soft = n, soft
+        self.n, self.soft, self.theta_scale = n, soft, float(x_scale[0])
         xs = casadi.SX.sym("xs", 4, n)  # scaled states x_1..x_N
         a = casadi.SX.sym("a", 2, n)  # normalised actions a_0..a_{N-1}
         s = casadi.SX.sym("s", n) if soft else casadi.SX(0, 1)
@@ -198,9 +235,22 @@ class _Problem:
                                     {"ipopt": ipopt, "print_time": False, "expand": True})
         self.nw = int(w.numel())
 
-    def solve(self, guess: np.ndarray, params: np.ndarray):
-        sol = self.solver(x0=guess, p=params, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg,
-                          ubg=self.ubg)
+    def bounds(self, limit: float) -> tuple[np.ndarray, ...]:
+        """(lbx, ubx, lbg, ubg) with the pitch constraint |theta_k| <= ``limit`` (rad)."""
+        lbx, ubx, lbg, ubg = self.lbx.copy(), self.ubx.copy(), self.lbg.copy(), self.ubg.copy()
+        n = self.n
+        if self.soft:
+            ubg[4 * n: 5 * n] = limit
+            lbg[5 * n: 6 * n] = -limit
+        else:
+            lbx[0: 4 * n: 4] = -limit / self.theta_scale
+            ubx[0: 4 * n: 4] = limit / self.theta_scale
+        return lbx, ubx, lbg, ubg
+
+    def solve(self, guess: np.ndarray, params: np.ndarray, limit: float | None = None):
+        lbx, ubx, lbg, ubg = (self.lbx, self.ubx, self.lbg, self.ubg) if limit is None \
+            else self.bounds(limit)
+        sol = self.solver(x0=guess, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = self.solver.stats()
         return np.asarray(sol["x"]).ravel(), bool(stats["success"]), stats
 
@@ -241,6 +291,11 @@ class MPCController:
                 self.x_scale)
         self._hard = _Problem(*args, soft=False)
         self._soft = _Problem(*args, soft=True)
+        self.estimator = None
+        if opts.noise_std is not None:  # noisy sensors: filter them with the model (EKF)
+            self.estimator = KalmanEstimator(
+                self.step_function, opts.noise_std,
+                DEFAULT_PROCESS_STD if opts.process_std is None else opts.process_std)
         self.solve_times: list[float] = []
         self.soft_solves = 0
         self.failed_solves = 0
@@ -257,9 +312,16 @@ class MPCController:
         self._warm = np.zeros(num_envs, dtype=bool)
         self.last_status = [""] * num_envs
         self.last_plan = [np.zeros((n, 4)) for _ in range(num_envs)]
+        self.last_estimate = np.zeros((num_envs, 4))
+        if self.estimator is not None:
+            self.estimator.reset(num_envs)
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         x, w = controller_inputs(state, window, self.num_envs)
+        if self.estimator is not None:  # with the planned (model) command of the last step
+            x = np.stack([self.estimator.estimate(i, x[i], self.v_max * self._a_prev[i])
+                          for i in range(self.num_envs)])
+        self.last_estimate = x.copy()
         out = np.stack([self.solve(i, x[i], w[i]) for i in range(self.num_envs)])
         if self.deadzone > 0:  # the dead zone's inverse: V + sign(V) v_deadzone
             out = np.clip(out + np.sign(out) * (np.abs(out) > 1e-6) * self.deadzone
@@ -267,6 +329,13 @@ class MPCController:
         return torch.as_tensor(out, dtype=torch.float64)
 
     # --- one row ---
+    def backoff(self, row: int) -> float:
+        """Constraint back-off, rad: ``backoff_sigmas`` x the estimate's pitch std (0 without
+        an estimator)."""
+        if self.estimator is None:
+            return 0.0
+        return self.options.backoff_sigmas * self.estimator.theta_std(row)
+
     def targets(self, window: np.ndarray) -> np.ndarray:
         """r_1..r_N from the window r_0..r_P: entries 1..P, then the last one held."""
         ahead = window[1:] if window.size > 1 else window
@@ -283,15 +352,16 @@ class MPCController:
         params = np.concatenate([x0, self.targets(window), self._a_prev[row]])
         guess = np.concatenate([self._xs_guess[row].T.ravel(), self._a_guess[row].T.ravel()])
         sol, ok, status = None, False, "skipped (outside the limit)"
-        if abs(x0[0]) <= self.theta_lim:
-            sol, ok, stats = self._hard.solve(guess, params)
+        limit = self.theta_lim - self.backoff(row)
+        if abs(x0[0]) <= limit:
+            sol, ok, stats = self._hard.solve(guess, params, limit)
             status = stats["return_status"]
         if not ok:
             self.soft_solves += 1
             slack_guess = np.maximum(np.abs(self._xs_guess[row][0] * self.x_scale[0])
-                                     - self.theta_lim, 0.0)
+                                     - limit, 0.0)
             soft_sol, ok, stats = self._soft.solve(np.concatenate([guess, slack_guess]),
-                                                   params)
+                                                   params, limit)
             status = f"soft: {stats['return_status']}"
             if np.isfinite(soft_sol).all():
                 sol = soft_sol[: 6 * n]

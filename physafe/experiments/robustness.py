@@ -10,9 +10,10 @@ take it):
    of a reproduction directory (``runs/<config>/seed_<k>``; their lookahead model is the
    nominal one they were trained with), with the lookahead's *predicted* violation rate from
    the true recorded states next to the *measured* one;
-3. evaluates the MPC with the nominal model (default margin 0.05 deg) and with the identified
-   model and a constraint margin of 3 identified pitch-noise std (the identification also
-   measures the sensor noise; at least 0.05 deg).
+3. evaluates the MPC with the nominal model and with the identified model; on a noisy plant
+   both filter the sensors (EKF on their own model, noise std measured from 10 s of the
+   plant at rest: :func:`physafe.identification.excite.rest_noise_std`) and tighten the
+   limit by 3 std of their pitch estimate (:mod:`physafe.controllers.mpc`).
 
 The jobs go to the one runner of multi-run work (:func:`physafe.experiments.runner.run_jobs`:
 a local Ray by default, a cluster with ``address``, in-process with ``workers=1``). Every job
@@ -61,9 +62,11 @@ def robustness_job(job: dict) -> dict:
         return json.loads(done.read_text())
     plant = {"mismatch": job["level"], "mismatch_seed": int(job["plant_seed"])}
     t0 = time.perf_counter()
-    fit = run_identify(out / "identified", plant=job["level"],
-                       mismatch_seed=int(job["plant_seed"]),
-                       seconds=float(job.get("identify_seconds", 60.0)), figure=False)
+    fit = None
+    if job.get("identify", True) or job.get("mpc", True):
+        fit = run_identify(out / "identified", plant=job["level"],
+                           mismatch_seed=int(job["plant_seed"]),
+                           seconds=float(job.get("identify_seconds", 60.0)), figure=False)
     rows = []
     for pol in job["policies"]:
         policy = load_policy(pol["run_dir"])
@@ -72,24 +75,29 @@ def robustness_job(job: dict) -> dict:
         metrics, traj = evaluate(policy, task, reference="profile")
         metrics["predicted_violation_rate"] = predicted_violation_rate(policy, cfg, traj)
         rows.append({"controller": pol["config"], "seed": pol["seed"], **_pick(metrics)})
+    from physafe.envs.task import make_task
+
+    sensor_noise = None
     if job.get("mpc", True):
         from physafe.controllers import make_controller
-        from physafe.envs.task import make_task
+        from physafe.identification.excite import rest_noise_std
 
         task = make_task(**plant)
-        # the identified MPC also knows the identified pitch noise: a margin of 3 std
-        margin = max(0.05, 3.0 * math.degrees(fit.noise["theta"]))
-        for name, options in (("mpc_nominal", {}), ("mpc_identified", {
-                "model_params": fit.params, "margin_deg": margin})):
+        # the sensors' noise as a lab measures it (10 s at rest); both MPCs filter with it
+        # (EKF on their own model) and back off by 3 std of the estimate (MPC docstring)
+        sensor_noise = rest_noise_std(task, 10.0, seed=int(job["plant_seed"]))
+        noise = {"noise_std": sensor_noise} if all(v > 0 for v in sensor_noise) else {}
+        for name, options in (("mpc_nominal", noise), ("mpc_identified", {
+                "model_params": fit.params, **noise})):
             metrics, _ = evaluate(make_controller("mpc", task, **options), task,
                                   reference="profile")
             rows.append({"controller": name, "seed": 0, **_pick(metrics)})
-    from physafe.envs.task import make_task
 
     result = {"level": job["level"], "plant_seed": int(job["plant_seed"]),
               "plant": make_task(**plant).plant.to_dict(),
-              "identified": {n: fit.estimate[n] for n in fit.fitted},
-              "identification_warnings": fit.warnings, "rows": rows,
+              "identified": None if fit is None else {n: fit.estimate[n] for n in fit.fitted},
+              "identification_warnings": None if fit is None else fit.warnings,
+              "sensor_noise_std": sensor_noise, "rows": rows,
               "seconds": time.perf_counter() - t0}
     atomic_write_json(done, result)
     return result
@@ -116,9 +124,14 @@ def robustness(out: str | Path, *, runs: str | Path | None = None,
                levels=MISMATCH_LEVELS, plants: int = 5, configs=POLICY_CONFIGS,
                seeds: int | None = 3, mpc: bool = True, workers: int | None = None,
                address: str | None = None, identify_seconds: float = 60.0,
-               progress: bool = True) -> dict:
+               mpc_plants: int | None = None, progress: bool = True) -> dict:
     """Plan, run on the runner (``workers`` local CPUs, or the Ray cluster at ``address``)
-    and summarise; returns the summary."""
+    and summarise; returns the summary.
+
+    ``mpc_plants``: identification and MPC only on the first ``mpc_plants`` plants of each
+    level (None: all; they cost ~100x a policy's evaluation). ``none`` has one plant whatever
+    ``plants`` says: it draws nothing, every plant seed is the model itself.
+    """
     from physafe.experiments.runner import run_jobs
 
     out = Path(out)
@@ -131,13 +144,16 @@ def robustness(out: str | Path, *, runs: str | Path | None = None,
     if runs and not policies:
         raise FileNotFoundError(f"{runs}/runs/<config>/seed_<k>/policy.pt: no finished runs "
                                 f"of {list(configs)}")
+    if mpc_plants is not None and (not isinstance(mpc_plants, int) or mpc_plants < 0):
+        raise ValueError(f"mpc_plants = {mpc_plants!r}: must be None or an integer >= 0")
     jobs = []
     for lv in levels:
-        for k in range(plants):
+        for k in range(1 if lv == "none" else plants):
             job_dir = str(out / "jobs" / f"{lv}_plant{k}")
+            with_mpc = mpc_plants is None or k < mpc_plants
             jobs.append({"level": lv, "plant_seed": k, "out": job_dir, "run_dir": job_dir,
-                         "policies": policies, "mpc": mpc,
-                         "identify_seconds": identify_seconds})
+                         "policies": policies, "mpc": mpc and with_mpc,
+                         "identify": with_mpc, "identify_seconds": identify_seconds})
     results = run_jobs(jobs, robustness_job, address=address, workers=workers,
                        progress=progress, desc="robustness")
     return write_summary(out, results, levels)

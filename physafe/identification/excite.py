@@ -96,4 +96,28 @@ def measure(x: np.ndarray, rng: np.random.Generator, noise_std=(0.0, 0.0, 0.0, 0
     return out
 
 
-__all__ = ["record_excitation", "measure", "ENCODER_COUNTS", "OMEGA_NOISE"]
+def rest_noise_std(task: Aero2Task | dict | None = None, seconds: float = 10.0,
+                   seed: int = 0) -> tuple[float, float, float, float]:
+    """The sensors' noise std, SI (4,), from a record of the plant at rest (zero volts).
+
+    What a lab does before an experiment: log the rig hanging still and take each measured
+    channel's std (the true state is constant, so the spread is the noise). Zeros on a
+    noise-free plant.
+    """
+    task = make_task(task)
+    steps = max(2, round(seconds / task.dt))
+    task = make_task(task, reference="profile", episode_seconds=None)
+    env = BatchedAero2Env(1, task, dtype=torch.float64)
+    env.reset(seed=seed)
+    zero = torch.zeros(1, 2, dtype=torch.float64)
+    rows = []
+    for _ in range(steps):
+        rows.append(env.measured_state[0].numpy().copy())
+        env.step(zero)
+        if env.time_index[0] == 0:  # the episode ended and reset: stop the record
+            break
+    std = np.std(np.array(rows), axis=0, ddof=1)
+    return tuple(float(s) for s in std)
+
+
+__all__ = ["record_excitation", "measure", "rest_noise_std", "ENCODER_COUNTS", "OMEGA_NOISE"]

@@ -1,0 +1,98 @@
+"""Extended Kalman filter on the controller's own model: a state estimate from noisy sensors.
+
+Why: on a noisy plant the MPC started from the raw measurement misjudges, from a pitch-rate
+reading that is off by a few deg/s, when to brake before the limit (issue 9: at ``moderate``
+mismatch the pitch-rate noise alone, 1 deg/s, caused all of the identified-model MPC's
+violations; the model error caused none). The filter predicts each step with the model
+(:func:`physafe.controllers.mpc.discrete_step_function`, the simulator's RK4) and the command
+it applied, and corrects with the measurement::
+
+    predict   x- = F(x, v),          P- = A P A^T + Q,   A = dF/dx at (x, v)
+    update    K = P- (P- + R)^-1,    x = x- + K (y - x-),   P = (I - K) P- (I - K)^T + K R K^T
+
+Every state is measured (y = x + noise, H = I). ``R = diag(noise_std^2)``: the sensors'
+noise (the identification estimates it). ``Q = diag(process_std^2)``: how far one step of
+the *model* may be off the plant (model error and unmodelled effects), per control step.
+The first measurement initialises x = y, P = R. The covariance update is Joseph's form (stays
+symmetric positive definite). All arrays SI: [theta rad, theta_dot rad/s, omega0, omega1
+rad/s].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+NOISE_NAMES = ("theta", "theta_dot", "omega0", "omega1")
+
+# Default one-step model error std (SI per 0.1 s control step) when none is given: about 1 %
+# of the largest change of each state in one step of the nominal plant at full voltage
+# (pitch ~0.5 deg, pitch rate ~10 deg/s, rotor speed ~200 rad/s), i.e. a model identified to
+# about 1 % (the identification's typical accuracy, /work/notes/issue-9.md).
+DEFAULT_PROCESS_STD = (math.radians(0.005), math.radians(0.1), 2.0, 2.0)
+
+
+def kalman_update(x_pred: np.ndarray, p_pred: np.ndarray, y: np.ndarray,
+                  r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Measurement update for y = x + noise (H = I), noise covariance ``r`` (n, n).
+
+    Returns the corrected state (n,) and covariance (n, n) (Joseph form).
+    """
+    s = p_pred + r
+    gain = np.linalg.solve(s.T, p_pred.T).T  # K = P- S^-1 (S symmetric)
+    x = x_pred + gain @ (y - x_pred)
+    i_k = np.eye(len(x)) - gain
+    p = i_k @ p_pred @ i_k.T + gain @ r @ gain.T
+    return x, 0.5 * (p + p.T)
+
+
+def kalman_predict(x: np.ndarray, p: np.ndarray, a: np.ndarray, x_next: np.ndarray,
+                   q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Time update: the model's step ``x_next`` = F(x, v) and its Jacobian ``a`` = dF/dx."""
+    return x_next, a @ p @ a.T + q
+
+
+class KalmanEstimator:
+    """Batched EKF (module docstring) over ``num_envs`` independent rows.
+
+    ``step``: casadi Function (x (4,), v (2,) volts) -> x_next (4,); ``noise_std``,
+    ``process_std``: (4,) SI stds (R, Q diagonals).
+    """
+
+    def __init__(self, step, noise_std, process_std):
+        import casadi
+
+        self.r = np.diag(np.square(np.asarray(noise_std, dtype=float)))
+        self.q = np.diag(np.square(np.asarray(process_std, dtype=float)))
+        x = casadi.SX.sym("x", 4)
+        v = casadi.SX.sym("v", 2)
+        nxt = step(x, v)
+        self._f = casadi.Function("ekf_step", [x, v], [nxt, casadi.jacobian(nxt, x)])
+        self.reset(1)
+
+    def reset(self, num_envs: int) -> None:
+        self.x = np.zeros((num_envs, 4))
+        self.p = np.zeros((num_envs, 4, 4))
+        self.started = np.zeros(num_envs, dtype=bool)
+
+    def estimate(self, row: int, y: np.ndarray, v_applied: np.ndarray | None) -> np.ndarray:
+        """Fold in measurement ``y`` (4,) after command ``v_applied`` (2,) volts (the one sent
+        since the previous call; None or the first call: initialise from ``y``)."""
+        if not self.started[row] or v_applied is None:
+            self.x[row], self.p[row] = y.copy(), self.r.copy()
+            self.started[row] = True
+            return self.x[row].copy()
+        nxt, jac = self._f(self.x[row], v_applied)
+        x_pred, p_pred = kalman_predict(self.x[row], self.p[row], np.asarray(jac),
+                                        np.asarray(nxt).ravel(), self.q)
+        self.x[row], self.p[row] = kalman_update(x_pred, p_pred, y, self.r)
+        return self.x[row].copy()
+
+    def theta_std(self, row: int) -> float:
+        """Posterior std of the pitch estimate, rad."""
+        return float(math.sqrt(max(self.p[row][0, 0], 0.0)))
+
+
+__all__ = ["KalmanEstimator", "kalman_update", "kalman_predict", "DEFAULT_PROCESS_STD",
+           "NOISE_NAMES"]
