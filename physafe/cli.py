@@ -129,6 +129,31 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _finetune(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from physafe.experiments.finetune import finetune_study
+    from physafe.experiments.robustness import find_policies
+
+    runs = list(args.init_from or [])
+    if args.runs:
+        found = find_policies(Path(args.runs) / "runs", [args.config], args.seeds)
+        if not found:
+            raise FileNotFoundError(f"{args.runs}/runs/{args.config}/seed_<k>/policy.pt: no "
+                                    "finished run")
+        runs += [f["run_dir"] for f in found]
+    if not runs:
+        raise ValueError("finetune: give --runs REPRODUCTION_DIR or --init-from RUN_DIR ...")
+    summary = finetune_study(args.out, runs, level=args.level, plant_seed=args.plant_seed,
+                             steps=args.steps, learning_rate=args.learning_rate,
+                             overrides=tuple(args.set or ()), workers=args.workers,
+                             address=args.address, identify_seconds=args.identify_seconds,
+                             progress=not args.no_progress)
+    print(f"wrote {args.out}/table.md, summary.json ({len(runs)} runs x before/identified/"
+          f"nominal; {sum(r['n'] for r in summary['rows'])} rows)")
+    return 0
+
+
 def _add_runner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT "
                                      "(default: start a local Ray on this machine)")
@@ -214,6 +239,31 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")
     rob.add_argument("--no-progress", action="store_true")
     rob.set_defaults(func=_robustness)
+
+    ft = sub.add_parser("finetune", help="fine-tune trained policies on a mismatched plant "
+                                         "with the identified vs the nominal lookahead model")
+    ft.add_argument("--out", required=True, help="output directory (resumes)")
+    ft.add_argument("--runs", help="a reproduction directory (runs/<config>/seed_<k>)")
+    ft.add_argument("--config", default="balanced", help="configuration of --runs "
+                                                         "(default balanced)")
+    ft.add_argument("--seeds", type=int, default=None,
+                    help="first N finished seeds of --config (default: all)")
+    ft.add_argument("--init-from", nargs="+", metavar="RUN_DIR", help="explicit runs")
+    ft.add_argument("--level", default="moderate", choices=("mild", "moderate", "severe"),
+                    help="mismatch level of the plant (default moderate)")
+    ft.add_argument("--plant-seed", type=int, default=0, help="which plant of the level")
+    ft.add_argument("--steps", type=int, default=300_000, help="steps per fine-tuning run")
+    ft.add_argument("--learning-rate", type=float, default=1e-4,
+                    help="initial learning rate (annealed to 0; default 1e-4)")
+    ft.add_argument("--identify-seconds", type=float, default=60.0,
+                    help="length of the identification experiment, s (default 60)")
+    ft.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config key in every fine-tuning run (repeatable)")
+    ft.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")
+    ft.add_argument("--workers", type=int, help="local Ray CPUs (default: all; 1: in this "
+                                                "process, without Ray)")
+    ft.add_argument("--no-progress", action="store_true")
+    ft.set_defaults(func=_finetune)
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")

@@ -128,3 +128,58 @@ def test_screen_skips_nothing_for_effects_it_does_not_cover():
     assert not could_violate(x0, p, 0.1, 5, 3, 0.5).any()
     for change in ({"K1_scale": 1.1}, {"tau1_scale": 0.9}, {"Dc": 1e-4}):
         assert could_violate(x0, p.replace(**change), 0.1, 5, 3, 0.5).all()
+
+
+def test_robustness_plans_one_none_plant_and_mpc_plants(tmp_path, source_run):
+    from physafe.experiments.robustness import robustness
+
+    runs = tmp_path / "reproduction"
+    (runs / "runs" / "small").mkdir(parents=True)
+    (runs / "runs" / "small" / "seed_0").symlink_to(source_run)
+    out = tmp_path / "rob"
+    summary = robustness(out, runs=runs, levels=("none", "mild"), plants=2,
+                         configs=("small",), seeds=1, mpc=False, mpc_plants=0, workers=1,
+                         progress=False)
+    # none is the model itself: one plant; mpc_plants=0: no identification anywhere
+    assert summary["jobs"] == 3
+    assert sorted(p.name for p in (out / "jobs").iterdir()) == [
+        "mild_plant0", "mild_plant1", "none_plant0"]
+    assert not any((out / "jobs").glob("*/identified"))
+    with pytest.raises(ValueError, match="mpc_plants = -1"):
+        robustness(out, runs=runs, levels=("mild",), plants=1, configs=("small",),
+                   mpc_plants=-1, workers=1, progress=False)
+
+
+def test_finetune_cli_identified_vs_nominal(tmp_path, source_run):
+    from physafe.experiments.evaluation import evaluate
+    from physafe.experiments.finetune import finetune_study
+    from physafe.experiments.policy import load_policy
+
+    out = tmp_path / "ft"
+    small = [s for s in SMALL if not s.startswith("total_steps")] + ["ppo.normalize_obs=true"]
+    assert main(["finetune", "--init-from", str(source_run), "--out", str(out), "--level",
+                 "mild", "--plant-seed", "2", "--steps", "512", "--identify-seconds", "20",
+                 "--workers", "1", "--no-progress"]
+                + sum((["--set", s] for s in small), [])) == 0
+    job = out / f"{source_run.parent.name}_{source_run.name}"
+    ident = load_config(job / "identified" / "run" / "config.yaml")
+    nominal = load_config(job / "nominal" / "run" / "config.yaml")
+    assert ident.safety.model_params == str((out / "identified" / "params.yaml").resolve())
+    assert nominal.safety.model_params is None
+    for cfg in (ident, nominal):  # same plant, same budget, from the same policy
+        assert (cfg.task.mismatch, cfg.task.mismatch_seed) == ("mild", 2)
+        assert cfg.total_steps == 512 and cfg.init_from == str(source_run)
+    before = json.loads((job / "before" / "result.json").read_text())
+    # the 'before' row is the source policy evaluated directly on the nominal plant
+    metrics, _ = evaluate(load_policy(source_run),
+                          {"episode_seconds": 2.0}, reference="profile")
+    assert before["nominal_plant"]["violation_rate"] == pytest.approx(
+        metrics["violation_rate"])
+    table = (out / "table.md").read_text()
+    assert "fine-tuned, identified model | 1 |" in table
+    assert "fine-tuned, nominal model | 1 |" in table
+    with pytest.raises(ValueError, match="steps = 0: must be an integer >= 1"):
+        finetune_study(out, [str(source_run)], steps=0)
+    with pytest.raises(ValueError, match="level = 'none'"):
+        finetune_study(out, [str(source_run)], level="none")
+    assert main(["finetune", "--out", str(out)]) == 2  # neither --runs nor --init-from

@@ -80,16 +80,33 @@ def finetune_job(job: dict) -> dict:
 def finetune_study(out: str | Path, runs: list[str], *, level: str = "moderate",
                    plant_seed: int = 0, steps: int = 300_000, learning_rate: float = 1e-4,
                    overrides=(), workers: int | None = None, address: str | None = None,
-                   progress: bool = True) -> dict:
+                   identify_seconds: float = 60.0, progress: bool = True) -> dict:
     """Identify the plant, then every run x (before, identified, nominal) on the runner
-    (``workers`` local CPUs or the Ray cluster at ``address``); summarise."""
+    (``workers`` local CPUs or the Ray cluster at ``address``); summarise.
+
+    ``physafe finetune`` (CLI) calls this. ``identify_seconds``: the identification
+    experiment's length. A rerun skips the finished jobs (their ``result.json``)."""
+    from physafe.envs.plant import MISMATCH_LEVELS
+
+    if level not in MISMATCH_LEVELS[1:]:
+        raise ValueError(f"level = {level!r}: allowed {MISMATCH_LEVELS[1:]}")
+    for name, value in (("steps", steps), ("plant_seed", plant_seed)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0 \
+                or (name == "steps" and value < 1):
+            raise ValueError(f"{name} = {value!r}: must be an integer >= "
+                             f"{1 if name == 'steps' else 0}")
+    if not (isinstance(learning_rate, (int, float)) and 0 < learning_rate < 1):
+        raise ValueError(f"learning_rate = {learning_rate!r}: allowed range (0, 1)")
+    if not runs:
+        raise ValueError("runs: need at least one trained run directory")
     from physafe.experiments.runner import run_jobs
     from physafe.identification.run import run_identify
 
     out = Path(out)
     ident = out / "identified"
     if not (ident / "params.yaml").exists():
-        run_identify(ident, plant=level, mismatch_seed=plant_seed, figure=False)
+        run_identify(ident, plant=level, mismatch_seed=plant_seed, seconds=identify_seconds,
+                     figure=False)
     jobs = []
     for r in runs:
         for v in ("before", *VARIANTS):
