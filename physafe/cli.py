@@ -55,13 +55,24 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _int_list(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        return tuple(int(k) for k in text.split(",") if k.strip())
+    except ValueError:
+        raise ValueError(f"--delays {text!r}: comma-separated integers, e.g. 0,1,2") from None
+
+
 def _identify(args: argparse.Namespace) -> int:
     from physafe.identification.run import run_identify
 
     fit = tuple(n.strip() for n in args.fit.split(",") if n.strip()) if args.fit else None
     result = run_identify(args.out, args.data, plant=args.plant,
                           mismatch_seed=args.mismatch_seed, fit=fit, seconds=args.seconds,
-                          window_seconds=args.window_seconds)
+                          window_seconds=args.window_seconds, delays=_int_list(args.delays))
+    if args.delays:
+        print(f"  actuation delay: {result.delay_steps} control step(s)")
     for name in result.fitted:
         print(f"  {name:<22} {result.estimate[name]:.6g} +/- {result.stderr[name]:.2g}")
     for note in result.warnings:
@@ -218,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "reverse_thrust_ratio)")
     ide.add_argument("--window-seconds", type=float, default=3.0,
                      help="multiple-shooting window length")
+    ide.add_argument("--delays", metavar="K,K,...",
+                     help="candidate actuation delays in control steps, e.g. 0,1,2: fit each, "
+                          "keep the best on the held-out data (default: no delay)")
     ide.add_argument("--out", required=True, help="directory for params.yaml, report.md")
     ide.set_defaults(func=_identify)
 

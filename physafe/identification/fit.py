@@ -98,6 +98,7 @@ class FitResult:
     windows: int
     validation: dict = field(default_factory=dict)
     at_bound: list[str] = field(default_factory=list)  # effects found absent (0, or 1)
+    delay_steps: int = 0  # actuation delay the record was aligned for (identify --delays)
 
 
 def _map(name: str, z):

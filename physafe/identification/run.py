@@ -36,8 +36,13 @@ PLANT_FIT = DEFAULT_FIT + ("v_deadzone", "Dc", "reverse_thrust_ratio")
 def run_identify(out: str | Path, data=None, *, plant: str | None = None,
                  mismatch_seed: int = 0, fit: tuple[str, ...] | None = None,
                  seconds: float = 60.0, noise: bool = True, window_seconds: float = 3.0,
-                 figure: bool = True) -> FitResult:
-    """Identify from ``data`` (CSV paths) or from an experiment on the preset ``plant``."""
+                 figure: bool = True, delays: tuple[int, ...] | None = None) -> FitResult:
+    """Identify from ``data`` (CSV paths) or from an experiment on the preset ``plant``.
+
+    ``delays``: candidate actuation delays (control steps); the one whose fit predicts the
+    held-out data best is chosen (:mod:`physafe.identification.delay`) and reported
+    (``result.delay_steps``, fit.json ``delay_steps`` and ``delay_scan``). None: no delay.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     truth = None
@@ -60,9 +65,19 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     else:
         experiments = read_experiments([Path(p) for p in data])
         fit = fit or DEFAULT_FIT
+    scan = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)  # they go into the report
-        result = identify(experiments, tuple(fit), window_seconds=window_seconds)
+        if delays is None:
+            result = identify(experiments, tuple(fit), window_seconds=window_seconds)
+            result.delay_steps = 0
+        else:
+            from physafe.identification.delay import identify_with_delay, shifted
+
+            best, result, scan = identify_with_delay(experiments, tuple(fit), tuple(delays),
+                                                     window_seconds=window_seconds)
+            result.delay_steps = best
+            experiments = [shifted(e, best) for e in experiments]
     for note in result.warnings:
         warnings.warn(note, IdentificationWarning, stacklevel=2)
     header = (f"physafe identify: {', '.join(result.fitted)} fitted to "
@@ -70,6 +85,8 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
               "identifiable, see report.md)")
     save_params_yaml(result.params, out / "params.yaml", header)
     summary = _summary(result, truth)
+    if scan is not None:
+        summary["delay_steps"], summary["delay_scan"] = result.delay_steps, scan
     atomic_write_json(out / "fit.json", summary)
     atomic_write_text(out / "report.md", _report(result, summary, truth, experiments))
     if figure:
@@ -137,6 +154,14 @@ def _report(result: FitResult, summary: dict, truth, experiments) -> str:
                   f"| nominal | {v['start']['theta_rmse_deg']:.3f} | "
                   f"{v['start']['omega_rmse_rad_s']:.3f} |", "",
                   "![validation](validation.png)", ""]
+    if "delay_scan" in summary:
+        lines += [f"Actuation delay: **{summary['delay_steps']} control step(s)**, the "
+                  "candidate whose fit predicts the held-out part best (score: the rotor "
+                  "speeds' free-run RMSE, rad/s). The estimates above are "
+                  "those of that fit.", "", "| delay [steps] | rotor speed RMSE [rad/s] | "
+                  "pitch RMSE [deg] |", "|---|---|---|"]
+        lines += [f"| {r['delay_steps']} | {r['omega_rmse_rad_s']:.3g} | "
+                  f"{r['theta_rmse_deg']:.3f} |" for r in summary["delay_scan"]] + [""]
     lines += ["## Warnings", ""] + ([f"- {w}" for w in result.warnings] or ["none"]) + [""]
     return "\n".join(lines)
 
