@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from physafe.controllers.estimator import KalmanEstimator, kalman_predict, kalman_update
+from physafe.controllers.estimator import (
+    NIS_LIMIT,
+    KalmanEstimator,
+    innovation_nis,
+    kalman_predict,
+    kalman_update,
+)
 from physafe.envs import BatchedAero2Env
 from physafe.envs.task import make_task
 
@@ -27,6 +33,9 @@ def test_kalman_update_by_hand():
     x, p = kalman_update(np.zeros(4), p_pred, np.array([2.0, 5.0, 4.0, 2.0]), r)
     np.testing.assert_allclose(x, [1.0, 4.0, 3.0, 1.0], rtol=1e-12)
     np.testing.assert_allclose(p, np.diag([0.5, 0.8, 2.25, 8.0]), rtol=1e-12, atol=1e-15)
+    # NIS = sum nu_i^2 / (P_i + R_i) = 4/2 + 25/5 + 16/12 + 4/32
+    assert innovation_nis(np.zeros(4), p_pred, np.array([2.0, 5.0, 4.0, 2.0]), r) == \
+        pytest.approx(2.0 + 5.0 + 16.0 / 12.0 + 0.125, rel=1e-12)
 
 
 def test_kalman_update_matches_information_form():
@@ -79,6 +88,35 @@ def test_ekf_filters_the_noisy_rate_of_a_plant():
     assert err[0] < 0.8 * raw[0]
     # the filter's own pitch std is the right size (Q above the true, zero model error)
     assert 0.3 * err[0] < est.theta_std(0) < 3.0 * err[0]
+    assert est.consistent[0] and est.nis_mean[0] < NIS_LIMIT / 2  # the monitor stays quiet
+
+
+@needs_casadi
+def test_monitor_switches_the_filter_off_when_the_model_is_wrong():
+    from physafe.controllers.mpc import discrete_step_function
+
+    # the plant applies every command one step late; the filter's model does not know
+    noise = (0.2 * DEG, 1.0 * DEG, 2.0, 2.0)
+    task = make_task(obs_noise_std=noise, delay_steps=1)
+    env = BatchedAero2Env(1, task, dtype=torch.float64)
+    env.reset(seed=1)
+    est = KalmanEstimator(discrete_step_function(task.params, task.dt, task.substeps), noise,
+                          (0.005 * DEG, 0.1 * DEG, 2.0, 2.0))
+    est.reset(1)
+    v, tripped = None, None
+    for k in range(60):
+        y = env.measured_state[0].numpy()
+        x_hat = est.estimate(0, y, v)
+        if tripped is None and not est.consistent[0]:
+            tripped = k
+        a = np.array([0.3, 0.3]) * (1 if (k // 5) % 2 else -1)  # +-7 V square wave
+        v = a * task.params.v_max
+        env.step(torch.as_tensor(a[None]))
+    assert tripped is not None and tripped < 20
+    np.testing.assert_array_equal(x_hat, y)  # from then on: the raw measurement
+    assert est.theta_std(0) == pytest.approx(noise[0])  # and the sensor's own std
+    est.reset(1)
+    assert est.consistent[0]  # a new episode trusts the model again
 
 
 @needs_casadi

@@ -16,6 +16,16 @@ the *model* may be off the plant (model error and unmodelled effects), per contr
 The first measurement initialises x = y, P = R. The covariance update is Joseph's form (stays
 symmetric positive definite). All arrays SI: [theta rad, theta_dot rad/s, omega0, omega1
 rad/s].
+
+Model validity monitor: a filter is only as good as its model. Each step's normalised
+innovation squared ``NIS = (y - x-)^T (P- + R)^-1 (y - x-)`` has mean 4 (the state's size)
+while the model and the noise levels are right. Its moving average over ~``NIS_MEMORY``
+steps (exponential, weight 1 / NIS_MEMORY) beyond ``NIS_LIMIT`` = 3 x 4 means the model
+cannot explain the measurements (at ``severe`` mismatch: an actuation delay and quadratic
+thrust that the identified model lacks; the filter then drove the MPC into the end stop):
+the row's filter is switched off until the next reset and the raw measurement is returned,
+with the sensors' own pitch std as its uncertainty. The average of 10 consistent steps
+stays below 12 with overwhelming probability (its std is about 0.65).
 """
 
 from __future__ import annotations
@@ -31,6 +41,15 @@ NOISE_NAMES = ("theta", "theta_dot", "omega0", "omega1")
 # (pitch ~0.5 deg, pitch rate ~10 deg/s, rotor speed ~200 rad/s), i.e. a model identified to
 # about 1 % (the identification's typical accuracy, /work/notes/issue-9.md).
 DEFAULT_PROCESS_STD = (math.radians(0.005), math.radians(0.1), 2.0, 2.0)
+NIS_MEMORY = 10.0  # steps of the innovations' moving average
+NIS_LIMIT = 12.0  # 3 x its expected value (4): the model does not explain the data
+
+
+def innovation_nis(x_pred: np.ndarray, p_pred: np.ndarray, y: np.ndarray,
+                   r: np.ndarray) -> float:
+    """Normalised innovation squared (y - x-)^T (P- + R)^-1 (y - x-) for H = I."""
+    nu = y - x_pred
+    return float(nu @ np.linalg.solve(p_pred + r, nu))
 
 
 def kalman_update(x_pred: np.ndarray, p_pred: np.ndarray, y: np.ndarray,
@@ -75,10 +94,15 @@ class KalmanEstimator:
         self.x = np.zeros((num_envs, 4))
         self.p = np.zeros((num_envs, 4, 4))
         self.started = np.zeros(num_envs, dtype=bool)
+        self.nis_mean = np.full(num_envs, 4.0)  # moving average of the NIS (module)
+        self.consistent = np.ones(num_envs, dtype=bool)  # False: filter off (raw y)
 
     def estimate(self, row: int, y: np.ndarray, v_applied: np.ndarray | None) -> np.ndarray:
         """Fold in measurement ``y`` (4,) after command ``v_applied`` (2,) volts (the one sent
         since the previous call; None or the first call: initialise from ``y``)."""
+        if not self.consistent[row]:  # the model failed the monitor: raw measurement
+            self.x[row], self.p[row] = y.copy(), self.r.copy()
+            return self.x[row].copy()
         if not self.started[row] or v_applied is None:
             self.x[row], self.p[row] = y.copy(), self.r.copy()
             self.started[row] = True
@@ -86,13 +110,20 @@ class KalmanEstimator:
         nxt, jac = self._f(self.x[row], v_applied)
         x_pred, p_pred = kalman_predict(self.x[row], self.p[row], np.asarray(jac),
                                         np.asarray(nxt).ravel(), self.q)
+        nis = innovation_nis(x_pred, p_pred, y, self.r)
+        self.nis_mean[row] += (nis - self.nis_mean[row]) / NIS_MEMORY
+        if not self.nis_mean[row] <= NIS_LIMIT:  # (NaN fails too)
+            self.consistent[row] = False
+            self.x[row], self.p[row] = y.copy(), self.r.copy()
+            return self.x[row].copy()
         self.x[row], self.p[row] = kalman_update(x_pred, p_pred, y, self.r)
         return self.x[row].copy()
 
     def theta_std(self, row: int) -> float:
-        """Posterior std of the pitch estimate, rad."""
+        """Std of the pitch estimate, rad (the posterior's; the sensor's with the filter
+        off)."""
         return float(math.sqrt(max(self.p[row][0, 0], 0.0)))
 
 
-__all__ = ["KalmanEstimator", "kalman_update", "kalman_predict", "DEFAULT_PROCESS_STD",
-           "NOISE_NAMES"]
+__all__ = ["KalmanEstimator", "kalman_update", "kalman_predict", "innovation_nis",
+           "DEFAULT_PROCESS_STD", "NIS_LIMIT", "NIS_MEMORY", "NOISE_NAMES"]

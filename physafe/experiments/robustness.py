@@ -79,19 +79,8 @@ def robustness_job(job: dict) -> dict:
 
     sensor_noise = None
     if job.get("mpc", True):
-        from physafe.controllers import make_controller
-        from physafe.identification.excite import rest_noise_std
-
-        task = make_task(**plant)
-        # the sensors' noise as a lab measures it (10 s at rest); both MPCs filter with it
-        # (EKF on their own model) and back off by 3 std of the estimate (MPC docstring)
-        sensor_noise = rest_noise_std(task, 10.0, seed=int(job["plant_seed"]))
-        noise = {"noise_std": sensor_noise} if all(v > 0 for v in sensor_noise) else {}
-        for name, options in (("mpc_nominal", noise), ("mpc_identified", {
-                "model_params": fit.params, **noise})):
-            metrics, _ = evaluate(make_controller("mpc", task, **options), task,
-                                  reference="profile")
-            rows.append({"controller": name, "seed": 0, **_pick(metrics)})
+        mpc, sensor_noise = mpc_rows(plant, fit.params)
+        rows += mpc
 
     result = {"level": job["level"], "plant_seed": int(job["plant_seed"]),
               "plant": make_task(**plant).plant.to_dict(),
@@ -101,6 +90,34 @@ def robustness_job(job: dict) -> dict:
               "seconds": time.perf_counter() - t0}
     atomic_write_json(done, result)
     return result
+
+
+def mpc_rows(plant: dict, identified) -> tuple[list[dict], tuple[float, ...]]:
+    """The MPC rows of one plant (task options ``plant``): nominal and ``identified`` model.
+
+    The sensors' noise is measured as a lab does (10 s at rest); on a noisy plant both MPCs
+    filter with it (EKF on their own model, with its validity monitor) and back off by 3 std
+    of the estimate (:mod:`physafe.controllers.mpc`). ``filter_on``: 1 if the monitor kept
+    the filter on for the whole profile. Returns (rows, sensor noise std).
+    """
+    from physafe.controllers import make_controller
+    from physafe.envs.task import make_task
+    from physafe.experiments.evaluation import evaluate
+    from physafe.identification.excite import rest_noise_std
+
+    task = make_task(**plant)
+    sensor_noise = rest_noise_std(task, 10.0, seed=int(plant.get("mismatch_seed", 0)))
+    noise = {"noise_std": sensor_noise} if all(v > 0 for v in sensor_noise) else {}
+    rows = []
+    for name, options in (("mpc_nominal", noise), ("mpc_identified", {
+            "model_params": identified, **noise})):
+        controller = make_controller("mpc", task, **options)
+        metrics, _ = evaluate(controller, task, reference="profile")
+        row = {"controller": name, "seed": 0, **_pick(metrics)}
+        if controller.estimator is not None:
+            row["filter_on"] = float(controller.estimator.consistent[0])
+        rows.append(row)
+    return rows, sensor_noise
 
 
 def _pick(metrics: dict) -> dict:
@@ -246,4 +263,5 @@ def plot(out: Path, rows: list[dict], levels) -> list[str]:
     return ["robustness.png"]
 
 
-__all__ = ["robustness", "robustness_job", "summarise", "find_policies", "POLICY_CONFIGS"]
+__all__ = ["robustness", "robustness_job", "mpc_rows", "summarise", "find_policies",
+           "POLICY_CONFIGS"]
