@@ -56,7 +56,10 @@ from the raw measurement but from an extended Kalman filter's estimate on its ow
 
     |theta_k| <= theta_max - margin - backoff_sigmas * sqrt(P_theta_theta)
 
-(``P``: the filter's posterior covariance, default 3 std). Why: at ``moderate`` mismatch
+(``P``: the filter's posterior covariance, default 3 std). The filter's validity monitor
+(moving-average normalised innovation beyond 3x its expected value) switches it off for the
+rest of the episode when the model cannot explain the measurements; the MPC then starts
+from the raw measurement and backs off by 3 sensor std. Why: at ``moderate`` mismatch
 (pitch-rate noise 1 deg/s) the raw-measurement MPC misjudged when to brake and rode up to
 1.5 deg past the limit, with the identified *and* with the true plant as model; without the
 noise both kept zero violations (issue 9 note). ``noise_std=None`` (default): measurements
