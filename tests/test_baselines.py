@@ -220,7 +220,7 @@ def test_shaped_env_reward_is_the_task_reward():
     env = BatchedAero2Env(4, make_task(shaping_weight=3.0, initial_state="random"), seed=2,
                           dtype=torch.float64)
     env.reset(seed=2)
-    env._x[:, 0] = torch.tensor([0.0, 0.55, -0.6, 0.4], dtype=torch.float64)
+    env._state[0] = torch.tensor([0.0, 0.55, -0.6, 0.4], dtype=torch.float64)  # theta row
     a = torch.full((4, 2), 0.5, dtype=torch.float64)
     _, reward, _, _, info = env.step(a)
     theta, target = info["physical_state"][:, 0], info["reference"]

@@ -220,19 +220,26 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
 
     if not compile:
         return step
-    state = {"fn": torch.compile(step_any_batch if dynamic else step, dynamic=dynamic)}
+    return compile_with_fallback(step_any_batch if dynamic else step, dynamic=dynamic)
+
+
+def compile_with_fallback(fn, dynamic: bool = False):
+    """``torch.compile(fn)``, falling back to ``fn`` itself (with one warning) when the
+    backend fails (no C++ compiler, unsupported platform); the eager function computes the
+    same values up to floating-point rounding."""
+    state = {"fn": torch.compile(fn, dynamic=dynamic)}
 
     def guarded(*args):
         try:
             return state["fn"](*args)
         except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
-            if state["fn"] is step:
+            if state["fn"] is fn:
                 raise
             import warnings
 
-            warnings.warn(f"torch.compile failed ({type(err).__name__}: {err}); running the "
-                          "integrator eagerly", RuntimeWarning, stacklevel=2)
-            state["fn"] = step
-            return step(*args)
+            warnings.warn(f"torch.compile failed ({type(err).__name__}: {err}); running "
+                          f"{fn.__name__} eagerly", RuntimeWarning, stacklevel=2)
+            state["fn"] = fn
+            return fn(*args)
 
     return guarded

@@ -15,19 +15,77 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from physafe.dynamics.model import torch_integrator
+from physafe.dynamics import Aero2Params
+from physafe.dynamics.model import TORCH_OPS, compile_with_fallback, rk4_components
+from physafe.envs.device import check_device
 from physafe.envs.aero2 import NOISE_SEED_OFFSET, check_action
 from physafe.envs.task import Aero2Task, make_task, observe, safety_cost, tracking_reward
+
+
+def make_step(task: Aero2Task, params: Aero2Params, num_envs: int, *,
+              noisy: bool, delayed: bool):
+    """The whole control step of :class:`BatchedAero2Env` as one pure tensor function.
+
+    ``step(x, t, ref, ret, cost, actions, pending, z, noise_std, scale, offsets)`` with
+    x (4, N) the physical state, one row per component (contiguous rows: a compiled kernel
+    vectorises over the environments); t (N,) int64 steps since reset; ref (N, L) targets,
+    rad; ret, cost (N,) running sums; actions (2, N) raw commands; pending (k, 2, N)
+    voltages not applied yet (None: no delay); z (N, 4) float64 standard normals (None: no
+    noise) and noise_std (4,) float64 SI; scale (obs_dim,); offsets (preview + 1,) int64.
+    Returns a dict of the next state (``x``, ``t``, ``ret``, ``cost``, ``pending``, ``noise``
+    (4, N)) and the step's outputs (``obs`` (N, obs_dim), ``reward``, ``step_cost``,
+    ``truncated`` (N,), ``target`` (N,), ``voltage`` (N, 2), ``physical_state`` (N, 4),
+    ``episode_return``, ``episode_cost`` (N,)), fresh tensors that never alias the state.
+
+    Physics, observation, reward and cost are the one definitions of
+    :func:`~physafe.dynamics.model.rk4_components` and :mod:`physafe.envs.task`; the eager
+    environment calls this function as it is, ``compile=True`` calls ``torch.compile`` of it
+    (auto-reset draws random numbers from a ``torch.Generator`` and stays outside it).
+    """
+    del num_envs  # part of the signature: one function per batch size (static shapes)
+
+    def step(x, t, ref, ret, cost, actions, pending, z, noise_std, scale, offsets):
+        a = actions.clamp(-1.0, 1.0)
+        voltage = params.v_max * a
+        applied = voltage
+        if delayed:  # the motors get the command of delay_steps ago
+            applied = pending[0]
+            pending = torch.cat((pending[1:], voltage[None]), dim=0)
+        x = torch.stack(rk4_components((x[0], x[1], x[2], x[3]), (applied[0], applied[1]),
+                                       params, task.dt, task.substeps, TORCH_OPS), dim=0)
+        t = t + 1
+        noise = None
+        if noisy:  # drawn in float64 (the generator's stream), applied in the env's dtype
+            noise = (z * noise_std).to(x.dtype).T
+        theta = x[0]
+        target = ref.gather(1, t[:, None])[:, 0]
+        reward = tracking_reward(theta, target, a.square().mean(dim=0), task)
+        step_cost = safety_cost(theta, task)
+        ret = ret + reward
+        cost = cost + step_cost
+        seen = x if noise is None else x + noise
+        obs = observe(seen.T, ref.gather(1, t[:, None] + offsets), scale)
+        return {"x": x, "t": t, "ret": ret, "cost": cost, "pending": pending, "noise": noise,
+                "obs": obs, "reward": reward, "step_cost": step_cost,
+                "truncated": t >= task.episode_steps, "target": target,
+                "voltage": voltage.T.contiguous(), "physical_state": x.T.contiguous(),
+                "episode_return": ret.clone(), "episode_cost": cost.clone()}
+
+    return step
 
 
 class BatchedAero2Env:
     """``num_envs`` Aero 2 tracking environments in PyTorch (no NumPy in :meth:`step`).
 
     Tensors: observations (N, obs_dim), actions (N, 2) in [-1, 1] (clipped), rewards,
-    costs, truncations (N,). ``compile=True`` wraps the integrator in ``torch.compile``.
+    costs, truncations (N,). One step is :func:`make_step`'s function: ``compile=True``
+    runs it as one ``torch.compile`` graph (physics, reference lookup, observation, reward,
+    cost and bookkeeping; the same values as eager up to float rounding), the auto-reset
+    (random draws, once per episode) runs eagerly after it.
     All environments simulate one plant, ``task.plant`` (:mod:`physafe.envs.plant`): its
-    observation noise and actuation delay are applied by :meth:`_draw_noise` and
-    :meth:`_delayed` (both skipped for a plant without them).
+    observation noise and actuation delay are part of the step (both skipped for a plant
+    without them). ``device`` holds every tensor of the simulation; the random draws come
+    from CPU generators and are moved there, so a seed gives the same episodes anywhere.
     """
 
     def __init__(self, num_envs: int, task: Aero2Task | dict | None = None, *,
@@ -39,15 +97,13 @@ class BatchedAero2Env:
         self.task = make_task(task, **options)
         self.plant = self.task.plant
         self.params = self.plant.params  # the plant's (the model's are task.params)
-        self.dtype, self.device = dtype, torch.device(device)
+        self.dtype, self.device = dtype, check_device(device)
         self.obs_dim = self.task.obs_dim
         self.episode_steps = self.task.episode_steps
         self.scale = torch.as_tensor(self.task.obs_scale(), dtype=dtype, device=self.device)
-        self._integrator = torch_integrator(self.params, self.task.dt, self.task.substeps,
-                                            compile)
         self._generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         n, length = num_envs, self.episode_steps + self.task.preview + 1
-        self._x = torch.zeros(n, 4, dtype=dtype, device=self.device)
+        self._state = torch.zeros(4, n, dtype=dtype, device=self.device)  # rows: components
         self._ref = torch.zeros(n, length, dtype=dtype, device=self.device)
         self._t = torch.zeros(n, dtype=torch.int64, device=self.device)
         self._window_offsets = torch.arange(self.task.preview + 1, device=self.device)
@@ -56,23 +112,25 @@ class BatchedAero2Env:
         # plant effects at the boundary (None when the plant has none)
         self._noise_generator = torch.Generator().manual_seed(
             (0 if seed is None else int(seed)) + NOISE_SEED_OFFSET)
-        self._noise_std = torch.tensor(self.plant.obs_noise_std, dtype=torch.float64) \
-            if self.plant.noisy else None
-        self._noise = torch.zeros(n, 4, dtype=dtype, device=self.device) \
-            if self.plant.noisy else None
-        k = self.plant.delay_steps
-        self._pending = torch.zeros(n, k, 2, dtype=dtype, device=self.device) if k else None
+        noisy, k = self.plant.noisy, self.plant.delay_steps
+        self._noise_std = torch.tensor(self.plant.obs_noise_std, dtype=torch.float64,
+                                       device=self.device) if noisy else None
+        self._noise = torch.zeros(4, n, dtype=dtype, device=self.device) if noisy else None
+        self._pending = torch.zeros(k, 2, n, dtype=dtype, device=self.device) if k else None
+        step = make_step(self.task, self.params, n, noisy=noisy, delayed=bool(k))
+        self._step = compile_with_fallback(step) if compile else step
 
     # --- what the safety lookahead and the rollout read ---
     @property
     def physical_state(self) -> torch.Tensor:
         """(N, 4) [theta, theta_dot, omega0, omega1] in SI units (a copy)."""
-        return self._x.clone()
+        return self._state.T.contiguous()
 
     @property
     def measured_state(self) -> torch.Tensor:
         """(N, 4) what the sensors report: the physical state plus the plant's noise."""
-        return self._x.clone() if self._noise is None else self._x + self._noise
+        x = self._state if self._noise is None else self._state + self._noise
+        return x.T.contiguous()
 
     @property
     def time_index(self) -> torch.Tensor:
@@ -87,30 +145,34 @@ class BatchedAero2Env:
     def observation(self) -> torch.Tensor:
         """(N, obs_dim) current observation."""
         idx = self._t[:, None] + self._window_offsets
-        x = self._x if self._noise is None else self._x + self._noise
-        return observe(x, self._ref.gather(1, idx), self.scale)
+        x = self._state if self._noise is None else self._state + self._noise
+        return observe(x.T, self._ref.gather(1, idx), self.scale)
 
     # --- checkpointing: everything needed to continue bit-for-bit ---
     def state_dict(self) -> dict:
-        state = {"x": self._x.clone(), "ref": self._ref.clone(), "t": self._t.clone(),
+        """Tensors in the layout of the public API: x (N, 4), noise (N, 4), pending
+        (N, k, 2); plus the generators' states."""
+        state = {"x": self.physical_state, "ref": self._ref.clone(), "t": self._t.clone(),
                  "return": self._return.clone(), "cost": self._cost.clone(),
                  "generator": self._generator.get_state()}
         if self._noise is not None:
-            state["noise"] = self._noise.clone()
+            state["noise"] = self._noise.T.contiguous()
             state["noise_generator"] = self._noise_generator.get_state()
         if self._pending is not None:
-            state["pending"] = self._pending.clone()
+            state["pending"] = self._pending.permute(2, 0, 1).contiguous()
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        self._x, self._ref, self._t = state["x"].clone(), state["ref"].clone(), state["t"].clone()
-        self._return, self._cost = state["return"].clone(), state["cost"].clone()
+        put = lambda v: v.to(self.device).clone()  # noqa: E731 - a checkpoint may be on CPU
+        self._state = put(state["x"]).T.contiguous()
+        self._ref, self._t = put(state["ref"]), put(state["t"])
+        self._return, self._cost = put(state["return"]), put(state["cost"])
         self._generator.set_state(state["generator"])
         if self._noise is not None:
-            self._noise = state["noise"].clone()
+            self._noise = put(state["noise"]).T.contiguous()
             self._noise_generator.set_state(state["noise_generator"])
         if self._pending is not None:
-            self._pending = state["pending"].clone()
+            self._pending = put(state["pending"]).permute(1, 2, 0).contiguous()
 
     # --- API ---
     def reset(self, seed: int | None = None) -> torch.Tensor:
@@ -122,42 +184,27 @@ class BatchedAero2Env:
         return self.observation()
 
     def _reset_envs(self, idx: torch.Tensor) -> None:
+        """New episodes for environments ``idx`` (N,) int64. Out of place: the tensors of
+        the ended step (returned in its ``info``) keep their values."""
         n = int(idx.numel())
         x0 = self.task.sample_initial_states(n, self._generator)
         ref = self.task.sample_references(n, self._generator)
-        self._x[idx] = x0.to(self.device, self.dtype)
-        self._ref[idx] = ref.to(self.device, self.dtype)
-        self._t[idx] = 0
-        self._return[idx] = 0
-        self._cost[idx] = 0
+        self._state = self._state.clone()
+        self._state[:, idx] = x0.T.to(self.device, self.dtype)
+        self._ref[idx] = ref.to(self.device, self.dtype)  # never handed out: in place
+        self._t = self._t.index_fill(0, idx, 0)
+        self._return = self._return.index_fill(0, idx, 0)
+        self._cost = self._cost.index_fill(0, idx, 0)
         if self._pending is not None:
-            self._pending[idx] = 0
-        self._draw_noise(idx)
+            self._pending = self._pending.index_fill(2, idx, 0)
+        if self._noise is not None:  # new observation noise for the new episodes
+            self._noise = self._noise.clone()
+            self._noise[:, idx] = (self._noise_draw(n) * self._noise_std).to(self.dtype).T
 
-    def _draw_noise(self, idx: torch.Tensor | None = None) -> None:
-        """New observation noise for environments ``idx`` (all if None); float64 normals."""
-        if self._noise is None:
-            return
-        n = self.num_envs if idx is None else int(idx.numel())
-        z = torch.randn(n, 4, generator=self._noise_generator, dtype=torch.float64)
-        noise = (z * self._noise_std).to(self.device, self.dtype)
-        if idx is None:
-            self._noise = noise
-        else:
-            self._noise[idx] = noise
-
-    def _delayed(self, voltage: torch.Tensor) -> torch.Tensor:
-        """The voltage that reaches the motors now: the command of ``delay_steps`` ago."""
-        if self._pending is None:
-            return voltage
-        applied = self._pending[:, 0]
-        self._pending = torch.cat((self._pending[:, 1:], voltage[:, None]), dim=1)
-        return applied
-
-    def _advance(self, x: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
-        out = self._integrator(x[:, 0], x[:, 1], x[:, 2], x[:, 3], voltage[:, 0],
-                               voltage[:, 1])
-        return torch.stack(out, dim=1)
+    def _noise_draw(self, n: int) -> torch.Tensor:
+        """(n, 4) float64 standard normals from the noise generator, on the device."""
+        return torch.randn(n, 4, generator=self._noise_generator, dtype=torch.float64,
+                           device="cpu").to(self.device)
 
     @torch.no_grad()
     def step(self, actions: torch.Tensor):
@@ -169,29 +216,22 @@ class BatchedAero2Env:
         ``episode_return`` / ``episode_cost`` (valid where ``truncated``).
         """
         check_action(actions, self.num_envs)
-        a = actions.to(self.device, self.dtype).clamp(-1.0, 1.0)
-        voltage = self.params.v_max * a
-        self._x = self._advance(self._x, self._delayed(voltage))
-        self._t += 1
-        self._draw_noise()
-        theta = self._x[:, 0]
-        target = self._ref.gather(1, self._t[:, None])[:, 0]
-        reward = tracking_reward(theta, target, a.square().mean(dim=1), self.task)
-        cost = safety_cost(theta, self.task)
-        self._return += reward
-        self._cost += cost
-        truncated = self._t >= self.episode_steps
-        obs = self.observation()
-        info = {"cost": cost, "physical_state": self._x.clone(), "reference": target,
-                "voltage": voltage, "final_obs": obs,
-                "episode_return": self._return.clone(), "episode_cost": self._cost.clone()}
+        a = actions.to(self.device, self.dtype).T.contiguous()
+        z = None if self._noise is None else self._noise_draw(self.num_envs)
+        out = self._step(self._state, self._t, self._ref, self._return, self._cost, a,
+                         self._pending, z, self._noise_std, self.scale, self._window_offsets)
+        self._state, self._t, self._pending = out["x"], out["t"], out["pending"]
+        self._return, self._cost = out["ret"], out["cost"]
+        if self._noise is not None:
+            self._noise = out["noise"]
+        obs, truncated = out["obs"], out["truncated"]
+        info = {"cost": out["step_cost"], "physical_state": out["physical_state"],
+                "reference": out["target"], "voltage": out["voltage"], "final_obs": obs,
+                "episode_return": out["episode_return"], "episode_cost": out["episode_cost"]}
         if bool(truncated.any()):
-            obs = obs.clone()
-            done = truncated.nonzero()[:, 0]
-            self._reset_envs(done)
-            obs[done] = self.observation()[done]
-        terminated = torch.zeros_like(truncated)
-        return obs, reward, terminated, truncated, info
+            self._reset_envs(truncated.nonzero()[:, 0])
+            obs = torch.where(truncated[:, None], self.observation(), obs)
+        return obs, out["reward"], torch.zeros_like(truncated), truncated, info
 
 
 class Aero2VectorEnv(gym.vector.VectorEnv):
