@@ -18,16 +18,22 @@ from physafe.envs.task import Aero2Task, make_task, observe, safety_cost, tracki
 NOISE_SEED_OFFSET = 7_777_777  # the noise stream's seed is the reset seed + this
 
 
-def check_action(action, n_envs: int | None = None) -> None:
-    """Refuse actions of the wrong shape or with NaN/inf (never propagate them)."""
+def check_action(action, n_envs: int | None = None, finite: bool = True) -> None:
+    """Refuse actions of the wrong shape or (unless ``finite=False``: the caller checks)
+    with NaN/inf (never propagate them)."""
     shape = (2,) if n_envs is None else (n_envs, 2)
     if tuple(action.shape) != shape:
         raise ValueError(f"action has shape {tuple(action.shape)}: expected {shape} "
                          "(two motor commands in [-1, 1])")
-    finite = torch.isfinite(action).all() if isinstance(action, torch.Tensor) \
-        else np.isfinite(action).all()
     if not finite:
-        raise ValueError(f"action contains NaN or infinite values: {action}")
+        return
+    if not (torch.isfinite(action).all() if isinstance(action, torch.Tensor)
+            else np.isfinite(action).all()):
+        raise_non_finite(action)
+
+
+def raise_non_finite(action) -> None:
+    raise ValueError(f"action contains NaN or infinite values: {action}")
 
 
 class Aero2TrackingEnv(gym.Env):

@@ -17,13 +17,12 @@ import torch
 
 from physafe.dynamics import Aero2Params
 from physafe.dynamics.model import TORCH_OPS, compile_with_fallback, rk4_components
+from physafe.envs.aero2 import NOISE_SEED_OFFSET, check_action, raise_non_finite
 from physafe.envs.device import check_device
-from physafe.envs.aero2 import NOISE_SEED_OFFSET, check_action
 from physafe.envs.task import Aero2Task, make_task, observe, safety_cost, tracking_reward
 
 
-def make_step(task: Aero2Task, params: Aero2Params, num_envs: int, *,
-              noisy: bool, delayed: bool):
+def make_step(task: Aero2Task, params: Aero2Params, *, noisy: bool, delayed: bool):
     """The whole control step of :class:`BatchedAero2Env` as one pure tensor function.
 
     ``step(x, t, ref, ret, cost, actions, pending, z, noise_std, scale, offsets)`` with
@@ -35,15 +34,15 @@ def make_step(task: Aero2Task, params: Aero2Params, num_envs: int, *,
     Returns a dict of the next state (``x``, ``t``, ``ret``, ``cost``, ``pending``, ``noise``
     (4, N)) and the step's outputs (``obs`` (N, obs_dim), ``reward``, ``step_cost``,
     ``truncated`` (N,), ``target`` (N,), ``voltage`` (N, 2), ``physical_state`` (N, 4),
-    ``episode_return``, ``episode_cost`` (N,)), fresh tensors that never alias the state.
+    ``episode_return``, ``episode_cost`` (N,)), fresh tensors that never alias the state,
+    and ``flags`` (2,) bool: every action finite, any environment truncated (read with one
+    synchronisation; a step with a non-finite action is refused before it is committed).
 
     Physics, observation, reward and cost are the one definitions of
     :func:`~physafe.dynamics.model.rk4_components` and :mod:`physafe.envs.task`; the eager
     environment calls this function as it is, ``compile=True`` calls ``torch.compile`` of it
     (auto-reset draws random numbers from a ``torch.Generator`` and stays outside it).
     """
-    del num_envs  # part of the signature: one function per batch size (static shapes)
-
     def step(x, t, ref, ret, cost, actions, pending, z, noise_std, scale, offsets):
         a = actions.clamp(-1.0, 1.0)
         voltage = params.v_max * a
@@ -65,9 +64,11 @@ def make_step(task: Aero2Task, params: Aero2Params, num_envs: int, *,
         cost = cost + step_cost
         seen = x if noise is None else x + noise
         obs = observe(seen.T, ref.gather(1, t[:, None] + offsets), scale)
-        return {"x": x, "t": t, "ret": ret, "cost": cost, "pending": pending, "noise": noise,
-                "obs": obs, "reward": reward, "step_cost": step_cost,
-                "truncated": t >= task.episode_steps, "target": target,
+        truncated = t >= task.episode_steps
+        flags = torch.stack((torch.isfinite(actions).all(), truncated.any()))
+        return {"flags": flags, "x": x, "t": t, "ret": ret, "cost": cost, "pending": pending,
+                "noise": noise, "obs": obs, "reward": reward, "step_cost": step_cost,
+                "truncated": truncated, "target": target,
                 "voltage": voltage.T.contiguous(), "physical_state": x.T.contiguous(),
                 "episode_return": ret.clone(), "episode_cost": cost.clone()}
 
@@ -117,7 +118,7 @@ class BatchedAero2Env:
                                        device=self.device) if noisy else None
         self._noise = torch.zeros(4, n, dtype=dtype, device=self.device) if noisy else None
         self._pending = torch.zeros(k, 2, n, dtype=dtype, device=self.device) if k else None
-        step = make_step(self.task, self.params, n, noisy=noisy, delayed=bool(k))
+        step = make_step(self.task, self.params, noisy=noisy, delayed=bool(k))
         self._step = compile_with_fallback(step) if compile else step
 
     # --- what the safety lookahead and the rollout read ---
@@ -215,11 +216,14 @@ class BatchedAero2Env:
         ``reference`` (the target the reward used), ``voltage``, ``final_obs``, and
         ``episode_return`` / ``episode_cost`` (valid where ``truncated``).
         """
-        check_action(actions, self.num_envs)
+        check_action(actions, self.num_envs, finite=False)  # finiteness: in the step itself
         a = actions.to(self.device, self.dtype).T.contiguous()
         z = None if self._noise is None else self._noise_draw(self.num_envs)
         out = self._step(self._state, self._t, self._ref, self._return, self._cost, a,
                          self._pending, z, self._noise_std, self.scale, self._window_offsets)
+        finite, any_truncated = out["flags"].tolist()
+        if not finite:  # nothing committed yet: the environment is as before the call
+            raise_non_finite(actions)
         self._state, self._t, self._pending = out["x"], out["t"], out["pending"]
         self._return, self._cost = out["ret"], out["cost"]
         if self._noise is not None:
@@ -228,7 +232,7 @@ class BatchedAero2Env:
         info = {"cost": out["step_cost"], "physical_state": out["physical_state"],
                 "reference": out["target"], "voltage": out["voltage"], "final_obs": obs,
                 "episode_return": out["episode_return"], "episode_cost": out["episode_cost"]}
-        if bool(truncated.any()):
+        if any_truncated:
             self._reset_envs(truncated.nonzero()[:, 0])
             obs = torch.where(truncated[:, None], self.observation(), obs)
         return obs, out["reward"], torch.zeros_like(truncated), truncated, info

@@ -38,12 +38,17 @@ def _segments_to_samples(targets: torch.Tensor, holds: torch.Tensor, n_steps: in
     target (0 before the first segment); with 0 it is an abrupt step.
     """
     ends = torch.cumsum(holds, dim=1)
-    k = torch.arange(n_steps, dtype=ends.dtype).expand(targets.shape[0], n_steps)
-    seg = torch.searchsorted(ends.contiguous(), k.contiguous(), right=True)
-    seg = seg.clamp(max=targets.shape[1] - 1)
+    # segment of sample k = how many segment ends lie at or before k (a searchsorted with
+    # right=True), counted by a cumulative sum of marks: the last segment's end is left
+    # out, as it never starts another (the last target is held)
+    marks = torch.zeros(targets.shape[0], n_steps + 1, dtype=torch.int64)
+    inner = ends[:, :-1].clamp(max=n_steps)
+    marks.scatter_add_(1, inner, torch.ones_like(inner))
+    seg = marks[:, :n_steps].cumsum(dim=1)
     target = targets.gather(1, seg)
     if transition_seconds <= 0:
         return target
+    k = torch.arange(n_steps, dtype=ends.dtype).expand(targets.shape[0], n_steps)
     previous = torch.cat([torch.zeros_like(targets[:, :1]), targets[:, :-1]], dim=1)
     start = (ends - holds).gather(1, seg)
     frac = ((k - start).to(targets.dtype) * dt / transition_seconds).clamp(0.0, 1.0)
