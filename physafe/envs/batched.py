@@ -218,11 +218,16 @@ class BatchedAero2Env:
         """
         check_action(actions, self.num_envs, finite=False)  # finiteness: in the step itself
         a = actions.to(self.device, self.dtype).T.contiguous()
-        z = None if self._noise is None else self._noise_draw(self.num_envs)
+        z = rng = None
+        if self._noise is not None:
+            rng = self._noise_generator.get_state()  # restored if the step is refused
+            z = self._noise_draw(self.num_envs)
         out = self._step(self._state, self._t, self._ref, self._return, self._cost, a,
                          self._pending, z, self._noise_std, self.scale, self._window_offsets)
         finite, any_truncated = out["flags"].tolist()
         if not finite:  # nothing committed yet: the environment is as before the call
+            if rng is not None:
+                self._noise_generator.set_state(rng)
             raise_non_finite(actions)
         self._state, self._t, self._pending = out["x"], out["t"], out["pending"]
         self._return, self._cost = out["ret"], out["cost"]

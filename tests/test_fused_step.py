@@ -1,0 +1,132 @@
+"""The batched env's whole step compiled as one graph (``compile=True``) against the eager
+step it is compiled from, over whole episodes with auto-resets, for the nominal plant and
+for one with every plant effect (noise, delay, dead zone, friction, quadratic thrust); plus
+the device option (CUDA cases skip without a GPU)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from physafe.envs import BatchedAero2Env
+from physafe.envs.device import check_device
+
+N = 64
+THETA_TOL = 2e-5  # rad: float32 rounding of the two kernels, amplified over 300 steps
+
+
+def _pair(options):
+    from torch._dynamo.utils import counters
+
+    eager = BatchedAero2Env(N, seed=3, **options)
+    fused = BatchedAero2Env(N, seed=3, compile=True, **options)
+    counters.clear()
+    return eager, fused, counters
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("options", [
+    {"initial_state": "random"},
+    {"mismatch": "severe", "mismatch_seed": 1, "reference": "scurve"},
+])
+def test_compiled_step_follows_eager_over_whole_episodes(options):
+    eager, fused, counters = _pair(options)
+    assert eager.plant.noisy == fused.plant.noisy == ("mismatch" in options)
+    torch.testing.assert_close(fused.reset(seed=3), eager.reset(seed=3), rtol=0, atol=0)
+    steps = int(eager.episode_steps * 1.3)  # one whole episode, a reset, part of the next
+    g = torch.Generator().manual_seed(1)
+    actions = (torch.rand(steps, N, 2, generator=g) * 2 - 1) * 1.3  # some saturate
+    worst = {"theta": 0.0, "state": 0.0, "obs": 0.0, "reward": 0.0, "return": 0.0}
+    resets = 0
+    with warnings.catch_warnings():
+        # a failed compile falls back to eager with this warning: here it must fail
+        warnings.filterwarnings("error", message="torch.compile failed")
+        for a in actions:
+            o_e, r_e, te_e, tr_e, i_e = eager.step(a)
+            o_f, r_f, te_f, tr_f, i_f = fused.step(a)
+            assert torch.equal(tr_e, tr_f) and torch.equal(te_e, te_f)
+            assert torch.equal(i_e["reference"], i_f["reference"])
+            torch.testing.assert_close(i_f["voltage"], i_e["voltage"], rtol=0, atol=1e-6)
+            x_e, x_f = i_e["physical_state"], i_f["physical_state"]
+            scale = eager.scale[:4]
+            worst["theta"] = max(worst["theta"], float((x_e[:, 0] - x_f[:, 0]).abs().max()))
+            worst["state"] = max(worst["state"], float(((x_e - x_f) * scale).abs().max()))
+            worst["obs"] = max(worst["obs"], float((i_e["final_obs"] - i_f["final_obs"])
+                                                   .abs().max()))
+            worst["reward"] = max(worst["reward"], float((r_e - r_f).abs().max()))
+            # the cost is a threshold: equal wherever theta is not within rounding of it
+            clear = (x_e[:, 0].abs() - eager.task.theta_max).abs() > THETA_TOL
+            assert torch.equal(i_e["cost"][clear], i_f["cost"][clear])
+            if bool(tr_e.any()):
+                resets += 1
+                worst["return"] = max(worst["return"], float(
+                    (i_e["episode_return"] - i_f["episode_return"]).abs().max()))
+                assert torch.equal(i_e["episode_cost"], i_f["episode_cost"])
+                # the new episodes start from the same draws: exactly equal
+                assert torch.equal(o_e, o_f)
+                assert torch.equal(eager.physical_state, fused.physical_state)
+    assert counters["stats"]["unique_graphs"] >= 1  # dynamo really compiled the step
+    assert resets == 1
+    assert (actions.abs() > 1).any() and eager.task.theta_max > 0
+    assert worst["theta"] < THETA_TOL, worst
+    assert worst["state"] < 1e-5 and worst["obs"] < 1e-5, worst
+    assert worst["reward"] < 1e-5 and worst["return"] < 1e-3, worst
+
+
+def test_non_finite_action_refused_before_anything_changes():
+    env = BatchedAero2Env(3, mismatch="severe", seed=0, episode_seconds=1.0)
+    env.reset(seed=0)
+    env.step(torch.full((3, 2), 0.5))
+    before = env.state_dict()
+    bad = torch.tensor([[0.1, 0.2], [float("nan"), 0.0], [0.0, 0.0]])
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        env.step(bad)
+    after = env.state_dict()
+    for key, value in before.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, after[key]), key
+    with pytest.raises(ValueError, match=r"shape \(3,\): expected \(3, 2\)"):
+        env.step(torch.zeros(3))
+
+
+def test_state_dict_keeps_the_public_layout():
+    env = BatchedAero2Env(5, mismatch="severe", seed=1)
+    env.reset(seed=1)
+    env.step(torch.full((5, 2), 0.3))
+    state = env.state_dict()
+    assert state["x"].shape == (5, 4) and state["noise"].shape == (5, 4)
+    assert state["pending"].shape == (5, env.plant.delay_steps, 2)
+    torch.testing.assert_close(state["x"], env.physical_state)
+    # the pending command is the one just sent: V = v_max * 0.3 on both rotors
+    torch.testing.assert_close(state["pending"][:, -1], torch.full((5, 2), 0.3 * 24.0))
+
+
+def test_device_option_refused_clearly():
+    assert check_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"device = 'tpu'"):
+        check_device("tpu")
+    with pytest.raises(ValueError, match=r"device = 'meta'.*allowed 'cpu', 'cuda'"):
+        BatchedAero2Env(2, device="meta")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match=r"device = 'cuda': CUDA is not available"):
+            BatchedAero2Env(2, device="cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_env_follows_cpu_env():
+    cpu = BatchedAero2Env(16, dtype=torch.float64, seed=2, mismatch="severe")
+    gpu = BatchedAero2Env(16, dtype=torch.float64, seed=2, mismatch="severe", device="cuda")
+    torch.testing.assert_close(gpu.reset(seed=2).cpu(), cpu.reset(seed=2))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(int(cpu.episode_steps * 1.2)):
+        a = torch.rand(16, 2, generator=g, dtype=torch.float64) * 2 - 1
+        o_c, r_c, _, t_c, i_c = cpu.step(a)
+        o_g, r_g, _, t_g, i_g = gpu.step(a.cuda())
+        assert o_g.device.type == "cuda" and i_g["physical_state"].device.type == "cuda"
+        torch.testing.assert_close(o_g.cpu(), o_c, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(r_g.cpu(), r_c, rtol=1e-9, atol=1e-9)
+        assert torch.equal(t_g.cpu(), t_c)
+    assert math.isfinite(float(i_g["episode_return"].sum()))
