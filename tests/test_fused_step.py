@@ -130,3 +130,30 @@ def test_cuda_env_follows_cpu_env():
         torch.testing.assert_close(r_g.cpu(), r_c, rtol=1e-9, atol=1e-9)
         assert torch.equal(t_g.cpu(), t_c)
     assert math.isfinite(float(i_g["episode_return"].sum()))
+
+
+def test_no_tensor_is_created_on_a_hidden_default_device():
+    """Every tensor the env step, its resets and the lookahead create is placed on purpose:
+    with the default device set to ``meta`` a factory call without a device would make a
+    meta tensor, and the first operation mixing it with the CPU tensors raises. (No GPU
+    here: this is the CPU-side audit of ``device="cuda"``.)"""
+    from physafe.ppo.policy import ActorCritic
+    from physafe.safety import SafetyLookahead
+
+    env = BatchedAero2Env(4, mismatch="severe", seed=0, episode_seconds=0.3,
+                          initial_state="random")
+    policy = ActorCritic(env.obs_dim, 2)
+    look = SafetyLookahead(env.task, 150.0, horizon=3, batch_size=3)
+    env.reset(seed=0)
+    with torch.device("meta"):
+        for _ in range(4):  # crosses an auto-reset (episodes of 3 steps)
+            obs, reward, *_ = env.step(torch.full((4, 2), 0.9, device="cpu"))
+        batch = {"physical_state": env.physical_state + torch.tensor(
+                     [0.5, 1.0, 0.0, 0.0], device="cpu"),
+                 "reference_window": env.reference_windows(look.window_length),
+                 "obs": obs}
+        loss, stats = look(policy, batch)
+        loss.backward()
+    assert obs.device.type == reward.device.type == loss.device.type == "cpu"
+    assert stats["safety_loss"] > 0  # the unroll really ran (0.5 rad, 1 rad/s: violates)
+    assert policy.actor[0].weight.grad is not None

@@ -1,8 +1,8 @@
 """Reference (target pitch) trajectories, sampled at the control rate.
 
-Every generator returns a float64 tensor of shape (n_envs, n_steps) in radians and is
-seeded by a ``torch.Generator``, so the single and the batched environment draw the
-same references from the same seed.
+Every generator returns a float64 CPU tensor of shape (n_envs, n_steps) in radians and is
+seeded by a (CPU) ``torch.Generator``, so the single and the batched environment draw the
+same references from the same seed, whatever device the batched one simulates on.
 """
 
 from __future__ import annotations
@@ -41,14 +41,15 @@ def _segments_to_samples(targets: torch.Tensor, holds: torch.Tensor, n_steps: in
     # segment of sample k = how many segment ends lie at or before k (a searchsorted with
     # right=True), counted by a cumulative sum of marks: the last segment's end is left
     # out, as it never starts another (the last target is held)
-    marks = torch.zeros(targets.shape[0], n_steps + 1, dtype=torch.int64)
+    marks = torch.zeros(targets.shape[0], n_steps + 1, dtype=torch.int64, device=ends.device)
     inner = ends[:, :-1].clamp(max=n_steps)
     marks.scatter_add_(1, inner, torch.ones_like(inner))
     seg = marks[:, :n_steps].cumsum(dim=1)
     target = targets.gather(1, seg)
     if transition_seconds <= 0:
         return target
-    k = torch.arange(n_steps, dtype=ends.dtype).expand(targets.shape[0], n_steps)
+    k = torch.arange(n_steps, dtype=ends.dtype, device=ends.device)
+    k = k.expand(targets.shape[0], n_steps)
     previous = torch.cat([torch.zeros_like(targets[:, :1]), targets[:, :-1]], dim=1)
     start = (ends - holds).gather(1, seg)
     frac = ((k - start).to(targets.dtype) * dt / transition_seconds).clamp(0.0, 1.0)
@@ -78,9 +79,9 @@ def generate_reference(
     if isinstance(spec, str):
         if spec == "profile":
             targets = torch.tensor([[math.radians(t) for t, _ in EVAL_PROFILE_DEG]],
-                                   dtype=torch.float64)
+                                   dtype=torch.float64, device="cpu")
             holds = torch.tensor([[round(h / dt) for _, h in EVAL_PROFILE_DEG]],
-                                 dtype=torch.int64)
+                                 dtype=torch.int64, device="cpu")
             one = _segments_to_samples(targets, holds, n_steps, dt, 0.0)
             return one.expand(n_envs, n_steps).clone()
         if spec not in ("steps", "scurve"):
@@ -89,8 +90,9 @@ def generate_reference(
         lo, hi = (max(1, round(s / dt)) for s in hold_seconds)
         n_segments = n_steps // lo + 1
         targets = (torch.rand(n_envs, n_segments, generator=generator,
-                              dtype=torch.float64) * 2.0 - 1.0) * target_max
-        holds = torch.randint(lo, hi + 1, (n_envs, n_segments), generator=generator)
+                              dtype=torch.float64, device="cpu") * 2.0 - 1.0) * target_max
+        holds = torch.randint(lo, hi + 1, (n_envs, n_segments), generator=generator,
+                              device="cpu")
         transition = transition_seconds if spec == "scurve" else 0.0
         return _segments_to_samples(targets, holds, n_steps, dt, transition)
     if callable(spec):
@@ -100,7 +102,7 @@ def generate_reference(
         if not values:
             raise ValueError("reference array is empty: give at least one target (rad)")
         values = (values + values[-1:] * n_steps)[:n_steps]
-    out = torch.tensor(values, dtype=torch.float64)
+    out = torch.tensor(values, dtype=torch.float64, device="cpu")
     if not torch.isfinite(out).all():
         raise ValueError("reference contains NaN or infinite targets")
     return out.expand(n_envs, n_steps).clone()

@@ -181,9 +181,10 @@ class Aero2Task:
 
     def sample_initial_states(self, n_envs: int, generator: torch.Generator) -> torch.Tensor:
         """Initial physical states, (n_envs, 4) float64 SI."""
-        x = torch.zeros(n_envs, 4, dtype=torch.float64)
+        x = torch.zeros(n_envs, 4, dtype=torch.float64, device="cpu")  # drawn on the CPU
         if self.initial_state == "random":
-            u = torch.rand(n_envs, 2, generator=generator, dtype=torch.float64) * 2 - 1
+            u = torch.rand(n_envs, 2, generator=generator, dtype=torch.float64,
+                           device="cpu") * 2 - 1
             x[:, 0] = u[:, 0] * math.radians(RANDOM_INITIAL_THETA_DEG)
             x[:, 1] = u[:, 1] * RANDOM_INITIAL_RATE
         return x

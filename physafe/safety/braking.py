@@ -67,7 +67,8 @@ class BrakingLookahead(SafetyLookahead):
     def __call__(self, policy, minibatch: dict) -> tuple[torch.Tensor, dict[str, float]]:
         x0, window = minibatch["physical_state"], minibatch["reference_window"]
         if self.batch_size is not None and x0.shape[0] > self.batch_size:
-            keep = torch.randperm(x0.shape[0], generator=self.generator)[:self.batch_size]
+            keep = torch.randperm(x0.shape[0], generator=self.generator,
+                                  device="cpu")[:self.batch_size].to(x0.device)
             x0, window = x0[keep], window[keep]
         measure_only = self.lam == 0.0
         if measure_only and self._logged:

@@ -63,6 +63,8 @@ class SafetyLookahead:
     With ``lam == 0`` it returns a zero loss, so the update is exactly plain PPO, and measures
     the predicted violations (without a graph) on the first minibatch after each
     :meth:`new_update`, for logging.
+    It runs on the device of the minibatch (and the policy); its random draws come from a
+    CPU generator and are moved there, so the noise stream is the same on any device.
     """
 
     def __init__(self, task: Aero2Task, lam: float, horizon: int = 3,
@@ -108,7 +110,7 @@ class SafetyLookahead:
         has them already (PPO computes them on the same observation).
         """
         p, preview = self.params, self.task.preview
-        scale = self._scale.to(x0.dtype)
+        scale = self._scale.to(x0.device, x0.dtype)
         state = (x0[:, 0], x0[:, 1], x0[:, 2], x0[:, 3])
         states, observations = [], []
         for h in range(self.horizon):
@@ -119,7 +121,8 @@ class SafetyLookahead:
                 mean, std = policy.actor_params(obs)
             if self.action_mode == "sample":
                 eps = noise[:, h] if noise is not None else torch.randn(
-                    mean.shape, generator=self.generator, dtype=mean.dtype)
+                    mean.shape, generator=self.generator, dtype=mean.dtype,
+                    device="cpu").to(mean.device)
                 action = mean + std * eps
             else:
                 action = mean
@@ -164,7 +167,8 @@ class SafetyLookahead:
         if std0 is None:
             mean0 = None
         if self.batch_size is not None and x0.shape[0] > self.batch_size:
-            keep = torch.randperm(x0.shape[0], generator=self.generator)[:self.batch_size]
+            keep = torch.randperm(x0.shape[0], generator=self.generator,
+                                  device="cpu")[:self.batch_size].to(x0.device)
             x0, window = x0[keep], window[keep]
             active = None if active is None else active[keep]
             obs = None if obs is None else obs[keep]
@@ -201,8 +205,9 @@ class SafetyLookahead:
         if self.action_mode == "sample":
             # the same draws, in the same order, as unrolling every sample: (B, 2) per step
             dtype = next(iter(policy.parameters())).dtype if mean0 is None else mean0.dtype
-            noise = torch.stack([torch.randn((n, 2), generator=self.generator, dtype=dtype)
-                                 for _ in range(self.horizon)], dim=1)[idx]
+            noise = torch.stack([torch.randn((n, 2), generator=self.generator, dtype=dtype,
+                                             device="cpu") for _ in range(self.horizon)],
+                                dim=1).to(x0.device)[idx]
         if idx.numel() == 0:
             # exactly the full computation's zeros, still attached to the policy so that a
             # caller's backward() finds a graph (its gradient is zero, as before)
@@ -215,7 +220,8 @@ class SafetyLookahead:
         first = None
         if mean0 is not None and obs is not None:
             # reuse PPO's h = 0 mean only where its observation is exactly the lookahead's
-            first_obs = observe(xs, ws[:, :self.task.preview + 1], self._scale.to(xs.dtype))
+            first_obs = observe(xs, ws[:, :self.task.preview + 1],
+                                self._scale.to(xs.device, xs.dtype))
             if torch.equal(first_obs, obs[idx]):
                 first = (mean0[idx], std0[idx])
         states, _ = self.unroll(policy, xs, ws, noise, first=first)
