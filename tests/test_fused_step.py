@@ -157,3 +157,69 @@ def test_no_tensor_is_created_on_a_hidden_default_device():
     assert obs.device.type == reward.device.type == loss.device.type == "cpu"
     assert stats["safety_loss"] > 0  # the unroll really ran (0.5 rad, 1 rad/s: violates)
     assert policy.actor[0].weight.grad is not None
+
+
+SMALL_RUN = ["ppo.num_envs=16", "ppo.num_steps=32", "ppo.num_minibatches=2",
+             "ppo.update_epochs=2", "task.episode_seconds=2.0", "safety.lam=150",
+             "total_steps=1024"]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present: nothing to refuse")
+def test_training_on_cuda_refused_clearly_without_it(tmp_path):
+    from physafe.experiments.config import ConfigError, load_config
+    from physafe.experiments.train import train
+
+    cfg = load_config(None, [*SMALL_RUN, "device=cuda"])
+    with pytest.raises(ConfigError, match=r"device = 'cuda': CUDA is not available"):
+        train(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+    with pytest.raises(ConfigError, match=r"device = 'tpu'.*allowed"):
+        load_config(None, ["device=tpu"])
+
+
+def test_rollout_and_update_create_no_tensor_on_a_hidden_device():
+    """The training loop's rollout and PPO update (with the lookahead) under default device
+    ``meta``, as in :func:`test_no_tensor_is_created_on_a_hidden_default_device`."""
+    from physafe.experiments.config import load_config
+    from physafe.experiments.train import (
+        _hyperparameters,
+        build_env,
+        build_policy,
+        build_safety,
+        collect_rollout,
+    )
+    from physafe.ppo.buffer import RolloutBuffer
+    from physafe.ppo.ppo import ppo_update
+
+    cfg = load_config(None, SMALL_RUN)
+    env = build_env(cfg)
+    policy = build_policy(cfg, env.obs_dim, 2)
+    safety = build_safety(cfg, env)
+    buffer = RolloutBuffer(32, 16, env.obs_dim, 2, {"physical_state": (4,),
+                           "reference_window": (safety.window_length,)}, device="cpu")
+    obs, start = env.reset(seed=0), torch.ones(16, device="cpu")
+    optimizer = torch.optim.SGD(policy.parameters(), lr=1e-3)
+    shuffle = torch.Generator().manual_seed(0)
+    returns = []
+    with torch.device("meta"):
+        obs, start = collect_rollout(env, policy, buffer, obs, start, 0.99,
+                                     safety.window_length, returns)
+        adv, targets = buffer.compute_advantages(policy.value(obs).detach(), start, 0.99,
+                                                 0.95)
+        batch = buffer.flatten(adv, targets)
+        batch["could_violate"] = safety.screen(batch["physical_state"])
+        stats = ppo_update(policy, optimizer, batch, _hyperparameters(cfg), shuffle, safety)
+    assert returns and all(math.isfinite(r) for r in returns)  # episodes of 20 steps ended
+    assert math.isfinite(stats["safety_loss"])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_training_on_cuda_runs_and_its_policy_loads_on_the_cpu(tmp_path):
+    from physafe.experiments.config import load_config
+    from physafe.experiments.train import train
+
+    row = train(load_config(None, [*SMALL_RUN, "device=cuda"]), tmp_path / "run",
+                progress=False)
+    assert math.isfinite(row["episode_return_mean"]) and math.isfinite(row["safety_loss"])
+    saved = torch.load(tmp_path / "run" / "policy.pt", weights_only=False)
+    assert all(v.device.type == "cpu" for v in saved["state_dict"].values())

@@ -193,9 +193,9 @@ class TrainConfig(_Section):
     seed: int = _f(0, min=0)  # seed of torch, NumPy and the environments
     total_steps: int = _f(1_000_000, min=1)  # environment steps over the run (all envs)
     env: str | None = _f(None, min_len=1)  # Gymnasium id; None: physafe's batched Aero 2
-    # torch device; only "cpu" for now: this workload (small MLPs, 4-dim plant) is
-    # launch-bound, and a GPU path would need its own tests
-    device: str = _f("cpu", choices=("cpu",))
+    # torch device of the environment, policy, rollout buffer and lookahead: "cpu" or
+    # "cuda" (refused at the start of training where CUDA is not available)
+    device: str = _f("cpu", choices=("cpu", "cuda"))
     torch_threads: int = _f(1, min=1)  # torch.set_num_threads
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
     compile: bool = _f(False)  # torch.compile the RK4 (env rollout and safety lookahead)

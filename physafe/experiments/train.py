@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from physafe.envs import BatchedAero2Env, make_task
+from physafe.envs.device import check_device
 from physafe.experiments.config import (
     ConfigError,
     TrainConfig,
@@ -96,8 +97,20 @@ def build_env(cfg: TrainConfig):
     """The training environment: batched Aero 2, or any Gymnasium id (``cfg.env``)."""
     if cfg.env is None:
         return BatchedAero2Env(cfg.ppo.num_envs, make_task(**to_task_kwargs(cfg.task)),
-                               seed=cfg.seed, compile=cfg.compile)
+                               seed=cfg.seed, compile=cfg.compile,
+                               device=training_device(cfg))
+    if training_device(cfg).type != "cpu":
+        raise ConfigError(f"device = {cfg.device!r}: a Gymnasium env (env = {cfg.env!r}) "
+                          "runs on the CPU; allowed device 'cpu' (or env: null)")
     return GymVectorAdapter(cfg.env, cfg.ppo.num_envs)
+
+
+def training_device(cfg: TrainConfig) -> torch.device:
+    """``cfg.device`` as a torch device; ConfigError where CUDA is asked for but absent."""
+    try:
+        return check_device(cfg.device)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
@@ -267,6 +280,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
+    device = training_device(cfg)  # refused before anything is written
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_run_dir(cfg, out)
@@ -277,6 +291,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         write_plant_record(out, env.plant, lookahead_model(cfg))
     policy = build_policy(cfg, env.obs_dim, 2 if isinstance(env, BatchedAero2Env)
                           else env.act_dim)
+    policy.to(device)
     if cfg.init_from is not None:  # a checkpoint below overrides it when resuming
         init_policy_from(policy, cfg.init_from)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
@@ -291,14 +306,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     extras = {} if safety is None else {"physical_state": (4,),
                                         "reference_window": (safety.window_length,)}
     buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, policy.log_std.numel(),
-                           extras, cost_critic=multiplier is not None)
+                           extras, cost_critic=multiplier is not None, device=device)
 
     ckpt_path, progress_path = out / "checkpoint.pt", out / "progress.csv"
     update, global_step = 0, 0
     returns = collections.deque(maxlen=EPISODE_WINDOW)
     costs = collections.deque(maxlen=EPISODE_WINDOW)
     obs = env.reset(seed=cfg.seed)
-    start = torch.ones(p.num_envs)
+    start = torch.ones(p.num_envs, device=device)
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         policy.load_state_dict(ck["policy"])
@@ -311,7 +326,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             multiplier.load_state_dict(ck["multiplier"])
         if isinstance(env, BatchedAero2Env):
             env.load_state_dict(ck["env"])
-            obs, start = ck["obs"], ck["start"]
+            obs, start = ck["obs"].to(device), ck["start"].to(device)
         # a Gymnasium env cannot be restored: it continues from its fresh reset (new
         # episodes), so the saved observation would not match it
         update, global_step = ck["update"], ck["global_step"]
@@ -462,6 +477,8 @@ def write_plant_record(out: Path, plant, model) -> None:
 def save_policy(policy: ActorCritic, cfg: TrainConfig, obs_dim: int, path: Path) -> None:
     """The trained policy alone (weights, normalisation statistics, architecture)."""
     buf = io.BytesIO()
-    torch.save({"state_dict": policy.state_dict(), "obs_dim": obs_dim,
+    # CPU copies: a policy trained on a GPU loads (and evaluates) anywhere
+    state = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+    torch.save({"state_dict": state, "obs_dim": obs_dim,
                 "act_dim": policy.log_std.numel(), "config": config_to_dict(cfg)}, buf)
     atomic_write_bytes(path, buf.getvalue())

@@ -16,21 +16,22 @@ class RolloutBuffer:
 
     def __init__(self, num_steps: int, num_envs: int, obs_dim: int, act_dim: int,
                  extras: dict[str, tuple[int, ...]] | None = None,
-                 dtype: torch.dtype = torch.float32, cost_critic: bool = False):
+                 dtype: torch.dtype = torch.float32, cost_critic: bool = False,
+                 device: str | torch.device = "cpu"):
         t, n = num_steps, num_envs
+        zeros = lambda *shape: torch.zeros(*shape, dtype=dtype, device=device)  # noqa: E731
         self.num_steps, self.num_envs = t, n
-        self.obs = torch.zeros(t, n, obs_dim, dtype=dtype)
-        self.actions = torch.zeros(t, n, act_dim, dtype=dtype)
-        self.logprobs = torch.zeros(t, n, dtype=dtype)
-        self.rewards = torch.zeros(t, n, dtype=dtype)
-        self.starts = torch.zeros(t, n, dtype=dtype)  # 1 where obs[t] begins an episode
-        self.values = torch.zeros(t, n, dtype=dtype)
-        self.costs = torch.zeros(t, n, dtype=dtype)
+        self.obs = zeros(t, n, obs_dim)
+        self.actions = zeros(t, n, act_dim)
+        self.logprobs = zeros(t, n)
+        self.rewards = zeros(t, n)
+        self.starts = zeros(t, n)  # 1 where obs[t] begins an episode
+        self.values = zeros(t, n)
+        self.costs = zeros(t, n)
         # PPO-Lagrangian only: V_c(obs[t]) and gamma * V_c(final obs) at truncations
-        self.cost_values = torch.zeros(t, n, dtype=dtype) if cost_critic else None
-        self.cost_bootstrap = torch.zeros(t, n, dtype=dtype) if cost_critic else None
-        self.extras = {k: torch.zeros(t, n, *shape, dtype=dtype)
-                       for k, shape in (extras or {}).items()}
+        self.cost_values = zeros(t, n) if cost_critic else None
+        self.cost_bootstrap = zeros(t, n) if cost_critic else None
+        self.extras = {k: zeros(t, n, *shape) for k, shape in (extras or {}).items()}
 
     def compute_advantages(self, last_value: torch.Tensor, last_start: torch.Tensor,
                            gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:

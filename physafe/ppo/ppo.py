@@ -63,7 +63,8 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
     counts: dict[str, int] = {}  # an auxiliary loss may report on some minibatches only
     count, stop = 0, False
     for _ in range(hp.update_epochs):
-        order = torch.randperm(size, generator=generator)
+        # drawn on the CPU generator (same order on any device), used where the batch is
+        order = torch.randperm(size, generator=generator, device="cpu").to(batch["obs"].device)
         for start in range(0, size - mb_size + 1, mb_size):
             idx = order[start:start + mb_size]
             mb = {k: v[idx] for k, v in batch.items()}
