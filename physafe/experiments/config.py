@@ -198,7 +198,7 @@ class TrainConfig(_Section):
     device: str = _f("cpu", choices=("cpu", "cuda"))
     torch_threads: int = _f(1, min=1)  # torch.set_num_threads
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
-    compile: bool = _f(False)  # torch.compile the RK4 (env rollout and safety lookahead)
+    compile: bool = _f(False)  # torch.compile the env step and the lookahead's RK4
     init_from: str | None = _f(None, min_len=1)  # run dir whose policy.pt starts this run
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
