@@ -99,8 +99,10 @@ def worker(args: dict) -> dict:
         return SafetyLookahead(env.task, lam_, h, seed=7919, compile=cfg.compile,
                                screen=screen)
 
+    rk4_only = new(lam)
+    rk4_only._compiled_unroll = None  # the unroll as on main before it was compiled whole
     variants = {"none": None, "lam0": new(0.0), "lam150": new(lam),
-                "lam150_noscreen": new(lam, screen=False),
+                "lam150_noscreen": new(lam, screen=False), "lam150_rk4only": rk4_only,
                 "lam150_old": old_cls(env.task, lam, h, seed=7919, compile=cfg.compile)}
     policy0 = copy.deepcopy(policy.state_dict())
     wall = {k: [] for k in variants}
@@ -148,11 +150,13 @@ def markdown(result: dict) -> str:
              f"{result['runs'][0]['repeats']} interleaved repeats, milliseconds per update "
              "(CPU time; wall-clock in brackets). Overheads are against `lam 0` in the same "
              "run (`none`: no safety module at all). `old`: the lookahead before this "
-             f"change (git {OLD_COMMIT}). Skipped: the fraction of samples the screen "
+             f"change (git {OLD_COMMIT}). `RK4 only`: today's lookahead with only its RK4 "
+             "compiled (as on main at 7608e6f; `lam 150` compiles the whole unroll, policy "
+             "included, forward and backward). Skipped: the fraction of samples the screen "
              "proves unable to violate within H steps (mean over the rollouts; min-max).", "",
              "| config (policy) | H | skipped | none | lam 0 | lam 150 | lam 150, screen off "
-             "| lam 150, old | old / new | loss new vs old |", "|---|---|---|---:|---:|---:|---:|"
-             "---:|---:|---|"]
+             "| lam 150, RK4 only | lam 150, old | RK4 only / new | old / new "
+             "| loss new vs old |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in result["runs"]:
         c, w = r["median_cpu_s"], r["median_wall_s"]
         base = c["lam0"]
@@ -168,7 +172,9 @@ def markdown(result: dict) -> str:
             f"| {r['config']} | {r['horizon']} | {100 * r['skipped_fraction']:.0f} % "
             f"({100 * r['skipped_min']:.0f}-{100 * r['skipped_max']:.0f}) | {cell('none')} | "
             f"{cell('lam0')} | {cell('lam150')} | {cell('lam150_noscreen')} | "
-            f"{cell('lam150_old')} | {c['lam150_old'] / c['lam150']:.2f}x | {same} |")
+            f"{cell('lam150_rk4only')} | {cell('lam150_old')} | "
+            f"{c['lam150_rk4only'] / c['lam150']:.2f}x | "
+            f"{c['lam150_old'] / c['lam150']:.2f}x | {same} |")
     return "\n".join(lines) + "\n"
 
 

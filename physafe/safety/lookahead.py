@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 
 from physafe.dynamics import Aero2Params
-from physafe.dynamics.model import torch_integrator
+from physafe.dynamics.model import compile_with_fallback, torch_integrator
 from physafe.envs.task import Aero2Task, exceedance_penalty, observe
 from physafe.safety.screen import could_violate
 
@@ -50,6 +50,42 @@ def clip_straight_through(a: torch.Tensor) -> torch.Tensor:
     """clip(a, -1, 1) forward; backward passes the gradient except where descent would push
     a saturated action further out of [-1, 1]. a: any shape."""
     return _ClipStraightThrough.apply(a)
+
+
+def make_unroll(params: Aero2Params, preview: int, horizon: int, sample: bool):
+    """The lookahead's H steps as one function of tensors (and the policy).
+
+    ``steps(integrate, policy, x0, window, noise, mean0, std0, scale, draw=None)`` ->
+    ``(states (B, H, 4), observations (B, H, obs_dim))``: from x0 (B, 4), the policy acts on
+    :func:`~physafe.envs.task.observe` of the predicted state and the shifted window, its
+    action ``mean + std * noise[:, h]`` (``sample``; ``draw(mean)`` draws it when noise is
+    None) or ``mean`` is clipped (:func:`clip_straight_through`), scaled to volts and
+    integrated by ``integrate`` (:func:`~physafe.dynamics.model.torch_integrator`'s
+    signature). ``mean0, std0``: the policy's output on the h = 0 observation, if known.
+    Eager, or compiled whole (``compile=True``: one graph for policy, clip and RK4, forward
+    and backward).
+    """
+
+    def steps(integrate, policy, x0, window, noise, mean0, std0, scale, draw=None):
+        state = (x0[:, 0], x0[:, 1], x0[:, 2], x0[:, 3])
+        states, observations = [], []
+        for h in range(horizon):
+            obs = observe(torch.stack(state, dim=1), window[:, h:h + preview + 1], scale)
+            if h == 0 and mean0 is not None:
+                mean, std = mean0, std0
+            else:
+                mean, std = policy.actor_params(obs)
+            if sample:
+                action = mean + std * (noise[:, h] if draw is None else draw(mean))
+            else:
+                action = mean
+            voltage = params.v_max * clip_straight_through(action)
+            state = integrate(*state, voltage[:, 0], voltage[:, 1])
+            states.append(torch.stack(state, dim=1))
+            observations.append(obs)
+        return torch.stack(states, dim=1), torch.stack(observations, dim=1)
+
+    return steps
 
 
 class SafetyLookahead:
@@ -95,6 +131,16 @@ class SafetyLookahead:
         # one dynamic-shape graph: the screened batch changes size from minibatch to minibatch
         self._integrate = torch_integrator(self.params, task.dt, self.substeps, compile,
                                            dynamic=True)
+        self._steps = make_unroll(self.params, task.preview, horizon, action_mode == "sample")
+        self._compiled_unroll = None
+        if compile:  # the whole unroll as one graph (any batch size: the screen varies it)
+            rk4 = torch_integrator(self.params, task.dt, self.substeps)  # traced inside
+            steps = self._steps
+
+            def unroll_graph(policy, x0, window, noise, mean0, std0, scale):
+                return steps(rk4, policy, x0, window, noise, mean0, std0, scale)
+
+            self._compiled_unroll = compile_with_fallback(unroll_graph, dynamic=True)
         self._measured = False  # lam == 0: measured already in this update?
         self.use_screen = bool(screen)
         self.screened = [0, 0]  # samples skipped by the screen, samples seen (for reports)
@@ -109,28 +155,20 @@ class SafetyLookahead:
         first: ``(mean, std)`` (B, 2) of the policy on the h = 0 observation, if the caller
         has them already (PPO computes them on the same observation).
         """
-        p, preview = self.params, self.task.preview
-        scale = self._scale.to(x0.device, x0.dtype)
-        state = (x0[:, 0], x0[:, 1], x0[:, 2], x0[:, 3])
-        states, observations = [], []
-        for h in range(self.horizon):
-            obs = observe(torch.stack(state, dim=1), window[:, h:h + preview + 1], scale)
-            if h == 0 and first is not None:
-                mean, std = first
-            else:
-                mean, std = policy.actor_params(obs)
-            if self.action_mode == "sample":
-                eps = noise[:, h] if noise is not None else torch.randn(
-                    mean.shape, generator=self.generator, dtype=mean.dtype,
-                    device="cpu").to(mean.device)
-                action = mean + std * eps
-            else:
-                action = mean
-            voltage = p.v_max * clip_straight_through(action)
-            state = self._integrate(*state, voltage[:, 0], voltage[:, 1])
-            states.append(torch.stack(state, dim=1))
-            observations.append(obs)
-        return torch.stack(states, dim=1), torch.stack(observations, dim=1)
+        mean0, std0 = (None, None) if first is None else first
+        if self._compiled_unroll is not None and torch.is_grad_enabled() and (
+                noise is not None or self.action_mode == "mean"):
+            # the one graph pays where the backward follows; a measurement without grad
+            # (lam = 0) runs the eager steps with the compiled RK4 (no graph to compile)
+            return self._compiled_unroll(policy, x0, window, noise, mean0, std0,
+                                         self._scale.to(x0.device, x0.dtype))
+        draw = None
+        if noise is None and self.action_mode == "sample":
+            def draw(mean):  # one (B, 2) draw per step, in step order (the RNG stream)
+                return torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype,
+                                   device="cpu").to(mean.device)
+        return self._steps(self._integrate, policy, x0, window, noise, mean0, std0,
+                           self._scale.to(x0.device, x0.dtype), draw)
 
     def screen(self, x0: torch.Tensor) -> torch.Tensor:
         """(B,) bool: the samples that could violate within H steps under *some* admissible
