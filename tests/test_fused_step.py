@@ -223,3 +223,52 @@ def test_training_on_cuda_runs_and_its_policy_loads_on_the_cpu(tmp_path):
     assert math.isfinite(row["episode_return_mean"]) and math.isfinite(row["safety_loss"])
     saved = torch.load(tmp_path / "run" / "policy.pt", weights_only=False)
     assert all(v.device.type == "cpu" for v in saved["state_dict"].values())
+
+
+@pytest.mark.slow
+def test_compiled_unroll_matches_eager_loss_and_gradient():
+    """``SafetyLookahead(compile=True)`` runs the whole unroll (policy, clip, RK4) as one
+    dynamic-shape graph: same loss and gradient as the eager unroll up to float rounding,
+    for two batch sizes without a second graph; PPO's h = 0 output reused as in training."""
+    from torch._dynamo.utils import counters
+
+    from physafe.envs.task import make_task, observe
+    from physafe.ppo.policy import ActorCritic
+    from physafe.safety import SafetyLookahead
+
+    task = make_task()
+    policy = ActorCritic(task.obs_dim, 2)  # the training configs' network
+    scale = torch.as_tensor(task.obs_scale(), dtype=torch.float32)
+    eager = SafetyLookahead(task, 150.0, 3, seed=1, screen=False)
+    compiled = SafetyLookahead(task, 150.0, 3, seed=1, screen=False, compile=True)
+    g = torch.Generator().manual_seed(0)
+
+    def loss_and_grads(look, n):
+        x0 = torch.stack([(torch.rand(n, generator=g) * 2 - 1) * 0.6,
+                          torch.randn(n, generator=g), torch.randn(n, generator=g) * 100,
+                          torch.randn(n, generator=g) * 100], dim=1)
+        window = (torch.rand(n, look.window_length, generator=g) * 2 - 1) * 0.7
+        obs = observe(x0, window[:, :task.preview + 1], scale)
+        policy.zero_grad()
+        dist = policy.distribution(obs)  # as ppo_update hands it over
+        batch = {"physical_state": x0, "reference_window": window, "obs": obs,
+                 "actor_mean": dist.loc, "actor_std": dist.scale}
+        loss, _ = look(policy, batch)
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in policy.actor.parameters()]
+
+    counters.clear()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="torch.compile failed")
+        for n in (300, 77):
+            state = g.get_state()
+            loss_c, grads_c = loss_and_grads(compiled, n)
+            g.set_state(state)
+            loss_e, grads_e = loss_and_grads(eager, n)
+            assert loss_e > 0  # states near the limit: the penalty is live
+            assert any(bool(a.abs().sum() > 0) for a in grads_c)  # and reaches the actor
+            torch.testing.assert_close(loss_c, loss_e, rtol=1e-5, atol=0)
+            for a, b in zip(grads_c, grads_e):
+                torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    graphs = counters["stats"]["unique_graphs"]
+    assert 1 <= graphs <= 2, graphs  # one dynamic graph (dynamo may specialise once first)
