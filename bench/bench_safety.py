@@ -144,7 +144,8 @@ def markdown(result: dict) -> str:
              f"Machine: nproc {m['nproc']}, torch {m['torch']}, one torch thread; "
              f"{m['date']}. Load average at start / end: {m['load_start']} / "
              f"{m['load_end']} (other jobs were running: wall-clock is inflated, CPU time "
-             "much less so). Command: `python bench/bench_safety.py`.", "",
+             f"much less so). Command: `{result.get('command', 'python bench/bench_safety.py')}`.",
+             "",
              "`ppo_update` on one rollout batch (4096 samples, 16 minibatch steps of 1024) "
              "of a trained policy of each configuration; medians of "
              f"{result['runs'][0]['repeats']} interleaved repeats, milliseconds per update "
@@ -191,6 +192,7 @@ def main(argv=None) -> dict:
     result = {"machine": {"nproc": os.cpu_count(), "torch": torch.__version__,
                           "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                           "load_start": [round(x, 2) for x in os.getloadavg()]},
+              "command": " ".join(["python", "bench/bench_safety.py", *(argv or sys.argv[1:])]),
               "runs": []}
     for config in args.configs:
         policy = Path(args.runs) / config / "seed_0" / "policy.pt"
