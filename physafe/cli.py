@@ -57,13 +57,24 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _int_list(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        return tuple(int(k) for k in text.split(",") if k.strip())
+    except ValueError:
+        raise ValueError(f"--delays {text!r}: comma-separated integers, e.g. 0,1,2") from None
+
+
 def _identify(args: argparse.Namespace) -> int:
     from physafe.identification.run import run_identify
 
     fit = tuple(n.strip() for n in args.fit.split(",") if n.strip()) if args.fit else None
     result = run_identify(args.out, args.data, plant=args.plant,
                           mismatch_seed=args.mismatch_seed, fit=fit, seconds=args.seconds,
-                          window_seconds=args.window_seconds)
+                          window_seconds=args.window_seconds, delays=_int_list(args.delays))
+    if args.delays:
+        print(f"  actuation delay: {result.delay_steps} control step(s)")
     for name in result.fitted:
         print(f"  {name:<22} {result.estimate[name]:.6g} +/- {result.stderr[name]:.2g}")
     for note in result.warnings:
@@ -78,7 +89,8 @@ def _robustness(args: argparse.Namespace) -> int:
     summary = robustness(args.out, runs=args.runs, levels=tuple(args.levels),
                          plants=args.plants, configs=tuple(args.configs or POLICY_CONFIGS),
                          seeds=args.seeds, mpc=not args.no_mpc, workers=args.workers,
-                         address=args.address, progress=not args.no_progress)
+                         address=args.address, mpc_plants=args.mpc_plants,
+                         progress=not args.no_progress)
     print(f"wrote {args.out}/table.md, summary.csv, {', '.join(summary['figures'])} "
           f"({summary['jobs']} plants)")
     return 0
@@ -127,6 +139,31 @@ def _report(args: argparse.Namespace) -> int:
     summary = write_outputs(Path(args.out), meta, sb3_dir=args.sb3)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
+    return 0
+
+
+def _finetune(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from physafe.experiments.finetune import finetune_study
+    from physafe.experiments.robustness import find_policies
+
+    runs = list(args.init_from or [])
+    if args.runs:
+        found = find_policies(Path(args.runs) / "runs", [args.config], args.seeds)
+        if not found:
+            raise FileNotFoundError(f"{args.runs}/runs/{args.config}/seed_<k>/policy.pt: no "
+                                    "finished run")
+        runs += [f["run_dir"] for f in found]
+    if not runs:
+        raise ValueError("finetune: give --runs REPRODUCTION_DIR or --init-from RUN_DIR ...")
+    summary = finetune_study(args.out, runs, level=args.level, plant_seed=args.plant_seed,
+                             steps=args.steps, learning_rate=args.learning_rate,
+                             overrides=tuple(args.set or ()), workers=args.workers,
+                             address=args.address, identify_seconds=args.identify_seconds,
+                             progress=not args.no_progress)
+    print(f"wrote {args.out}/table.md, summary.json ({len(runs)} runs x before/identified/"
+          f"nominal; {sum(r['n'] for r in summary['rows'])} rows)")
     return 0
 
 
@@ -196,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "reverse_thrust_ratio)")
     ide.add_argument("--window-seconds", type=float, default=3.0,
                      help="multiple-shooting window length")
+    ide.add_argument("--delays", metavar="K,K,...",
+                     help="candidate actuation delays in control steps, e.g. 0,1,2: fit each, "
+                          "keep the best on the held-out data (default: no delay)")
     ide.add_argument("--out", required=True, help="directory for params.yaml, report.md")
     ide.set_defaults(func=_identify)
 
@@ -209,11 +249,39 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "balanced overpenalised balanced_h6)")
     rob.add_argument("--seeds", type=int, default=3, help="seeds per configuration")
     rob.add_argument("--no-mpc", action="store_true", help="skip the MPC rows")
+    rob.add_argument("--mpc-plants", type=int, default=None, metavar="N",
+                     help="identification and MPC on the first N plants per level only "
+                          "(default: all)")
     rob.add_argument("--workers", type=int, default=None,
                      help="local Ray CPUs (default: all; 1 runs in this process without Ray)")
     rob.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")
     rob.add_argument("--no-progress", action="store_true")
     rob.set_defaults(func=_robustness)
+
+    ft = sub.add_parser("finetune", help="fine-tune trained policies on a mismatched plant "
+                                         "with the identified vs the nominal lookahead model")
+    ft.add_argument("--out", required=True, help="output directory (resumes)")
+    ft.add_argument("--runs", help="a reproduction directory (runs/<config>/seed_<k>)")
+    ft.add_argument("--config", default="balanced", help="configuration of --runs "
+                                                         "(default balanced)")
+    ft.add_argument("--seeds", type=int, default=None,
+                    help="first N finished seeds of --config (default: all)")
+    ft.add_argument("--init-from", nargs="+", metavar="RUN_DIR", help="explicit runs")
+    ft.add_argument("--level", default="moderate", choices=("mild", "moderate", "severe"),
+                    help="mismatch level of the plant (default moderate)")
+    ft.add_argument("--plant-seed", type=int, default=0, help="which plant of the level")
+    ft.add_argument("--steps", type=int, default=300_000, help="steps per fine-tuning run")
+    ft.add_argument("--learning-rate", type=float, default=1e-4,
+                    help="initial learning rate (annealed to 0; default 1e-4)")
+    ft.add_argument("--identify-seconds", type=float, default=60.0,
+                    help="length of the identification experiment, s (default 60)")
+    ft.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config key in every fine-tuning run (repeatable)")
+    ft.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")
+    ft.add_argument("--workers", type=int, help="local Ray CPUs (default: all; 1: in this "
+                                                "process, without Ray)")
+    ft.add_argument("--no-progress", action="store_true")
+    ft.set_defaults(func=_finetune)
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")
