@@ -114,6 +114,7 @@ def test_a_pendulum_run_is_evaluated_on_pendulum(tmp_path, trainer):
     (["trainer=sb3", "sb3.batch_size=1"], "sb3.batch_size"),
     (["trainer=sb3", "sb3.vec_env=ray"], "sb3.vec_env"),
     (["trainer=keras"], "trainer"),
+    (["trainer=sb3", "device=cuda"], "device = 'cuda'"),
 ])
 def test_sb3_config_errors_name_the_key(items, match):
     with pytest.raises(ConfigError, match=match):

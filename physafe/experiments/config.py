@@ -286,6 +286,7 @@ def _check_sb3_options(cfg: TrainConfig) -> None:
         ("safety.batch_size", cfg.safety.batch_size, None),
         ("safety.model_params", cfg.safety.model_params, None),
         ("init_from", cfg.init_from, None),
+        ("device", cfg.device, "cpu"),  # physafe.sb3 runs its envs and lookahead on the CPU
     ]
     for key, value, allowed in unsupported:
         if value != allowed:
