@@ -150,6 +150,19 @@ def test_interrupted_run_resumes_bit_for_bit(tmp_path, variant):
     assert (safety > 0).any()  # the safety loss was active
 
 
+def test_run_killed_before_its_first_checkpoint_starts_clean(tmp_path):
+    cfg = small("total_steps=2048", "checkpoint_every=3")  # 4 updates
+    full, parts = tmp_path / "full", tmp_path / "parts"
+    train(cfg, full, progress=False)
+    train(cfg, parts, progress=False, max_updates=2)  # stopped before update 3's checkpoint
+    assert not (parts / "checkpoint.pt").exists()
+    assert len(read_csv_rows(parts / "progress.csv")) == 2
+    train(cfg, parts, progress=False)  # starts again from update 1: no stale rows kept
+    assert [r["update"] for r in read_csv_rows(parts / "progress.csv")] == [1, 2, 3, 4]
+    assert_same_progress(full, parts)
+    assert_same_policy(full, parts)
+
+
 def test_run_saved_by_an_older_version_resumes(tmp_path):
     """A checkpoint without ``violating_steps`` and a progress.csv without the newer columns
     (as physafe wrote them before those existed) resume to the same run: the counter is

@@ -343,6 +343,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         else:  # saved before the counter existed: the logged rollout cost rates give it
             counts["violating_steps"] = sum(round(r["cost_rate"] * batch_size)
                                             for r in read_csv_rows(progress_path))
+    else:  # a fresh start: rows of a run killed before its first checkpoint are stale
+        _truncate_progress(progress_path, 0)
 
     def save_checkpoint() -> None:
         atomic_torch_save({
@@ -356,7 +358,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             "violating_steps": counts["violating_steps"],
         }, ckpt_path)
 
-    writer = SummaryWriter(str(out / "tb"), purge_step=global_step if update else None)
+    writer = SummaryWriter(str(out / "tb"), purge_step=global_step)  # hides stale events
     bar = tqdm(total=num_updates * batch_size, initial=global_step, unit="step",
                disable=not progress, dynamic_ncols=True, desc=out.name, smoothing=0.1)
     row: dict = {}
