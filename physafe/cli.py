@@ -90,6 +90,7 @@ def _robustness(args: argparse.Namespace) -> int:
                          plants=args.plants, configs=tuple(args.configs or POLICY_CONFIGS),
                          seeds=args.seeds, mpc=not args.no_mpc, workers=args.workers,
                          address=args.address, mpc_plants=args.mpc_plants,
+                         identify_seconds=args.identify_seconds,
                          progress=not args.no_progress)
     print(f"wrote {args.out}/table.md, summary.csv, {', '.join(summary['figures'])} "
           f"({summary['jobs']} plants)")
@@ -252,6 +253,10 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--mpc-plants", type=int, default=None, metavar="N",
                      help="identification and MPC on the first N plants per level only "
                           "(default: all)")
+    rob.add_argument("--identify-seconds", type=float, default=60.0,
+                     help="length of each plant's identification experiment, s (default 60; "
+                          "240 s determines the friction pair that 60 s leaves poorly "
+                          "determined)")
     rob.add_argument("--workers", type=int, default=None,
                      help="local Ray CPUs (default: all; 1 runs in this process without Ray)")
     rob.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")

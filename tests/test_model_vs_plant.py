@@ -148,6 +148,16 @@ def test_robustness_plans_one_none_plant_and_mpc_plants(tmp_path, source_run):
     with pytest.raises(ValueError, match="mpc_plants = -1"):
         robustness(out, runs=runs, levels=("mild",), plants=1, configs=("small",),
                    mpc_plants=-1, workers=1, progress=False)
+    with pytest.raises(ValueError, match="identify_seconds = 0"):
+        robustness(out, runs=runs, levels=("mild",), plants=1, configs=("small",),
+                   identify_seconds=0, workers=1, progress=False)
+    # the CLI hands --identify-seconds to the plant's identification experiment (10 Hz)
+    cli_out = tmp_path / "rob_cli"
+    assert main(["robustness", "--runs", str(runs), "--out", str(cli_out), "--levels", "mild",
+                 "--plants", "1", "--configs", "small", "--seeds", "1", "--no-mpc",
+                 "--identify-seconds", "15", "--workers", "1", "--no-progress"]) == 0
+    record = (cli_out / "jobs" / "mild_plant0" / "identified" / "experiment.csv").read_text()
+    assert record.splitlines()[-1].startswith("14.900000,")
 
 
 def test_finetune_cli_identified_vs_nominal(tmp_path, source_run):

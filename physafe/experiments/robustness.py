@@ -161,6 +161,10 @@ def robustness(out: str | Path, *, runs: str | Path | None = None,
     if runs and not policies:
         raise FileNotFoundError(f"{runs}/runs/<config>/seed_<k>/policy.pt: no finished runs "
                                 f"of {list(configs)}")
+    if not (isinstance(identify_seconds, (int, float)) and math.isfinite(identify_seconds)
+            and identify_seconds > 0):
+        raise ValueError(f"identify_seconds = {identify_seconds!r}: must be a finite number "
+                         f"of seconds > 0")
     if mpc_plants is not None and (not isinstance(mpc_plants, int) or mpc_plants < 0):
         raise ValueError(f"mpc_plants = {mpc_plants!r}: must be None or an integer >= 0")
     jobs = []
