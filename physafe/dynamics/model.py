@@ -223,13 +223,22 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
     return compile_with_fallback(step_any_batch if dynamic else step, dynamic=dynamic)
 
 
-def compile_with_fallback(fn, dynamic: bool = False):
+def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None):
     """``torch.compile(fn)``, falling back to ``fn`` itself (with one warning) when the
     backend fails (no C++ compiler, unsupported platform); the eager function computes the
     same values up to floating-point rounding."""
-    state = {"fn": torch.compile(fn, dynamic=dynamic)}
+    state = {"fn": torch.compile(fn, dynamic=dynamic, options=options)}
+    import torch._functorch.config as functorch_config
 
     def guarded(*args):
+        # AOTAutograd's on-disk cache refuses graphs with a custom autograd.Function (the
+        # lookahead's straight-through clip) unless this flag is set; its cache key hashes
+        # the function's traced forward and backward, so an edited function misses, never a
+        # stale hit (checked). Without it every process re-traces the whole unroll (~35 s).
+        # Set around the call (compiles happen lazily, inside it) and restored, so user
+        # code in the same process sees torch's default.
+        allow = functorch_config.autograd_cache_allow_custom_autograd_functions
+        functorch_config.autograd_cache_allow_custom_autograd_functions = True
         try:
             return state["fn"](*args)
         except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
@@ -241,5 +250,7 @@ def compile_with_fallback(fn, dynamic: bool = False):
                           f"{fn.__name__} eagerly", RuntimeWarning, stacklevel=2)
             state["fn"] = fn
             return fn(*args)
+        finally:
+            functorch_config.autograd_cache_allow_custom_autograd_functions = allow
 
     return guarded

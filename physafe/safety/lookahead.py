@@ -28,7 +28,7 @@ import torch
 from physafe.dynamics import Aero2Params
 from physafe.dynamics.model import compile_with_fallback, torch_integrator
 from physafe.envs.task import Aero2Task, exceedance_penalty, observe
-from physafe.safety.screen import could_violate
+from physafe.safety.screen import make_screen
 
 
 class _ClipStraightThrough(torch.autograd.Function):
@@ -143,6 +143,8 @@ class SafetyLookahead:
             self._compiled_unroll = compile_with_fallback(unroll_graph, dynamic=True)
         self._measured = False  # lam == 0: measured already in this update?
         self.use_screen = bool(screen)
+        self._screen = make_screen(self.params, task.dt, self.substeps, horizon,
+                                   self.theta_max) if screen else None
         self.screened = [0, 0]  # samples skipped by the screen, samples seen (for reports)
 
     def unroll(self, policy, x0: torch.Tensor, window: torch.Tensor,
@@ -177,8 +179,7 @@ class SafetyLookahead:
         ``screen=False``."""
         if not self.use_screen:
             return torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
-        return could_violate(x0, self.params, self.task.dt, self.substeps, self.horizon,
-                             self.theta_max)
+        return self._screen(x0)
 
     def penalty(self, theta: torch.Tensor) -> torch.Tensor:
         """Per-state ReLU(|theta| / theta_max - 1); theta (B, H) rad -> (B, H)."""

@@ -90,16 +90,19 @@ def reach_radii(p: Aero2Params, dt: float, substeps: int, horizon: int) -> list[
 
 
 def theta_bound(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int,
-                horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+                horizon: int, radii: list[float] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
     """Upper bounds on |theta| over all admissible voltages, float64.
 
     x0: (B, 4) SI states. Returns (B, horizon) bounds at the control steps h = 1..H and
     (B,) the largest bound over every micro-step (for the end-stop condition).
+    radii: :func:`reach_radii` of the same arguments, if already computed.
     """
     x = x0.detach().to(torch.float64)
     zero = torch.zeros_like(x[:, 0])
     state = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
-    radii = reach_radii(p, dt, substeps, horizon)
+    if radii is None:
+        radii = reach_radii(p, dt, substeps, horizon)
     bounds, peak = [], None
     for n, r in enumerate(radii):
         state = rk4_components(state, (zero, zero), p, dt / substeps, 1, TORCH_OPS)
@@ -110,14 +113,34 @@ def theta_bound(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int,
     return torch.stack(bounds, dim=1), peak
 
 
+def screen_covers(p: Aero2Params) -> bool:
+    """Whether the soundness argument covers model ``p`` (else the screen skips nothing)."""
+    return not (p.thrust_quadratic or p.K1_scale != 1.0 or p.tau1_scale != 1.0
+                or p.Dc != 0.0)
+
+
+def make_screen(p: Aero2Params, dt: float, substeps: int, horizon: int, theta_max: float):
+    """:func:`could_violate` for fixed arguments as a function ``x0 (B, 4) -> (B,) bool``,
+    with the reach radii computed once. Eager: compiled, the ~1,000 float64 ops of a
+    4096-sample rollout ran in 2 ms instead of 6 ms, but tracing them took ~15 s even from
+    the on-disk cache, more than a 1M-step run saves."""
+    if not screen_covers(p):
+        # effects the proof does not cover (issue 9's plant effects in an identified
+        # model): skip nothing rather than risk an unsound skip
+        return lambda x0: torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
+    radii = reach_radii(p, dt, substeps, horizon)
+    bound_stop = theta_max - MARGIN
+
+    def screen(x0: torch.Tensor) -> torch.Tensor:
+        bounds, peak = theta_bound(x0, p, dt, substeps, horizon, radii)
+        safe = (bounds < bound_stop).all(dim=1) & (peak < p.theta_stop)
+        return ~safe  # NaN compares False: never skipped
+
+    return screen
+
+
 def could_violate(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int, horizon: int,
                   theta_max: float) -> torch.Tensor:
     """(B,) bool: False only where no admissible voltage sequence brings |theta| above
     ``theta_max`` within ``horizon`` control steps (proof in the module docstring)."""
-    if p.thrust_quadratic or p.K1_scale != 1.0 or p.tau1_scale != 1.0 or p.Dc != 0.0:
-        # effects the proof does not cover (issue 9's plant effects in an identified
-        # model): skip nothing rather than risk an unsound skip
-        return torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
-    bounds, peak = theta_bound(x0, p, dt, substeps, horizon)
-    safe = (bounds < theta_max - MARGIN).all(dim=1) & (peak < p.theta_stop)
-    return ~safe  # NaN compares False: never skipped
+    return make_screen(p, dt, substeps, horizon, theta_max)(x0)
