@@ -69,6 +69,7 @@ from physafe.ppo import (
     RolloutBuffer,
     ppo_update,
 )
+from physafe.ppo.sampler import RolloutSampler
 from physafe.ppo.vec import GymVectorAdapter
 from physafe.safety import BrakingLookahead, SafetyLookahead
 
@@ -205,49 +206,59 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
     else the proposal and its log-probability (module docstring);
     ``shield_counts["interventions"]`` counts the changed actions.
     Returns the observations and episode-start flags to continue from.
+    The policy acts through :class:`~physafe.ppo.sampler.RolloutSampler` (the same numbers
+    as ``policy.distribution`` / ``policy.value``, cheaper); ``env.step`` must return
+    tensors that it does not modify later (as the batched env and the Gymnasium adapter do).
     """
-    for t in range(buffer.num_steps):
-        buffer.obs[t] = obs
-        buffer.starts[t] = start
-        if window_length is not None:
-            buffer.extras["physical_state"][t] = env.physical_state
-            buffer.extras["reference_window"][t] = env.reference_windows(window_length)
-        with_costs = buffer.cost_values is not None  # PPO-Lagrangian
-        with torch.no_grad():
-            dist = policy.distribution(obs)
-            action = dist.sample()
-            executed = action
+    sampler = RolloutSampler(policy, buffer.num_envs)
+    with_costs = buffer.cost_values is not None  # PPO-Lagrangian
+    if with_costs:
+        buffer.cost_bootstrap.zero_()  # nonzero only at truncations (set below)
+    # per-step tensors, written into the buffer at the end (one stack per field); env.step
+    # hands out fresh tensors, so keeping references is the same as copying at once
+    fields = collections.defaultdict(list)
+    with torch.no_grad():
+        for t in range(buffer.num_steps):
+            fields["obs"].append(obs)
+            fields["starts"].append(start)
+            if window_length is not None:
+                fields["physical_state"].append(env.physical_state)
+                fields["reference_window"].append(env.reference_windows(window_length))
+            z = sampler.normalize(obs)
+            mean = sampler.mean(z)
+            action = executed = sampler.sample(mean)
             if shield is not None:
                 executed, changed, _ = shield.filter_batch(env.physical_state, action)
                 shield_counts["interventions"] += int(changed.sum())
                 if store_executed:
                     action = executed
-            buffer.logprobs[t] = dist.log_prob(action).sum(-1)
-            buffer.values[t] = policy.value(obs)
+            fields["logprobs"].append(sampler.log_prob(action, mean))
+            fields["values"].append(sampler.value(z))
             if with_costs:
-                buffer.cost_values[t] = policy.cost_value(obs)
-        buffer.actions[t] = action
-        obs, reward, terminated, truncated, info = env.step(executed)
-        done = terminated | truncated
-        bootstrap = truncated & ~terminated
-        if with_costs:
-            buffer.cost_bootstrap[t] = 0.0
-        if bool(bootstrap.any()):
-            # a time limit is not a terminal state: bootstrap from the final obs
-            with torch.no_grad():
-                final_value = policy.value(info["final_obs"])
-                if with_costs:
-                    buffer.cost_bootstrap[t] = (gamma * policy.cost_value(info["final_obs"])
-                                                * bootstrap.to(reward.dtype))
-            reward = reward + gamma * final_value * bootstrap.to(reward.dtype)
-        buffer.rewards[t] = reward
-        buffer.costs[t] = info["cost"]
-        if bool(done.any()):
-            if returns is not None:
-                returns.extend(info["episode_return"][done].tolist())
-            if costs is not None:
-                costs.extend(info["episode_cost"][done].tolist())
-        start = done.to(torch.float32)
+                fields["cost_values"].append(sampler.cost_value(z))
+            fields["actions"].append(action)
+            obs, reward, terminated, truncated, info = env.step(executed)
+            done = terminated | truncated
+            if bool(done.any()):  # bootstrap (below) is a subset of done
+                bootstrap = truncated & ~terminated
+                if bool(bootstrap.any()):
+                    # a time limit is not a terminal state: bootstrap from the final obs
+                    final_z = sampler.normalize(info["final_obs"])
+                    final_value = sampler.value(final_z)
+                    if with_costs:
+                        buffer.cost_bootstrap[t] = (gamma * sampler.cost_value(final_z)
+                                                    * bootstrap.to(reward.dtype))
+                    reward = reward + gamma * final_value * bootstrap.to(reward.dtype)
+                if returns is not None:
+                    returns.extend(info["episode_return"][done].tolist())
+                if costs is not None:
+                    costs.extend(info["episode_cost"][done].tolist())
+            fields["rewards"].append(reward)
+            fields["costs"].append(info["cost"])
+            start = done.to(torch.float32)
+        for name, values in fields.items():
+            target = buffer.extras[name] if name in buffer.extras else getattr(buffer, name)
+            target.copy_(torch.stack(values))  # copy_: casts as the per-step writes did
     return obs, start
 
 
