@@ -108,6 +108,7 @@ class BatchedAero2Env:
         self._ref = torch.zeros(n, length, dtype=dtype, device=self.device)
         self._t = torch.zeros(n, dtype=torch.int64, device=self.device)
         self._window_offsets = torch.arange(self.task.preview + 1, device=self.device)
+        self._offsets: dict[int, torch.Tensor] = {}  # reference_windows' aranges, by length
         self._return = torch.zeros(n, dtype=dtype, device=self.device)
         self._cost = torch.zeros(n, dtype=dtype, device=self.device)
         # plant effects at the boundary (None when the plant has none)
@@ -140,7 +141,10 @@ class BatchedAero2Env:
 
     def reference_windows(self, length: int) -> torch.Tensor:
         """(N, length) targets r_t .. r_{t+length-1} in rad (the last target is held)."""
-        idx = self._t[:, None] + torch.arange(length, device=self.device)
+        offsets = self._offsets.get(length)
+        if offsets is None:  # the rollout asks every step: one arange per length
+            offsets = self._offsets[length] = torch.arange(length, device=self.device)
+        idx = self._t[:, None] + offsets
         return self._ref.gather(1, idx.clamp(max=self._ref.shape[1] - 1))
 
     def observation(self) -> torch.Tensor:

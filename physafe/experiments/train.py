@@ -208,7 +208,9 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
     Returns the observations and episode-start flags to continue from.
     The policy acts through :class:`~physafe.ppo.sampler.RolloutSampler` (the same numbers
     as ``policy.distribution`` / ``policy.value``, cheaper); ``env.step`` must return
-    tensors that it does not modify later (as the batched env and the Gymnasium adapter do).
+    tensors that it does not modify later (as the batched env and the Gymnasium adapter do),
+    and an ``info["physical_state"]``, where it has one, that is ``env.physical_state``
+    after the step unless an episode ended in it (as :class:`BatchedAero2Env` documents).
     """
     sampler = RolloutSampler(policy, buffer.num_envs)
     with_costs = buffer.cost_values is not None  # PPO-Lagrangian
@@ -217,29 +219,35 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
     # per-step tensors, written into the buffer at the end (one stack per field); env.step
     # hands out fresh tensors, so keeping references is the same as copying at once
     fields = collections.defaultdict(list)
+    means, dones = [], []  # log-probabilities and start flags: computed at the end
+    state = None  # the physical state before the step, when the last step reset nothing
     with torch.no_grad():
         for t in range(buffer.num_steps):
             fields["obs"].append(obs)
-            fields["starts"].append(start)
+            if window_length is not None or shield is not None:
+                state = env.physical_state if state is None else state
             if window_length is not None:
-                fields["physical_state"].append(env.physical_state)
+                fields["physical_state"].append(state)
                 fields["reference_window"].append(env.reference_windows(window_length))
             z = sampler.normalize(obs)
             mean = sampler.mean(z)
             action = executed = sampler.sample(mean)
             if shield is not None:
-                executed, changed, _ = shield.filter_batch(env.physical_state, action)
+                executed, changed, _ = shield.filter_batch(state, action)
                 shield_counts["interventions"] += int(changed.sum())
                 if store_executed:
                     action = executed
-            fields["logprobs"].append(sampler.log_prob(action, mean))
+            means.append(mean)
+            fields["actions"].append(action)
             fields["values"].append(sampler.value(z))
             if with_costs:
                 fields["cost_values"].append(sampler.cost_value(z))
-            fields["actions"].append(action)
             obs, reward, terminated, truncated, info = env.step(executed)
             done = terminated | truncated
+            # the state after the step is the next one's unless an episode ended (reset)
+            state = info.get("physical_state")
             if bool(done.any()):  # bootstrap (below) is a subset of done
+                state = None
                 bootstrap = truncated & ~terminated
                 if bool(bootstrap.any()):
                     # a time limit is not a terminal state: bootstrap from the final obs
@@ -255,11 +263,15 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
                     costs.extend(info["episode_cost"][done].tolist())
             fields["rewards"].append(reward)
             fields["costs"].append(info["cost"])
-            start = done.to(torch.float32)
+            dones.append(done)
         for name, values in fields.items():
             target = buffer.extras[name] if name in buffer.extras else getattr(buffer, name)
             target.copy_(torch.stack(values))  # copy_: casts as the per-step writes did
-    return obs, start
+        buffer.logprobs.copy_(sampler.log_prob(torch.stack(fields["actions"]), torch.stack(means)))
+        dones = torch.stack(dones).to(torch.float32)
+        buffer.starts[0] = start
+        buffer.starts[1:] = dones[:-1]
+    return obs, dones[-1].clone()  # not a view of the whole (T, N) tensor
 
 
 def _check_run_dir(cfg: TrainConfig, out: Path) -> None:

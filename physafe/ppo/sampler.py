@@ -25,18 +25,22 @@ _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 def _layers(mlp: nn.Sequential) -> list:
-    """The MLP as a list of callables on a 2-D batch (Linear -> addmm with a hoisted W^T)."""
-    out = []
+    """The MLP as a list of callables on a 2-D batch: Linear -> addmm with a hoisted W^T,
+    Tanh/ReLU in place on the fresh output of the layer before (the same values)."""
+    out: list = []
+    after_linear = False  # in place only on a Linear's fresh output, never on the input
     for layer in mlp:
-        if isinstance(layer, nn.Linear):  # F.linear(x, W, b) is addmm(b, x, W^T) for 2-D x
+        if isinstance(layer, nn.Linear) and layer.bias is not None:
+            # F.linear(x, W, b) is addmm(b, x, W^T) for 2-D x
             wt, bias = layer.weight.detach().t(), layer.bias.detach()
             out.append(lambda x, b=bias, wt=wt: torch.addmm(b, x, wt))
-        elif type(layer) is nn.Tanh:
-            out.append(torch.tanh)
-        elif type(layer) is nn.ReLU:
-            out.append(torch.relu)
+        elif type(layer) is nn.Tanh and after_linear:
+            out.append(torch.tanh_)
+        elif type(layer) is nn.ReLU and after_linear:
+            out.append(torch.relu_)
         else:  # anything else runs as the module itself
             out.append(layer)
+        after_linear = isinstance(layer, nn.Linear)
     return out
 
 
@@ -65,6 +69,9 @@ class RolloutSampler:
         # Normal(mean, std.expand_as(mean)): its scale, and log_prob's 2 var and log(scale)
         act_dim = policy.log_std.shape[0]
         self.scale = policy.log_std.detach().exp().expand(num_envs, act_dim)
+        if not bool((self.scale >= 0).all()):  # torch.normal's own check, once per rollout
+            raise RuntimeError(f"normal expects all elements of std >= 0.0: std = "
+                               f"{self.scale[0].tolist()}")
         self._two_var = 2 * self.scale ** 2
         self._log_scale = self.scale.log()
 
@@ -85,11 +92,15 @@ class RolloutSampler:
         return _run(self._actor, z)
 
     def sample(self, mean: torch.Tensor) -> torch.Tensor:
-        """``Normal(mean, std).sample()``: draws from the global torch generator."""
-        return torch.normal(mean, self.scale)
+        """``Normal(mean, std).sample()``, i.e. ``torch.normal(mean, std)``: standard normals
+        from the global generator, times std, plus mean (its std check is in __init__)."""
+        return torch.empty_like(mean).normal_().mul_(self.scale).add_(mean)
 
     def log_prob(self, actions: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        """``Normal(mean, std).log_prob(actions).sum(-1)`` (the same operations, in order)."""
+        """``Normal(mean, std).log_prob(actions).sum(-1)`` (the same operations, in order).
+
+        actions, mean: (..., N, act_dim); elementwise, so a whole rollout (T, N, act_dim)
+        at once gives the numbers of T separate steps."""
         return (-((actions - mean) ** 2) / self._two_var - self._log_scale
                 - _LOG_SQRT_2PI).sum(-1)
 
