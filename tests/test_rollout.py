@@ -173,3 +173,36 @@ def test_sampler_against_closed_form():
     torch.set_rng_state(gen_state)
     eps = torch.normal(torch.zeros(1, 2), torch.ones(1, 2))
     assert torch.allclose(draw, mean + eps * torch.tensor([2.0, 0.5]), rtol=0, atol=1e-6)
+
+
+def reference_gae(buf, rewards, values, last_value, last_start, gamma, gae_lambda):
+    """GAE step by step, as RolloutBuffer computed it before the vectorised deltas."""
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(last_value)
+    for t in reversed(range(buf.num_steps)):
+        if t == buf.num_steps - 1:
+            next_nonterminal, next_value = 1.0 - last_start, last_value
+        else:
+            next_nonterminal, next_value = 1.0 - buf.starts[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * next_value * next_nonterminal - values[t]
+        last = delta + gamma * gae_lambda * next_nonterminal * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def test_gae_is_bit_identical_to_the_step_by_step_recursion():
+    torch.manual_seed(0)
+    buf = RolloutBuffer(33, 16, 3, 2, cost_critic=True)
+    for v in (buf.rewards, buf.values, buf.costs, buf.cost_values, buf.cost_bootstrap):
+        v.normal_()
+    buf.starts.bernoulli_(0.1)
+    last_value, last_cost = torch.randn(16), torch.randn(16)
+    last_start = torch.bernoulli(torch.full((16,), 0.5))
+    for gamma, lam in [(0.99, 0.95), (0.9, 1.0), (0.97, 0.0)]:
+        got = buf.compute_advantages(last_value, last_start, gamma, lam)
+        want = reference_gae(buf, buf.rewards, buf.values, last_value, last_start, gamma, lam)
+        assert all(map(torch.equal, got, want))
+        got = buf.compute_cost_advantages(last_cost, last_start, gamma, lam)
+        want = reference_gae(buf, buf.costs + buf.cost_bootstrap, buf.cost_values, last_cost,
+                             last_start, gamma, lam)
+        assert all(map(torch.equal, got, want))

@@ -52,15 +52,16 @@ class RolloutBuffer:
                          last_start, gamma, gae_lambda)
 
     def _gae(self, rewards, values, last_value, last_start, gamma, gae_lambda):
+        # delta_t and the recursion's coefficient for all t at once (elementwise, so the
+        # same numbers as step by step); only a_t = delta_t + c_t * a_{t+1} is sequential
+        next_nonterminal = 1.0 - torch.cat((self.starts[1:], last_start[None]))
+        next_value = torch.cat((values[1:], last_value[None]))
+        delta = rewards + gamma * next_value * next_nonterminal - values
+        coef = gamma * gae_lambda * next_nonterminal
         adv = torch.zeros_like(rewards)
         last = torch.zeros_like(last_value)
         for t in reversed(range(self.num_steps)):
-            if t == self.num_steps - 1:
-                next_nonterminal, next_value = 1.0 - last_start, last_value
-            else:
-                next_nonterminal, next_value = 1.0 - self.starts[t + 1], values[t + 1]
-            delta = rewards[t] + gamma * next_value * next_nonterminal - values[t]
-            last = delta + gamma * gae_lambda * next_nonterminal * last
+            last = delta[t] + coef[t] * last
             adv[t] = last
         return adv, adv + values
 
