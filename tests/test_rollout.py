@@ -89,7 +89,9 @@ def make_case(num_envs=6, num_steps=40, normalize=True, cost_critic=False, windo
         policy.log_std.copy_(torch.tensor([0.4, -0.7]))
         for p in policy.parameters():  # larger weights: saturating tanh, non-tiny values
             p.mul_(3.0) if p.dim() == 2 else p.add_(0.1)
-    policy.obs_norm.update(torch.randn(50, task.obs_dim) * 2.0 + 0.5)
+    # some features with a small spread (normalised |z| beyond the clip of 10), some wide
+    spread = torch.tensor([0.02, 2.0]).repeat(task.obs_dim)[:task.obs_dim]
+    policy.obs_norm.update(torch.randn(50, task.obs_dim) * spread + 0.5)
     extras = {"physical_state": (4,), "reference_window": (window,)} if window else None
     buf = RolloutBuffer(num_steps, num_envs, task.obs_dim, 2, extras, cost_critic=cost_critic)
     for v in buffer_fields(buf).values():
