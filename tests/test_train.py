@@ -219,6 +219,26 @@ def test_same_seed_same_progress_other_seed_differs(tmp_path):
     assert not np.array_equal(progress_table(tmp_path / "a"), progress_table(tmp_path / "c"))
 
 
+def test_multi_tensor_adam_gives_the_per_parameter_loop_s_numbers(tmp_path, monkeypatch):
+    """The trainer's Adam runs with foreach=True (speed); a run with torch's CPU default
+    (the per-parameter loop, what earlier versions ran) gives the same numbers bit for bit,
+    so results measured before the change still reproduce."""
+    cfg = small("total_steps=1024")
+    train(cfg, tmp_path / "foreach", progress=False)
+    made = []
+    loop_adam = torch.optim.Adam
+
+    def per_parameter_adam(params, **kwargs):
+        made.append(kwargs.pop("foreach"))
+        return loop_adam(params, foreach=False, **kwargs)
+
+    monkeypatch.setattr(train_mod.torch.optim, "Adam", per_parameter_adam)
+    train(cfg, tmp_path / "loop", progress=False)
+    assert made == [True]
+    assert_same_progress(tmp_path / "foreach", tmp_path / "loop")
+    assert_same_policy(tmp_path / "foreach", tmp_path / "loop")
+
+
 def test_gym_env_resume_starts_from_the_env_s_own_observation(tmp_path, monkeypatch):
     """A Gymnasium env is not checkpointed: after a resume the first rollout must start
     from the observation the (freshly reset) env returned, not the checkpoint's."""

@@ -299,7 +299,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     policy.to(device)
     if cfg.init_from is not None:  # a checkpoint below overrides it when resuming
         init_policy_from(policy, cfg.init_from)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
+    # foreach: one multi-tensor op per Adam stage instead of ~10 ops per parameter (CPU
+    # default); the same floats bit for bit (checked in tests/test_train.py), 0.3 -> 0.2 ms
+    # per minibatch step. fused=True is faster still but rounds differently.
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5,
+                                 foreach=True)
     safety = build_safety(cfg, env)
     multiplier = build_multiplier(cfg)
     shield = build_shield(cfg, env)
