@@ -60,26 +60,34 @@ def test_second_process_loads_the_custom_function_graph_from_the_disk_cache(tmp_
     assert first["flag_after"] is False and second["flag_after"] is False
 
 
-def test_flag_is_restored_after_a_call_and_after_a_backend_failure(monkeypatch):
+def test_flags_are_restored_after_a_call_and_after_a_backend_failure(monkeypatch):
+    import torch._dynamo.config as dynamo_config
     import torch._functorch.config as functorch_config
 
     from physafe.dynamics import model
 
-    before = functorch_config.autograd_cache_allow_custom_autograd_functions
+    before = (functorch_config.autograd_cache_allow_custom_autograd_functions,
+              dynamo_config.specialize_float)
     seen = []
 
     def broken_backend(fn, **kwargs):
         def run(*args):
-            seen.append(functorch_config.autograd_cache_allow_custom_autograd_functions)
+            seen.append((functorch_config.autograd_cache_allow_custom_autograd_functions,
+                         dynamo_config.specialize_float))
             raise RuntimeError("no C++ compiler")
         return run
 
     monkeypatch.setattr(model.torch, "compile", broken_backend)
-    wrapped = model.compile_with_fallback(lambda x: 2.0 * x)
-    with pytest.warns(RuntimeWarning, match="no C compiler|no C\\+\\+ compiler"):
-        out = wrapped(torch.ones(2))
-    assert out.tolist() == [2.0, 2.0]  # the eager function's result
-    assert seen == [True]  # set while the compiled function ran
-    assert functorch_config.autograd_cache_allow_custom_autograd_functions == before
-    assert wrapped(torch.ones(1)).tolist() == [2.0]  # eager from now on
-    assert functorch_config.autograd_cache_allow_custom_autograd_functions == before
+    for specialize in (False, True):
+        seen.clear()
+        wrapped = model.compile_with_fallback(lambda x: 2.0 * x, specialize_float=specialize)
+        with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
+            out = wrapped(torch.ones(2))
+        assert out.tolist() == [2.0, 2.0]  # the eager function's result
+        # set while the compiled function ran (floats specialised only where asked)
+        assert seen == [(True, specialize or before[1])]
+        after = (functorch_config.autograd_cache_allow_custom_autograd_functions,
+                 dynamo_config.specialize_float)
+        assert after == before
+        assert wrapped(torch.ones(1)).tolist() == [2.0]  # eager from now on
+        assert seen == [(True, specialize or before[1])]

@@ -21,7 +21,7 @@ from physafe.dynamics import Aero2Params, rk4_components
 from physafe.envs import make_task
 from physafe.ppo import ActorCritic, PPOHyperparameters, ppo_update
 from physafe.safety import SafetyLookahead
-from physafe.safety.screen import MARGIN, could_violate, reach_radii, theta_bound
+from physafe.safety.screen import MARGIN, could_violate, make_screen, reach_radii, theta_bound
 
 TASK = make_task()
 P = Aero2Params()
@@ -102,6 +102,20 @@ def test_could_violate_flags_near_limit_and_fast_states_only():
     # quadratic thrust: no global Lipschitz constant, nothing is skipped
     quad = P.replace(thrust_quadratic=True)
     assert could_violate(x0, quad, 0.1, 5, 3, TASK.theta_max).all()
+
+
+def test_compiled_screen_marks_the_same_samples_as_the_eager_one():
+    """The compiled micro-step (floats specialised) decides as the eager screen does, on
+    random and adversarial states, NaN included, at two batch sizes (one graph)."""
+    x0 = torch.cat([_states(n=500, seed=3), torch.tensor([[float("nan"), 0.0, 0.0, 0.0]],
+                                                         dtype=torch.float64)])
+    eager = make_screen(P, 0.1, 5, 3, TASK.theta_max)
+    compiled = make_screen(P, 0.1, 5, 3, TASK.theta_max, compile=True)
+    for rows in (slice(None), slice(0, 77)):
+        flags = compiled(x0[rows].to(torch.float32))
+        assert torch.equal(flags, eager(x0[rows].to(torch.float32)))
+    assert flags.dtype == torch.bool and bool(compiled(x0)[-1])  # NaN: never skipped
+    assert 0.1 < compiled(x0).float().mean() < 0.9  # both kinds of sample present
 
 
 def _minibatch(n=96, seed=0, dtype=torch.float32):

@@ -223,22 +223,33 @@ def torch_integrator(p: Aero2Params, dt: float = CONTROL_DT, substeps: int = SUB
     return compile_with_fallback(step_any_batch if dynamic else step, dynamic=dynamic)
 
 
-def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None):
+def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None,
+                          specialize_float: bool = False):
     """``torch.compile(fn)``, falling back to ``fn`` itself (with one warning) when the
     backend fails (no C++ compiler, unsupported platform); the eager function computes the
-    same values up to floating-point rounding."""
+    same values up to floating-point rounding.
+
+    ``specialize_float``: TorchDynamo keeps Python floats (the model's parameters) as
+    constants instead of symbolic inputs. With dynamic shapes it otherwise restarts its
+    analysis to undo the symbolic floats (~1 s more per graph and process), but the kernels
+    then round differently; so only for graphs whose exact bits no result depends on.
+    """
     state = {"fn": torch.compile(fn, dynamic=dynamic, options=options)}
+    import torch._dynamo.config as dynamo_config
     import torch._functorch.config as functorch_config
 
     def guarded(*args):
         # AOTAutograd's on-disk cache refuses graphs with a custom autograd.Function (the
         # lookahead's straight-through clip) unless this flag is set; its cache key hashes
         # the function's traced forward and backward, so an edited function misses, never a
-        # stale hit (checked). Without it every process re-traces the whole unroll (~35 s).
-        # Set around the call (compiles happen lazily, inside it) and restored, so user
-        # code in the same process sees torch's default.
+        # stale hit (checked). Without it every process re-traced the whole unroll (~35 s).
+        # Both flags are set around the call (compiles happen lazily, inside it) and
+        # restored, so user code in the same process sees torch's defaults.
         allow = functorch_config.autograd_cache_allow_custom_autograd_functions
+        specialize = dynamo_config.specialize_float
         functorch_config.autograd_cache_allow_custom_autograd_functions = True
+        if specialize_float:
+            dynamo_config.specialize_float = True
         try:
             return state["fn"](*args)
         except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
@@ -252,5 +263,6 @@ def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None
             return fn(*args)
         finally:
             functorch_config.autograd_cache_allow_custom_autograd_functions = allow
+            dynamo_config.specialize_float = specialize
 
     return guarded

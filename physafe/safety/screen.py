@@ -51,7 +51,7 @@ from __future__ import annotations
 import torch
 
 from physafe.dynamics import Aero2Params
-from physafe.dynamics.model import TORCH_OPS, rk4_components
+from physafe.dynamics.model import TORCH_OPS, compile_with_fallback, rk4_components
 
 MARGIN = 1e-3  # rad kept between the bound and theta_max (float rounding, see above)
 
@@ -90,22 +90,29 @@ def reach_radii(p: Aero2Params, dt: float, substeps: int, horizon: int) -> list[
 
 
 def theta_bound(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int,
-                horizon: int, radii: list[float] | None = None
+                horizon: int, radii: list[float] | None = None, micro_step=None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Upper bounds on |theta| over all admissible voltages, float64.
 
     x0: (B, 4) SI states. Returns (B, horizon) bounds at the control steps h = 1..H and
     (B,) the largest bound over every micro-step (for the end-stop condition).
     radii: :func:`reach_radii` of the same arguments, if already computed.
+    micro_step: ``(theta, q, w0, w1, v0, v1) -> state``, one RK4 micro-step of
+    ``dt / substeps`` (:func:`~physafe.dynamics.model.torch_integrator` with substeps 1,
+    e.g. compiled); the eager :func:`~physafe.dynamics.model.rk4_components` if None.
     """
     x = x0.detach().to(torch.float64)
     zero = torch.zeros_like(x[:, 0])
-    state = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+    state = tuple(x[:, i].contiguous() for i in range(4))
     if radii is None:
         radii = reach_radii(p, dt, substeps, horizon)
+    if micro_step is None:
+        def micro_step(theta, q, w0, w1, v0, v1):
+            return rk4_components((theta, q, w0, w1), (v0, v1), p, dt / substeps, 1,
+                                  TORCH_OPS)
     bounds, peak = [], None
     for n, r in enumerate(radii):
-        state = rk4_components(state, (zero, zero), p, dt / substeps, 1, TORCH_OPS)
+        state = micro_step(*state, zero, zero)
         b = state[0].abs() + r
         peak = b if peak is None else torch.maximum(peak, b)
         if (n + 1) % substeps == 0:
@@ -119,20 +126,32 @@ def screen_covers(p: Aero2Params) -> bool:
                 or p.Dc != 0.0)
 
 
-def make_screen(p: Aero2Params, dt: float, substeps: int, horizon: int, theta_max: float):
+def make_screen(p: Aero2Params, dt: float, substeps: int, horizon: int, theta_max: float,
+                compile: bool = False):
     """:func:`could_violate` for fixed arguments as a function ``x0 (B, 4) -> (B,) bool``,
-    with the reach radii computed once. Eager: compiled, the ~1,000 float64 ops of a
-    4096-sample rollout ran in 2 ms instead of 6 ms, but tracing them took ~15 s even from
-    the on-disk cache, more than a 1M-step run saves."""
+    with the reach radii computed once. ``compile=True`` compiles one RK4 micro-step
+    (float64, any B) and calls it H * substeps times: ~2.5 ms instead of ~6 ms per
+    4096-sample rollout here (compiling the whole screen as one graph ran in 2 ms but took
+    ~15 s to trace, even from the on-disk cache)."""
     if not screen_covers(p):
         # effects the proof does not cover (issue 9's plant effects in an identified
         # model): skip nothing rather than risk an unsound skip
         return lambda x0: torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
     radii = reach_radii(p, dt, substeps, horizon)
     bound_stop = theta_max - MARGIN
+    micro_step = None
+    if compile:
+        def screen_micro_step(theta, q, w0, w1, v0, v1):
+            return rk4_components((theta, q, w0, w1), (v0, v1), p, dt / substeps, 1,
+                                  TORCH_OPS)
+
+        # floats specialised: the screen's bits decide only which samples are unrolled,
+        # never the loss (the skipped ones are exact zeros either way, by soundness)
+        micro_step = compile_with_fallback(screen_micro_step, dynamic=True,
+                                           specialize_float=True)
 
     def screen(x0: torch.Tensor) -> torch.Tensor:
-        bounds, peak = theta_bound(x0, p, dt, substeps, horizon, radii)
+        bounds, peak = theta_bound(x0, p, dt, substeps, horizon, radii, micro_step)
         safe = (bounds < bound_stop).all(dim=1) & (peak < p.theta_stop)
         return ~safe  # NaN compares False: never skipped
 
