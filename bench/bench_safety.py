@@ -68,6 +68,7 @@ def worker(args: dict) -> dict:
     )
     from physafe.ppo import RolloutBuffer, ppo_update
     from physafe.safety import SafetyLookahead
+    from physafe.safety.screen import make_screen
 
     cfg = load_config(builtin_config_path(args["config"]), ["seed=0"])
     p = cfg.ppo
@@ -101,7 +102,11 @@ def worker(args: dict) -> dict:
 
     rk4_only = new(lam)
     rk4_only._compiled_unroll = None  # the unroll as on main before it was compiled whole
+    eager_screen = new(lam)  # the screen as on main before it was compiled (53cd351)
+    eager_screen._screen = make_screen(eager_screen.params, env.task.dt, eager_screen.substeps,
+                                       h, eager_screen.theta_max)
     variants = {"none": None, "lam0": new(0.0), "lam150": new(lam),
+                "lam150_eagerscreen": eager_screen,
                 "lam150_noscreen": new(lam, screen=False), "lam150_rk4only": rk4_only,
                 "lam150_old": old_cls(env.task, lam, h, seed=7919, compile=cfg.compile)}
     policy0 = copy.deepcopy(policy.state_dict())
@@ -111,7 +116,8 @@ def worker(args: dict) -> dict:
     for rep in range(args["warmup"] + args["repeats"]):
         for name, aux in variants.items():
             policy.load_state_dict(policy0)
-            optimizer = torch.optim.Adam(policy.parameters(), lr=p.learning_rate, eps=1e-5)
+            optimizer = torch.optim.Adam(policy.parameters(), lr=p.learning_rate, eps=1e-5,
+                                         foreach=True)  # as train.py
             shuffle = torch.Generator().manual_seed(104729)
             if aux is not None:
                 aux.generator.manual_seed(7919)
@@ -153,11 +159,15 @@ def markdown(result: dict) -> str:
              "run (`none`: no safety module at all). `old`: the lookahead before this "
              f"change (git {OLD_COMMIT}). `RK4 only`: today's lookahead with only its RK4 "
              "compiled (as on main at 7608e6f; `lam 150` compiles the whole unroll, policy "
-             "included, forward and backward). Skipped: the fraction of samples the screen "
-             "proves unable to violate within H steps (mean over the rollouts; min-max).", "",
-             "| config (policy) | H | skipped | none | lam 0 | lam 150 | lam 150, screen off "
-             "| lam 150, RK4 only | lam 150, old | RK4 only / new | old / new "
-             "| loss new vs old |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "included, forward and backward). `eager screen`: `lam 150` with the physics "
+             "screen run eagerly (as on main at 53cd351; `lam 150` compiles its RK4 "
+             "micro-step). Adam as in training (foreach). Skipped: the fraction of samples "
+             "the screen proves unable to violate within H steps (mean over the rollouts; "
+             "min-max).", "",
+             "| config (policy) | H | skipped | none | lam 0 | lam 150 | lam 150, eager screen "
+             "| lam 150, screen off | lam 150, RK4 only | lam 150, old | RK4 only / new "
+             "| old / new | loss new vs old |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in result["runs"]:
         c, w = r["median_cpu_s"], r["median_wall_s"]
         base = c["lam0"]
@@ -172,7 +182,8 @@ def markdown(result: dict) -> str:
         lines.append(
             f"| {r['config']} | {r['horizon']} | {100 * r['skipped_fraction']:.0f} % "
             f"({100 * r['skipped_min']:.0f}-{100 * r['skipped_max']:.0f}) | {cell('none')} | "
-            f"{cell('lam0')} | {cell('lam150')} | {cell('lam150_noscreen')} | "
+            f"{cell('lam0')} | {cell('lam150')} | {cell('lam150_eagerscreen')} | "
+            f"{cell('lam150_noscreen')} | "
             f"{cell('lam150_rk4only')} | {cell('lam150_old')} | "
             f"{c['lam150_rk4only'] / c['lam150']:.2f}x | "
             f"{c['lam150_old'] / c['lam150']:.2f}x | {same} |")
