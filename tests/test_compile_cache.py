@@ -60,6 +60,43 @@ def test_second_process_loads_the_custom_function_graph_from_the_disk_cache(tmp_
     assert first["flag_after"] is False and second["flag_after"] is False
 
 
+EDITED = r"""
+import json, torch
+from torch._dynamo.utils import counters
+from physafe.dynamics.model import compile_with_fallback
+
+class Scaled(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, a):
+        return 2.0 * a
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * BACKWARD_FACTOR
+
+a = torch.tensor([0.5, -1.0], requires_grad=True)
+compile_with_fallback(lambda x: Scaled.apply(x).sum(), dynamic=True)(a).backward()
+print(json.dumps({"grad": a.grad.tolist(), "aot": dict(counters["aot_autograd"])}))
+"""
+
+
+@pytest.mark.slow
+def test_an_edited_backward_misses_the_cache_instead_of_loading_the_old_graph(tmp_path):
+    def run(factor):
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path), OMP_NUM_THREADS="1")
+        code = EDITED.replace("BACKWARD_FACTOR", repr(factor))
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=600, check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first, again, edited = run(1.0), run(1.0), run(3.0)
+    assert first["grad"] == again["grad"] == [1.0, 1.0]
+    assert again["aot"].get("autograd_cache_hit", 0) >= 1, again
+    assert edited["grad"] == [3.0, 3.0]  # the edited backward ran, not the cached one
+    assert edited["aot"].get("autograd_cache_hit", 0) == 0, edited
+    assert edited["aot"].get("autograd_cache_miss", 0) >= 1, edited
+
+
 def test_flags_are_restored_after_a_call_and_after_a_backend_failure(monkeypatch):
     import torch._dynamo.config as dynamo_config
     import torch._functorch.config as functorch_config
@@ -91,3 +128,18 @@ def test_flags_are_restored_after_a_call_and_after_a_backend_failure(monkeypatch
         assert after == before
         assert wrapped(torch.ones(1)).tolist() == [2.0]  # eager from now on
         assert seen == [(True, specialize or before[1])]
+
+    def working_backend(fn, **kwargs):
+        def run(*args):
+            seen.append((functorch_config.autograd_cache_allow_custom_autograd_functions,
+                         dynamo_config.specialize_float))
+            return fn(*args)
+        return run
+
+    monkeypatch.setattr(model.torch, "compile", working_backend)
+    seen.clear()
+    wrapped = model.compile_with_fallback(lambda x: 3.0 * x, specialize_float=True)
+    assert wrapped(torch.ones(2)).tolist() == [3.0, 3.0]
+    assert seen == [(True, True)]
+    assert (functorch_config.autograd_cache_allow_custom_autograd_functions,
+            dynamo_config.specialize_float) == before

@@ -272,3 +272,18 @@ def test_compiled_unroll_matches_eager_loss_and_gradient():
                 torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
     graphs = counters["stats"]["unique_graphs"]
     assert 1 <= graphs <= 2, graphs  # one dynamic graph (dynamo may specialise once first)
+
+    # as trained: the compiled screen (its own float64 micro-step graph) picks the samples
+    # to unroll; the loss is the unscreened eager one's, the gradient up to rounding
+    screened = SafetyLookahead(task, 150.0, 3, seed=1, compile=True)
+    unscreened = SafetyLookahead(task, 150.0, 3, seed=1, screen=False)  # same noise stream
+    for n in (300, 77):
+        state = g.get_state()
+        loss_s, grads_s = loss_and_grads(screened, n)
+        g.set_state(state)
+        loss_e, grads_e = loss_and_grads(unscreened, n)
+        torch.testing.assert_close(loss_s, loss_e, rtol=1e-5, atol=0)
+        for a, b in zip(grads_s, grads_e):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    skipped, seen = screened.screened
+    assert 0 < skipped < seen  # the screen did skip samples, and not all of them

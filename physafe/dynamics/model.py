@@ -229,10 +229,15 @@ def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None
     backend fails (no C++ compiler, unsupported platform); the eager function computes the
     same values up to floating-point rounding.
 
-    ``specialize_float``: TorchDynamo keeps Python floats (the model's parameters) as
-    constants instead of symbolic inputs. With dynamic shapes it otherwise restarts its
-    analysis to undo the symbolic floats (~1 s more per graph and process), but the kernels
-    then round differently; so only for graphs whose exact bits no result depends on.
+    ``dynamic``, ``options``: as :func:`torch.compile`. ``specialize_float``: TorchDynamo
+    keeps Python floats (the model's parameters) as constants instead of symbolic inputs,
+    which spares a dynamic-shape compile a ~1 s restart of its analysis per graph and
+    process; but kernels with constant floats round differently from the symbolic ones
+    (it changed a 1M-step run's numbers when tried on every graph), so only for graphs
+    whose exact bits no result depends on.
+    Two torch compile-time flags are set around each call and then put back to their
+    previous values (not thread-safe: concurrent first calls from several threads of one
+    process may see each other's settings).
     """
     state = {"fn": torch.compile(fn, dynamic=dynamic, options=options)}
     import torch._dynamo.config as dynamo_config
@@ -244,7 +249,7 @@ def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None
         # the function's traced forward and backward, so an edited function misses, never a
         # stale hit (checked). Without it every process re-traced the whole unroll (~35 s).
         # Both flags are set around the call (compiles happen lazily, inside it) and
-        # restored, so user code in the same process sees torch's defaults.
+        # restored, so user code in the same process keeps its own settings.
         allow = functorch_config.autograd_cache_allow_custom_autograd_functions
         specialize = dynamo_config.specialize_float
         functorch_config.autograd_cache_allow_custom_autograd_functions = True

@@ -350,6 +350,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         ck = torch.load(ckpt_path, weights_only=False)
         policy.load_state_dict(ck["policy"])
         optimizer.load_state_dict(ck["optimizer"])
+        for group in optimizer.param_groups:  # older checkpoints saved foreach=None
+            group["foreach"] = True
         torch.set_rng_state(ck["torch_rng"])
         shuffle.set_state(ck["shuffle_rng"])
         if safety is not None:

@@ -144,7 +144,7 @@ class SafetyLookahead:
         self._measured = False  # lam == 0: measured already in this update?
         self.use_screen = bool(screen)
         self._screen = make_screen(self.params, task.dt, self.substeps, horizon,
-                                   self.theta_max, compile) if screen else None
+                                   self.theta_max, compile)  # built even if off: cheap
         self.screened = [0, 0]  # samples skipped by the screen, samples seen (for reports)
 
     def unroll(self, policy, x0: torch.Tensor, window: torch.Tensor,

@@ -38,7 +38,10 @@ from a state known up to radii ``|theta - th_c| <= r_th``, ``|q - q_c| <= r_q``,
   unroll differs from exact arithmetic by far less (a first-order count: < 100 roundings
   of size 2^-24 * |theta| <= 6e-8 rad per micro-step, < 3e-4 rad over 40 micro-steps), and
   ReLU(|theta| / theta_max - 1) is exactly 0, with gradient exactly 0, for
-  ``|theta| < theta_max``. Non-finite states are never skipped.
+  ``|theta| < theta_max``. Non-finite states are never skipped. The screen's own centre
+  trajectory is float64 (eager, or compiled with the model's floats as constants and
+  Inductor's default strict floating point, no fast-math contraction): it differs from
+  exact arithmetic by ~1e-14 rad, far inside the margin.
 
 Quadratic thrust (``thrust_quadratic``) has no global Lipschitz constant, and two rotors
 that differ (``K1_scale``, ``tau1_scale`` != 1) or Coulomb friction (``Dc`` > 0) are not
@@ -89,6 +92,17 @@ def reach_radii(p: Aero2Params, dt: float, substeps: int, horizon: int) -> list[
     return out
 
 
+def centre_micro_step(p: Aero2Params, dt: float, substeps: int):
+    """One RK4 micro-step of ``dt / substeps`` s, ``(theta, q, w0, w1, v0, v1) -> state``
+    on (B,) tensors: the model's own :func:`~physafe.dynamics.model.rk4_components` with
+    one substep (the screen's centre trajectory runs it with zero voltages)."""
+
+    def micro_step(theta, q, w0, w1, v0, v1):
+        return rk4_components((theta, q, w0, w1), (v0, v1), p, dt / substeps, 1, TORCH_OPS)
+
+    return micro_step
+
+
 def theta_bound(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int,
                 horizon: int, radii: list[float] | None = None, micro_step=None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -97,9 +111,8 @@ def theta_bound(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int,
     x0: (B, 4) SI states. Returns (B, horizon) bounds at the control steps h = 1..H and
     (B,) the largest bound over every micro-step (for the end-stop condition).
     radii: :func:`reach_radii` of the same arguments, if already computed.
-    micro_step: ``(theta, q, w0, w1, v0, v1) -> state``, one RK4 micro-step of
-    ``dt / substeps`` (:func:`~physafe.dynamics.model.torch_integrator` with substeps 1,
-    e.g. compiled); the eager :func:`~physafe.dynamics.model.rk4_components` if None.
+    micro_step: :func:`centre_micro_step` of the same arguments, possibly compiled;
+    built (eager) if None.
     """
     x = x0.detach().to(torch.float64)
     zero = torch.zeros_like(x[:, 0])
@@ -107,9 +120,7 @@ def theta_bound(x0: torch.Tensor, p: Aero2Params, dt: float, substeps: int,
     if radii is None:
         radii = reach_radii(p, dt, substeps, horizon)
     if micro_step is None:
-        def micro_step(theta, q, w0, w1, v0, v1):
-            return rk4_components((theta, q, w0, w1), (v0, v1), p, dt / substeps, 1,
-                                  TORCH_OPS)
+        micro_step = centre_micro_step(p, dt, substeps)
     bounds, peak = [], None
     for n, r in enumerate(radii):
         state = micro_step(*state, zero, zero)
@@ -139,16 +150,15 @@ def make_screen(p: Aero2Params, dt: float, substeps: int, horizon: int, theta_ma
         return lambda x0: torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
     radii = reach_radii(p, dt, substeps, horizon)
     bound_stop = theta_max - MARGIN
-    micro_step = None
+    micro_step = centre_micro_step(p, dt, substeps)
     if compile:
-        def screen_micro_step(theta, q, w0, w1, v0, v1):
-            return rk4_components((theta, q, w0, w1), (v0, v1), p, dt / substeps, 1,
-                                  TORCH_OPS)
-
-        # floats specialised: the screen's bits decide only which samples are unrolled,
-        # never the loss (the skipped ones are exact zeros either way, by soundness)
-        micro_step = compile_with_fallback(screen_micro_step, dynamic=True,
-                                           specialize_float=True)
+        # floats specialised (constants, as in a static compile): the screen's bits decide
+        # only which samples are unrolled. The loss is the same either way (a skipped
+        # sample is an exact zero, and so is an unrolled one that cannot violate); the
+        # gradient only up to float summation order if the two screens ever disagree on a
+        # sample at the margin (they agreed on every sample of a 1M-step run, whose numbers
+        # came out bit for bit the same as with the eager screen)
+        micro_step = compile_with_fallback(micro_step, dynamic=True, specialize_float=True)
 
     def screen(x0: torch.Tensor) -> torch.Tensor:
         bounds, peak = theta_bound(x0, p, dt, substeps, horizon, radii, micro_step)
