@@ -204,8 +204,9 @@ def write_markdown(res: dict, path: Path) -> None:
         f"{m['date']}; nice {m['nice']}. Load average (1, 5, 15 min) at start / end: "
         f"{', '.join(f'{v:.2f}' for v in m['loadavg_start'])} / "
         f"{', '.join(f'{v:.2f}' for v in m['loadavg_end'])} "
-        "(shared machine: other processes were running; the CPU-time column is the rate per "
-        "second of CPU this thread got, the wall column what a user waited).",
+        "(this benchmark keeps one core busy, two in the 2-thread rows, so ~1 means nothing "
+        "else ran; the CPU-time column is the rate per second of CPU this thread got, the "
+        "wall column what a user waited).",
         "",
         f"Command: `{res['command']}`. Median of {res['reps']} repetitions (batched: "
         "interleaved, one rep = one 300-step episode incl. the auto-reset, float32, CPU); "
@@ -241,7 +242,7 @@ def write_markdown(res: dict, path: Path) -> None:
                   f"{fmt(t['fused_4096_cpu'])} per CPU second: "
                   f"{'met' if t['fused_4096_cpu'] >= TARGET_FUSED else 'MISSED'} by CPU time, "
                   f"{'met' if t['fused_4096_wall'] >= TARGET_FUSED else 'MISSED'} by wall "
-                  "clock on this shared machine."]
+                  "clock."]
     lines.append("")
     path.write_text("\n".join(lines))
 

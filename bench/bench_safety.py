@@ -149,8 +149,10 @@ def markdown(result: dict) -> str:
     lines = ["# Safety-term benchmark (bench/bench_safety.py)", "",
              f"Machine: nproc {m['nproc']}, torch {m['torch']}, one torch thread; "
              f"{m['date']}. Load average at start / end: {m['load_start']} / "
-             f"{m['load_end']} (other jobs were running: wall-clock is inflated, CPU time "
-             f"much less so). Command: `{result.get('command', 'python bench/bench_safety.py')}`.",
+             f"{m['load_end']} (this benchmark keeps one core busy, so ~1 means nothing "
+             "else ran; more means other jobs shared the machine: wall-clock inflated, CPU "
+             f"time much less so). Command: "
+             f"`{result.get('command', 'python bench/bench_safety.py')}`.",
              "",
              "`ppo_update` on one rollout batch (4096 samples, 16 minibatch steps of 1024) "
              "of a trained policy of each configuration; medians of "
