@@ -126,7 +126,7 @@ def worker(args: dict) -> dict:
             t0, c0 = time.perf_counter(), time.thread_time()
             mb_batch = batch
             if isinstance(aux, SafetyLookahead) and aux.lam > 0:  # as train.py does
-                mb_batch = dict(batch, could_violate=aux.screen(batch["physical_state"]))
+                mb_batch = dict(batch, **aux.rollout_keys(batch))
             stats = ppo_update(policy, optimizer, mb_batch, hp, shuffle, aux)
             c1, t1 = time.thread_time(), time.perf_counter()
             if rep >= args["warmup"]:

@@ -209,3 +209,41 @@ def test_ppo_update_with_reused_first_mean_equals_recomputing_it():
     assert s1["safety_loss"] == pytest.approx(s2["safety_loss"], rel=1e-5)
     for a, b in zip(p1, p2):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_rollout_keys_mark_the_screen_and_exact_first_observations():
+    """rollout_keys computes once what __call__ would check per minibatch: the screen's
+    flags and, per sample, whether obs is exactly the h = 0 observation (a perturbed row
+    is not). The lookahead reuses PPO's mean exactly where the per-minibatch check did, so
+    loss and gradient are bit for bit the same with and without the keys."""
+    n = 96
+    mb = _minibatch(n, seed=5)
+    scale = torch.as_tensor(TASK.obs_scale(), dtype=torch.float32)
+    obs = torch.cat([mb["physical_state"], mb["reference_window"][:, :TASK.preview + 1]],
+                    dim=1) * scale
+    look = SafetyLookahead(TASK, 150.0, 3, seed=4)
+    keys = look.rollout_keys({**mb, "obs": obs})
+    assert torch.equal(keys["could_violate"], look.screen(mb["physical_state"]))
+    assert keys["first_obs_matches"].all()
+    moved = obs.clone()
+    moved[7, 0] += 1e-6  # one sample's observation no longer the lookahead's
+    flags = look.rollout_keys({**mb, "obs": moved})["first_obs_matches"]
+    assert flags.tolist() == [i != 7 for i in range(n)]
+    assert set(look.rollout_keys(mb)) == {"could_violate"}  # no obs: nothing to compare
+
+    torch.manual_seed(3)
+    policy = ActorCritic(TASK.obs_dim, 2)
+    with torch.no_grad():
+        policy.actor[-1].weight.mul_(80.0)  # actions that reach the limit
+    for o in (obs, moved):
+        results = []
+        for with_keys in (True, False):
+            look = SafetyLookahead(TASK, 150.0, 3, seed=4)
+            dist = policy.distribution(o)
+            batch = {**mb, "obs": o, "actor_mean": dist.loc, "actor_std": dist.scale}
+            if with_keys:
+                batch.update(look.rollout_keys(batch))
+            results.append(_loss_and_grads(look, policy, batch))
+        (la, _, ga), (lb, _, gb) = results
+        assert la > 0 and torch.equal(la, lb)
+        assert all(torch.equal(a, b) for a, b in zip(ga, gb))

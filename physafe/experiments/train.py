@@ -424,7 +424,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                 safety.new_update()
                 if safety.lam > 0:  # once per rollout (it does not depend on the policy);
                     # at lam = 0 the one measured minibatch screens itself, which is cheaper
-                    batch["could_violate"] = safety.screen(batch["physical_state"])
+                    batch.update(safety.rollout_keys(batch))
             try:
                 stats = ppo_update(policy, optimizer, batch, hp, shuffle, safety,
                                    None if multiplier is None else multiplier.value)

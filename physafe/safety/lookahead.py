@@ -181,6 +181,23 @@ class SafetyLookahead:
             return torch.ones(x0.shape[0], dtype=torch.bool, device=x0.device)
         return self._screen(x0)
 
+    def rollout_keys(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Per-rollout minibatch keys that do not depend on the policy, computed once.
+
+        From ``batch`` (B, ...) with ``physical_state``, ``reference_window`` and
+        optionally ``obs``: ``could_violate`` (B,) bool (:meth:`screen`) and, with ``obs``,
+        ``first_obs_matches`` (B,) bool, whether ``obs`` is exactly the lookahead's h = 0
+        observation of that sample (PPO's actor output on it may then be reused; without
+        the key :meth:`__call__` compares per minibatch, ~12 small ops each time).
+        """
+        x0, window = batch["physical_state"], batch["reference_window"]
+        keys = {"could_violate": self.screen(x0)}
+        if batch.get("obs") is not None:
+            first_obs = observe(x0, window[:, :self.task.preview + 1],
+                                self._scale.to(x0.device, x0.dtype))
+            keys["first_obs_matches"] = (first_obs == batch["obs"]).all(dim=1)
+        return keys
+
     def penalty(self, theta: torch.Tensor) -> torch.Tensor:
         """Per-state ReLU(|theta| / theta_max - 1); theta (B, H) rad -> (B, H)."""
         return exceedance_penalty(theta, self.theta_max)
@@ -193,16 +210,17 @@ class SafetyLookahead:
         """``(lam * L_Safety, stats)`` for one minibatch.
 
         Reads ``physical_state`` and ``reference_window``; optionally ``could_violate``
-        (B,) bool from :meth:`screen` (computed once per rollout by the trainer; computed
-        here when absent) and ``actor_mean`` (B, 2), the policy's mean on ``obs`` (PPO's own
-        forward pass, reused for h = 0 where ``obs`` is the lookahead's first observation).
+        and ``first_obs_matches`` (B,) bool from :meth:`rollout_keys` (computed once per
+        rollout by the trainer; computed here when absent) and ``actor_mean`` (B, 2), the
+        policy's mean on ``obs`` (PPO's own forward pass, reused for h = 0 where ``obs`` is
+        the lookahead's first observation).
         Only the samples that could violate are unrolled; the others enter the mean as the
         exact zeros they are, so the loss and its gradient are the full computation's.
         """
         x0, window = minibatch["physical_state"], minibatch["reference_window"]
         active = minibatch.get("could_violate")
         obs, mean0 = minibatch.get("obs"), minibatch.get("actor_mean")
-        std0 = minibatch.get("actor_std")
+        std0, matches = minibatch.get("actor_std"), minibatch.get("first_obs_matches")
         if std0 is None:
             mean0 = None
         if self.batch_size is not None and x0.shape[0] > self.batch_size:
@@ -213,22 +231,24 @@ class SafetyLookahead:
             obs = None if obs is None else obs[keep]
             mean0 = None if mean0 is None else mean0[keep]
             std0 = None if std0 is None else std0[keep]
+            matches = None if matches is None else matches[keep]
         if self.lam == 0.0:
             # nothing to optimise: measure once per update (the first minibatch), for logging
             if self._measured:
                 return x0.new_zeros(()), {}
             self._measured = True
             with torch.no_grad():
-                excess = self._excess(policy, x0, window, active, obs, mean0, std0)
+                excess = self._excess(policy, x0, window, active, obs, mean0, std0, matches)
         else:
-            excess = self._excess(policy, x0, window, active, obs, mean0, std0)
+            excess = self._excess(policy, x0, window, active, obs, mean0, std0, matches)
         safety_loss = excess.mean()
         stats = {"safety_loss": safety_loss.item(),
                  "predicted_violation_rate": (excess > 0).float().mean().item()}
         loss = self.lam * safety_loss if self.lam > 0 else safety_loss.new_zeros(())
         return loss, stats
 
-    def _excess(self, policy, x0, window, active, obs, mean0, std0) -> torch.Tensor:
+    def _excess(self, policy, x0, window, active, obs, mean0, std0, matches=None
+                ) -> torch.Tensor:
         """(B, H) penalty terms; unrolls only the rows ``active`` (or :meth:`screen`) marks,
         the others are exact zeros (placed, not computed, so the mean is the same sum)."""
         n = x0.shape[0]
@@ -259,9 +279,13 @@ class SafetyLookahead:
         first = None
         if mean0 is not None and obs is not None:
             # reuse PPO's h = 0 mean only where its observation is exactly the lookahead's
-            first_obs = observe(xs, ws[:, :self.task.preview + 1],
-                                self._scale.to(xs.device, xs.dtype))
-            if torch.equal(first_obs, obs[idx]):
+            if matches is not None:
+                reuse = bool(matches[idx].all())
+            else:
+                first_obs = observe(xs, ws[:, :self.task.preview + 1],
+                                    self._scale.to(xs.device, xs.dtype))
+                reuse = torch.equal(first_obs, obs[idx])
+            if reuse:
                 first = (mean0[idx], std0[idx])
         states, _ = self.unroll(policy, xs, ws, noise, first=first)
         pen = self.penalty(states[..., 0])
