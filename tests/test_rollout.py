@@ -208,3 +208,31 @@ def test_gae_is_bit_identical_to_the_step_by_step_recursion():
         want = reference_gae(buf, buf.costs + buf.cost_bootstrap, buf.cost_values, last_cost,
                              last_start, gamma, lam)
         assert all(map(torch.equal, got, want))
+
+
+def test_rollout_on_a_gymnasium_vector_env_is_bit_identical():
+    """A Gymnasium env through GymVectorAdapter (Pendulum: one action dimension, 15-step
+    episodes, so time limits and bootstraps fall inside the rollouts), no safety extras."""
+    from physafe.ppo.vec import GymVectorAdapter
+
+    results = []
+    for fn in (reference_rollout, collect_rollout):
+        env = GymVectorAdapter("Pendulum-v1", 3, max_episode_steps=15)
+        torch.manual_seed(3)
+        policy = ActorCritic(env.obs_dim, env.act_dim, (16, 8), init_log_std=0.3)
+        buf = RolloutBuffer(20, env.num_envs, env.obs_dim, env.act_dim, None)
+        for v in buffer_fields(buf).values():
+            v.fill_(123.0)
+        obs, start = env.reset(seed=11), torch.ones(env.num_envs)
+        torch.manual_seed(5)
+        returns, costs, counts = [], [], {"interventions": 0}
+        for _ in range(2):
+            obs, start = fn(env, policy, buf, obs, start, 0.97, None, returns, costs,
+                            None, counts)
+        env.close()
+        results.append({**{k: v.clone() for k, v in buffer_fields(buf).items()},
+                        "obs_out": obs, "start_out": start, "returns": returns,
+                        "costs_list": costs, "rng": torch.get_rng_state()})
+    ref, new = results
+    assert env.act_dim == 1 and len(ref["returns"]) >= 6
+    assert_identical(ref, new)
