@@ -24,14 +24,11 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import importlib.util
 import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 import traceback
 import warnings
@@ -40,6 +37,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from _git_source import module_at_commit  # bench/ is on sys.path when run as a script
 
 import physafe
 from physafe.envs import ENV_ID, BatchedAero2Env
@@ -102,14 +100,7 @@ OLD_COMMIT = "7608e6f"  # main before the fused step (issue 12 part 3): integrat
 def old_env_class():
     """``BatchedAero2Env`` as it was at :data:`OLD_COMMIT` (the "before" of this benchmark;
     it runs against today's task functions and reference generator)."""
-    src = subprocess.run(["git", "show", f"{OLD_COMMIT}:physafe/envs/batched.py"],
-                         cwd=REPO, capture_output=True, text=True, check=True).stdout
-    path = Path(tempfile.mkdtemp()) / "old_batched.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("old_batched", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.BatchedAero2Env
+    return module_at_commit(OLD_COMMIT, "physafe/envs/batched.py", "old_batched").BatchedAero2Env
 
 
 class BatchedCase:

@@ -26,15 +26,15 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib.util
 import json
 import os
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from _git_source import module_at_commit  # bench/ is on sys.path when run as a script
 
 BENCH = Path(__file__).resolve()
 REPO = BENCH.parent.parent
@@ -43,14 +43,8 @@ DEFAULT_RUNS = Path("/work/results/reproduce/runs")
 
 
 def _old_lookahead_class():
-    src = subprocess.run(["git", "show", f"{OLD_COMMIT}:physafe/safety/lookahead.py"],
-                         cwd=REPO, capture_output=True, text=True, check=True).stdout
-    path = Path(tempfile.mkdtemp()) / "old_lookahead.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("old_lookahead", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.SafetyLookahead
+    old = module_at_commit(OLD_COMMIT, "physafe/safety/lookahead.py", "old_lookahead")
+    return old.SafetyLookahead
 
 
 def worker(args: dict) -> dict:

@@ -33,11 +33,20 @@ class RunningNorm(nn.Module):
                         + delta.square() * self.count * b_n / total) / total)
         self.count.copy_(total)
 
+    def operands(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) (dim,) in ``dtype``, as :meth:`forward` uses them (a caller that
+        normalises many batches between updates may compute them once)."""
+        return self.mean.to(dtype), torch.sqrt(self.var.to(dtype) + 1e-8)
+
+    def normalize_with(self, x: torch.Tensor, mean: torch.Tensor,
+                       std: torch.Tensor) -> torch.Tensor:
+        """(x - mean) / std clipped to +/- clip, with :meth:`operands`; x (B, dim)."""
+        return ((x - mean) / std).clamp(-self.clip, self.clip)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
             return x
-        z = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + 1e-8)
-        return z.clamp(-self.clip, self.clip)
+        return self.normalize_with(x, *self.operands(x.dtype))
 
 
 def _mlp(sizes: list[int], activation: str, out_gain: float) -> nn.Sequential:

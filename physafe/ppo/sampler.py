@@ -82,10 +82,8 @@ class RolloutSampler:
             return obs
         if obs.dtype not in self._norm:
             with torch.no_grad():
-                self._norm[obs.dtype] = (norm.mean.to(obs.dtype),
-                                         torch.sqrt(norm.var.to(obs.dtype) + 1e-8))
-        mean, std = self._norm[obs.dtype]
-        return ((obs - mean) / std).clamp(-norm.clip, norm.clip)
+                self._norm[obs.dtype] = norm.operands(obs.dtype)
+        return norm.normalize_with(obs, *self._norm[obs.dtype])
 
     def mean(self, z: torch.Tensor) -> torch.Tensor:
         """The action mean of normalised observations ``z``."""
