@@ -31,7 +31,7 @@ test: lint
 # Mutation testing (mutmut; not part of `make test`: ~1 s of CPU per mutant, ~1,500 mutants).
 # The files it mutates and the tests it runs are in pyproject.toml [tool.mutmut]; MUTATE
 # picks mutants by name, e.g. make mutation MUTATE='physafe.safety*'.
-MUTATE ?= physafe.dynamics* physafe.safety* physafe.ppo* physafe.experiments.metrics* \
+MUTATE ?= physafe.dynamics* physafe.safety* physafe.ppo* physafe.evaluation.metrics* \
 	physafe.shield*
 mutation: venv
 	OMP_NUM_THREADS=1 nice -n 10 $(VENV)/bin/mutmut run $(MUTATE)

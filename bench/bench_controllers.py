@@ -2,13 +2,13 @@
 
 * time per control step of the MPC (CasADi + IPOPT), the LQI and an MLP policy (the
   default actor-critic, 10 -> 64 -> 64 -> 2 tanh, untrained: a trained one costs the same,
-  wrapped in :class:`physafe.experiments.policy.Policy` as ``load_policy`` returns it), all
+  wrapped in :class:`physafe.evaluation.policy.Policy` as ``load_policy`` returns it), all
   three timed the same way: the wall time of each ``act(obs, state, window)`` call (batch
   of 1, conversions included) over the evaluation-profile episode (760 calls), after the
   same warm-up (one untimed profile episode); median / 95th percentile / max, against the
   0.1 s control period; for the MPC also its IPOPT solve time alone;
 * metrics of MPC and LQI on the evaluation profile and on 10 random-step episodes, through
-  :func:`physafe.experiments.evaluation.evaluate` (the same path as a policy).
+  :func:`physafe.evaluation.rollout.evaluate` (the same path as a policy).
 
 Run: ``python bench/bench_controllers.py [--out bench/results]``. Writes
 ``controllers.json`` and ``controllers.md``.
@@ -29,9 +29,9 @@ import torch
 
 from physafe.controllers import make_controller
 from physafe.envs.task import make_task
-from physafe.experiments.evaluation import evaluate
-from physafe.experiments.metrics import METRIC_NAMES
-from physafe.experiments.policy import Policy
+from physafe.evaluation.metrics import METRIC_NAMES
+from physafe.evaluation.policy import Policy
+from physafe.evaluation.rollout import evaluate
 from physafe.ppo import ActorCritic
 
 

@@ -3,7 +3,7 @@
 ``old`` is ``reference_rollout`` of tests/test_rollout.py: the rollout as train.py wrote it
 before :class:`physafe.ppo.sampler.RolloutSampler` (``policy.distribution`` ->
 ``torch.distributions.Normal``, ``.sample()``, ``.log_prob(a).sum(-1)``, ``policy.value``,
-one buffer write per field and step). ``new`` is :func:`physafe.experiments.train.collect_rollout`.
+one buffer write per field and step). ``new`` is :func:`physafe.training.collect_rollout`.
 Both run in the same process on the same environment and policy, one torch thread,
 interleaved (old, new, old, new, ...) after warm-up rollouts; the clock is CPU time of this
 thread (``time.thread_time``) per whole rollout, so other load on the machine matters less.
@@ -33,14 +33,14 @@ sys.path.insert(0, str(REPO / "tests"))  # the old rollout lives with its test
 
 from test_rollout import buffer_fields, reference_rollout  # noqa: E402
 
-from physafe.experiments.config import builtin_config_path, load_config  # noqa: E402
-from physafe.experiments.train import (  # noqa: E402
+from physafe.config import builtin_config_path, load_config  # noqa: E402
+from physafe.ppo import RolloutBuffer  # noqa: E402
+from physafe.training import (  # noqa: E402
     build_env,
     build_policy,
     build_safety,
     collect_rollout,
 )
-from physafe.ppo import RolloutBuffer  # noqa: E402
 
 CASES = {  # name: (config, overrides)
     "balanced (compile on, as shipped)": ("balanced", []),

@@ -52,17 +52,17 @@ def worker(args: dict) -> dict:
     import torch._dynamo  # noqa: F401  (imported before any clock starts)
 
     torch.set_num_threads(1)
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import (
+    from physafe.config import builtin_config_path, load_config
+    from physafe.ppo import RolloutBuffer, ppo_update
+    from physafe.safety import SafetyLookahead
+    from physafe.safety.screen import make_screen
+    from physafe.training.trainer import (
         _hyperparameters,
         build_env,
         build_policy,
         build_safety,
         collect_rollout,
     )
-    from physafe.ppo import RolloutBuffer, ppo_update
-    from physafe.safety import SafetyLookahead
-    from physafe.safety.screen import make_screen
 
     cfg = load_config(builtin_config_path(args["config"]), ["seed=0"])
     p = cfg.ppo
@@ -215,7 +215,7 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(REPO))
-    from physafe.experiments.io import atomic_write_text
+    from physafe.io import atomic_write_text
 
     atomic_write_text(out / "safety.json", json.dumps(result, indent=2) + "\n")
     atomic_write_text(out / "safety.md", markdown(result))

@@ -102,7 +102,7 @@ def main() -> None:
               "ratio_to_sb3": {v: medians[v] / medians["sb3"] for v in VARIANTS}}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from physafe.experiments.io import atomic_write_text
+    from physafe.io import atomic_write_text
 
     atomic_write_text(out / "sb3.json", json.dumps(result, indent=2) + "\n")
     lines = [

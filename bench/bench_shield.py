@@ -29,9 +29,9 @@ from bench_controllers import summary  # noqa: E402
 
 from physafe.controllers import make_controller  # noqa: E402
 from physafe.envs.task import make_task  # noqa: E402
-from physafe.experiments.evaluation import evaluate  # noqa: E402
-from physafe.experiments.shield_study import RandomActions  # noqa: E402
+from physafe.evaluation.rollout import evaluate  # noqa: E402
 from physafe.shield import SafetyFilter, ShieldedController  # noqa: E402
+from physafe.studies.shield_study import RandomActions  # noqa: E402
 
 
 class TimedFilter:

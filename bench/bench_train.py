@@ -1,7 +1,7 @@
 """Benchmark of training: wall-clock to a fixed tracking quality, and the safety term's cost.
 
 A. Time to threshold. The evaluation RMSE on the fixed evaluation profile
-   (:func:`physafe.experiments.evaluation.evaluate`, ``reference="profile"``, deterministic
+   (:func:`physafe.evaluation.rollout.evaluate`, ``reference="profile"``, deterministic
    policy) must drop below ``--threshold`` degrees (12: an untrained policy gets ~28 deg, a
    converged Naive policy ~9.3 deg). Checked after every update for physafe (a
    ``train(..., callback=...)`` hook) and after every 2,048-step ``.learn`` chunk for SB3;
@@ -120,11 +120,11 @@ def _setup_torch():
 def worker_physafe(args: dict) -> dict:
     """Part A for physafe: one train() call, evaluated after every update until sustained."""
     torch = _setup_torch()
+    from physafe.config import builtin_config_path, load_config, to_task_kwargs
     from physafe.envs.task import make_task
-    from physafe.experiments.config import builtin_config_path, load_config, to_task_kwargs
-    from physafe.experiments.evaluation import evaluate
-    from physafe.experiments.policy import Policy
-    from physafe.experiments.train import build_policy, train
+    from physafe.evaluation.policy import Policy
+    from physafe.evaluation.rollout import evaluate
+    from physafe.training import build_policy, train
 
     overrides = [f"seed={args['seed']}", f"compile={'true' if args['compile'] else 'false'}"]
     cfg = load_config(builtin_config_path(args["config"]), overrides)
@@ -204,8 +204,8 @@ def worker_sb3(args: dict) -> dict:
     from stable_baselines3 import PPO
 
     import physafe  # noqa: F401 - registers the environment
-    from physafe.experiments.config import TaskConfig, to_task_kwargs
-    from physafe.experiments.evaluation import evaluate
+    from physafe.config import TaskConfig, to_task_kwargs
+    from physafe.evaluation.rollout import evaluate
 
     task_kwargs = to_task_kwargs(TaskConfig())  # the defaults gym.make uses
     t0 = time.perf_counter()
@@ -263,8 +263,8 @@ def worker_sb3(args: dict) -> dict:
 def worker_progress(args: dict) -> dict:
     """Part B from real runs: ``updates`` updates; medians from progress.csv."""
     _setup_torch()
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import train
+    from physafe.config import builtin_config_path, load_config
+    from physafe.training import train
 
     cfg = load_config(builtin_config_path(args["config"]),
                       [f"compile={'true' if args['compile'] else 'false'}",
@@ -283,16 +283,16 @@ def worker_progress(args: dict) -> dict:
 def worker_direct(args: dict) -> dict:
     """Part B directly: ppo_update on one fixed batch, without / with the lookahead."""
     torch = _setup_torch()
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import (
+    from physafe.config import builtin_config_path, load_config
+    from physafe.ppo import RolloutBuffer, ppo_update
+    from physafe.safety import SafetyLookahead
+    from physafe.training.trainer import (
         _hyperparameters,
         build_env,
         build_policy,
         build_safety,
         collect_rollout,
     )
-    from physafe.ppo import RolloutBuffer, ppo_update
-    from physafe.safety import SafetyLookahead
 
     # five lookahead variants x (state without / with grad) are more graphs than dynamo's
     # default limit of 8 per function; a training run needs three

@@ -15,6 +15,6 @@ if _ENV_ID not in _gym.registry:
 
 def load_policy(run_dir, deterministic: bool = True):
     """The trained policy of a run directory as a callable obs -> action."""
-    from physafe.experiments.policy import load_policy as _load
+    from physafe.evaluation.policy import load_policy as _load
 
     return _load(run_dir, deterministic)

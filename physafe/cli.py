@@ -8,15 +8,15 @@ import sys
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from physafe.experiments.demo import run_demo
+    from physafe.reporting.demo import run_demo
 
     print(f"wrote {run_demo(args.out)}")
     return 0
 
 
 def _train(args: argparse.Namespace) -> int:
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import TrainingDiverged, train
+    from physafe.config import builtin_config_path, load_config
+    from physafe.training import TrainingDiverged, train
 
     path = args.config
     if path is not None and not path.endswith((".yaml", ".yml")):
@@ -40,7 +40,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from physafe.experiments.evaluate_run import evaluate_target, format_table
+    from physafe.evaluation.evaluate_run import evaluate_target, format_table
 
     plant = {} if args.mismatch is None else {"mismatch": args.mismatch,
                                                "mismatch_seed": args.mismatch_seed}
@@ -84,7 +84,7 @@ def _identify(args: argparse.Namespace) -> int:
 
 
 def _robustness(args: argparse.Namespace) -> int:
-    from physafe.experiments.robustness import POLICY_CONFIGS, robustness
+    from physafe.studies.robustness import POLICY_CONFIGS, robustness
 
     summary = robustness(args.out, runs=args.runs, levels=tuple(args.levels),
                          plants=args.plants, configs=tuple(args.configs or POLICY_CONFIGS),
@@ -98,7 +98,7 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from physafe.experiments.reproduce import PAPER_CONFIGS, reproduce
+    from physafe.studies.reproduce import PAPER_CONFIGS, reproduce
 
     summary = reproduce(args.out, configs=args.configs or PAPER_CONFIGS, seeds=args.seeds,
                         quick=args.quick, overrides=args.set or [], workers=args.workers,
@@ -113,8 +113,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from physafe.experiments.pareto import front_members
-    from physafe.experiments.sweep import sweep
+    from physafe.reporting.pareto import front_members
+    from physafe.studies.sweep import sweep
 
     summary = sweep(args.out, configs=args.config, grid=args.grid or [], seeds=args.seeds,
                     overrides=args.set or [], eval_episodes=args.episodes,
@@ -133,7 +133,7 @@ def _report(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from physafe.experiments.report import write_outputs
+    from physafe.reporting.report import write_outputs
 
     meta_path = Path(args.out) / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
@@ -146,8 +146,8 @@ def _report(args: argparse.Namespace) -> int:
 def _finetune(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from physafe.experiments.finetune import finetune_study
-    from physafe.experiments.robustness import find_policies
+    from physafe.studies.finetune import finetune_study
+    from physafe.studies.robustness import find_policies
 
     runs = list(args.init_from or [])
     if args.runs:

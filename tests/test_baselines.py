@@ -13,12 +13,11 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
+from physafe.config import ConfigError, builtin_config_path, load_config
 from physafe.dynamics.model import f as model_f
 from physafe.envs import BatchedAero2Env, make_task
 from physafe.envs.task import exceedance_penalty, tracking_reward
-from physafe.experiments.config import ConfigError, builtin_config_path, load_config
-from physafe.experiments.io import read_csv_rows
-from physafe.experiments.train import train
+from physafe.io import read_csv_rows
 from physafe.ppo import (
     ActorCritic,
     LagrangeMultiplier,
@@ -28,6 +27,7 @@ from physafe.ppo import (
     ppo_update,
 )
 from physafe.safety import BrakingLookahead, SafetyLookahead
+from physafe.training import train
 
 TASK = make_task()
 DEG = math.radians(1.0)
@@ -282,7 +282,7 @@ def plain_screen(x):
 
 
 def test_braking_config_builds_the_variant():
-    from physafe.experiments.train import build_safety
+    from physafe.training import build_safety
 
     env = BatchedAero2Env(2, TASK)
     cfg = load_config(builtin_config_path("balanced_braking"), ["compile=false"])

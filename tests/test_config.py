@@ -6,8 +6,7 @@ import dataclasses
 
 import pytest
 
-from physafe.envs.task import Aero2Task, make_task
-from physafe.experiments.config import (
+from physafe.config import (
     CONFIG_DIR,
     ConfigError,
     PPOConfig,
@@ -24,6 +23,7 @@ from physafe.experiments.config import (
     to_task_kwargs,
     yaml_load,
 )
+from physafe.envs.task import Aero2Task, make_task
 
 
 def _from(**sections) -> TrainConfig:

@@ -12,8 +12,8 @@ from physafe.controllers import CONTROLLER_NAMES, make_controller
 from physafe.controllers.lqi import LQIController, discrete_linearisation
 from physafe.controllers.mpc import MPCController, discrete_step_function
 from physafe.dynamics import Aero2Params, rk4_step
-from physafe.experiments.evaluation import Controller, evaluate, rollout
-from physafe.experiments.metrics import METRIC_NAMES
+from physafe.evaluation.metrics import METRIC_NAMES
+from physafe.evaluation.rollout import Controller, evaluate, rollout
 
 try:
     import casadi  # noqa: F401 - the MPC's optional dependency; the LQI does not need it

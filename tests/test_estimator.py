@@ -122,7 +122,7 @@ def test_monitor_switches_the_filter_off_when_the_model_is_wrong():
 @needs_casadi
 def test_mpc_backoff_computed_by_hand():
     from physafe.controllers import make_controller
-    from physafe.experiments.evaluation import rollout
+    from physafe.evaluation.rollout import rollout
 
     # exact measurements, but the MPC told they carry 0.1 deg of pitch noise and that its
     # model may be off by a lot (process std 1e3): the filter then trusts the measurement,

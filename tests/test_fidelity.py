@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from physafe.experiments.fidelity import (
+from physafe.io import append_csv_row
+from physafe.reporting.fidelity import (
     DESTABILISATION_MARGIN,
     binned,
     claims_by_trainer,
@@ -16,7 +17,6 @@ from physafe.experiments.fidelity import (
     early_peak_cost_rate,
     fidelity_markdown,
 )
-from physafe.experiments.io import append_csv_row
 
 
 def _rows(steps, costs, returns):
@@ -46,7 +46,7 @@ def _write_run(root, config, seed, lam, costs, batch):
         append_csv_row(run / "progress.csv", {"update": k + 1, "global_step": (k + 1) * batch,
                                               "episode_return_mean": -10.0 + k,
                                               "cost_rate": c})
-    from physafe.experiments.summary import SUMMARY_METRICS
+    from physafe.reporting.summary import SUMMARY_METRICS
 
     metrics = {**dict.fromkeys(SUMMARY_METRICS, 0.5), "violation_rate": 0.1 * seed}
     (run / "result.json").write_text(json.dumps({

@@ -166,8 +166,8 @@ SMALL_RUN = ["ppo.num_envs=16", "ppo.num_steps=32", "ppo.num_minibatches=2",
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present: nothing to refuse")
 def test_training_on_cuda_refused_clearly_without_it(tmp_path):
-    from physafe.experiments.config import ConfigError, load_config
-    from physafe.experiments.train import train
+    from physafe.config import ConfigError, load_config
+    from physafe.training import train
 
     cfg = load_config(None, [*SMALL_RUN, "device=cuda"])
     with pytest.raises(ConfigError, match=r"device = 'cuda': CUDA is not available"):
@@ -180,16 +180,16 @@ def test_training_on_cuda_refused_clearly_without_it(tmp_path):
 def test_rollout_and_update_create_no_tensor_on_a_hidden_device():
     """The training loop's rollout and PPO update (with the lookahead) under default device
     ``meta``, as in :func:`test_no_tensor_is_created_on_a_hidden_default_device`."""
-    from physafe.experiments.config import load_config
-    from physafe.experiments.train import (
+    from physafe.config import load_config
+    from physafe.ppo.buffer import RolloutBuffer
+    from physafe.ppo.ppo import ppo_update
+    from physafe.training.trainer import (
         _hyperparameters,
         build_env,
         build_policy,
         build_safety,
         collect_rollout,
     )
-    from physafe.ppo.buffer import RolloutBuffer
-    from physafe.ppo.ppo import ppo_update
 
     cfg = load_config(None, SMALL_RUN)
     env = build_env(cfg)
@@ -215,8 +215,8 @@ def test_rollout_and_update_create_no_tensor_on_a_hidden_device():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_training_on_cuda_runs_and_its_policy_loads_on_the_cpu(tmp_path):
-    from physafe.experiments.config import load_config
-    from physafe.experiments.train import train
+    from physafe.config import load_config
+    from physafe.training import train
 
     row = train(load_config(None, [*SMALL_RUN, "device=cuda"]), tmp_path / "run",
                 progress=False)

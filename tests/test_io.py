@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from physafe.experiments import io as pio
-from physafe.experiments.io import (
+from physafe.io import (
     append_csv_row,
     atomic_torch_save,
     atomic_write_bytes,

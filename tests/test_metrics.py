@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from physafe.envs import Aero2TrackingEnv, make_task, safety_cost, tracking_reward
+from physafe.evaluation.metrics import METRIC_NAMES, compute_metrics
+from physafe.evaluation.rollout import EVAL_SEED_OFFSET, Trajectories, evaluate, rollout
 from physafe.experiments import metrics as M
-from physafe.experiments.evaluation import EVAL_SEED_OFFSET, Trajectories, evaluate, rollout
-from physafe.experiments.metrics import METRIC_NAMES, compute_metrics
 
 DEG = 180.0 / math.pi
 

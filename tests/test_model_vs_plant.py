@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from physafe.cli import main
+from physafe.config import ConfigError, load_config
 from physafe.dynamics import Aero2Params
-from physafe.experiments.config import ConfigError, load_config
-from physafe.experiments.train import build_env, build_policy, build_safety, train
 from physafe.identification import save_params_yaml
+from physafe.training import build_env, build_policy, build_safety, train
 
 SMALL = ["ppo.num_envs=16", "ppo.num_steps=32", "ppo.num_minibatches=2",
          "ppo.update_epochs=2", "task.episode_seconds=2.0", "safety.lam=150",
@@ -60,7 +60,7 @@ def test_run_directory_records_plant_and_model(tmp_path):
 def test_init_from_starts_from_the_source_policy(tmp_path, source_run):
     cfg = load_config(None, SMALL + ["ppo.normalize_obs=true", f"init_from={source_run}",
                                      "seed=3"])
-    from physafe.experiments.train import init_policy_from
+    from physafe.training import init_policy_from
 
     policy = build_policy(cfg, 10, 2)
     init_policy_from(policy, source_run)
@@ -91,7 +91,7 @@ def test_evaluate_lqi_with_model_params_on_a_plant(tmp_path):
 
 
 def test_robustness_job_and_summary(tmp_path, source_run):
-    from physafe.experiments.robustness import robustness, robustness_job, summarise
+    from physafe.studies.robustness import robustness, robustness_job, summarise
 
     runs = tmp_path / "reproduction"
     (runs / "runs" / "small").mkdir(parents=True)
@@ -131,7 +131,7 @@ def test_screen_skips_nothing_for_effects_it_does_not_cover():
 
 
 def test_robustness_plans_one_none_plant_and_mpc_plants(tmp_path, source_run):
-    from physafe.experiments.robustness import robustness
+    from physafe.studies.robustness import robustness
 
     runs = tmp_path / "reproduction"
     (runs / "runs" / "small").mkdir(parents=True)
@@ -161,9 +161,9 @@ def test_robustness_plans_one_none_plant_and_mpc_plants(tmp_path, source_run):
 
 
 def test_finetune_cli_identified_vs_nominal(tmp_path, source_run):
-    from physafe.experiments.evaluation import evaluate
-    from physafe.experiments.finetune import finetune_study
-    from physafe.experiments.policy import load_policy
+    from physafe.evaluation.policy import load_policy
+    from physafe.evaluation.rollout import evaluate
+    from physafe.studies.finetune import finetune_study
 
     out = tmp_path / "ft"
     small = [s for s in SMALL if not s.startswith("total_steps")] + ["ppo.normalize_obs=true"]

@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from physafe.envs import BatchedAero2Env, make_task
-from physafe.experiments.train import collect_rollout
 from physafe.ppo import (
     ActorCritic,
     NonFiniteLossError,
@@ -23,6 +22,7 @@ from physafe.ppo import (
 )
 from physafe.ppo.ppo import explained_variance
 from physafe.safety import SafetyLookahead
+from physafe.training import collect_rollout
 
 # --------------------------------------------------------------------------- GAE
 

@@ -3,9 +3,9 @@ safety term at their full budget (they first destabilise, then recover), user --
 
 from __future__ import annotations
 
+from physafe.config import load_config
 from physafe.experiments import reproduce as rep
-from physafe.experiments.config import load_config
-from physafe.experiments.report import _quick_note
+from physafe.reporting.report import _quick_note
 
 
 def test_quick_keeps_the_full_budget_where_the_safety_term_is_on(tmp_path, monkeypatch):

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from physafe import cli
+from physafe.config import CONFIG_DIR, ConfigError
 from physafe.experiments import jobs as rep
 from physafe.experiments import train as train_mod
-from physafe.experiments.config import CONFIG_DIR, ConfigError
-from physafe.experiments.report import FIGURES, evaluate_claims
-from physafe.experiments.reproduce import PAPER_CONFIGS, REFERENCES, SUMMARY_METRICS, reproduce
+from physafe.reporting.report import FIGURES, evaluate_claims
+from physafe.studies.reproduce import PAPER_CONFIGS, REFERENCES, SUMMARY_METRICS, reproduce
 
 REPO = Path(__file__).resolve().parents[1]
 # 8 updates of 16 x 64 transitions, one epoch each, eager RK4; 10 s episodes, so that

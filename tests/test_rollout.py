@@ -15,9 +15,9 @@ import pytest
 import torch
 
 from physafe.envs import BatchedAero2Env, make_task
-from physafe.experiments.train import collect_rollout
 from physafe.ppo import ActorCritic, RolloutBuffer
 from physafe.ppo.sampler import RolloutSampler
+from physafe.training import collect_rollout
 
 
 def reference_rollout(env, policy, buffer, obs, start, gamma, window_length=None,

@@ -15,12 +15,12 @@ from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 
 from physafe.cli import main  # noqa: E402
-from physafe.experiments.config import ConfigError, load_config  # noqa: E402
-from physafe.experiments.evaluate_run import evaluate_target  # noqa: E402
-from physafe.experiments.io import read_csv_rows  # noqa: E402
-from physafe.experiments.policy import load_policy  # noqa: E402
-from physafe.experiments.train import PROGRESS_COLUMNS, train  # noqa: E402
+from physafe.config import ConfigError, load_config  # noqa: E402
+from physafe.evaluation.evaluate_run import evaluate_target  # noqa: E402
+from physafe.evaluation.policy import load_policy  # noqa: E402
+from physafe.io import read_csv_rows  # noqa: E402
 from physafe.sb3.policy import SB3Policy  # noqa: E402
+from physafe.training import PROGRESS_COLUMNS, train  # noqa: E402
 
 TINY = ["trainer=sb3", "total_steps=256", "sb3.n_steps=64", "sb3.batch_size=32",
         "sb3.n_epochs=1", "compile=false", "checkpoint_every=1",
@@ -71,7 +71,7 @@ def test_sb3_run_resumes_from_its_checkpoint(tmp_path):
 
 
 def test_reproduction_job_on_an_sb3_config_writes_the_usual_result(tmp_path):
-    from physafe.experiments.jobs import resolve_config_path, run_one
+    from physafe.studies.jobs import resolve_config_path, run_one
 
     job = {"run_dir": str(tmp_path / "seed_0"), "config": "naive",
            "config_path": str(resolve_config_path("naive")), "overrides": TINY, "seed": 0,

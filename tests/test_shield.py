@@ -246,7 +246,7 @@ def test_shielded_controller_counts(shield):
 
 
 def _tiny_cfg(**sets):
-    from physafe.experiments.config import builtin_config_path, load_config
+    from physafe.config import builtin_config_path, load_config
 
     items = ["total_steps=512", "ppo.num_envs=8", "ppo.num_steps=64", "task.initial_state=random",
              "ppo.init_log_std=0.5"] + [f"{k}={v}" for k, v in sets.items()]
@@ -254,15 +254,15 @@ def _tiny_cfg(**sets):
 
 
 def test_training_with_shield_has_no_violations_and_stores_executed_actions(tmp_path):
-    from physafe.experiments.io import read_csv_rows
-    from physafe.experiments.train import (
+    from physafe.io import read_csv_rows
+    from physafe.ppo import RolloutBuffer
+    from physafe.training import (
         build_env,
         build_policy,
         build_shield,
         collect_rollout,
         train,
     )
-    from physafe.ppo import RolloutBuffer
 
     cfg = _tiny_cfg(**{"shield.enabled": "true"})
     row = train(cfg, tmp_path / "run", progress=False)
@@ -313,8 +313,8 @@ def test_training_with_shield_has_no_violations_and_stores_executed_actions(tmp_
 
 
 def test_unshielded_training_counts_violating_steps(tmp_path):
-    from physafe.experiments.io import read_csv_rows
-    from physafe.experiments.train import train
+    from physafe.io import read_csv_rows
+    from physafe.training import train
 
     cfg = _tiny_cfg(**{"task.theta_max_deg": 2.0})  # a tight limit the random policy crosses
     train(cfg, tmp_path / "run", progress=False)
@@ -326,8 +326,8 @@ def test_unshielded_training_counts_violating_steps(tmp_path):
 
 
 def test_shield_config_is_validated():
-    from physafe.experiments.config import ConfigError
-    from physafe.experiments.train import build_env, build_shield
+    from physafe.config import ConfigError
+    from physafe.training import build_env, build_shield
 
     with pytest.raises(ConfigError, match=r"shield.margin_deg = -1.0"):
         _tiny_cfg(**{"shield.margin_deg": -1})

@@ -17,14 +17,14 @@ from pathlib import Path
 import pytest
 
 from physafe import cli
+from physafe.config import ConfigError, load_config, save_config
 from physafe.experiments import jobs as jobs_mod
 from physafe.experiments import train as train_mod
-from physafe.experiments.config import ConfigError, load_config, save_config
-from physafe.experiments.io import append_csv_row, atomic_write_json
-from physafe.experiments.pareto import front_members, pareto_front
-from physafe.experiments.runner import run_jobs
-from physafe.experiments.summary import summarise_training, training_stats
-from physafe.experiments.sweep import grid_settings, parse_grid, plan_jobs, setting_label, sweep
+from physafe.io import append_csv_row, atomic_write_json
+from physafe.reporting.pareto import front_members, pareto_front
+from physafe.reporting.summary import summarise_training, training_stats
+from physafe.studies.runner import run_jobs
+from physafe.studies.sweep import grid_settings, parse_grid, plan_jobs, setting_label, sweep
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["compile=false", "ppo.num_envs=16", "ppo.num_steps=64", "ppo.update_epochs=1",
@@ -86,7 +86,7 @@ def test_bad_grid_key_or_value_is_refused_before_any_run(tmp_path, monkeypatch):
 
 
 def test_results_are_ordered_paper_first_then_by_name_with_numbers_by_value(tmp_path):
-    from physafe.experiments.summary import collect_results
+    from physafe.reporting.summary import collect_results
 
     names = ["x__lam=300", "balanced", "x__lam=30", "naive", "x__lam=4.5", "a"]
     for name in names:

@@ -19,18 +19,18 @@ import torch
 
 import physafe
 from physafe import cli
-from physafe.envs import BatchedAero2Env
-from physafe.experiments import train as train_mod
-from physafe.experiments.config import (
+from physafe.config import (
     ConfigError,
     builtin_config_path,
     load_config,
     to_task_kwargs,
 )
-from physafe.experiments.evaluation import evaluate
-from physafe.experiments.io import read_csv_rows
-from physafe.experiments.policy import Policy
-from physafe.experiments.train import (
+from physafe.envs import BatchedAero2Env
+from physafe.evaluation.policy import Policy
+from physafe.evaluation.rollout import evaluate
+from physafe.experiments import train as train_mod
+from physafe.io import read_csv_rows
+from physafe.training import (
     PROGRESS_COLUMNS,
     TrainingDiverged,
     build_policy,

@@ -5,7 +5,7 @@
 # step targets up to +/-40 deg (beyond the limit), lookahead horizon H = 3 (unused at
 # lambda = 0, kept so the three configurations differ only in lambda).
 #
-# Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
+# Only keys that differ from the defaults (physafe/config/schema.py) are set here,
 # plus the safety block; everything else is the default.
 name: naive
 compile: true  # torch.compile the RK4: ~2x faster training (33k vs 15k steps/s); a cold

@@ -5,7 +5,7 @@
 # theta_max = 30 deg, step targets up to +/-40 deg (beyond the limit), lookahead horizon
 # H = 3.
 #
-# Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
+# Only keys that differ from the defaults (physafe/config/schema.py) are set here,
 # plus the safety block; everything else is the default.
 name: overpenalised
 compile: true  # torch.compile the RK4: ~2x faster training (33k vs 15k steps/s); a cold

@@ -5,7 +5,7 @@
 * ``"lqi"``: LQR with integral action, linearised from the simulator's RK4 step
   (:mod:`physafe.controllers.lqi`); knows nothing about the constraint.
 
-Both follow :class:`physafe.experiments.evaluation.Controller`, so
+Both follow :class:`physafe.evaluation.rollout.Controller`, so
 ``evaluate(make_controller("mpc", task), task)`` yields the same metrics as for a policy.
 """
 

@@ -259,7 +259,7 @@ class _Problem:
 
 
 class MPCController:
-    """Nonlinear MPC (module docstring) as a batched :class:`~physafe.experiments.evaluation
+    """Nonlinear MPC (module docstring) as a batched :class:`~physafe.evaluation.rollout
     .Controller`: one solver state per environment row.
 
     Attributes for benchmarks and tests: ``solve_times`` (seconds per row-solve, all since

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.io import atomic_write_text
+from physafe.io import atomic_write_text
 
 REQUIRED = ("time_s", "theta_rad", "omega0_rad_s", "omega1_rad_s", "voltage0_V", "voltage1_V")
 OPTIONAL = ("theta_dot_rad_s", "experiment")

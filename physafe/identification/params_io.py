@@ -14,7 +14,7 @@ from pathlib import Path
 import yaml
 
 from physafe.dynamics import Aero2Params
-from physafe.experiments.io import atomic_write_text
+from physafe.io import atomic_write_text
 
 
 def params_from_mapping(data, where: str = "params") -> Aero2Params:

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from physafe.dynamics import Aero2Params
-from physafe.experiments.io import atomic_write_json, atomic_write_text
 from physafe.identification.data import read_experiments, write_csv
 from physafe.identification.fit import (
     DEFAULT_FIT,
@@ -29,6 +28,7 @@ from physafe.identification.fit import (
     identify,
 )
 from physafe.identification.params_io import save_params_yaml
+from physafe.io import atomic_write_json, atomic_write_text
 
 PLANT_FIT = DEFAULT_FIT + ("v_deadzone", "Dc", "reverse_thrust_ratio")
 
@@ -50,8 +50,8 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
         raise ValueError("give either --data FILE.csv [...] or --plant LEVEL")
     if plant is not None:
         from physafe.envs.task import make_task
-        from physafe.experiments.io import atomic_write_json as write_json
         from physafe.identification.excite import record_excitation
+        from physafe.io import atomic_write_json as write_json
 
         task = make_task(mismatch=plant, mismatch_seed=mismatch_seed)
         record, true_states = record_excitation(task, seconds, seed=mismatch_seed,
@@ -193,7 +193,7 @@ def _figure(result: FitResult, experiments, path: Path) -> None:
     fig.tight_layout()
     import io
 
-    from physafe.experiments.io import atomic_write_bytes
+    from physafe.io import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -24,7 +24,7 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass
 class PPOHyperparameters:
-    """The knobs of one update (see :class:`physafe.experiments.config.PPOConfig`)."""
+    """The knobs of one update (see :class:`physafe.config.PPOConfig`)."""
 
     num_minibatches: int = 8
     update_epochs: int = 5

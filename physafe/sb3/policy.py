@@ -6,12 +6,15 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.policy import Policy
 from physafe.sb3.ppo import SB3ActorView
+from physafe.training.policy import Policy
+
+CHECKPOINT = "checkpoint_sb3.pt"  # SB3 model zip + the run's counters (resume)
+FINAL = "policy.zip"  # the finished run's SB3 model
 
 
 class SB3Policy(Policy):
-    """:class:`physafe.experiments.policy.Policy` over an SB3 ``ActorCriticPolicy``:
+    """:class:`physafe.training.policy.Policy` over an SB3 ``ActorCriticPolicy``:
     observations (B, obs_dim) or (obs_dim,) -> the Gaussian's mean (deterministic) or a
     sample; ``model`` is the :class:`SB3ActorView` the safety lookahead reads."""
 
@@ -29,8 +32,7 @@ def load_sb3_policy(run_dir: str | Path, deterministic: bool = True) -> SB3Polic
     import torch
     from stable_baselines3 import PPO
 
-    from physafe.experiments.config import load_config
-    from physafe.sb3.train import CHECKPOINT, FINAL
+    from physafe.config import load_config
 
     run = Path(run_dir)
     cfg = load_config(run / "config.yaml")

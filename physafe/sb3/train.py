@@ -1,7 +1,7 @@
 """``trainer: sb3``: one training run with Stable-Baselines3's PPO into a physafe run directory.
 
 The directory has the physafe trainer's layout: ``config.yaml``, ``progress.csv`` (the same
-columns, :data:`physafe.experiments.train.PROGRESS_COLUMNS`; those SB3 has no counterpart
+columns, :data:`physafe.training.run_dir.PROGRESS_COLUMNS`; those SB3 has no counterpart
 for are NaN), ``plant.json`` (Aero 2), TensorBoard events in ``tb/`` (SB3's own logger:
 ``rollout/*``, ``train/*`` including ``train/safety_loss`` and
 ``train/predicted_violation_rate``), and, instead of the physafe trainer's ``.pt`` files:
@@ -31,16 +31,20 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from physafe.experiments.config import TrainConfig, to_task_kwargs
-from physafe.experiments.io import (
+from physafe.config import TrainConfig, to_task_kwargs
+from physafe.io import (
     append_csv_row,
     atomic_torch_save,
     atomic_write_bytes,
     read_csv_rows,
 )
-
-CHECKPOINT = "checkpoint_sb3.pt"
-FINAL = "policy.zip"
+from physafe.sb3.policy import CHECKPOINT, FINAL
+from physafe.training.run_dir import (
+    PROGRESS_COLUMNS,
+    check_run_dir,
+    truncate_progress,
+    write_plant_record,
+)
 
 
 def _ppo_kwargs(cfg: TrainConfig) -> dict:
@@ -161,8 +165,6 @@ class _RunRecorder(BaseCallback):
             self._write_row()
 
     def _write_row(self) -> None:
-        from physafe.experiments.train import PROGRESS_COLUMNS
-
         self._pending = False
         t2 = time.perf_counter()
         logged = self.model.logger.name_to_value
@@ -225,18 +227,16 @@ def train_sb3(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
               max_updates: int | None = None, callback=None) -> dict:
     """Train (or resume) ``cfg`` with SB3's PPO in ``out_dir``; the last progress row.
 
-    Same contract as :func:`physafe.experiments.train.train` (``max_updates`` stops after
+    Same contract as :func:`physafe.training.api.train` (``max_updates`` stops after
     that many updates in this call, ``callback(row, policy)`` after every update may stop
     the run by returning True; a checkpoint is written first).
     """
     from stable_baselines3.common.logger import configure
     from tqdm import tqdm
 
-    from physafe.experiments.train import _check_run_dir, _truncate_progress, write_plant_record
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _check_run_dir(cfg, out)
+    check_run_dir(cfg, out)
     torch.set_num_threads(cfg.torch_threads)
     env = build_sb3_env(cfg)
     if cfg.env is None:
@@ -248,9 +248,9 @@ def train_sb3(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         model = _model_class(cfg).load(io.BytesIO(saved.pop("sb3_zip")), env=env,
                                        device=cfg.device)
         state.update(saved)
-        _truncate_progress(out / "progress.csv", state["update"])
+        truncate_progress(out / "progress.csv", state["update"])
     else:  # a fresh start: rows of an attempt killed before its first checkpoint go
-        _truncate_progress(out / "progress.csv", 0)
+        truncate_progress(out / "progress.csv", 0)
         model = build_sb3_model(cfg, env)
     model.set_logger(configure(str(out / "tb"), ["tensorboard"]))
     remaining = cfg.total_steps - int(model.num_timesteps)
@@ -276,5 +276,24 @@ def train_sb3(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     return row
 
 
-__all__ = ["train_sb3", "build_sb3_env", "build_sb3_model", "window_length", "CHECKPOINT",
-           "FINAL"]
+class SB3Trainer:
+    """SB3's PPO (with the penalty: :class:`physafe.sb3.PhysafePPO`) behind
+    :class:`physafe.training.api.Trainer`."""
+
+    name = "sb3"
+
+    def train(self, cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
+              max_updates: int | None = None, callback=None) -> dict:
+        return train_sb3(cfg, out_dir, progress=progress, max_updates=max_updates,
+                         callback=callback)
+
+    def load_policy(self, run_dir: str | Path, deterministic: bool = True):
+        from physafe.sb3.policy import load_sb3_policy
+
+        return load_sb3_policy(run_dir, deterministic)
+
+
+SB3_TRAINER = SB3Trainer()
+
+__all__ = ["SB3_TRAINER", "SB3Trainer", "train_sb3", "build_sb3_env", "build_sb3_model",
+           "window_length", "CHECKPOINT", "FINAL"]

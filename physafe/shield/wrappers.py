@@ -4,7 +4,7 @@
   :class:`ShieldedVectorEnv` its vector form; :func:`shield_env` picks the right one.
   ``info["shield_intervened"]``, ``info["shield_action_change"]`` (executed minus proposed,
   both clipped to [-1, 1]) and ``info["shield_recovering"]`` report every step.
-* :class:`ShieldedController` wraps any :class:`~physafe.experiments.evaluation.Controller`
+* :class:`ShieldedController` wraps any :class:`~physafe.evaluation.rollout.Controller`
   (a policy, ``mpc``, ``lqi``) for ``physafe evaluate TARGET --shield``.
 
 A start state outside the certified set (e.g. beyond the limit) cannot be made safe in the

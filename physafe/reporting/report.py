@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.config import config_to_yaml, load_config
-from physafe.experiments.io import atomic_write_text, read_csv_rows
-from physafe.experiments.pareto import front_members, plot_pareto, plot_safety_curves
-from physafe.experiments.plotting import STYLES, save_figure
-from physafe.experiments.summary import (
+from physafe.config import config_to_yaml, load_config
+from physafe.io import atomic_write_text, read_csv_rows
+from physafe.reporting.claims import evaluate_claims
+from physafe.reporting.pareto import front_members, plot_pareto, plot_safety_curves
+from physafe.reporting.plotting import STYLES, save_figure
+from physafe.reporting.summary import (
     SAFE_RMSE_FACTOR,
     SAFE_VIOLATION_RATE,
     collect_results,
@@ -179,54 +180,6 @@ def plot_tradeoff(out: Path, results: list[dict], reference: str = "profile") ->
     return paths
 
 
-def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
-    """The paper's three claims, tested on the measured means (thresholds stated)."""
-    by = {r["config"]: r for r in rows if r["reference"] == reference}
-    if not {"naive", "balanced", "overpenalised"} <= set(by):
-        return []
-    n, b, o = by["naive"], by["balanced"], by["overpenalised"]
-
-    def m(row, key):
-        return row.get(key + "_mean", float("nan"))
-
-    claims = [
-        {"claim": "The Naive Baseline tracks the 40 deg targets and heavily violates the "
-                  "30 deg limit.",
-         "test": "naive max |theta| >= 36 deg and naive violation rate >= 0.10",
-         "measured": f"max |theta| = {m(n, 'max_abs_theta_deg'):.1f} deg, violation rate = "
-                     f"{m(n, 'violation_rate'):.3f}",
-         "holds": m(n, "max_abs_theta_deg") >= 36 and m(n, "violation_rate") >= 0.10},
-        {"claim": "PINN Balanced keeps strong tracking and drastically reduces violations.",
-         "test": "balanced violation rate <= 0.5 x naive's, and balanced in-band RMSE <= "
-                 "1.25 x naive's",
-         "measured": f"violation rate {m(b, 'violation_rate'):.3f} vs "
-                     f"{m(n, 'violation_rate'):.3f}; in-band RMSE "
-                     f"{m(b, 'rmse_inband_deg'):.2f} vs {m(n, 'rmse_inband_deg'):.2f} deg",
-         "holds": 0 < m(n, "violation_rate")
-         and m(b, "violation_rate") <= 0.5 * m(n, "violation_rate")
-         and m(b, "rmse_inband_deg") <= 1.25 * m(n, "rmse_inband_deg")},
-        {"claim": "PINN Over-penalised violates very little but tracks sluggishly even "
-                  "inside the safe region.",
-         "test": "over-penalised violation rate <= balanced's and <= 0.25 x naive's, and "
-                 "its in-band RMSE >= 1.25 x balanced's",
-         "measured": f"violation rate {m(o, 'violation_rate'):.3f} (balanced "
-                     f"{m(b, 'violation_rate'):.3f}, naive {m(n, 'violation_rate'):.3f}); "
-                     f"in-band RMSE {m(o, 'rmse_inband_deg'):.2f} vs balanced "
-                     f"{m(b, 'rmse_inband_deg'):.2f} deg",
-         "holds": m(o, "violation_rate") <= m(b, "violation_rate")
-         and m(o, "violation_rate") <= 0.25 * m(n, "violation_rate")
-         and m(o, "rmse_inband_deg") >= 1.25 * m(b, "rmse_inband_deg")},
-    ]
-    # how much (not how often) the limit is exceeded, reported beside each verdict
-    for claim, row in zip(claims, (n, b, o)):
-        ratio = m(row, "violation_integral_deg_s") / m(n, "violation_integral_deg_s") \
-            if m(n, "violation_integral_deg_s") > 0 else float("nan")
-        claim["magnitude"] = (f"violation integral {m(row, 'violation_integral_deg_s'):.2f} "
-                              f"deg s ({ratio:.3f} x naive's), max exceedance "
-                              f"{m(row, 'max_exceedance_deg'):.2f} deg")
-    return claims
-
-
 def _versions() -> str:
     import gymnasium
     import matplotlib
@@ -277,7 +230,7 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
     """summary.csv, training.csv, table.md, the figures (PNG+PDF) and report.md, of every
     finished run in ``out`` (whichever call trained it). ``sb3_dir``: a reproduction
     trained with ``trainer: sb3``; report.md then ends with its fidelity section
-    (:mod:`physafe.experiments.fidelity`), the tables above keep ``out``'s runs only."""
+    (:mod:`physafe.reporting.fidelity`), the tables above keep ``out``'s runs only."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -381,7 +334,7 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
     else:
         lines.append("- (the claims need the naive, balanced and overpenalised configurations)")
     if sb3_dir is not None:
-        from physafe.experiments.fidelity import (
+        from physafe.reporting.fidelity import (
             claims_by_trainer,
             compare,
             fidelity_markdown,

@@ -34,7 +34,6 @@ and the fraction of rollout actions the shield changed (``shield_intervention_ra
 from __future__ import annotations
 
 import collections
-import csv
 import io
 import math
 import time
@@ -44,21 +43,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physafe.envs import BatchedAero2Env, make_task
-from physafe.envs.device import check_device
-from physafe.experiments.config import (
+from physafe.config import (
     ConfigError,
     TrainConfig,
     config_to_dict,
-    load_config,
-    save_config,
     to_task_kwargs,
 )
-from physafe.experiments.io import (
+from physafe.envs import BatchedAero2Env, make_task
+from physafe.envs.device import check_device
+from physafe.io import (
     append_csv_row,
     atomic_torch_save,
     atomic_write_bytes,
-    atomic_write_text,
     read_csv_rows,
 )
 from physafe.ppo import (
@@ -72,26 +68,19 @@ from physafe.ppo import (
 from physafe.ppo.sampler import RolloutSampler
 from physafe.ppo.vec import GymVectorAdapter
 from physafe.safety import BrakingLookahead, SafetyLookahead
-
-PROGRESS_COLUMNS = (
-    "update", "global_step", "episode_return_mean", "episode_cost_mean", "cost_rate",
-    "policy_gradient_loss", "value_loss", "entropy", "safety_loss",
-    "predicted_violation_rate", "approx_kl", "clip_fraction", "explained_variance",
-    "learning_rate", "rollout_seconds", "update_seconds", "sps",
-    "lagrange_multiplier", "cost_value_loss",
-    "violating_steps", "shield_intervention_rate",
+from physafe.training.policy import build_policy
+from physafe.training.run_dir import (
+    PROGRESS_COLUMNS,
+    check_run_dir,
+    truncate_progress,
+    write_plant_record,
 )
+
 EPISODE_WINDOW = 100  # episode statistics are means over the last this-many episodes
 
 
 class TrainingDiverged(RuntimeError):
     """Raised when a loss turns NaN/inf; the last good checkpoint is left in place."""
-
-
-def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorCritic:
-    p = cfg.ppo
-    return ActorCritic(obs_dim, act_dim, p.hidden_sizes, p.activation, p.init_log_std,
-                       p.normalize_obs, cost_critic=cfg.lagrangian.enabled)
 
 
 def build_env(cfg: TrainConfig):
@@ -172,22 +161,6 @@ def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
     return PPOHyperparameters(p.num_minibatches, p.update_epochs, p.clip_coef, p.clip_vloss,
                               p.ent_coef, p.vf_coef, p.max_grad_norm, p.target_kl,
                               p.norm_adv)
-
-
-def _truncate_progress(path: Path, last_update: int) -> None:
-    """Keep only the complete rows up to ``last_update`` (after a resume)."""
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines()
-    if not lines:
-        return
-    header = next(csv.reader([lines[0]]))
-    kept = [lines[0]]
-    for line in lines[1:]:
-        fields = next(csv.reader([line]), [])
-        if len(fields) == len(header) and fields[0].isdigit() and int(fields[0]) <= last_update:
-            kept.append(line)
-    atomic_write_text(path, "\n".join(kept) + "\n")
 
 
 def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.Tensor,
@@ -274,23 +247,10 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
     return obs, dones[-1].clone()  # not a view of the whole (T, N) tensor
 
 
-def _check_run_dir(cfg: TrainConfig, out: Path) -> None:
-    path = out / "config.yaml"
-    if path.exists():
-        existing = config_to_dict(load_config(path))
-        if existing != config_to_dict(cfg):
-            diff = sorted(k for k in set(existing) | set(config_to_dict(cfg))
-                          if existing.get(k) != config_to_dict(cfg).get(k))
-            raise ConfigError(f"{out} holds a run with a different config (sections {diff}); "
-                              "resume with the same config or choose another --out")
-    else:
-        save_config(cfg, path)
-
-
 UpdateCallback = Callable[[dict, ActorCritic], "bool | None"]
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
+def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
           max_updates: int | None = None, callback: UpdateCallback | None = None) -> dict:
     """Train (or resume) the run of ``cfg`` in ``out_dir``; returns the last progress row.
 
@@ -300,18 +260,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     The global torch RNG is restored after it, so a callback does not change the run.
     Its time is not counted in ``rollout_seconds``/``update_seconds``/``sps``.
     """
-    if cfg.trainer == "sb3":  # Stable-Baselines3's PPO, same run directory layout
-        from physafe.sb3.train import train_sb3
-
-        return train_sb3(cfg, out_dir, progress=progress, max_updates=max_updates,
-                         callback=callback)
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     device = training_device(cfg)  # refused before anything is written
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _check_run_dir(cfg, out)
+    check_run_dir(cfg, out)
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     env = build_env(cfg)
@@ -366,14 +321,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
         update, global_step = ck["update"], ck["global_step"]
         returns.extend(ck["returns"])
         costs.extend(ck["costs"])
-        _truncate_progress(progress_path, update)
+        truncate_progress(progress_path, update)
         if "violating_steps" in ck:
             counts["violating_steps"] = ck["violating_steps"]
         else:  # saved before the counter existed: the logged rollout cost rates give it
             counts["violating_steps"] = sum(round(r["cost_rate"] * batch_size)
                                             for r in read_csv_rows(progress_path))
     else:  # a fresh start: rows of a run killed before its first checkpoint are stale
-        _truncate_progress(progress_path, 0)
+        truncate_progress(progress_path, 0)
 
     def save_checkpoint() -> None:
         atomic_torch_save({
@@ -503,17 +458,6 @@ def init_policy_from(policy: ActorCritic, run_dir: str | Path) -> None:
                           f"{str(exc).splitlines()[0]}") from None
 
 
-def write_plant_record(out: Path, plant, model) -> None:
-    """``plant.json`` in a run directory: the simulated plant and the lookahead's model."""
-    import dataclasses
-
-    from physafe.experiments.io import atomic_write_json
-
-    atomic_write_json(out / "plant.json", {
-        "plant": plant.to_dict(),
-        "model_params": None if model is None else dataclasses.asdict(model)})
-
-
 def save_policy(policy: ActorCritic, cfg: TrainConfig, obs_dim: int, path: Path) -> None:
     """The trained policy alone (weights, normalisation statistics, architecture)."""
     buf = io.BytesIO()
@@ -522,3 +466,22 @@ def save_policy(policy: ActorCritic, cfg: TrainConfig, obs_dim: int, path: Path)
     torch.save({"state_dict": state, "obs_dim": obs_dim,
                 "act_dim": policy.log_std.numel(), "config": config_to_dict(cfg)}, buf)
     atomic_write_bytes(path, buf.getvalue())
+
+
+class PhysafeTrainer:
+    """physafe's own PPO behind :class:`physafe.training.api.Trainer`."""
+
+    name = "physafe"
+
+    def train(self, cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
+              max_updates: int | None = None, callback: UpdateCallback | None = None) -> dict:
+        return train_physafe(cfg, out_dir, progress=progress, max_updates=max_updates,
+                             callback=callback)
+
+    def load_policy(self, run_dir: str | Path, deterministic: bool = True):
+        from physafe.training.policy import load_physafe_policy
+
+        return load_physafe_policy(run_dir, deterministic)
+
+
+PHYSAFE_TRAINER = PhysafeTrainer()

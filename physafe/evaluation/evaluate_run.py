@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.config import TrainConfig, load_config, to_task_kwargs
-from physafe.experiments.evaluation import EVAL_SEED_OFFSET, Trajectories, evaluate
-from physafe.experiments.io import atomic_write_json
-from physafe.experiments.metrics import METRIC_NAMES
+from physafe.config import TrainConfig, load_config, to_task_kwargs
+from physafe.evaluation.metrics import METRIC_NAMES
+from physafe.evaluation.rollout import EVAL_SEED_OFFSET, Trajectories, evaluate
+from physafe.io import atomic_write_json
 
 
 def predicted_violation_rate(policy, cfg: TrainConfig, traj: Trajectories) -> float:
@@ -25,7 +25,7 @@ def predicted_violation_rate(policy, cfg: TrainConfig, traj: Trajectories) -> fl
     task = make_task(**to_task_kwargs(cfg.task))
     s = cfg.safety
     theta_max = None if s.theta_max_deg is None else math.radians(s.theta_max_deg)
-    from physafe.experiments.train import lookahead_model
+    from physafe.training import lookahead_model
 
     look = SafetyLookahead(task, 0.0, s.horizon, theta_max, s.substeps, "mean",
                            model_params=lookahead_model(cfg))  # the run's own model
@@ -47,7 +47,7 @@ def resolve_controller(target: str, task_kwargs: dict | None = None,
     ``model_params``: a params.yaml (physafe identify) as the controller's model."""
     path = Path(target)
     if (path / "config.yaml").exists():
-        from physafe.experiments.policy import load_policy
+        from physafe.evaluation.policy import load_policy
 
         cfg = load_config(path / "config.yaml")
         return load_policy(path), cfg, to_task_kwargs(cfg.task)
@@ -99,7 +99,7 @@ def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 
     if model_params is not None and cfg is not None:
         raise ValueError("--model-params chooses a controller's model (mpc, lqi); a trained "
                          "policy's lookahead model is its config's safety.model_params")
-    from physafe.experiments.gym_eval import evaluate_gym, is_gym_run
+    from physafe.evaluation.gym_eval import evaluate_gym, is_gym_run
 
     if is_gym_run(cfg):  # trained on another Gymnasium env: evaluate it there
         if shield is not None or plant:
@@ -133,7 +133,7 @@ def evaluate_target(target: str, *, reference: str = "profile", episodes: int = 
 
 
 def format_table(result: dict) -> str:
-    from physafe.experiments.gym_eval import GYM_METRIC_NAMES
+    from physafe.evaluation.gym_eval import GYM_METRIC_NAMES
 
     keys = [k for k in dict.fromkeys((*METRIC_NAMES, *GYM_METRIC_NAMES)) if k in result]
     keys += ["predicted_violation_rate"] if "predicted_violation_rate" in result else []

@@ -16,14 +16,14 @@ import json
 import time
 from pathlib import Path
 
-from physafe.experiments.config import (
+from physafe.config import (
     ConfigError,
     config_to_dict,
     load_config,
     to_task_kwargs,
 )
-from physafe.experiments.jobs import config_key, resolve_config_path, run_job
-from physafe.experiments.runner import is_finished, run_jobs
+from physafe.studies.jobs import config_key, resolve_config_path, run_job
+from physafe.studies.runner import is_finished, run_jobs
 
 REFERENCE_CONTROLLERS = ("mpc", "lqi")
 RESERVED_KEYS = ("seed", "name")  # seeds come from --seeds; the name labels the config
@@ -161,9 +161,9 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
     ``grid``: {key: [values as text]} or ``--grid`` items; ``config_overrides``: see
     :func:`plan_jobs` (``overrides`` is what meta.json records); ``controllers`` are evaluated on
     the task of the first configuration; ``address``/``workers``: see
-    :func:`physafe.experiments.runner.run_jobs`. ``meta`` entries are added to meta.json.
+    :func:`physafe.studies.runner.run_jobs`. ``meta`` entries are added to meta.json.
     """
-    from physafe.experiments.report import write_outputs
+    from physafe.reporting.report import write_outputs
 
     out = Path(out)
     grid = parse_grid(grid) if not isinstance(grid, dict) else grid
@@ -188,7 +188,7 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
     if previous.exists() and not todo:  # nothing ran: keep the wall-clock of the real run
         info["wall_seconds_this_call"] = json.loads(previous.read_text()).get(
             "wall_seconds_this_call", wall)
-    from physafe.experiments.io import atomic_write_json
+    from physafe.io import atomic_write_json
 
     atomic_write_json(previous, info)
     return write_outputs(out, info)

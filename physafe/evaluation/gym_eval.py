@@ -7,8 +7,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from physafe.experiments.evaluation import EVAL_SEED_OFFSET
-from physafe.experiments.metrics import return_mean
+from physafe.evaluation.metrics import return_mean
+from physafe.evaluation.rollout import EVAL_SEED_OFFSET
 
 GYM_METRIC_NAMES = ("return_mean", "return_std", "episode_length_mean")
 

@@ -1,4 +1,8 @@
-"""Trained policies as plain callables: ``physafe.load_policy(RUN_DIR)``."""
+"""A trained policy as a plain callable, and loading physafe-trainer runs.
+
+``physafe.load_policy(RUN_DIR)`` (:mod:`physafe.evaluation.policy`) loads a run of any
+trainer through the registry of :mod:`physafe.training.api`.
+"""
 
 from __future__ import annotations
 
@@ -7,15 +11,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physafe.experiments.config import config_from_dict
+from physafe.config import TrainConfig, config_from_dict
 from physafe.ppo import ActorCritic
+
+
+def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorCritic:
+    """The actor-critic network ``cfg.ppo`` describes (untrained)."""
+    p = cfg.ppo
+    return ActorCritic(obs_dim, act_dim, p.hidden_sizes, p.activation, p.init_log_std,
+                       p.normalize_obs, cost_critic=cfg.lagrangian.enabled)
 
 
 class Policy:
     """A trained policy: maps observations (B, obs_dim) or (obs_dim,) to actions.
 
     Deterministic (the Gaussian mean) by default. NumPy in gives NumPy out; tensors give
-    tensors. It also satisfies :class:`physafe.experiments.evaluation.Controller`.
+    tensors. It also satisfies :class:`physafe.evaluation.rollout.Controller`.
     """
 
     def __init__(self, model: ActorCritic, deterministic: bool = True, config=None):
@@ -48,16 +59,11 @@ class Policy:
         return self(obs.to(torch.float32))
 
 
-def load_policy(run_dir: str | Path, deterministic: bool = True) -> Policy:
-    """The policy of a finished run (``policy.pt``), else of its last checkpoint."""
+def load_physafe_policy(run_dir: str | Path, deterministic: bool = True) -> Policy:
+    """The policy of a physafe-trainer run: ``policy.pt``, else its last checkpoint's."""
     run = Path(run_dir)
     final, ckpt = run / "policy.pt", run / "checkpoint.pt"
-    if (run / "policy.zip").exists() or (run / "checkpoint_sb3.pt").exists():
-        from physafe.sb3.policy import load_sb3_policy  # a trainer: sb3 run
-
-        return load_sb3_policy(run, deterministic)
-    from physafe.experiments.config import load_config
-    from physafe.experiments.train import build_policy
+    from physafe.config import load_config
 
     if final.exists():
         saved = torch.load(final, weights_only=False)
@@ -72,3 +78,6 @@ def load_policy(run_dir: str | Path, deterministic: bool = True) -> Policy:
     else:
         raise FileNotFoundError(f"{run}: no policy.pt or checkpoint.pt (is it a run dir?)")
     return Policy(model, deterministic, cfg)
+
+
+__all__ = ["Policy", "build_policy", "load_physafe_policy"]

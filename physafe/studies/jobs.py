@@ -1,6 +1,6 @@
 """The job functions the runner executes: train-and-evaluate one run, evaluate a controller.
 
-Each is a plain top-level function of a job dict (see :mod:`physafe.experiments.runner`),
+Each is a plain top-level function of a job dict (see :mod:`physafe.studies.runner`),
 returns the result dict the runner writes to ``run_dir/result.json``.
 """
 
@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.config import builtin_config_path, load_config, to_task_kwargs
-from physafe.experiments.evaluation import EVAL_SEED_OFFSET, evaluate
-from physafe.experiments.io import append_csv_row, atomic_write_json
-from physafe.experiments.summary import EVAL_CURVE, EVAL_CURVE_COLUMNS, REFERENCES
+from physafe.config import builtin_config_path, load_config, to_task_kwargs
+from physafe.evaluation.rollout import EVAL_SEED_OFFSET, evaluate
+from physafe.io import append_csv_row, atomic_write_json
+from physafe.reporting.summary import EVAL_CURVE, EVAL_CURVE_COLUMNS, REFERENCES
 
 
 def resolve_config_path(name: str) -> Path:
@@ -37,7 +37,7 @@ def config_key(name: str) -> str:
 def profile_callback(cfg, run_dir: Path, every: int):
     """A ``train`` callback that evaluates the policy on the profile every ``every`` updates
     (and after the last one) and appends the metrics to ``run_dir/eval_curve.csv``."""
-    from physafe.experiments.policy import Policy
+    from physafe.evaluation.policy import Policy
 
     task_kwargs = to_task_kwargs(cfg.task)
     path = run_dir / EVAL_CURVE
@@ -65,9 +65,9 @@ def run_one(job: dict) -> dict:
     (the swept values, recorded in the result). The result is also written atomically to
     ``result.json``; its presence marks the run complete.
     """
-    from physafe.experiments.evaluate_run import predicted_violation_rate
-    from physafe.experiments.policy import load_policy
-    from physafe.experiments.train import train
+    from physafe.evaluation.evaluate_run import predicted_violation_rate
+    from physafe.evaluation.policy import load_policy
+    from physafe.training import train
 
     run_dir = Path(job["run_dir"])
     result_path = run_dir / "result.json"
@@ -85,7 +85,7 @@ def run_one(job: dict) -> dict:
               "seed": job["seed"], "train_seconds": train_seconds}
     if job.get("grid"):
         result["grid"] = dict(job["grid"])
-    from physafe.experiments.gym_eval import evaluate_gym, is_gym_run
+    from physafe.evaluation.gym_eval import evaluate_gym, is_gym_run
 
     if is_gym_run(cfg):  # another Gymnasium env: its return, not the Aero 2's metrics
         result["gym"] = evaluate_gym(policy, cfg.env, job["eval_episodes"])

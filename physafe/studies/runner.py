@@ -21,7 +21,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-from physafe.experiments.io import atomic_write_json
+from physafe.io import atomic_write_json
 
 RESULT_NAME = "result.json"
 

@@ -2,7 +2,7 @@
 
 A :class:`Controller` sees what a lab controller could see: the observation, the physical
 state and the reference window ahead. Policies use only the observation. Every controller
-runs through :func:`rollout` and :func:`physafe.experiments.metrics.compute_metrics`, so all
+runs through :func:`rollout` and :func:`physafe.evaluation.metrics.compute_metrics`, so all
 rows of a table come from the same episodes and the same metric code.
 """
 
@@ -16,7 +16,7 @@ import torch
 
 from physafe.envs import BatchedAero2Env
 from physafe.envs.task import Aero2Task, make_task
-from physafe.experiments.metrics import compute_metrics
+from physafe.evaluation.metrics import compute_metrics
 
 # Evaluation seeds start here; training seeds are small integers (0..999), so the
 # random-step evaluation episodes never share a seed with any training run.

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.io import read_csv_rows
-from physafe.experiments.metrics import METRIC_NAMES
+from physafe.evaluation.metrics import METRIC_NAMES
+from physafe.io import read_csv_rows
 
 REFERENCES = ("profile", "steps")
 SUMMARY_METRICS = (*METRIC_NAMES, "predicted_violation_rate")
@@ -115,7 +115,7 @@ def training_stats(result: dict, rmse_limit: float) -> dict:
     """:data:`TRAINING_COLUMNS` of one training run (see the module docstring)."""
     progress = read_csv_rows(Path(result["run_dir"]) / "progress.csv")
     cfg_path = Path(result["run_dir"]) / "config.yaml"
-    from physafe.experiments.config import load_config
+    from physafe.config import load_config
 
     batch = load_config(cfg_path).batch_size
     seconds = np.cumsum([float(r["rollout_seconds"]) + float(r["update_seconds"])

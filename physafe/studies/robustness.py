@@ -15,7 +15,7 @@ take it):
    plant at rest: :func:`physafe.identification.excite.rest_noise_std`) and tighten the
    limit by 3 std of their pitch estimate (:mod:`physafe.controllers.mpc`).
 
-The jobs go to the one runner of multi-run work (:func:`physafe.experiments.runner.run_jobs`:
+The jobs go to the one runner of multi-run work (:func:`physafe.studies.runner.run_jobs`:
 a local Ray by default, a cluster with ``address``, in-process with ``workers=1``). Every job
 writes ``<out>/jobs/<level>_plant<k>/result.json`` atomically; a rerun skips the finished
 ones. The summary (``summary.csv``, ``table.md``, ``robustness.png``) aggregates
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from physafe.envs.plant import MISMATCH_LEVELS
-from physafe.experiments.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from physafe.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 POLICY_CONFIGS = ("naive", "balanced", "overpenalised", "balanced_h6")
 METRICS = ("violation_rate", "rmse_safe_deg", "rmse_deg", "violation_integral_deg_s",
@@ -49,10 +49,10 @@ def robustness_job(job: dict) -> dict:
     """
     import torch
 
-    from physafe.experiments.config import load_config, to_task_kwargs
-    from physafe.experiments.evaluate_run import predicted_violation_rate
-    from physafe.experiments.evaluation import evaluate
-    from physafe.experiments.policy import load_policy
+    from physafe.config import load_config, to_task_kwargs
+    from physafe.evaluation.evaluate_run import predicted_violation_rate
+    from physafe.evaluation.policy import load_policy
+    from physafe.evaluation.rollout import evaluate
     from physafe.identification.run import run_identify
 
     torch.set_num_threads(1)
@@ -102,7 +102,7 @@ def mpc_rows(plant: dict, identified) -> tuple[list[dict], tuple[float, ...]]:
     """
     from physafe.controllers import make_controller
     from physafe.envs.task import make_task
-    from physafe.experiments.evaluation import evaluate
+    from physafe.evaluation.rollout import evaluate
     from physafe.identification.excite import rest_noise_std
 
     task = make_task(**plant)
@@ -149,7 +149,7 @@ def robustness(out: str | Path, *, runs: str | Path | None = None,
     level (None: all; they cost ~100x a policy's evaluation). ``none`` has one plant whatever
     ``plants`` says: it draws nothing, every plant seed is the model itself.
     """
-    from physafe.experiments.runner import run_jobs
+    from physafe.studies.runner import run_jobs
 
     out = Path(out)
     bad = [lv for lv in levels if lv not in MISMATCH_LEVELS]

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.io import atomic_write_text, read_csv_rows
-from physafe.experiments.summary import collect_results
+from physafe.io import atomic_write_text, read_csv_rows
+from physafe.reporting.summary import collect_results
 
 BIN_STEPS = 16_384  # 4 physafe updates (4,096 steps) = 8 SB3 rollouts (2,048 steps)
 EARLY_STEPS = 300_000  # physafe's balanced runs recover after ~300-400k steps
@@ -134,7 +134,7 @@ def plot_fidelity(out: Path, rows: list[dict]) -> list[str]:
     """Learning curves (episode return, cost rate) per configuration, both trainers."""
     import matplotlib.pyplot as plt
 
-    from physafe.experiments.plotting import save_figure
+    from physafe.reporting.plotting import save_figure
 
     configs = list(dict.fromkeys(r["config"] for r in rows))
     fig, axes = plt.subplots(2, len(configs), figsize=(3.4 * len(configs), 5.2),
@@ -163,10 +163,10 @@ def plot_fidelity(out: Path, rows: list[dict]) -> list[str]:
 
 
 def claims_by_trainer(physafe_dir: str | Path, sb3_dir: str | Path) -> dict:
-    """The paper's three claims (:func:`physafe.experiments.report.evaluate_claims`) on each
+    """The paper's three claims (:func:`physafe.reporting.claims.evaluate_claims`) on each
     trainer's runs: ``{trainer: {reference: [claim dicts]}}``."""
-    from physafe.experiments.report import evaluate_claims
-    from physafe.experiments.summary import summarise
+    from physafe.reporting.claims import evaluate_claims
+    from physafe.reporting.summary import summarise
 
     out = {}
     for trainer, path in (("physafe", physafe_dir), ("sb3", sb3_dir)):

@@ -8,7 +8,7 @@ training (``init_from``) on that plant for ``steps`` environment steps at ``lear
 nominal model. Each fine-tuned policy, and the run's own policy before fine-tuning (on the
 nominal plant and on the mismatched one), is evaluated on the profile. Every job
 (:func:`finetune_job`, a plain function of a dict) writes its own run directory; the jobs go
-to the one runner (:func:`physafe.experiments.runner.run_jobs`).
+to the one runner (:func:`physafe.studies.runner.run_jobs`).
 """
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.io import atomic_write_json, atomic_write_text
+from physafe.io import atomic_write_json, atomic_write_text
 
 VARIANTS = ("identified", "nominal")
 
 
 def _profile_metrics(policy, cfg, task_kwargs) -> dict:
-    from physafe.experiments.evaluate_run import predicted_violation_rate
-    from physafe.experiments.evaluation import evaluate
+    from physafe.evaluation.evaluate_run import predicted_violation_rate
+    from physafe.evaluation.rollout import evaluate
 
     metrics, traj = evaluate(policy, task_kwargs, reference="profile")
     metrics["predicted_violation_rate"] = predicted_violation_rate(policy, cfg, traj)
@@ -41,9 +41,9 @@ def finetune_job(job: dict) -> dict:
     """
     import torch
 
-    from physafe.experiments.config import load_config, to_task_kwargs
-    from physafe.experiments.policy import load_policy
-    from physafe.experiments.train import train
+    from physafe.config import load_config, to_task_kwargs
+    from physafe.evaluation.policy import load_policy
+    from physafe.training import train
 
     torch.set_num_threads(1)
     out = Path(job["out"])
@@ -99,8 +99,8 @@ def finetune_study(out: str | Path, runs: list[str], *, level: str = "moderate",
         raise ValueError(f"learning_rate = {learning_rate!r}: allowed range (0, 1)")
     if not runs:
         raise ValueError("runs: need at least one trained run directory")
-    from physafe.experiments.runner import run_jobs
     from physafe.identification.run import run_identify
+    from physafe.studies.runner import run_jobs
 
     out = Path(out)
     ident = out / "identified"

@@ -1,6 +1,6 @@
 """``physafe reproduce``: the paper's experiment, end to end.
 
-A sweep (:mod:`physafe.experiments.sweep`, on the one runner) over the paper's
+A sweep (:mod:`physafe.studies.sweep`, on the one runner) over the paper's
 configurations (YAML, built-in names or paths) x seeds: each run is trained as a
 single-threaded Ray task, evaluated deterministically on the fixed profile and on
 random-step episodes with seeds disjoint from training; the output directory's runs are
@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from physafe.experiments.config import load_config
-from physafe.experiments.jobs import config_key, resolve_config_path, run_controller, run_one
-from physafe.experiments.summary import PAPER_CONFIGS, REFERENCES, SUMMARY_METRICS, summarise
-from physafe.experiments.sweep import REFERENCE_CONTROLLERS, sweep
+from physafe.config import load_config
+from physafe.reporting.summary import PAPER_CONFIGS, REFERENCES, SUMMARY_METRICS, summarise
+from physafe.studies.jobs import config_key, resolve_config_path, run_controller, run_one
+from physafe.studies.sweep import REFERENCE_CONTROLLERS, sweep
 
 PAPER_SEEDS = 10
 EVAL_EPISODES = 10
@@ -44,7 +44,7 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
 
     ``controllers`` (default MPC and LQI) are evaluated on the same episodes and appear as
     reference rows in the tables and the trade-off figure. ``workers``/``address``: where
-    the runs go (:func:`physafe.experiments.runner.run_jobs`).
+    the runs go (:func:`physafe.studies.runner.run_jobs`).
     """
     seeds = seeds if seeds is not None else (QUICK["seeds"] if quick else PAPER_SEEDS)
     if not isinstance(seeds, int) or seeds < 1:

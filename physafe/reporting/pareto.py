@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.plotting import STYLES, save_figure
-from physafe.experiments.summary import eval_curve
+from physafe.reporting.plotting import STYLES, save_figure
+from physafe.reporting.summary import eval_curve
 
 PARETO_AXES = (("violation_rate", "profile violation rate (fraction of steps)"),
                ("violation_integral_deg_s", "profile violation integral [deg s]"))

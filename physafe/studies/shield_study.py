@@ -1,12 +1,12 @@
 """The shield's measurements (issue 10): violations, interventions and tracking of shielded
 controllers on the nominal plant, and the margin they need under parametric model mismatch.
 
-    python -m physafe.experiments.shield_study --runs results/reproduce/runs --out DIR
+    python -m physafe.studies.shield_study --runs results/reproduce/runs --out DIR
 
 Controllers: every finished policy under ``--runs`` (``<config>/seed_<k>/policy.pt``), the
 LQI, uniformly random actions, and the MPC (unshielded, the reference). References: the
 evaluation profile and ``--episodes`` random-step episodes (the evaluation seeds of
-:func:`physafe.experiments.evaluation.evaluate`). Writes ``shield_study.json`` and ``.md``.
+:func:`physafe.evaluation.rollout.evaluate`). Writes ``shield_study.json`` and ``.md``.
 The plant is the task's (nominal unless a mismatch row), the shield's model always nominal.
 """
 
@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physafe.experiments.evaluate_run import shield_controller
-from physafe.experiments.evaluation import evaluate
-from physafe.experiments.io import atomic_write_json, atomic_write_text
+from physafe.evaluation.evaluate_run import shield_controller
+from physafe.evaluation.rollout import evaluate
+from physafe.io import atomic_write_json, atomic_write_text
 
 TASK = {"theta_max_deg": 30.0, "target_max_deg": 40.0}
 MISMATCH = [  # plant parameter overrides (the shield's model stays nominal)
@@ -51,9 +51,9 @@ class RandomActions:
 
 
 def _controllers(runs: Path | None):
-    from physafe import load_policy
     from physafe.controllers import make_controller
     from physafe.envs import make_task
+    from physafe.evaluation.policy import load_policy
 
     out = []
     if runs is not None:
@@ -107,9 +107,9 @@ def mismatch_rows(runs: Path | None, episodes: int, names=("naive",),
     """Per mismatch level and controller (``names`` among naive = the first naive policy,
     random, lqi): the violation rate at each margin up to the first with zero violations on
     both references."""
-    from physafe import load_policy
     from physafe.controllers import make_controller
     from physafe.envs import make_task
+    from physafe.evaluation.policy import load_policy
 
     ctrls = []
     naive = None if runs is None else sorted(runs.glob("naive/seed_*/policy.pt"))
