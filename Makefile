@@ -8,7 +8,7 @@ PIP := $(VENV)/bin/pip
 OUT ?= results/reproduce
 ARGS ?=
 
-.PHONY: venv reproduce test lint bench mutation clean
+.PHONY: venv reproduce test lint bench mutation docs clean
 
 $(VENV)/.installed: pyproject.toml requirements/constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -37,8 +37,14 @@ mutation: venv
 	OMP_NUM_THREADS=1 nice -n 10 $(VENV)/bin/mutmut run $(MUTATE)
 	$(VENV)/bin/mutmut results
 
+# The documentation site: docs/ + mkdocs.yml -> site/ (the API reference is generated from the
+# docstrings by mkdocstrings). --strict turns every warning (a broken link, a missing object)
+# into an error.
+docs: venv
+	$(VENV)/bin/mkdocs build --strict
+
 bench: venv
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache mutants
+	rm -rf $(VENV) .pytest_cache .ruff_cache mutants site

@@ -2,8 +2,9 @@
 
 For each paper configuration (naive, balanced, overpenalised; balanced_h6 optional) a
 trained policy of that configuration (``--runs DIR/<config>/seed_0/policy.pt``, by default
-the shared reproduction) rolls out the training environment as ``train.py`` does (64 x 64
-steps, compile as shipped), after some warm-up rollouts so the states are mid-episode.
+``results/reproduce/runs`` of the repository, which ``make reproduce`` writes) rolls out
+the training environment as ``train.py`` does (64 x 64 steps, compile as shipped), after
+some warm-up rollouts so the states are mid-episode.
 On one such batch :func:`physafe.ppo.ppo_update` (16 minibatch steps of 1024) is timed
 
 * without a safety module (``none``), with ``SafetyLookahead(lam=0)`` (what the naive
@@ -39,7 +40,15 @@ from _git_source import module_at_commit  # bench/ is on sys.path when run as a 
 BENCH = Path(__file__).resolve()
 REPO = BENCH.parent.parent
 OLD_COMMIT = "5731dbd"  # the lookahead before the screen (issue 12)
-DEFAULT_RUNS = Path("/work/results/reproduce/runs")
+DEFAULT_RUNS = REPO / "results" / "reproduce" / "runs"  # what `make reproduce` writes
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when inside it (results name no machine's paths)."""
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
 
 
 def _old_lookahead_class():
@@ -203,7 +212,11 @@ def main(argv=None) -> dict:
               "runs": []}
     for config in args.configs:
         policy = Path(args.runs) / config / "seed_0" / "policy.pt"
-        job = {"config": config, "policy": str(policy), "warmup": 2,
+        if not policy.is_file():
+            raise SystemExit(f"--runs {args.runs}: no trained policy {policy} for config "
+                             f"{config!r}; run `make reproduce` first (it writes "
+                             f"results/reproduce/runs) or pass --runs DIR/runs")
+        job = {"config": config, "policy": _shown(policy), "warmup": 2,
                "repeats": args.repeats, "warmup_rollouts": 4, "rollouts": args.rollouts}
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
         proc = subprocess.run([sys.executable, str(BENCH), "_worker", json.dumps(job)],

@@ -1,7 +1,7 @@
 """Proof of the Aero 2 physics (physafe.dynamics) against independent references.
 
 References used here are not the code under test: SciPy's DOP853 integrating f(x, u),
-the numbers of the physics note (/work/shared/physics/aero2-model.md), closed-form
+the plant's published numbers (sources in physafe/dynamics/params.py), closed-form
 linear-oscillator results and finite differences (torch.autograd.gradcheck).
 """
 

@@ -39,7 +39,8 @@ NOISE_NAMES = ("theta", "theta_dot", "omega0", "omega1")
 # Default one-step model error std (SI per 0.1 s control step) when none is given: about 1 %
 # of the largest change of each state in one step of the nominal plant at full voltage
 # (pitch ~0.5 deg, pitch rate ~10 deg/s, rotor speed ~200 rad/s), i.e. a model identified to
-# about 1 % (the identification's typical accuracy, /work/notes/issue-9.md).
+# about 1 % (the identification's typical accuracy on the simulated plants of
+# `physafe identify --plant LEVEL`).
 DEFAULT_PROCESS_STD = (math.radians(0.005), math.radians(0.1), 2.0, 2.0)
 NIS_MEMORY = 10.0  # steps of the innovations' moving average
 NIS_LIMIT = 12.0  # 3 x its expected value (4): the model does not explain the data

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from physafe.experiments.io import atomic_write_text, read_csv_rows
+from physafe.experiments.plotting import print_style
 from physafe.experiments.summary import collect_results
 
 BIN_STEPS = 16_384  # 4 physafe updates (4,096 steps) = 8 SB3 rollouts (2,048 steps)
@@ -130,15 +131,16 @@ def at_step(row: dict, step: float) -> dict[str, float]:
     return {k: float(row["curve"][k][i]) for k in ("cost_rate", "episode_return_mean")}
 
 
+@print_style
 def plot_fidelity(out: Path, rows: list[dict]) -> list[str]:
     """Learning curves (episode return, cost rate) per configuration, both trainers."""
     import matplotlib.pyplot as plt
 
-    from physafe.experiments.plotting import save_figure
+    from physafe.experiments.plotting import DOUBLE_COLUMN_IN, save_figure
 
     configs = list(dict.fromkeys(r["config"] for r in rows))
-    fig, axes = plt.subplots(2, len(configs), figsize=(3.4 * len(configs), 5.2),
-                             constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(2, len(configs), figsize=(DOUBLE_COLUMN_IN, 4.6),
+                             layout="constrained", squeeze=False)
     colors = {"physafe": "tab:blue", "sb3": "tab:red"}
     for j, config in enumerate(configs):
         for row in (r for r in rows if r["config"] == config):
@@ -150,13 +152,11 @@ def plot_fidelity(out: Path, rows: list[dict]) -> list[str]:
                         label=label)
                 ax.fill_between(x, row["curve_min"][key], row["curve_max"][key],
                                 color=colors[row["trainer"]], alpha=0.12, lw=0)
-                ax.set_title(f"{config} (lambda = {row['lam']:g}): "
-                             f"{'episode return' if i == 0 else 'training cost rate'}",
-                             fontsize=8)
-                ax.set_xlabel("environment steps [k]", fontsize=8)
-                ax.tick_params(labelsize=7)
+                ax.set_title(f"{config} (lambda = {row['lam']:g})\n"
+                             f"{'episode return' if i == 0 else 'training cost rate'}")
+                ax.set_xlabel("environment steps [k]")
         axes[1, j].axvline(EARLY_STEPS / 1e3, color="grey", lw=0.6, ls=":")
-    axes[0, 0].legend(fontsize=7, frameon=False)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=2)
     paths = save_figure(fig, out, "fidelity_curves")
     plt.close(fig)
     return paths

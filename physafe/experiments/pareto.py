@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from physafe.experiments.plotting import STYLES, save_figure
+from physafe.experiments.plotting import DOUBLE_COLUMN_IN, STYLES, print_style, save_figure
 from physafe.experiments.summary import eval_curve
 
 PARETO_AXES = (("violation_rate", "profile violation rate (fraction of steps)"),
@@ -56,36 +56,43 @@ def _short(label: str) -> str:
                                   for p in parts[1:]])
 
 
+@print_style
 def plot_pareto(out: Path, rows: list[dict], grid_configs: set[str]) -> list[str]:
     """Safe-target RMSE against violation rate and integral, one point per setting.
 
     Error bars: std over seeds; grid settings as grey circles labelled by their values,
     every other configuration (the baselines) with its own marker, the reference
     controllers as stars/plus; the front over all trained settings drawn as a step line.
+    Double-column width; the legend below both panels, so it covers no data, and margins
+    on every side, so a point on an axis (the MPC at zero violations) is drawn whole.
     """
     import matplotlib.pyplot as plt
 
     prof = _profile_rows(rows)
     trained = [r for r in prof if not r["reference_controller"]]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 3.4), layout="constrained")
     for ax, (x_key, x_title) in zip(axes, PARETO_AXES):
         baseline_i = 0
+        xs = [r[f"{x_key}_mean"] for r in prof if math.isfinite(r[f"{x_key}_mean"])]
+        mid = (min(xs) + max(xs)) / 2 if xs else 0.0  # labels point inwards, inside the figure
         for r in trained:
             x, y = r[f"{x_key}_mean"], r["rmse_safe_deg_mean"]
             xe, ye = r[f"{x_key}_std"], r["rmse_safe_deg_std"]
             if r["config"] in grid_configs:
-                ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", ms=5, color="0.45",
+                ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", ms=4, color="0.45",
                             mfc="white", capsize=2, lw=0.8)
-                ax.annotate(_short(r["config"]), (x, y), fontsize=6, color="0.3",
-                            xytext=(3, 3), textcoords="offset points")
+                right = x > mid
+                ax.annotate(_short(r["config"]), (x, y), color="0.3",
+                            xytext=(-3 if right else 3, 3), textcoords="offset points",
+                            ha="right" if right else "left")
             else:
                 marker = BASELINE_MARKERS[baseline_i % len(BASELINE_MARKERS)]
                 baseline_i += 1
-                ax.errorbar(x, y, xerr=xe, yerr=ye, fmt=marker, ms=8, color="0.0",
-                            capsize=3, lw=1.0, label=f"{r['config']} (n={r['n_seeds']})")
+                ax.errorbar(x, y, xerr=xe, yerr=ye, fmt=marker, ms=5, color="0.0",
+                            capsize=2, lw=0.8, label=f"{r['config']} (n={r['n_seeds']})")
         for r in prof:
             if r["reference_controller"]:
-                ax.scatter(r[f"{x_key}_mean"], r["rmse_safe_deg_mean"], s=160, color="0.0",
+                ax.scatter(r[f"{x_key}_mean"], r["rmse_safe_deg_mean"], s=70, color="0.0",
                            marker="*" if r["config"] == "mpc" else "P", zorder=4,
                            label=f"{r['name']} (reference)")
         points = [(r[f"{x_key}_mean"], r["rmse_safe_deg_mean"]) for r in trained]
@@ -98,13 +105,15 @@ def plot_pareto(out: Path, rows: list[dict], grid_configs: set[str]) -> list[str
             ax.plot([], [], "o", color="0.45", mfc="white", label="grid setting")
         ax.set_xlabel(x_title)
         ax.set_ylabel("safe-target RMSE on the profile [deg]")
-        ax.set_xlim(left=0)
-    axes[0].legend(fontsize=7, frameon=False, loc="center right")  # clear of the corners
+        ax.margins(0.08)  # no xlim(left=0): it cut the MPC's marker (x = 0) in half
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=3)
     paths = save_figure(fig, out, "pareto")
     plt.close(fig)
     return paths
 
 
+@print_style
 def plot_safety_curves(out: Path, results: list[dict], rmse_limit: float,
                        safe_rate: float) -> list[str]:
     """Profile violation rate and safe-target RMSE against training steps, per
@@ -119,7 +128,7 @@ def plot_safety_curves(out: Path, results: list[dict], rmse_limit: float,
                 curves.setdefault(r["config"], []).append(curve)
     if not curves:
         return []
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 3.0), layout="constrained")
     for i, (config, runs) in enumerate(curves.items()):
         length = min(len(c) for c in runs)
         steps = np.array([row["global_step"] for row in runs[0][:length]])
@@ -139,9 +148,14 @@ def plot_safety_curves(out: Path, results: list[dict], rmse_limit: float,
     axes[0].set_ylabel("profile violation rate")
     axes[1].set_ylabel("profile safe-target RMSE [deg]")
     axes[1].set_yscale("log")
+    handles, labels = [], []
     for ax in axes:
         ax.set_xlabel("environment steps")
-        ax.legend(fontsize=7, frameon=False)
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            if label not in labels:
+                handles.append(h)
+                labels.append(label)
+    fig.legend(handles, labels, loc="outside lower center", ncol=3)
     paths = save_figure(fig, out, "safety_curves")
     plt.close(fig)
     return paths

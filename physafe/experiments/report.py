@@ -13,7 +13,13 @@ import numpy as np
 from physafe.experiments.config import config_to_yaml, load_config
 from physafe.experiments.io import atomic_write_text, read_csv_rows
 from physafe.experiments.pareto import front_members, plot_pareto, plot_safety_curves
-from physafe.experiments.plotting import STYLES, save_figure
+from physafe.experiments.plotting import (
+    DOUBLE_COLUMN_IN,
+    SINGLE_COLUMN_IN,
+    STYLES,
+    print_style,
+    save_figure,
+)
 from physafe.experiments.summary import (
     SAFE_RMSE_FACTOR,
     SAFE_VIOLATION_RATE,
@@ -74,14 +80,15 @@ def markdown_table(rows: list[dict], reference: str) -> str:
 _save = save_figure
 
 
+@print_style
 def plot_profile(out: Path, results: list[dict], theta_max_deg: float) -> list[str]:
     """theta(t) per configuration against the target; safe band shaded; seed spread shaded."""
     import matplotlib.pyplot as plt
 
     results = [r for r in results if not r.get("reference_controller")]
     configs = list(dict.fromkeys(r["config"] for r in results))
-    fig, axes = plt.subplots(len(configs), 1, figsize=(8, 1.9 * len(configs) + 0.8),
-                             sharex=True, sharey=True, squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(len(configs), 1, figsize=(DOUBLE_COLUMN_IN, 1.5 * len(configs) + 0.6),
+                             sharex=True, sharey=True, squeeze=False, layout="constrained")
     peak = max(max(abs(v) for v in r["profile_trace"]["theta_deg"]) for r in results)
     top = max(45.0, peak + 5.0)
     for ax, config in zip(axes[:, 0], configs):
@@ -104,19 +111,19 @@ def plot_profile(out: Path, results: list[dict], theta_max_deg: float) -> list[s
         ax.set_ylim(-top, top)
         ax.set_ylabel("pitch [deg]")
         ax.set_title(f"{_label(runs[0])}: seed {runs[rep]['seed']} drawn, {len(runs)} "
-                     f"seed(s) shaded", fontsize=9, loc="left")
+                     f"seed(s) shaded", loc="left")
     handles, labels = axes[0, 0].get_legend_handles_labels()
     handles.append(plt.Rectangle((0, 0), 1, 1, facecolor="none", edgecolor="0.6",
                                  hatch="///"))
     labels.append(f"|pitch| > {theta_max_deg:g} deg (unsafe)")
-    fig.legend(handles, labels, loc="outside upper center", ncol=4, fontsize=8,
-               frameon=False)
+    fig.legend(handles, labels, loc="outside upper center", ncol=4)
     axes[-1, 0].set_xlabel("time [s]")
     paths = _save(fig, out, "profile")
     plt.close(fig)
     return paths
 
 
+@print_style
 def plot_training_curves(out: Path, results: list[dict]) -> list[str]:
     """Mean +/- std over seeds of the logged training scalars against environment steps."""
     import matplotlib.pyplot as plt
@@ -124,7 +131,7 @@ def plot_training_curves(out: Path, results: list[dict]) -> list[str]:
     results = [r for r in results if not r.get("reference_controller")]
     configs = list(dict.fromkeys(r["config"] for r in results))
     labels = {r["config"]: _label(r) for r in results}
-    fig, axes = plt.subplots(2, 3, figsize=(10, 5.2), constrained_layout=True)
+    fig, axes = plt.subplots(2, 3, figsize=(DOUBLE_COLUMN_IN, 4.4), layout="constrained")
     for i, config in enumerate(configs):
         logs = [read_csv_rows(Path(r["run_dir"]) / "progress.csv") for r in results
                 if r["config"] == config]
@@ -141,39 +148,40 @@ def plot_training_curves(out: Path, results: list[dict]) -> list[str]:
                     label=labels[config])
             ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.08,
                             lw=0)
-            ax.set_title(title, fontsize=9)
-            ax.set_xlabel("environment steps", fontsize=8)
-            ax.tick_params(labelsize=7)
-    axes[0, 0].legend(fontsize=7, frameon=False)
+            ax.set_title(title)
+            ax.set_xlabel("environment steps")
+    handles, labels = axes[0, 0].get_legend_handles_labels()  # below the panels, off the data
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4))
     paths = _save(fig, out, "training_curves")
     plt.close(fig)
     return paths
 
 
+@print_style
 def plot_tradeoff(out: Path, results: list[dict], reference: str = "profile") -> list[str]:
     """Violation rate against tracking RMSE: one point per seed, mean +/- std per config."""
     import matplotlib.pyplot as plt
 
     configs = list(dict.fromkeys(r["config"] for r in results))
-    fig, ax = plt.subplots(figsize=(5, 3.6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 4.2), layout="constrained")
     for i, config in enumerate(configs):
         runs = [r for r in results if r["config"] == config]
         x = np.array([r[reference]["rmse_deg"] for r in runs])
         y = np.array([r[reference]["violation_rate"] for r in runs])
         style = STYLES[i % len(STYLES)]
         if runs[0].get("reference_controller"):
-            ax.scatter(x, y, marker="*" if config == "mpc" else "P", s=120, color="0.0",
+            ax.scatter(x, y, marker="*" if config == "mpc" else "P", s=70, color="0.0",
                        label=_label(runs[0]), zorder=3)
             continue
         ax.scatter(x, y, marker=style["marker"], facecolors="none", edgecolors=style["color"],
                    label=_label(runs[0]))
         spread = (x.std(ddof=1), y.std(ddof=1)) if len(x) > 1 else (0.0, 0.0)
         ax.errorbar(x.mean(), y.mean(), xerr=spread[0], yerr=spread[1], fmt=style["marker"],
-                    color=style["color"], ms=8, capsize=3)
-    ax.set_ylim(bottom=0)
+                    color=style["color"], ms=5, capsize=2)
+    ax.margins(0.08)  # no ylim(bottom=0): it cut the markers of zero-violation controllers
     ax.set_xlabel(f"tracking RMSE on the {reference} [deg]")
     ax.set_ylabel("violation rate (fraction of steps)")
-    ax.legend(fontsize=7, frameon=False)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=1)
     paths = _save(fig, out, "tradeoff")
     plt.close(fig)
     return paths

@@ -234,13 +234,26 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def plot(out: Path, rows: list[dict], levels) -> list[str]:
+    """``robustness.png`` at double-column width (fonts >= 8 pt on paper)."""
     import matplotlib
+
+    from physafe.experiments.plotting import DOUBLE_COLUMN_IN, PRINT_RC
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    with matplotlib.rc_context(PRINT_RC):
+        fig = _draw(plt, rows, levels, DOUBLE_COLUMN_IN)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=200)
+    plt.close(fig)
+    atomic_write_bytes(out / "robustness.png", buf.getvalue())
+    return ["robustness.png"]
+
+
+def _draw(plt, rows: list[dict], levels, width: float):
     controllers = sorted({r["controller"] for r in rows})
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(width, 3.2), layout="constrained")
     x = np.arange(len(levels))
     for i, c in enumerate(controllers):
         by_level = {r["level"]: r for r in rows if r["controller"] == c}
@@ -256,15 +269,10 @@ def plot(out: Path, rows: list[dict], levels) -> list[str]:
         ax.set_xlabel("plant mismatch")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=3)
     fig.suptitle("Safety and tracking when the plant is not the model (mean; bars: min-max "
                  "over plants and seeds)")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(out / "robustness.png", buf.getvalue())
-    return ["robustness.png"]
+    return fig
 
 
 __all__ = ["robustness", "robustness_job", "mpc_rows", "summarise", "find_policies",
