@@ -8,7 +8,7 @@ PIP := $(VENV)/bin/pip
 OUT ?= results/reproduce
 ARGS ?=
 
-.PHONY: venv reproduce test lint bench mutation docs clean
+.PHONY: venv reproduce test lint bench mutation docs docs-results clean
 
 $(VENV)/.installed: pyproject.toml requirements/constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -41,7 +41,12 @@ mutation: venv
 # docstrings by mkdocstrings). --strict turns every warning (a broken link, a missing object)
 # into an error.
 docs: venv
-	$(VENV)/bin/mkdocs build --strict
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
+# After `make reproduce`: copy its summary files (summary.csv, table.md, figures) into
+# docs/results/reproduce/ and its profile table into README.md, for the results page.
+docs-results: venv
+	$(PY) docs/results/publish.py --from $(OUT) --to docs/results/reproduce --readme
 
 bench: venv
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

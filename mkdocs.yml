@@ -4,6 +4,11 @@ site_description: Safe reinforcement learning with physics-informed safety penal
 repo_name: physafe
 docs_dir: docs
 strict: true
+# docs/results/NAME/*.md are included into results.md (pymdownx.snippets), not pages; the
+# figures beside them are copied as usual.
+exclude_docs: |
+  results/**/*.md
+  results/*.py
 
 theme:
   name: material
@@ -54,7 +59,11 @@ markdown_extensions:
   - tables
   - toc:
       permalink: true
-  - pymdownx.superfences
+  - pymdownx.superfences:
+      custom_fences:
+        - name: mermaid
+          class: mermaid
+          format: !!python/name:pymdownx.superfences.fence_code_format
   - pymdownx.details
   - pymdownx.snippets:
       # --8<-- "bench/results/env.md" includes a repository file (paths from the root);
