@@ -21,7 +21,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.collections import PathCollection  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 from PIL import Image  # noqa: E402
 
@@ -65,7 +64,7 @@ PARETO_ROWS = [
 
 def _results(tmp_path, n_seeds=2):
     """Per-run results as summary.collect_results returns them, with progress.csv files."""
-    time = np.arange(0, 76.0, 0.1)
+    time = np.arange(0, 30.0, 0.1)
     target = 40 * np.sign(np.sin(time / 8))
     results = []
     for c, (config, lam) in enumerate((("naive", 0.0), ("balanced", 150.0),
