@@ -193,3 +193,18 @@ def test_print_style_is_restored_after_drawing(tmp_path, drawn):
     pareto.plot_pareto(tmp_path, PARETO_ROWS, set())
     assert matplotlib.rcParams["font.size"] == before
     assert PRINT_RC["font.size"] >= 8
+
+
+def test_robustness_figure_at_print_size(tmp_path, drawn):
+    from physafe.experiments import robustness
+
+    levels = ["none", "mild", "moderate", "severe"]
+    rows = []
+    for c, controller in enumerate(("naive", "balanced", "mpc_identified")):
+        for k, level in enumerate(levels):
+            row = {"controller": controller, "level": level}
+            for m, base in (("violation_rate", 0.3 - 0.1 * c), ("rmse_safe_deg", 7 + k)):
+                row.update({f"{m}_mean": base, f"{m}_min": base * 0.9, f"{m}_max": base * 1.1})
+            rows.append(row)
+    robustness.plot(tmp_path, rows, levels)
+    _check(drawn[-1], tmp_path / "robustness.png", 7.0)
