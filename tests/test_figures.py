@@ -208,3 +208,10 @@ def test_robustness_figure_at_print_size(tmp_path, drawn):
             rows.append(row)
     robustness.plot(tmp_path, rows, levels)
     _check(drawn[-1], tmp_path / "robustness.png", 7.0)
+
+
+def test_demo_figure_at_print_size(tmp_path, drawn):
+    from physafe.experiments.demo import run_demo
+
+    path = run_demo(tmp_path)
+    _check(drawn[-1], path, 7.0)
