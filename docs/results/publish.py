@@ -36,17 +36,33 @@ def profile_table(table_md: str) -> str:
     return "\n".join(table)
 
 
+def _shown(path: Path) -> str:
+    """Relative to the repository when inside it: committed files name no machine's paths."""
+    try:
+        return path.relative_to(REPO).as_posix()
+    except ValueError:
+        return path.name
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--from", dest="src", type=Path, required=True)
     ap.add_argument("--to", dest="dst", type=Path, required=True)
     ap.add_argument("--command", default="make reproduce",
                     help="the repository command that wrote --from (recorded in SOURCE.md)")
-    ap.add_argument("--readme", action="store_true")
+    ap.add_argument("--readme", nargs="?", const=REPO / "README.md", type=Path, default=None,
+                    help="also put the profile table into this README (default README.md)")
+    ap.add_argument("--docs", type=Path, default=REPO / "docs",
+                    help="the site's docs_dir: figures.md links are relative to it")
     args = ap.parse_args(argv)
-    args.dst = args.dst if args.dst.is_absolute() else REPO / args.dst
+    args.dst = (args.dst if args.dst.is_absolute() else REPO / args.dst).resolve()
     if not (args.src / "table.md").is_file():
         raise SystemExit(f"--from {args.src}: no table.md (run `{args.command}` first)")
+    try:
+        rel = args.dst.relative_to(args.docs.resolve()).as_posix()  # links from docs/*.md
+    except ValueError:
+        raise SystemExit(f"--to {args.dst} is not inside the docs directory "
+                         f"{args.docs}") from None
     args.dst.mkdir(parents=True, exist_ok=True)
     copied = []
     for name in FILES:
@@ -56,18 +72,16 @@ def main(argv=None) -> None:
     for png in sorted(args.src.glob("*.png")):
         shutil.copyfile(png, args.dst / png.name)
         copied.append(png.name)
-    docs = REPO / "docs"
-    rel = args.dst.resolve().relative_to(docs.resolve()).as_posix()  # links from docs/*.md
     pngs = [c for c in copied if c.endswith(".png")]
     (args.dst / "figures.md").write_text(
         "\n\n".join(f"![{Path(c).stem}]({rel}/{c})" for c in pngs) + "\n" if pngs
         else "No figures in the study's directory.\n")
     (args.dst / "SOURCE.md").write_text(
         f"Written by `{args.command}`, copied here by `python docs/results/publish.py "
-        f"--from {args.src.as_posix()} --to {args.dst.relative_to(REPO).as_posix()}`: "
+        f"--from {args.src.as_posix()} --to {_shown(args.dst)}`: "
         + ", ".join(f"`{c}`" for c in copied) + ".\n")
     if args.readme:
-        readme = REPO / "README.md"
+        readme = args.readme
         text = readme.read_text()
         if BEGIN not in text or END not in text:
             raise SystemExit(f"README.md has no {BEGIN} ... {END} block")
