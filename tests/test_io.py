@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from physafe.experiments import io as pio
+from physafe import io as pio
 from physafe.io import (
     append_csv_row,
     atomic_torch_save,

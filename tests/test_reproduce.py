@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import physafe.training as train_mod
 from physafe import cli
 from physafe.config import CONFIG_DIR, ConfigError
-from physafe.experiments import jobs as rep
-from physafe.experiments import train as train_mod
 from physafe.reporting.report import FIGURES, evaluate_claims
+from physafe.studies import jobs as rep
 from physafe.studies.reproduce import PAPER_CONFIGS, REFERENCES, SUMMARY_METRICS, reproduce
 
 REPO = Path(__file__).resolve().parents[1]

@@ -16,13 +16,13 @@ from pathlib import Path
 
 import pytest
 
+import physafe.training as train_mod
 from physafe import cli
 from physafe.config import ConfigError, load_config, save_config
-from physafe.experiments import jobs as jobs_mod
-from physafe.experiments import train as train_mod
 from physafe.io import append_csv_row, atomic_write_json
 from physafe.reporting.pareto import front_members, pareto_front
 from physafe.reporting.summary import summarise_training, training_stats
+from physafe.studies import jobs as jobs_mod
 from physafe.studies.runner import run_jobs
 from physafe.studies.sweep import grid_settings, parse_grid, plan_jobs, setting_label, sweep
 

@@ -28,7 +28,6 @@ from physafe.config import (
 from physafe.envs import BatchedAero2Env
 from physafe.evaluation.policy import Policy
 from physafe.evaluation.rollout import evaluate
-from physafe.experiments import train as train_mod
 from physafe.io import read_csv_rows
 from physafe.training import (
     PROGRESS_COLUMNS,
@@ -36,6 +35,7 @@ from physafe.training import (
     build_policy,
     train,
 )
+from physafe.training import trainer as train_mod
 
 REPO = Path(__file__).resolve().parents[1]
 TIMING = ("rollout_seconds", "update_seconds", "sps")
