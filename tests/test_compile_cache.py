@@ -42,6 +42,7 @@ def _run(cache_dir):
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.compile
 @pytest.mark.slow
 def test_second_process_loads_the_custom_function_graph_from_the_disk_cache(tmp_path):
     first, second = _run(tmp_path), _run(tmp_path)
@@ -80,6 +81,7 @@ print(json.dumps({"grad": a.grad.tolist(), "aot": dict(counters["aot_autograd"])
 """
 
 
+@pytest.mark.compile
 @pytest.mark.slow
 def test_an_edited_backward_misses_the_cache_instead_of_loading_the_old_graph(tmp_path):
     def run(factor):

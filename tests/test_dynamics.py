@@ -349,6 +349,7 @@ def test_params_reject_bad_values():
         P.replace(Jx=1.0)
 
 
+@pytest.mark.compile
 @pytest.mark.slow
 def test_compiled_integrator_matches_eager():
     """torch.compile'd RK4 (what every shipped paper config uses) equals the eager one,

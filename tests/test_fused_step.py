@@ -27,6 +27,7 @@ def _pair(options):
     return eager, fused, counters
 
 
+@pytest.mark.compile
 @pytest.mark.slow
 @pytest.mark.parametrize("options", [
     {"initial_state": "random"},
@@ -225,6 +226,7 @@ def test_training_on_cuda_runs_and_its_policy_loads_on_the_cpu(tmp_path):
     assert all(v.device.type == "cpu" for v in saved["state_dict"].values())
 
 
+@pytest.mark.compile
 @pytest.mark.slow
 def test_compiled_unroll_matches_eager_loss_and_gradient():
     """``SafetyLookahead(compile=True)`` runs the whole unroll (policy, clip, RK4) as one

@@ -104,6 +104,7 @@ def test_could_violate_flags_near_limit_and_fast_states_only():
     assert could_violate(x0, quad, 0.1, 5, 3, TASK.theta_max).all()
 
 
+@pytest.mark.compile
 def test_compiled_screen_marks_the_same_samples_as_the_eager_one():
     """The compiled micro-step (floats specialised) decides as the eager screen does, on
     random and adversarial states, NaN included, at two batch sizes (one graph)."""

@@ -123,7 +123,7 @@ def test_training_improves_return_on_pendulum(tmp_path):
 # must be checkpointed too); and the paper configs' compiled RK4 (slow: compiles cold)
 RESUME_VARIANTS = [(), ("ppo.normalize_obs=true",),
                    pytest.param(("compile=true", "ppo.normalize_obs=true"),
-                                marks=pytest.mark.slow, id="compile")]
+                                marks=[pytest.mark.slow, pytest.mark.compile], id="compile")]
 
 
 @pytest.mark.parametrize("variant", RESUME_VARIANTS)
