@@ -48,7 +48,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.shield:
         shield = {k: v for k, v in (("margin_deg", args.shield_margin),
                                     ("horizon", args.shield_horizon),
-                                    ("model", args.shield_model)) if v is not None}
+                                    ("model", args.shield_model),
+                                    ("fit", False if args.shield_no_uncertainty
+                                     else args.shield_fit)) if v is not None}
     result = evaluate_target(args.target, reference=args.reference, episodes=args.episodes,
                              out=args.out, shield=shield, model_params=args.model_params,
                              plant=plant)
@@ -219,7 +221,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="backup steps the shield simulates (default 30)")
     ev.add_argument("--shield-model", metavar="YAML",
                     help="the shield's model: a YAML file of Aero2Params fields (default "
-                         "nominal)")
+                         "nominal), e.g. physafe identify's params.yaml (its delay_steps "
+                         "too); with a fit.json beside it the shield certifies the "
+                         "identified uncertainty (3 standard errors, 3 noise std)")
+    ev.add_argument("--shield-fit", metavar="FIT_JSON",
+                    help="the identification's fit.json (standard errors, noise) for "
+                         "--shield-model (default: the one beside it)")
+    ev.add_argument("--shield-no-uncertainty", action="store_true",
+                    help="certify the --shield-model point model only (no fit.json)")
     ev.set_defaults(func=_evaluate)
 
     ide = sub.add_parser("identify", help="fit the model's parameters to recorded data "

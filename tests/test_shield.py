@@ -198,8 +198,9 @@ def test_model_from_params_dict_or_yaml(tmp_path):
     (tmp_path / "c.yaml").write_text("Jpp: 1\n")
     with pytest.raises(ValueError, match="unknown Aero2Params field"):
         resolve_model(tmp_path / "c.yaml")
-    with pytest.raises(ValueError, match="thrust_quadratic"):
-        SafetyFilter(model={"thrust_quadratic": True})
+    # issue 20: a model with quadratic thrust is a shield model (the gain is designed on its
+    # secant-linear copy), no longer refused
+    assert SafetyFilter(model={"thrust_quadratic": True}).backup.level > 0
 
 
 def test_vector_env_shield(shield):

@@ -78,6 +78,16 @@ def shield_controller(controller, task_kwargs: dict, shield_options: dict | None
     task = make_task(**task_kwargs)
     options = {"theta_max_deg": task.theta_max_deg, "dt": task.dt, "substeps": task.substeps,
                **(shield_options or {})}
+    # an identified model (a params.yaml with its fit.json beside it, or ``fit`` given)
+    # certifies its uncertainty set (SafetyFilter.from_identified); ``fit: False`` does not
+    fit = options.pop("fit", None)
+    model = options.get("model")
+    if isinstance(model, (str, Path)) and fit is not False:
+        beside = (Path(model) if Path(model).is_dir() else Path(model).parent) / "fit.json"
+        if fit is not None or beside.exists():
+            options.pop("model")
+            return ShieldedController(controller, SafetyFilter.from_identified(
+                model, fit, **options))
     return ShieldedController(controller, SafetyFilter(**options))
 
 

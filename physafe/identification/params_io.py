@@ -2,6 +2,9 @@
 
 Format: a YAML mapping of :class:`~physafe.dynamics.Aero2Params` field names to values
 (SI units, as in ``physafe/dynamics/params.py``); fields left out take their nominal value.
+``delay_steps`` (optional, an integer in [0, 10]): the actuation delay identify found, in
+control steps; validated here, used by the shield
+(:func:`physafe.shield.uncertainty.load_shield_model`).
 ``physafe identify`` writes every field; ``safety.model_params``, ``physafe evaluate mpc
 --model-params`` and the shield read it with :func:`load_params_yaml`.
 """
@@ -23,6 +26,12 @@ def params_from_mapping(data, where: str = "params") -> Aero2Params:
         raise ValueError(f"{where}: expected a mapping of Aero2Params fields, got "
                          f"{type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(Aero2Params)}
+    if "delay_steps" in data:  # the actuation delay (identify --delays): not a parameter
+        data = dict(data)
+        delay = data.pop("delay_steps")
+        if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= 10:
+            raise ValueError(f"{where}: delay_steps = {delay!r}: must be an integer in "
+                             "[0, 10] (control steps)")
     unknown = sorted(str(k) for k in data if k not in fields)
     if unknown:
         raise ValueError(f"{where}: unknown Aero2Params field(s) {unknown}; allowed: "
@@ -57,10 +66,15 @@ def load_params_yaml(path: str | Path) -> Aero2Params:
     return params_from_mapping(data if data is not None else {}, str(path))
 
 
-def save_params_yaml(params: Aero2Params, path: str | Path, header: str = "") -> Path:
-    """Write every field of ``params`` (atomically), with an optional comment header."""
-    body = yaml.safe_dump({k: (v if isinstance(v, bool) else float(v))
-                           for k, v in dataclasses.asdict(params).items()}, sort_keys=False)
+def save_params_yaml(params: Aero2Params, path: str | Path, header: str = "",
+                     delay_steps: int | None = None) -> Path:
+    """Write every field of ``params`` (atomically), with an optional comment header and,
+    if given, the actuation delay ``delay_steps`` (control steps; read by the shield)."""
+    values = {k: (v if isinstance(v, bool) else float(v))
+              for k, v in dataclasses.asdict(params).items()}
+    if delay_steps is not None:
+        values["delay_steps"] = int(delay_steps)
+    body = yaml.safe_dump(values, sort_keys=False)
     lines = "".join(f"# {line}\n" for line in header.splitlines())
     return atomic_write_text(path, lines + body)
 

@@ -83,7 +83,7 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     header = (f"physafe identify: {', '.join(result.fitted)} fitted to "
               f"{sum(e.samples for e in experiments)} samples; Jp, Dt fixed (not "
               "identifiable, see report.md)")
-    save_params_yaml(result.params, out / "params.yaml", header)
+    save_params_yaml(result.params, out / "params.yaml", header, result.delay_steps)
     summary = _summary(result, truth)
     if scan is not None:
         summary["delay_steps"], summary["delay_scan"] = result.delay_steps, scan

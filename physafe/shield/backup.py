@@ -25,8 +25,18 @@ nonlinearity is gravity's ``sin(theta) - theta = O(theta^3)`` (the end stop at 7
 away; thrust is linear in the model), a remainder that shrinks faster than the linear
 decrease towards the origin, so a level where the sampled decrease holds with slack is
 invariant. (iii) is a numerical check, not a proof; the tests repeat it with Hypothesis.
-The model must have linear symmetric thrust (``thrust_quadratic = False``,
-``reverse_thrust_ratio = 1``): those are plant effects the margin absorbs.
+
+Any identified model (issue 20). The gain is designed on :func:`design_model`, a linear
+symmetric-thrust copy of the model: the dead zone and Coulomb friction removed (at rest the
+dead zone leaves the linearised input gain at zero and the smoothed friction sign a huge
+damping; both are bounded effects, not the dynamics the gain must fight), quadratic thrust
+replaced by its secant gain at half the full rotor speed, and the thrust gain averaged over
+forward and (weaker) reverse thrust; per-rotor gains and time constants stay. Check (iii)
+then runs on the model itself *with* its effects, and, given ``check_models`` and
+``noise_radius``, on every one of those models and with the backup acting on a measurement
+off by any corner of the noise box: the level is the largest (shrinking by 0.7) at which
+``V(next) <= 0.999 level`` on every sample (invariance of C_T, not decrease: with a dead
+zone or friction the bar need not converge to exactly 0).
 """
 
 from __future__ import annotations
@@ -44,6 +54,16 @@ BACKUP_R = 0.1  # per normalised action
 DECREASE_SAMPLES = 2000  # sampled points of the terminal-set check (iii)
 
 
+def design_model(params: Aero2Params) -> Aero2Params:
+    """The linear, symmetric-thrust model the backup gain is designed on (module docstring):
+    dead zone and Coulomb friction removed, quadratic thrust by its secant gain at half the
+    full rotor speed, the thrust gain averaged over forward and reverse thrust."""
+    gain = params.kf * 0.5 * params.omega_max if params.thrust_quadratic else params.Kpp
+    gain *= 0.5 * (1.0 + params.reverse_thrust_ratio)
+    return params.replace(thrust_quadratic=False, Kpp=gain, reverse_thrust_ratio=1.0,
+                          v_deadzone=0.0, Dc=0.0)
+
+
 class BackupController:
     """``a_b(x) = clip(-K x, -1, 1)`` and its invariant terminal set (module docstring).
 
@@ -51,17 +71,12 @@ class BackupController:
     """
 
     def __init__(self, params: Aero2Params, theta_limit: float, dt: float, substeps: int,
-                 q=BACKUP_Q, r: float = BACKUP_R):
+                 q=BACKUP_Q, r: float = BACKUP_R, check_models=(), noise_radius=None):
         from physafe.controllers.lqi import discrete_linearisation
 
-        if params.thrust_quadratic or params.reverse_thrust_ratio != 1.0:
-            raise ValueError(
-                "shield model: thrust_quadratic must be False and reverse_thrust_ratio 1.0 "
-                f"(got {params.thrust_quadratic!r}, {params.reverse_thrust_ratio!r}); the "
-                "backup's terminal set needs linear thrust; cover those plant effects with "
-                "the margin")
         self.params, self.dt, self.substeps = params, dt, substeps
-        a_mat, b_mat = discrete_linearisation(params, dt, substeps)
+        self.design = design_model(params)
+        a_mat, b_mat = discrete_linearisation(self.design, dt, substeps)
         b_mat = b_mat * params.v_max  # the input is the normalised action a = V / v_max
         q_mat, r_mat = np.diag(np.asarray(q, dtype=np.float64)), r * np.eye(2)
         p_mat = scipy.linalg.solve_discrete_are(a_mat, b_mat, q_mat, r_mat)
@@ -71,35 +86,67 @@ class BackupController:
         levels = [1.0 / float(k @ p_inv @ k) for k in self.K]  # (i) unsaturated
         levels.append(theta_limit ** 2 / float(p_inv[0, 0]))  # (ii) inside the limit
         self.level = min(levels)
-        self._shrink_until_decreasing()
+        self.check_models = (params, *check_models)
+        self.noise_radius = None if noise_radius is None else np.asarray(noise_radius,
+                                                                         dtype=np.float64)
+        self._shrink_until_invariant()
         self._k = tuple(tuple(float(v) for v in row) for row in self.K)
         self._p = tuple(tuple(float(v) for v in row) for row in self.P)
 
-    def _shrink_until_decreasing(self) -> None:
-        """(iii): halve the level until V decreases on sampled surface and interior points."""
+    def _samples(self) -> np.ndarray:
+        """(n, 4) unit-level points: half on the ellipsoid's surface, half inside."""
         rng = np.random.default_rng(0)
         directions = rng.normal(size=(DECREASE_SAMPLES, 4))
         radii = np.concatenate([np.ones(DECREASE_SAMPLES // 2),
                                 rng.uniform(0.05, 1.0, DECREASE_SAMPLES - DECREASE_SAMPLES // 2)])
         chol = np.linalg.cholesky(np.linalg.inv(self.P))
-        for _ in range(20):
-            unit = directions / np.sqrt(np.einsum("ni,ij,nj->n", directions @ chol.T,
-                                                  self.P, directions @ chol.T))[:, None]
-            x = (unit @ chol.T) * (radii * math.sqrt(self.level))[:, None]
-            nxt = self.step_numpy(x)
-            v0 = np.einsum("ni,ij,nj->n", x, self.P, x)
-            v1 = np.einsum("ni,ij,nj->n", nxt, self.P, nxt)
-            if np.all(v1 <= 0.999 * v0):
-                return
-            self.level *= 0.5
-        raise RuntimeError("shield: no invariant terminal set found for this model")
+        y = directions @ chol.T
+        unit = y / np.sqrt(np.einsum("ni,ij,nj->n", y, self.P, y))[:, None]
+        return unit * radii[:, None]
 
-    def step_numpy(self, x: np.ndarray) -> np.ndarray:
-        """One closed-loop model step under the backup, x: (n, 4) -> (n, 4)."""
-        a = np.clip(-x @ self.K.T, -1.0, 1.0)
-        v = self.params.v_max * a
-        out = rk4_components(tuple(x.T), (v[:, 0], v[:, 1]), self.params, self.dt,
-                             self.substeps)
+    def _shrink_until_invariant(self) -> None:
+        """(iii): shrink the level until V(next) <= 0.999 level on every sample, for every
+        check model and measurement-noise corner (module docstring)."""
+        unit = self._samples()
+        offsets = [np.zeros(4)]
+        if self.noise_radius is not None and self.noise_radius.any():
+            corners = np.array(np.meshgrid(*[(-1.0, 1.0)] * 4, indexing="ij")).reshape(4, -1).T
+            offsets += list(corners * self.noise_radius)
+        # a model without effects, checked alone and without noise: the decrease of V
+        # (the original criterion, levels halved), so the nominal shield is unchanged
+        plain = len(self.check_models) == 1 and len(offsets) == 1 and \
+            self.params.v_deadzone == 0.0 and self.params.Dc == 0.0 and \
+            not self.params.thrust_quadratic and self.params.reverse_thrust_ratio == 1.0
+        first = None
+        for _ in range(40):
+            x = unit * math.sqrt(self.level)
+            v0 = np.einsum("ni,ij,nj->n", x, self.P, x)
+            ok = True
+            for model in self.check_models:
+                for off in offsets:
+                    nxt = self.step_numpy(x, model, off)
+                    v1 = np.einsum("ni,ij,nj->n", nxt, self.P, nxt)
+                    if not np.all(v1 <= 0.999 * (v0 if plain else self.level)):
+                        ok = False
+                        break
+                if not ok:
+                    break
+            if ok:
+                return
+            first = self.level if first is None else first
+            self.level *= 0.5 if plain else 0.7
+        raise RuntimeError(
+            "shield: no invariant terminal set found for this model and uncertainty (the "
+            "backup cannot hold the bar near 0 against the effects and the noise; the "
+            f"largest level tried was {first:.3g}); give a smaller uncertainty")
+
+    def step_numpy(self, x: np.ndarray, params=None, offset=None) -> np.ndarray:
+        """One closed-loop step under the backup, x: (n, 4) -> (n, 4), on ``params`` (default
+        the model), the backup acting on ``x + offset`` (a measurement error, (4,))."""
+        p = self.params if params is None else params
+        a = np.clip(-(x if offset is None else x + offset) @ self.K.T, -1.0, 1.0)
+        v = p.v_max * a
+        out = rk4_components(tuple(x.T), (v[:, 0], v[:, 1]), p, self.dt, self.substeps)
         return np.stack(out, axis=-1)
 
     def action(self, x: tuple) -> tuple[float, float]:

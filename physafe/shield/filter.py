@@ -29,6 +29,37 @@ in S: |theta| <= theta_max - margin at every control step, whatever is proposed.
 only changes how large S is (how late the shield may brake), never the guarantee; the
 constraint is checked at the 10 Hz samples, where the task's cost and metrics are defined.
 
+Certifying a set (issue 20). Given a :class:`~physafe.shield.uncertainty.ShieldUncertainty`
+(a box of half-widths around the measured state: noise and encoder quantisation; and an
+interval per uncertain model parameter: the identified standard errors, or user ranges),
+the rollout above runs on the *centre* (measured state, centre model) and each step's
+constraint is tightened by a tube: ``|theta_s| <= theta_limit - r_s``, and the terminal
+test becomes ``||x_s||_P + rho_s <= sqrt(c)`` (the whole box around x_s inside C_T). The
+radii r_s, rho_s (:func:`~physafe.shield.uncertainty.tube`) are computed once, at
+construction: from representative starts (the fastest approaches the shield admits, full
+thrust towards either limit, and random states and commands) every axis point of the box
+is simulated with the model's own RK4 under the same commands and the backup, and the
+per-axis deviations from the centre are summed (the worst case over the box for a response
+affine in the uncertainties) and maximised over starts. C_T is checked invariant (sampled)
+for the centre model with the backup acting on measurements off by every corner of the
+state box, and for the box's axis points and random corners of the parameter box.
+
+What this guarantees, and what it assumes. If (1) the plant is the model's equations with
+parameters in the box, (2) the true state lies in the box around the measured one, (3) the
+deviation of any such plant and state from the centre trajectory is within the tube (exact
+for a response affine in the uncertainties over the box; the second-order remainder and the
+representativeness of the starts are assumptions, not proven: the hand margin is the
+reserve for them), then every action the filter passes keeps the true state, under the
+backup from then on, within theta_max - margin and brings it into C_T. Each step
+re-certifies from the new measurement; a measurement from which nothing certifies (the
+noise or an effect outside the set) is answered with the backup action and reported as
+recovering. The constraint is checked at the 10 Hz samples.
+
+Delay. With a k-step actuation delay (``delay_steps``, from params.yaml) the command sent
+now acts k steps later: the rollout first applies the k commands already sent (``pending``,
+oldest first), then the proposal, then the backup, whose action is computed at the state
+predicted through the pending commands; the tube covers the prediction.
+
 Choosing ``margin``: on the model itself (the nominal plant) any margin >= 0 gives zero
 violations; the default 0.1 deg covers float32 environments. Under model error the plant
 departs from the prediction within one step and the certificate is renewed from the
@@ -48,11 +79,23 @@ import torch
 from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, as_params, rk4_components
 from physafe.dynamics.model import SCALAR_OPS
 from physafe.shield.backup import BackupController
+from physafe.shield.uncertainty import (
+    RowParams,
+    ShieldUncertainty,
+    check_delay,
+    load_shield_model,
+    perturbations,
+    tube,
+)
 
 DEFAULT_MARGIN_DEG = 0.1
 DEFAULT_HORIZON = 30  # backup steps after the proposal (3 s); most rollouts end far sooner
 DEFAULT_CANDIDATES = 8
 MAX_HORIZON = 1000
+TUBE_STEPS = 60  # backup steps the tube covers (a robust certificate must end within them)
+TUBE_RANDOM_STARTS = 64
+TUBE_CHECK_CORNERS = 8  # random corners of the parameter box in the terminal-set check
+BATCH_NUMPY_MIN = 4  # rows from which filter_batch runs vectorised (NumPy) rollouts
 _MIN_HORIZON_CACHE: dict = {}
 
 
@@ -60,25 +103,11 @@ def resolve_model(model) -> Aero2Params:
     """The shield's model: None (nominal), Aero2Params, a dict of overrides, or a YAML path.
 
     The YAML file holds Aero2Params fields (``{Jp: 0.024, Ksp: 0.019}``), at its top level or
-    under a ``params`` key (as identified parameters are written).
+    under a ``params`` key, and optionally ``delay_steps``
+    (:func:`~physafe.shield.uncertainty.load_shield_model`; as ``physafe identify`` writes).
     """
     if isinstance(model, (str, Path)):
-        import yaml
-
-        path = Path(model)
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise FileNotFoundError(f"shield model file {path} not found") from None
-        if isinstance(data, dict) and isinstance(data.get("params"), dict):
-            data = data["params"]
-        if not isinstance(data, dict):
-            raise ValueError(f"shield model file {path}: expected a mapping of Aero2Params "
-                             f"fields, got {type(data).__name__}")
-        try:
-            return Aero2Params().replace(**data)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"shield model file {path}: {exc}") from None
+        return load_shield_model(model)[0]
     return as_params(model)
 
 
@@ -99,12 +128,32 @@ class SafetyFilter:
     lets the backup stop the bar (:meth:`minimum_horizon`); candidates: n of the line search;
     model: the shield's model (:func:`resolve_model`); dt, substeps: the control period and
     RK4 micro-steps (the environment's).
+    uncertainty: a :class:`~physafe.shield.uncertainty.ShieldUncertainty` (state box and
+    parameter ranges) the certificate covers, None: the model and the measurement are exact
+    (the original filter, bit for bit); delay_steps: actuation delay in control steps (None:
+    the model file's, else 0); with a delay, ``filter`` / ``certify`` need ``pending``.
+    See :meth:`from_identified` for ``physafe identify``'s output.
     """
 
     def __init__(self, theta_max_deg: float = 30.0, margin_deg: float = DEFAULT_MARGIN_DEG,
                  horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
-                 model=None, dt: float = CONTROL_DT, substeps: int = SUBSTEPS):
-        self.params = resolve_model(model)
+                 model=None, dt: float = CONTROL_DT, substeps: int = SUBSTEPS, *,
+                 uncertainty: ShieldUncertainty | None = None, delay_steps: int | None = None):
+        file_delay = 0
+        if isinstance(model, (str, Path)):
+            self.params, file_delay = load_shield_model(model)
+        else:
+            self.params = resolve_model(model)
+        self.delay_steps = file_delay if delay_steps is None else \
+            check_delay(delay_steps, "delay_steps")
+        if uncertainty is not None and not isinstance(uncertainty, ShieldUncertainty):
+            raise TypeError(f"uncertainty must be a ShieldUncertainty, got "
+                            f"{type(uncertainty).__name__}")
+        if uncertainty is not None:
+            uncertainty.check_centre(self.params)
+            if uncertainty.empty:
+                uncertainty = None
+        self.uncertainty = uncertainty
         stop_deg = math.degrees(self.params.theta_stop)
         theta_max_deg = _check_real("theta_max_deg", theta_max_deg, 0.0, stop_deg)
         if theta_max_deg == 0.0:
@@ -121,16 +170,109 @@ class SafetyFilter:
         if not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps = {substeps!r}: must be an integer >= 1")
         self.substeps = substeps
-        self.backup = BackupController(self.params, self.theta_limit, dt, substeps)
+        check_models, noise = (), None
+        if uncertainty is not None:
+            check_models = _check_models(self.params, uncertainty)
+            noise = uncertainty.state_radius
+        self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
+                                       check_models=check_models, noise_radius=noise)
+        # per-step bounds of the centre rollout, index s = 1, 2, ... after the measurement
+        self.robust = uncertainty is not None or self.delay_steps > 0
+        self._max_steps = MAX_HORIZON + 1 + self.delay_steps
+        self._lim = [self.theta_limit] * (self._max_steps + 1)
+        self._lev = [self.backup.level] * (self._max_steps + 1)
+        self.tube_theta_deg = None
+        if uncertainty is not None:
+            self._build_tube()
         self.min_horizon = self.minimum_horizon()
-        horizon = DEFAULT_HORIZON if horizon is None else horizon
+        if horizon is None:
+            horizon = max(DEFAULT_HORIZON, self.min_horizon) if self.robust \
+                else DEFAULT_HORIZON
+        cap = TUBE_STEPS if uncertainty is not None else MAX_HORIZON
         if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) \
-                or not self.min_horizon <= horizon <= MAX_HORIZON:
+                or not self.min_horizon <= horizon <= cap:
             raise ValueError(
                 f"horizon = {horizon!r}: too short for the backup to stop the bar and settle "
                 f"(it needs {self.min_horizon} steps from the fastest approach it admits); "
-                f"allowed range [{self.min_horizon}, {MAX_HORIZON}] control steps")
+                f"allowed range [{self.min_horizon}, {cap}] control steps")
         self.horizon = int(horizon)
+
+    @classmethod
+    def from_identified(cls, params_yaml, fit_json=None, *, theta_max_deg: float = 30.0,
+                        margin_deg: float = DEFAULT_MARGIN_DEG, se_factor: float = 3.0,
+                        noise_std=None, noise_factor: float = 3.0,
+                        quantisation_deg: float = 0.125, ranges: dict | None = None,
+                        horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
+                        dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
+                        delay_steps: int | None = None) -> SafetyFilter:
+        """The shield for an identified model (``physafe identify``'s params.yaml, its
+        delay), certifying the set its ``fit.json`` gives: every fitted parameter within
+        ``se_factor`` standard errors (``ranges`` {name: (lo, hi)} override or add), the
+        true state within ``noise_factor`` noise std (``noise_std`` (4,) SI, else fit.json's
+        estimate; an unmeasured pitch rate as the difference of two pitch samples) plus the
+        encoder quantisation on theta. ``fit_json`` None: the fit.json beside params.yaml
+        if there is one, else only ``ranges`` and ``noise_std``."""
+        from physafe.shield.uncertainty import (
+            load_fit_uncertainty,
+            noise_std_from_fit,
+            state_radius_from_noise,
+        )
+
+        params, file_delay = load_shield_model(params_yaml)
+        path = Path(params_yaml)
+        if fit_json is None:
+            beside = (path if path.is_dir() else path.parent) / "fit.json"
+            fit_json = beside if beside.exists() else None
+        param_ranges, fit_noise = ({}, {}) if fit_json is None else \
+            load_fit_uncertainty(fit_json, params, se_factor)
+        param_ranges.update(ranges or {})
+        if noise_std is None:
+            noise_std = noise_std_from_fit(fit_noise, dt)
+        unc = ShieldUncertainty(state_radius_from_noise(noise_std, noise_factor,
+                                                        quantisation_deg), param_ranges)
+        return cls(theta_max_deg, margin_deg, horizon, candidates, params, dt, substeps,
+                   uncertainty=unc, delay_steps=file_delay if delay_steps is None
+                   else delay_steps)
+
+    # --- the tube of a set certificate ---
+    def _starts(self):
+        """(states (S, 4), commands (S, d + 1, 2)): representative starts of the tube."""
+        d = self.delay_steps
+        states, cmds = [], []
+        for sign in (1.0, -1.0):
+            x, sent = (0.0, 0.0, 0.0, 0.0), [(0.0, 0.0)] * d
+            for _ in range(60):  # the fastest approach the centre certificate admits
+                a, _ = self._search(x, (sign, -sign), MAX_HORIZON, tuple(sent), centre=True)
+                states.append(x)
+                cmds.append([*sent, a])
+                sent.append(a)
+                x = self._step(x, sent.pop(0))  # the oldest command acts now
+        rng = np.random.default_rng(0)
+        lim = self.theta_limit
+        for _ in range(TUBE_RANDOM_STARTS):
+            x = (rng.uniform(-lim, lim), rng.uniform(-1.5, 1.5),
+                 *rng.uniform(-1.0, 1.0, 2) * self.params.omega_max)
+            seq = [tuple(rng.choice([-1.0, 0.0, 1.0], 2)) for _ in range(d + 1)]
+            if self._certified(x, seq[-1], MAX_HORIZON, tuple(seq[:-1]), centre=True):
+                states.append(x)  # only starts the centre certificate accepts matter
+                cmds.append(seq)
+        return np.array(states, dtype=np.float64), np.array(cmds, dtype=np.float64)
+
+    def _build_tube(self) -> None:
+        states, cmds = self._starts()
+        steps = self.delay_steps + 1 + TUBE_STEPS
+        r_theta, r_state = tube(self.params, self.uncertainty, self.backup, states, cmds,
+                                steps, self.dt, self.substeps)
+        p_abs = np.abs(self.backup.P)
+        root = math.sqrt(self.backup.level)
+        self._lim = [self.theta_limit]
+        self._lev = [self.backup.level]
+        for s in range(steps):
+            rho = math.sqrt(float(r_state[s] @ p_abs @ r_state[s]))
+            self._lim.append(self.theta_limit - float(r_theta[s]))
+            self._lev.append((root - rho) ** 2 if rho < root else -1.0)
+        self._max_steps = steps
+        self.tube_theta_deg = [math.degrees(float(r)) for r in r_theta]
 
     # --- the model's one step, for one state ---
     def _step(self, x: tuple, a: tuple) -> tuple:
@@ -150,19 +292,77 @@ class SafetyFilter:
                 x = backup.step(x)
         return None
 
-    def _certified(self, x: tuple, a: tuple, horizon: int | None = None) -> bool:
-        nxt = self._step(x, a)
-        return self._backup_reaches_terminal(
-            nxt, self.horizon if horizon is None else horizon) is not None
+    def _predict(self, x: tuple, pending: tuple) -> tuple:
+        """The state after the commands already sent (``pending``, oldest first)."""
+        for a in pending:
+            x = self._step(x, a)
+        return x
+
+    def _rollout(self, x: tuple, pending: tuple, a: tuple, steps: int,
+                 centre: bool = False) -> int | None:
+        """Backup steps after (pending, a) until the tightened C_T, None if the tightened
+        limit is crossed first or not within ``steps`` (centre: without the tube)."""
+        lim = self._lim if not centre else [self.theta_limit] * (steps + len(pending) + 2)
+        lev = self._lev if not centre else [self.backup.level] * (steps + len(pending) + 2)
+        d = len(pending)
+        if d + 1 + steps > self._max_steps and not centre:
+            steps = self._max_steps - d - 1
+        backup, p = self.backup, self.backup._p
+        for s, u in enumerate((*pending, a), start=1):
+            x = self._step(x, u)
+            if abs(x[0]) > lim[s]:
+                return None
+        for k in range(steps + 1):
+            s = d + 1 + k
+            if k:
+                x = backup.step(x)
+                if abs(x[0]) > lim[s]:
+                    return None
+            v = 0.0
+            for i in range(4):
+                row = p[i]
+                v += x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
+            if v <= lev[s]:
+                return k
+        return None
+
+    def _certified(self, x: tuple, a: tuple, horizon: int | None = None,
+                   pending: tuple = (), centre: bool = False) -> bool:
+        steps = self.horizon if horizon is None else horizon
+        if not self.robust or (centre and not pending):
+            nxt = self._step(x, a)
+            return self._backup_reaches_terminal(nxt, steps) is not None
+        return self._rollout(x, pending, a, steps, centre) is not None
 
     # --- public API ---
     def minimum_horizon(self) -> int:
         """Backup steps needed to stop the bar from the fastest approach the shield admits
         (full thrust from rest at 0 towards either limit, shielded with an unbounded
         horizon) and from rest at the limit, into the terminal set. Cached per model."""
-        key = (self.params, self.theta_limit, self.dt, self.substeps, self.candidates)
+        key = (self.params, self.theta_limit, self.dt, self.substeps, self.candidates,
+               self.delay_steps, None if self.uncertainty is None
+               else repr(self.uncertainty.to_dict()))
         if key in _MIN_HORIZON_CACHE:
             return _MIN_HORIZON_CACHE[key]
+        if not self.robust:
+            need = self._minimum_horizon_centre()
+        else:
+            need = 0
+            d = self.delay_steps
+            cap = self._max_steps - d - 1
+            for sign in (1.0, -1.0):
+                x = (sign * self.theta_limit * 0.5, 0.0, 0.0, 0.0)
+                need = max(need, self._rollout(x, (), self.backup.action(x), cap) or 0)
+                x, sent = (0.0, 0.0, 0.0, 0.0), [(0.0, 0.0)] * d
+                for _ in range(60):
+                    a, _ = self._search(x, (sign, -sign), cap, tuple(sent))
+                    need = max(need, self._rollout(x, tuple(sent), a, cap) or 0)
+                    sent = sent + [a]
+                    x = self._step(x, sent.pop(0))
+        _MIN_HORIZON_CACHE[key] = need
+        return need
+
+    def _minimum_horizon_centre(self) -> int:
         need = 0
         for sign in (1.0, -1.0):
             x = (sign * self.theta_limit, 0.0, 0.0, 0.0)
@@ -172,31 +372,61 @@ class SafetyFilter:
                 a, _ = self._search(x, (sign, -sign), MAX_HORIZON)
                 x = self._step(x, a)
                 need = max(need, self._backup_reaches_terminal(x, MAX_HORIZON) or 0)
-        _MIN_HORIZON_CACHE[key] = need
         return need
 
-    def is_certified_state(self, x) -> bool:
+    def _pending(self, pending, rows: int | None = None):
+        """The commands already sent as a tuple of (a0, a1) (or (N, d, 2) array)."""
+        d = self.delay_steps
+        if d == 0:
+            if pending is not None and np.asarray(pending).size:
+                raise ValueError("pending: the shield's model has no actuation delay "
+                                 "(delay_steps = 0); pass no pending commands")
+            return () if rows is None else np.zeros((rows, 0, 2))
+        if pending is None:
+            raise ValueError(f"pending: the shield's model has a {d}-step actuation delay; "
+                             f"pass the {d} commands already sent (oldest first), shape "
+                             f"({d}, 2){'' if rows is None else f' per row: ({rows}, {d}, 2)'}")
+        arr = np.asarray(pending, dtype=np.float64)
+        want = (d, 2) if rows is None else (rows, d, 2)
+        if arr.shape != want or not np.isfinite(arr).all():
+            raise ValueError(f"pending: shape {arr.shape}, expected {want} finite commands")
+        arr = np.clip(arr, -1.0, 1.0)
+        return tuple(tuple(float(v) for v in row) for row in arr) if rows is None else arr
+
+    def is_certified_state(self, x, pending=None) -> bool:
         """Whether state x (4,) SI lies in the certified set S (backup alone stays safe)."""
-        return self._backup_reaches_terminal(_state_tuple(x), self.horizon) is not None
+        xt = _state_tuple(x)
+        if not self.robust:
+            return self._backup_reaches_terminal(xt, self.horizon) is not None
+        pend = self._pending(pending)
+        if abs(xt[0]) > self.theta_limit:
+            return False
+        b = self.backup.action(self._predict(xt, pend))
+        return self._certified(xt, b, None, pend)
 
-    def certify(self, x, action) -> bool:
-        """Whether ``action`` (2,) in state ``x`` (4,) SI is certified (module docstring)."""
-        return self._certified(_state_tuple(x), _action_tuple(action))
+    def certify(self, x, action, pending=None) -> bool:
+        """Whether ``action`` (2,) in state ``x`` (4,) SI is certified (module docstring);
+        ``pending`` (d, 2): the commands already sent, with a d-step delay."""
+        return self._certified(_state_tuple(x), _action_tuple(action), None,
+                               self._pending(pending))
 
-    def backup_action(self, x) -> np.ndarray:
-        """The backup controller's action for state x (4,) SI, (2,) in [-1, 1]."""
-        return np.array(self.backup.action(_state_tuple(x)))
+    def backup_action(self, x, pending=None) -> np.ndarray:
+        """The backup controller's action for state x (4,) SI, (2,) in [-1, 1] (with a delay:
+        at the state predicted through ``pending``)."""
+        xt = self._predict(_state_tuple(x), self._pending(pending))
+        return np.array(self.backup.action(xt))
 
-    def _search(self, x: tuple, a: tuple, horizon: int | None = None):
+    def _search(self, x: tuple, a: tuple, horizon: int | None = None, pending: tuple = (),
+                centre: bool = False):
         """(action, status) with status 0 passed, 1 corrected, 2 recovering (backup).
 
         Bisection over the candidates alpha = i / n between the failed proposal (i = 0) and
         the backup (i = n, certified whenever x is in S): log2(n) + 2 rollouts at most. The
         returned candidate is always one that was certified."""
-        if self._certified(x, a, horizon):
+        if self._certified(x, a, horizon, pending, centre):
             return a, 0
-        b = self.backup.action(x)
-        if not self._certified(x, b, horizon):
+        b = self.backup.action(self._predict(x, pending) if pending else x)
+        if not self._certified(x, b, horizon, pending, centre):
             return b, 2
         n = self.candidates
         lo, hi, best = 0, n, b
@@ -204,28 +434,31 @@ class SafetyFilter:
             mid = (lo + hi) // 2
             alpha = mid / n
             cand = (a[0] + alpha * (b[0] - a[0]), a[1] + alpha * (b[1] - a[1]))
-            if self._certified(x, cand, horizon):
+            if self._certified(x, cand, horizon, pending, centre):
                 hi, best = mid, cand
             else:
                 lo = mid
         return best, 1
 
-    def filter(self, x, action):
-        """``(safe_action, info)`` for one state x (4,) SI and a proposal (2,).
+    def filter(self, x, action, pending=None):
+        """``(safe_action, info)`` for one state x (4,) SI and a proposal (2,); ``pending``
+        (d, 2): the commands already sent (only with a d-step delay).
 
         A certified proposal is returned as the very object passed in. ``info``: ``intervened``
         (bool), ``recovering`` (bool: nothing certified, backup applied).
         """
         a = _action_tuple(action)
-        out, status = self._search(_state_tuple(x), a)
+        out, status = self._search(_state_tuple(x), a, None, self._pending(pending))
         if status == 0:
             return action, {"intervened": False, "recovering": False}
         return np.array(out, dtype=np.float64), {"intervened": True, "recovering": status == 2}
 
-    def filter_batch(self, states, actions):
+    def filter_batch(self, states, actions, pending=None):
         """``(safe (N, 2), intervened (N,), recovering (N,))`` for states (N, 4) SI and
-        proposals (N, 2), tensors or arrays (returned as the same kind, dtype and device).
-        Rows whose proposal is certified are returned bit for bit."""
+        proposals (N, 2), tensors or arrays (returned as the same kind, dtype and device);
+        ``pending`` (N, d, 2) with a d-step delay. Rows whose proposal is certified are
+        returned bit for bit. From ``BATCH_NUMPY_MIN`` rows the rollouts of all rows run at
+        once (NumPy, the same decisions as the row-by-row search)."""
         is_tensor = isinstance(actions, torch.Tensor)
         a_np = actions.detach().cpu().numpy() if is_tensor else np.asarray(actions)
         x_np = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) \
@@ -234,14 +467,22 @@ class SafetyFilter:
         if a_np.shape != (n, 2) or x_np.shape != (n, 4):
             raise ValueError(f"states {x_np.shape} / actions {a_np.shape}: expected (N, 4) and "
                              "(N, 2)")
-        out = a_np.astype(np.float64, copy=True)
-        status = np.zeros(n, dtype=np.int64)
-        xs, acts = x_np.astype(np.float64).tolist(), a_np.astype(np.float64).tolist()
-        for i in range(n):
-            a, s = self._search(_state_tuple(xs[i]), _action_tuple(acts[i]))
-            status[i] = s
-            if s:
-                out[i] = a
+        x64, a64 = x_np.astype(np.float64), a_np.astype(np.float64)
+        if not (np.isfinite(x64).all() and np.isfinite(a64).all()):
+            raise ValueError("states / actions: need finite values (NaN or inf found)")
+        pend = self._pending(pending, n)
+        if n >= BATCH_NUMPY_MIN:
+            out, status = self._search_numpy(x64, np.clip(a64, -1.0, 1.0), pend)
+        else:
+            out = a64.copy()
+            status = np.zeros(n, dtype=np.int64)
+            xs, acts = x64.tolist(), a64.tolist()
+            for i in range(n):
+                pi = tuple(tuple(r) for r in pend[i].tolist())
+                a, s = self._search(_state_tuple(xs[i]), _action_tuple(acts[i]), None, pi)
+                status[i] = s
+                if s:
+                    out[i] = a
         intervened, recovering = status > 0, status == 2
         if is_tensor:
             mask = torch.as_tensor(intervened, device=actions.device)
@@ -250,6 +491,118 @@ class SafetyFilter:
             return safe, mask, torch.as_tensor(recovering, device=actions.device)
         safe = np.where(intervened[:, None], out.astype(a_np.dtype), a_np)
         return safe, intervened, recovering
+
+    # --- vectorised (NumPy) rollouts over rows ---
+    def _step_np(self, x: tuple, a: np.ndarray) -> tuple:
+        v = self.params.v_max
+        return rk4_components(x, (v * a[:, 0], v * a[:, 1]), self.params, self.dt,
+                              self.substeps)
+
+    def _backup_np(self, x: tuple) -> np.ndarray:
+        """(n, 2) backup actions, the scalar path's operations in its order (same bits)."""
+        th, q, w0, w1 = x
+        out = []
+        for k in self.backup._k:
+            out.append(np.clip(-(k[0] * th + k[1] * q + k[2] * w0 + k[3] * w1), -1.0, 1.0))
+        return np.stack(out, axis=-1)
+
+    def _lyapunov_np(self, x: tuple) -> np.ndarray:
+        """(n,) V(x) = x^T P x, summed as the scalar path sums it."""
+        v = 0.0
+        for i in range(4):
+            row = self.backup._p[i]
+            v = v + x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
+        return v
+
+    def _certified_numpy(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
+                         steps: int) -> np.ndarray:
+        """(n,) bool: :meth:`_certified` for every row (x (n, 4), pending (n, d, 2))."""
+        n, d = x.shape[0], pending.shape[1]
+        if self.robust and d + 1 + steps > self._max_steps:
+            steps = self._max_steps - d - 1
+        lim = self._lim if self.robust else None
+        lev = self._lev if self.robust else None
+        result = np.zeros(n, dtype=bool)
+        idx = np.arange(n)
+        state = tuple(x[:, i].copy() for i in range(4))
+        for s in range(1, d + 2 + steps):
+            if s <= d + 1:
+                u = pending[idx, s - 1] if s <= d else a[idx]
+            else:
+                u = self._backup_np(state)
+            state = self._step_np(state, u)
+            th_lim = lim[s] if lim is not None else self.theta_limit
+            bad = np.abs(state[0]) > th_lim
+            keep = ~bad
+            if s >= d + 1:
+                v = self._lyapunov_np(state)
+                done = keep & (v <= (lev[s] if lev is not None else self.backup.level))
+                result[idx[done]] = True
+                keep &= ~done
+            if not keep.all():
+                idx = idx[keep]
+                state = tuple(c[keep] for c in state)
+            if idx.size == 0:
+                break
+        return result
+
+    def _search_numpy(self, x: np.ndarray, a: np.ndarray, pending: np.ndarray):
+        """(actions (n, 2), status (n,)): :meth:`_search` for every row, in lockstep."""
+        n = x.shape[0]
+        steps = self.horizon
+        out = a.copy()
+        status = np.zeros(n, dtype=np.int64)
+        ok = self._certified_numpy(x, pending, a, steps)
+        fail = np.flatnonzero(~ok)
+        if fail.size == 0:
+            return out, status
+        xp = tuple(x[fail, i].copy() for i in range(4))
+        for j in range(pending.shape[1]):
+            xp = self._step_np(xp, pending[fail, j])
+        b = self._backup_np(xp)
+        b_ok = self._certified_numpy(x[fail], pending[fail], b, steps)
+        out[fail] = b
+        status[fail] = np.where(b_ok, 1, 2)
+        rows = fail[b_ok]
+        if rows.size == 0:
+            return out, status
+        a_r, b_r = a[rows], b[b_ok]
+        ncand = self.candidates
+        lo = np.zeros(rows.size, dtype=np.int64)
+        hi = np.full(rows.size, ncand, dtype=np.int64)
+        best = b_r.copy()
+        while True:
+            open_ = np.flatnonzero(hi - lo > 1)
+            if open_.size == 0:
+                break
+            mid = (lo[open_] + hi[open_]) // 2
+            alpha = (mid / ncand)[:, None]
+            cand = np.stack([a_r[open_, 0] + alpha[:, 0] * (b_r[open_, 0] - a_r[open_, 0]),
+                             a_r[open_, 1] + alpha[:, 0] * (b_r[open_, 1] - a_r[open_, 1])],
+                            axis=-1)
+            good = self._certified_numpy(x[rows[open_]], pending[rows[open_]], cand, steps)
+            hi[open_[good]] = mid[good]
+            best[open_[good]] = cand[good]
+            lo[open_[~good]] = mid[~good]
+        out[rows] = best
+        return out, status
+
+
+def _check_models(params: Aero2Params, unc: ShieldUncertainty) -> list:
+    """Models of the terminal-set check: the parameter box's axis points and a few random
+    corners (Aero2Params, each through the model's own equations)."""
+    models = []
+    for _, changes in perturbations(params, unc):
+        if changes:
+            models.append(params.replace(**changes))
+    names = list(unc.param_ranges)
+    if names:
+        rng = np.random.default_rng(1)
+        for _ in range(TUBE_CHECK_CORNERS):
+            pick = rng.integers(0, 2, len(names))
+            models.append(params.replace(**{nm: unc.param_ranges[nm][int(k)]
+                                            for nm, k in zip(names, pick)}))
+    return models
 
 
 def _state_tuple(x) -> tuple:
@@ -266,3 +619,6 @@ def _action_tuple(a) -> tuple:
     if a.shape != (2,) or not np.isfinite(a).all():
         raise ValueError(f"action = {a!r}: need 2 finite values (clipped to [-1, 1])")
     return (min(max(float(a[0]), -1.0), 1.0), min(max(float(a[1]), -1.0), 1.0))
+
+
+__all__ = ["SafetyFilter", "resolve_model", "RowParams"]

@@ -7,6 +7,12 @@
 * :class:`ShieldedController` wraps any :class:`~physafe.experiments.evaluation.Controller`
   (a policy, ``mpc``, ``lqi``) for ``physafe evaluate TARGET --shield``.
 
+Every filter certifies from what is measured: the observation's noisy state
+(``env.unwrapped.measured_state`` on a noisy plant, which is also what the policy sees), never
+the simulator's true state (a rig has none). With a d-step actuation delay in the shield's
+model, each wrapper keeps the d commands it has sent (zeros after a reset, as the plant's
+queue) and passes them as ``pending``.
+
 A start state outside the certified set (e.g. beyond the limit) cannot be made safe in the
 first steps by any action. ``on_unsafe_start="raise"`` (default) refuses it at ``reset``;
 ``"recover"`` starts anyway: the filter then applies its backup controller, which brakes and
@@ -27,9 +33,10 @@ from physafe.shield.filter import SafetyFilter
 UNSAFE_START = ("raise", "recover")
 
 
-def _check_start(shield: SafetyFilter, x: np.ndarray, mode: str) -> bool:
+def _check_start(shield: SafetyFilter, x: np.ndarray, mode: str, pending=None) -> bool:
     """Whether x (4,) is certified; raise or warn (mode) when it is not."""
-    if shield.is_certified_state(x):
+    if shield.is_certified_state(x, pending) if pending is not None \
+            else shield.is_certified_state(x):
         return True
     msg = (f"start state theta = {math.degrees(x[0]):.2f} deg, theta_dot = "
            f"{math.degrees(x[1]):.1f} deg/s is outside the shield's certified set (limit "
@@ -75,15 +82,26 @@ class SafetyShield(gym.Wrapper):
         self.on_unsafe_start = on_unsafe_start
         self.shield = _make_filter(env.unwrapped.task, shield, filter_options)
 
+    def _measured(self) -> np.ndarray:
+        env = self.env.unwrapped
+        return env.measured_state if env.plant.noisy else env.physical_state
+
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        ok = _check_start(self.shield, self.env.unwrapped.physical_state, self.on_unsafe_start)
+        self._sent = np.zeros((self.shield.delay_steps, 2))
+        pending = self._sent if self.shield.delay_steps else None
+        ok = _check_start(self.shield, self._measured(), self.on_unsafe_start, pending)
         info["shield_start_certified"] = ok
         return obs, info
 
     def step(self, action):
         proposed = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        safe, report = self.shield.filter(self.env.unwrapped.physical_state, action)
+        d = self.shield.delay_steps
+        safe, report = self.shield.filter(self._measured(), action,
+                                          self._sent if d else None)
+        if d:
+            self._sent = np.concatenate([self._sent[1:], np.clip(
+                np.asarray(safe, dtype=np.float64), -1, 1)[None]])
         obs, reward, terminated, truncated, info = self.env.step(safe)
         info["shield_intervened"] = report["intervened"]
         info["shield_recovering"] = report["recovering"]
@@ -105,18 +123,31 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
         self._batched = env.unwrapped.batched
         self.shield = _make_filter(self._batched.task, shield, filter_options)
 
+    def _measured(self) -> np.ndarray:
+        b = self._batched
+        return (b.measured_state if b.plant.noisy else b.physical_state).numpy()
+
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        states = self._batched.physical_state.numpy()
+        states = self._measured()
+        d = self.shield.delay_steps
+        self._sent = np.zeros((states.shape[0], d, 2))
         info["shield_start_certified"] = np.array(
-            [_check_start(self.shield, x, self.on_unsafe_start) for x in states])
+            [_check_start(self.shield, x, self.on_unsafe_start, self._sent[i] if d else None)
+             for i, x in enumerate(states)])
         return obs, info
 
     def step(self, actions):
         actions = np.asarray(actions, dtype=np.float64)
-        states = self._batched.physical_state.numpy()
-        safe, intervened, recovering = self.shield.filter_batch(states, actions)
+        d = self.shield.delay_steps
+        safe, intervened, recovering = self.shield.filter_batch(
+            self._measured(), actions, self._sent if d else None)
+        if d:  # an env that resets starts with an empty queue (zeros), as the plant's
+            self._sent = np.concatenate([self._sent[:, 1:], np.clip(safe, -1, 1)[:, None]], 1)
         obs, reward, terminated, truncated, info = self.env.step(safe)
+        if d:
+            done = np.asarray(terminated) | np.asarray(truncated)
+            self._sent[done] = 0.0
         info["shield_intervened"] = intervened
         info["shield_recovering"] = recovering
         info["shield_action_change"] = np.clip(safe, -1, 1) - np.clip(actions, -1, 1)
@@ -139,11 +170,22 @@ class ShieldedController:
         self.controller.reset(num_envs)
         self.steps = self.interventions = self.recoveries = 0
         self.change_sum = 0.0
+        self._sent = np.zeros((num_envs, self.shield.delay_steps, 2))
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor):
+        """``state``: what the controller is given (the measurement on a noisy plant, as
+        :func:`~physafe.experiments.evaluation.rollout` hands it); episodes run in lockstep
+        (no resets inside), so the commands already sent are this wrapper's own."""
         # float64: a corrected action is executed exactly as it was certified
         proposed = torch.as_tensor(self.controller.act(obs, state, window)).to(torch.float64)
-        safe, intervened, recovering = self.shield.filter_batch(state, proposed)
+        d = self.shield.delay_steps
+        if d and self._sent.shape[0] != proposed.shape[0]:
+            self._sent = np.zeros((proposed.shape[0], d, 2))
+        safe, intervened, recovering = self.shield.filter_batch(
+            state, proposed, self._sent if d else None)
+        if d:
+            self._sent = np.concatenate(
+                [self._sent[:, 1:], safe.clamp(-1, 1).numpy()[:, None]], axis=1)
         self.steps += int(intervened.numel())
         self.interventions += int(intervened.sum())
         self.recoveries += int(recovering.sum())
@@ -163,4 +205,7 @@ class ShieldedController:
                 "shield_action_change_mean": self.change_sum / (2 * self.steps)
                 if self.steps else float("nan"),
                 "shield_margin_deg": self.shield.margin_deg,
-                "shield_horizon": self.shield.horizon}
+                "shield_horizon": self.shield.horizon,
+                "shield_delay_steps": self.shield.delay_steps,
+                "shield_uncertainty": None if self.shield.uncertainty is None
+                else self.shield.uncertainty.to_dict()}
