@@ -150,19 +150,41 @@ state_strategy = st.tuples(st.floats(-math.radians(28.0), math.radians(28.0)),
                            st.floats(-1.2, 1.2), st.floats(-400, 400), st.floats(-400, 400))
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
-@given(x0=state_strategy, seed=st.integers(0, 2 ** 16))
-def test_backup_alone_keeps_every_plant_of_the_set_inside(robust, x0, seed):
-    """From any accepted measurement, every plant of the set (corners and samples), started
-    anywhere in the state box, under the backup acting on measurements anywhere in the box,
-    never leaves the certified bound."""
+def _edge(sh: SafetyFilter, x0) -> np.ndarray:
+    """The accepted state farthest out along theta's sign with x0's other components (the
+    edge of the certified set, where a missing tube would show), by bisection."""
+    x = np.asarray(x0, dtype=np.float64)
+    sign = 1.0 if x[0] >= 0 else -1.0
+    lo, hi = 0.0, sh.theta_limit
+    x[0] = 0.0
+    if not sh.is_certified_state(x):
+        return np.asarray(x0)
+    for _ in range(12):
+        x[0] = sign * 0.5 * (lo + hi)
+        if sh.is_certified_state(x):
+            lo = 0.5 * (lo + hi)
+        else:
+            hi = 0.5 * (lo + hi)
+    x[0] = sign * lo
+    return x
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(x0=state_strategy, seed=st.integers(0, 2 ** 16), edge=st.booleans())
+def test_backup_alone_keeps_every_plant_of_the_set_inside(robust, x0, seed, edge):
+    """From any accepted measurement (random, or on the certified set's edge), every plant
+    of the set (corners and samples), started at a corner of the state box, under the backup
+    acting on measurements anywhere in the box, never leaves the certified bound."""
     rng = np.random.default_rng(seed)
+    x0 = _edge(robust, x0) if edge else np.asarray(x0)
     if not robust.is_certified_state(x0):
         return
     box = np.asarray(robust.uncertainty.state_radius)
-    for plant in _plants(robust, rng, 4):
-        corner = rng.choice([-1.0, 1.0], 4) * box  # the true state: a corner of the box
-        x = np.asarray(x0) - corner
+    for k, plant in enumerate(_plants(robust, rng, 4)):
+        # the true state: the worst corner for the outward direction, then random corners
+        sign = 1.0 if x0[0] >= 0 else -1.0
+        corner = sign * box if k == 0 else rng.choice([-1.0, 1.0], 4) * box
+        x = np.asarray(x0) + corner
         for _ in range(40):
             measured = x + rng.uniform(-1, 1, 4) * box
             a = robust.backup_action(measured)

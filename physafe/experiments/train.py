@@ -233,7 +233,10 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
             mean = sampler.mean(z)
             action = executed = sampler.sample(mean)
             if shield is not None:
-                executed, changed, _ = shield.filter_batch(state, action)
+                # the shield certifies from what the sensors report (issue 20), as on a rig
+                seen = env.measured_state if getattr(getattr(env, "plant", None), "noisy",
+                                                     False) else state
+                executed, changed, _ = shield.filter_batch(seen, action)
                 shield_counts["interventions"] += int(changed.sum())
                 if store_executed:
                     action = executed

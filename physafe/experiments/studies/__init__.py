@@ -1,0 +1,1 @@
+"""Studies: multi-plant, multi-controller measurements that regenerate a results table."""
