@@ -88,15 +88,15 @@ class SafetyShield(gym.Wrapper):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self._sent = np.zeros((self.shield.delay_steps, 2))
-        pending = self._sent if self.shield.delay_steps else None
+        self._sent = np.zeros((getattr(self.shield, "delay_steps", 0), 2))
+        pending = self._sent if getattr(self.shield, "delay_steps", 0) else None
         ok = _check_start(self.shield, self._measured(), self.on_unsafe_start, pending)
         info["shield_start_certified"] = ok
         return obs, info
 
     def step(self, action):
         proposed = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        d = self.shield.delay_steps
+        d = getattr(self.shield, "delay_steps", 0)
         safe, report = self.shield.filter(self._measured(), action,
                                           self._sent if d else None)
         if d:
@@ -130,7 +130,7 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         states = self._measured()
-        d = self.shield.delay_steps
+        d = getattr(self.shield, "delay_steps", 0)
         self._sent = np.zeros((states.shape[0], d, 2))
         info["shield_start_certified"] = np.array(
             [_check_start(self.shield, x, self.on_unsafe_start, self._sent[i] if d else None)
@@ -139,7 +139,7 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
 
     def step(self, actions):
         actions = np.asarray(actions, dtype=np.float64)
-        d = self.shield.delay_steps
+        d = getattr(self.shield, "delay_steps", 0)
         safe, intervened, recovering = self.shield.filter_batch(
             self._measured(), actions, self._sent if d else None)
         if d:  # an env that resets starts with an empty queue (zeros), as the plant's
@@ -170,7 +170,7 @@ class ShieldedController:
         self.controller.reset(num_envs)
         self.steps = self.interventions = self.recoveries = 0
         self.change_sum = 0.0
-        self._sent = np.zeros((num_envs, self.shield.delay_steps, 2))
+        self._sent = np.zeros((num_envs, getattr(self.shield, "delay_steps", 0), 2))
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor):
         """``state``: what the controller is given (the measurement on a noisy plant, as
@@ -178,7 +178,7 @@ class ShieldedController:
         (no resets inside), so the commands already sent are this wrapper's own."""
         # float64: a corrected action is executed exactly as it was certified
         proposed = torch.as_tensor(self.controller.act(obs, state, window)).to(torch.float64)
-        d = self.shield.delay_steps
+        d = getattr(self.shield, "delay_steps", 0)
         if d and self._sent.shape[0] != proposed.shape[0]:
             self._sent = np.zeros((proposed.shape[0], d, 2))
         safe, intervened, recovering = self.shield.filter_batch(
@@ -206,6 +206,6 @@ class ShieldedController:
                 if self.steps else float("nan"),
                 "shield_margin_deg": self.shield.margin_deg,
                 "shield_horizon": self.shield.horizon,
-                "shield_delay_steps": self.shield.delay_steps,
-                "shield_uncertainty": None if self.shield.uncertainty is None
-                else self.shield.uncertainty.to_dict()}
+                "shield_delay_steps": getattr(self.shield, "delay_steps", 0),
+                "shield_uncertainty": None if getattr(self.shield, "uncertainty", None)
+                is None else self.shield.uncertainty.to_dict()}
