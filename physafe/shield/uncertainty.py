@@ -86,7 +86,7 @@ def load_shield_model(path: str | Path) -> tuple[Aero2Params, int]:
                          f"fields, got {type(data).__name__}")
     data = dict(data)
     delay = check_delay(data.pop("delay_steps", 0), f"shield model file {path}: delay_steps")
-    if isinstance(data.get("params"), dict) and len(data) == 1:
+    if isinstance(data.get("params"), dict):  # as before issue 20: the params mapping
         data = data["params"]
     return params_from_mapping(data, f"shield model file {path}"), delay
 
