@@ -260,3 +260,27 @@ def test_wrapper_certifies_from_the_measurement():
         truth = env.physical_state.copy()
         shielded.step(np.zeros(2))
         assert np.array_equal(seen[-1], measured) and not np.array_equal(seen[-1], truth)
+
+
+def test_tube_by_value_from_a_hand_worked_case():
+    """From rest at 0 with zero volts, a pitch offset r and a rate offset r_q: the linear
+    pendulum (w^2 = Ksp/Jp, z w = Dp / (2 Jp)) carries them over one 0.1 s step as
+    theta = r e^(-z w t) (cos(wd t) + z w / wd sin(wd t)) + r_q e^(-z w t) sin(wd t) / wd;
+    the tube is their sum; a Ksp range adds nothing at theta = 0."""
+    from physafe.shield.backup import BackupController
+    from physafe.shield.uncertainty import tube
+
+    p = Aero2Params()
+    r, r_q = 1e-4, 2e-4
+    w = math.sqrt(p.Ksp / p.Jp)
+    zw = p.Dp / (2 * p.Jp)
+    wd = math.sqrt(w * w - zw * zw)
+    t = 0.1
+    decay = math.exp(-zw * t)
+    expect = r * decay * (math.cos(wd * t) + zw / wd * math.sin(wd * t)) \
+        + r_q * decay * math.sin(wd * t) / wd
+    unc = ShieldUncertainty((r, r_q, 0.0, 0.0), {"Ksp": (0.9 * p.Ksp, 1.1 * p.Ksp)})
+    backup = BackupController(p, math.radians(29.9), 0.1, 5)
+    r_theta, r_state = tube(p, unc, backup, np.zeros((1, 4)), np.zeros((1, 1, 2)), 1, 0.1, 5)
+    assert r_theta[0] == pytest.approx(expect, rel=1e-6)
+    assert r_state[0, 2] == 0.0 and r_state[0, 3] == 0.0  # rotors untouched at zero volts
