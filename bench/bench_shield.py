@@ -140,12 +140,15 @@ def training(steps: int) -> dict:
     from physafe.experiments.train import train
 
     res = {}
-    for shielded in (False, True):
+    for shielded in (None, False, True):  # None: a warm-up run (imports, first-call costs)
         cfg = load_config(builtin_config_path("fast"),
-                          [f"total_steps={steps}", f"shield.enabled={str(shielded).lower()}"])
+                          [f"total_steps={steps if shielded is not None else 2048}",
+                           f"shield.enabled={str(bool(shielded)).lower()}"])
         with tempfile.TemporaryDirectory() as d:
             t, c = time.perf_counter(), time.process_time()
             row = train(cfg, Path(d) / "run", progress=False)
+            if shielded is None:
+                continue
             res["shielded" if shielded else "unshielded"] = {
                 "wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c,
                 "violating_steps": row.get("violating_steps")}
@@ -154,8 +157,16 @@ def training(steps: int) -> dict:
     return res
 
 
-def run(out_dir: Path, identified: str | None, train_steps: int) -> dict:
+def run(out_dir: Path, identified: str | None, train_steps: int,
+        only_training: bool = False) -> dict:
     torch.set_num_threads(1)
+    if only_training:  # rerun the training part into an existing shield.json
+        result = json.loads((out_dir / "shield.json").read_text())
+        result["training"] = training(train_steps)
+        result["training_date"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+        (out_dir / "shield.json").write_text(json.dumps(result, indent=2) + "\n")
+        (out_dir / "shield.md").write_text(markdown(result))
+        return result
     old_mod = module_at_commit(BEFORE, "physafe/shield/filter.py", "filter_before")
     nominal_task = make_task({})
     filters = {"before (nominal)": old_mod.SafetyFilter(30.0),
@@ -220,7 +231,8 @@ def markdown(r: dict) -> str:
         for k in ("unshielded", "shielded"):
             lines.append(f"| {k} | {t[k]['cpu_s']:.1f} | {t[k]['wall_s']:.1f} | "
                          f"{t[k]['violating_steps']} |")
-        lines.append(f"\nshielded / unshielded CPU: {t['ratio_cpu']:.2f}x (goal <= 1.3x)")
+        lines.append(f"\nshielded / unshielded CPU: {t['ratio_cpu']:.2f}x (goal <= 1.3x); "
+                     "both after a warm-up run in the same process")
     if r["identified"]:
         lines.append(f"\nBuilding the identified set-certificate filter: "
                      f"{r['identified_build_s']:.1f} s wall (once).")
@@ -231,9 +243,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--identified", help="physafe identify --plant ... output directory")
-    parser.add_argument("--train-steps", type=int, default=4096)
+    parser.add_argument("--train-steps", type=int, default=8192)
+    parser.add_argument("--only-training", action="store_true",
+                        help="rerun only the training comparison into an existing shield.json")
     args = parser.parse_args()
-    run(args.out, args.identified, args.train_steps)
+    run(args.out, args.identified, args.train_steps, args.only_training)
 
 
 if __name__ == "__main__":
