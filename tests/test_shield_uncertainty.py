@@ -284,3 +284,22 @@ def test_tube_by_value_from_a_hand_worked_case():
     r_theta, r_state = tube(p, unc, backup, np.zeros((1, 4)), np.zeros((1, 1, 2)), 1, 0.1, 5)
     assert r_theta[0] == pytest.approx(expect, rel=1e-6)
     assert r_state[0, 2] == 0.0 and r_state[0, 3] == 0.0  # rotors untouched at zero volts
+
+
+@pytest.mark.slow  # builds the set certificate (~10 s CPU) and evaluates a closed loop
+def test_cli_evaluate_with_an_identified_shield_model(tmp_path):
+    from physafe.cli import main
+
+    (tmp_path / "id").mkdir()
+    path = _write_identified(tmp_path / "id")
+    assert main(["evaluate", "lqi", "--reference", "steps", "--episodes", "1", "--mismatch",
+                 "moderate", "--mismatch-seed", "0", "--shield", "--shield-model", str(path),
+                 "--out", str(tmp_path / "ev")]) == 0
+    result = json.loads((tmp_path / "ev" / "eval_shield.json").read_text())
+    assert result["shield_uncertainty"]["param_ranges"]["Kpp"][0] < MODEL.Kpp
+    assert result["shield_delay_steps"] == 0
+    assert main(["evaluate", "lqi", "--reference", "steps", "--episodes", "1", "--shield",
+                 "--shield-model", str(path), "--shield-no-uncertainty",
+                 "--out", str(tmp_path / "ev2")]) == 0
+    result = json.loads((tmp_path / "ev2" / "eval_shield.json").read_text())
+    assert result["shield_uncertainty"] is None
