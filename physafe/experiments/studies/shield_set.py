@@ -11,7 +11,8 @@ lab measures it, :func:`physafe.identification.excite.rest_noise_std`), then on 
 evaluation profile, each controller shielded by (a) the nominal model + ``--margin`` deg and
 (b) :meth:`SafetyFilter.from_identified` (3 standard errors, 3 noise std + the encoder
 count, the identified delay): violation rate, peak |theta|, intervention rate, safe-target
-RMSE; and the identified-model MPC (EKF, back-off) unshielded as the RMSE reference.
+RMSE; each controller unshielded; and the identified-model MPC (EKF, back-off) as the
+RMSE reference.
 Controllers: the LQI (designed on the nominal model), uniformly random actions, full thrust
 towards the limit (adversarial) and, with ``--policy``, a trained policy. Whether the
 plant's truth (identifiable values) lies inside the identified ranges is recorded.
@@ -68,6 +69,17 @@ def truth_inside(fit_json: Path, se_factor: float = 3.0) -> dict:
             for r in rows if "true" in r}
 
 
+def unshielded_rows(level: str, seed: int, policy: str | None) -> list[dict]:
+    """Each controller without a shield on the plant (what the shields change)."""
+    plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
+    rows = []
+    for cname, ctrl in _controllers(policy):
+        m, _ = evaluate(ctrl, plant, reference="profile")
+        rows.append({"level": level, "seed": seed, "controller": cname, "shield": "unshielded",
+                     **{k: float(m[k]) for k in KEEP}})
+    return rows
+
+
 def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str | None):
     from physafe.controllers import make_controller
     from physafe.envs import make_task
@@ -88,7 +100,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str 
         "identified + uncertainty": SafetyFilter.from_identified(
             ident / "params.yaml", theta_max_deg=TASK["theta_max_deg"], noise_std=noise,
             dt=task.dt, substeps=task.substeps)}
-    rows = []
+    rows = unshielded_rows(level, seed, policy)
     for cname, ctrl in _controllers(policy):
         for sname, sh in shields.items():
             shielded = ShieldedController(ctrl, sh)
@@ -123,7 +135,8 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
     levels = list(dict.fromkeys(p["level"] for p in plants))
     for level in levels:
         rows = [r for p in plants if p["level"] == level for r in p["rows"]]
-        mpc = {r["seed"]: r["rmse_safe_deg"] for r in rows if r["shield"] == "none"}
+        mpc = {r["seed"]: r["rmse_safe_deg"] for r in rows if r["controller"] ==
+               "mpc (identified)"}
         keys = list(dict.fromkeys((r["controller"], r["shield"]) for r in rows))
         for c, s in keys:
             rs = [r for r in rows if r["controller"] == c and r["shield"] == s]
@@ -133,6 +146,7 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
             ratio = np.array([r["rmse_safe_deg"] / mpc[r["seed"]] for r in rs])
             iv = [r.get("intervention_rate") for r in rs]
             ivs = "-" if iv[0] is None else f"{np.mean(iv):.3f}"
+            s = "-" if s == "none" else s
             lines.append(f"| {level} | {c} | {s} | {len(rs)} | {v.mean():.4f} ({v.max():.4f}) "
                          f"| {pk.mean():.2f} ({pk.max():.2f}) | {ivs} | {rm.mean():.2f} | "
                          f"{ratio.mean():.2f} |")
@@ -153,7 +167,11 @@ def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float
         for seed in range(first_seed, first_seed + plants):
             cache = out / "plants" / f"{level}_{seed}.json"
             if cache.exists():
-                done.append(json.loads(cache.read_text()))
+                cached = json.loads(cache.read_text())
+                if not any(r["shield"] == "unshielded" for r in cached["rows"]):
+                    cached["rows"] = unshielded_rows(level, seed, policy) + cached["rows"]
+                    atomic_write_json(cache, cached)  # a study from before these rows
+                done.append(cached)
                 continue
             result = plant_rows(level, seed, out, margin_deg, policy)
             atomic_write_json(cache, result)
