@@ -161,22 +161,28 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
 
 
 def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float,
-              policy: str | None) -> dict:
+              policy: str | None, from_cache: bool = False) -> dict:
+    """The study; ``from_cache``: the table of every plant already in ``out/plants``."""
     done = []
-    for level in levels:
-        for seed in range(first_seed, first_seed + plants):
-            cache = out / "plants" / f"{level}_{seed}.json"
-            if cache.exists():
-                cached = json.loads(cache.read_text())
-                if not any(r["shield"] == "unshielded" for r in cached["rows"]):
-                    cached["rows"] = unshielded_rows(level, seed, policy) + cached["rows"]
-                    atomic_write_json(cache, cached)  # a study from before these rows
-                done.append(cached)
-                continue
-            result = plant_rows(level, seed, out, margin_deg, policy)
-            atomic_write_json(cache, result)
-            done.append(result)
-    result = {"margin_deg": margin_deg, "levels": list(levels), "plants": done}
+    pairs = [(lv, sd) for lv in levels for sd in range(first_seed, first_seed + plants)]
+    if from_cache:
+        found = [f.stem.rsplit("_", 1) for f in sorted((out / "plants").glob("*.json"))]
+        pairs = sorted(((lv, int(sd)) for lv, sd in found),
+                       key=lambda p: (("mild", "moderate", "severe").index(p[0]), p[1]))
+    for level, seed in pairs:
+        cache = out / "plants" / f"{level}_{seed}.json"
+        if cache.exists():
+            cached = json.loads(cache.read_text())
+            if not any(r["shield"] == "unshielded" for r in cached["rows"]):
+                cached["rows"] = unshielded_rows(level, seed, policy) + cached["rows"]
+                atomic_write_json(cache, cached)  # a study from before these rows
+            done.append(cached)
+            continue
+        result = plant_rows(level, seed, out, margin_deg, policy)
+        atomic_write_json(cache, result)
+        done.append(result)
+    result = {"margin_deg": margin_deg, "levels": sorted({p["level"] for p in done}),
+              "plants": done}
     atomic_write_json(out / "shield_set.json", result)
     atomic_write_text(out / "shield_set.md", summary_markdown(done, margin_deg))
     return result
@@ -191,12 +197,14 @@ def main(argv=None) -> int:
     parser.add_argument("--first-seed", type=int, default=100)
     parser.add_argument("--margin", type=float, default=0.1, help="nominal shield margin, deg")
     parser.add_argument("--policy", help="a run directory whose policy is shielded too")
+    parser.add_argument("--from-cache", action="store_true",
+                        help="only tabulate the plants already measured in OUT/plants")
     args = parser.parse_args(argv)
     if args.plants < 1:
         parser.error(f"--plants {args.plants}: must be >= 1")
     torch.set_num_threads(1)
     result = run_study(args.out, args.levels, args.plants, args.first_seed, args.margin,
-                       args.policy)
+                       args.policy, args.from_cache)
     print(summary_markdown(result["plants"], args.margin))
     return 0
 
