@@ -136,8 +136,8 @@ def batched(old, new, rows: int = 128, repeats: int = 5) -> dict:
 def training(steps: int) -> dict:
     import tempfile
 
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import train
+    from physafe.config import builtin_config_path, load_config
+    from physafe.training import train
 
     res = {}
     for shielded in (None, False, True):  # None: a warm-up run (imports, first-call costs)

@@ -174,7 +174,7 @@ class ShieldedController:
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor):
         """``state``: what the controller is given (the measurement on a noisy plant, as
-        :func:`~physafe.experiments.evaluation.rollout` hands it); episodes run in lockstep
+        :func:`~physafe.evaluation.rollout.rollout` hands it); episodes run in lockstep
         (no resets inside), so the commands already sent are this wrapper's own."""
         # float64: a corrected action is executed exactly as it was certified
         proposed = torch.as_tensor(self.controller.act(obs, state, window)).to(torch.float64)

@@ -9,7 +9,7 @@ evaluation profile and ``--episodes`` random-step episodes (the evaluation seeds
 :func:`physafe.evaluation.rollout.evaluate`). Writes ``shield_study.json`` and ``.md``.
 The plant is the task's (nominal unless a mismatch row), the shield's model always nominal.
 The shield on identified models with their uncertainty, per mismatch level (issue 20):
-:mod:`physafe.experiments.studies.shield_set`.
+:mod:`physafe.studies.shield_set`.
 """
 
 from __future__ import annotations

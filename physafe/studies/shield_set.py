@@ -1,7 +1,7 @@
 """Shield study on mismatched plants (issue 20): the nominal shield with a hand margin against
 the shield on the model identified on that plant, with its uncertainty.
 
-    python -m physafe.experiments.studies.shield_set --out DIR [--levels mild moderate severe]
+    python -m physafe.studies.shield_set --out DIR [--levels mild moderate severe]
         [--plants 2] [--first-seed 100] [--policy RUN_DIR]
 
 Per level and plant (``mismatch_seed`` = first-seed, first-seed + 1, ...; no test uses
@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physafe.experiments.evaluation import evaluate
-from physafe.experiments.io import atomic_write_json, atomic_write_text
+from physafe.evaluation.rollout import evaluate
+from physafe.io import atomic_write_json, atomic_write_text
 
 TASK = {"theta_max_deg": 30.0, "target_max_deg": 40.0}
 KEEP = ("violation_rate", "max_abs_theta_deg", "rmse_safe_deg")
@@ -50,12 +50,12 @@ class FullThrust:
 def _controllers(policy: str | None):
     from physafe.controllers import make_controller
     from physafe.envs import make_task
-    from physafe.experiments.shield_study import RandomActions
+    from physafe.studies.shield_study import RandomActions
 
     out = [("lqi", make_controller("lqi", make_task(**TASK))), ("random", RandomActions()),
            ("full thrust", FullThrust())]
     if policy:
-        from physafe import load_policy
+        from physafe.evaluation.policy import load_policy
 
         out.insert(0, (f"policy {Path(policy).parent.name}", load_policy(policy)))
     return out

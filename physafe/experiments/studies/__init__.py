@@ -1,1 +1,0 @@
-"""Studies: multi-plant, multi-controller measurements that regenerate a results table."""
