@@ -28,6 +28,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides.append(f"trainer={args.trainer}")
     if args.init_from is not None:
         overrides.append(f"init_from={args.init_from}")
+    overrides += _preset_overrides(args)
     cfg = load_config(path, overrides)
     try:
         row = train(cfg, args.out, progress=not args.no_progress)
@@ -97,11 +98,20 @@ def _robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def _preset_overrides(args: argparse.Namespace) -> list[str]:
+    """``--preset NAME`` as the override ``preset=NAME`` (after the ``--set`` items)."""
+    return [] if getattr(args, "preset", None) is None else [f"preset={args.preset}"]
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     from physafe.experiments.reproduce import PAPER_CONFIGS, reproduce
 
+    if args.out is None:  # another preset's runs must not mix with the paper settings'
+        args.out = "results/reproduce" + ("" if args.preset is None else f"_{args.preset}")
     summary = reproduce(args.out, configs=args.configs or PAPER_CONFIGS, seeds=args.seeds,
-                        quick=args.quick, overrides=args.set or [], workers=args.workers,
+                        quick=args.quick, overrides=[*(args.set or []),
+                                                     *_preset_overrides(args)],
+                        workers=args.workers,
                         controllers=tuple(c for c in args.controllers if c != "none"),
                         progress=not args.no_progress, address=args.address,
                         eval_every=args.eval_every)
@@ -117,7 +127,8 @@ def _sweep(args: argparse.Namespace) -> int:
     from physafe.experiments.sweep import sweep
 
     summary = sweep(args.out, configs=args.config, grid=args.grid or [], seeds=args.seeds,
-                    overrides=args.set or [], eval_episodes=args.episodes,
+                    overrides=[*(args.set or []), *_preset_overrides(args)],
+                    eval_episodes=args.episodes,
                     eval_every=args.eval_every,
                     controllers=tuple(c for c in args.controllers if c != "none"),
                     address=args.address, workers=args.workers,
@@ -197,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="physafe's PPO (default) or Stable-Baselines3's (config key trainer)")
     tr.add_argument("--init-from", metavar="RUN_DIR",
                     help="start from the final policy of a finished run (fine-tuning)")
+    tr.add_argument("--preset", metavar="NAME", help="named PPO settings laid under "
+                     "each config (sb3: SB3's PPO defaults, the paper configs' own; "
+                     "large_batch: physafe's earlier 64 x 64-step settings)")
     tr.add_argument("--out", required=True, help="run directory")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
@@ -290,7 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")
-    rep.add_argument("--out", default="results/reproduce")
+    rep.add_argument("--out", default=None, help="output directory (default: "
+                     "results/reproduce, or results/reproduce_PRESET with --preset)")
     rep.add_argument("--seeds", type=int, help="seeds per configuration (default 10; quick 2)")
     rep.add_argument("--configs", nargs="+", default=None,
                      help="built-in names or YAML files (default: naive balanced "
@@ -301,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--controllers", nargs="*", default=["mpc", "lqi"],
                      help="reference controllers evaluated beside the policies (default: mpc "
                           "lqi; `--controllers none` or an empty list skips them)")
+    rep.add_argument("--preset", metavar="NAME", help="named PPO settings laid under "
+                     "each config (sb3: SB3's PPO defaults, the paper configs' own; "
+                     "large_batch: physafe's earlier 64 x 64-step settings)")
     rep.add_argument("--no-progress", action="store_true")
     _add_runner_options(rep)
     rep.set_defaults(func=_reproduce)
@@ -319,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="random-step evaluation episodes per run (default 10)")
     sw.add_argument("--controllers", nargs="*", default=["mpc", "lqi"],
                     help="reference controllers (default: mpc lqi; `none` skips them)")
+    sw.add_argument("--preset", metavar="NAME", help="named PPO settings laid under "
+                     "each config (sb3: SB3's PPO defaults, the paper configs' own; "
+                     "large_batch: physafe's earlier 64 x 64-step settings)")
     sw.add_argument("--out", required=True, help="output directory")
     sw.add_argument("--no-progress", action="store_true")
     _add_runner_options(sw)

@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 # episodes end from the 2nd update on and the random-step evaluation is short: a few
 # seconds per run (the 76 s profile evaluation dominates)
 TINY = ["total_steps=8192", "compile=false", "ppo.num_envs=16", "ppo.num_steps=64",
+        "ppo.num_minibatches=4",  # the paper configs' preset has 32: too many for a test
         "ppo.update_epochs=1", "task.episode_seconds=10"]
 # in-process (workers=1, so that run_one and train can be counted); the reference
 # controllers (MPC: ~20 s) are left out here and run in the command-line test

@@ -28,6 +28,7 @@ from physafe.experiments.sweep import grid_settings, parse_grid, plan_jobs, sett
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["compile=false", "ppo.num_envs=16", "ppo.num_steps=64", "ppo.update_epochs=1",
+        "ppo.num_minibatches=4",  # the paper configs' preset has 32: too many for a test
         "task.episode_seconds=10", "checkpoint_every=1"]
 
 

@@ -6,6 +6,8 @@
 # and the peak exceedance on that path is penalised (physafe/safety/braking.py). It keeps
 # the short policy lookahead of H = 3 and covers the braking distance that H = 6 buys.
 name: balanced_braking
+preset: sb3  # SB3's PPO defaults, the paper's setup (configs/presets/sb3.yaml);
+             # --preset large_batch for physafe's earlier large-batch settings
 compile: true  # torch.compile the RK4 (env rollout, lookahead and braking)
 safety:
   lam: 150.0        # lambda: penalty weight

@@ -7,6 +7,8 @@
 # just beyond the limit during long +/-40 deg holds, while H = 6 keeps it inside at the same
 # tracking error.
 name: balanced_h6
+preset: sb3  # SB3's PPO defaults, the paper's setup (configs/presets/sb3.yaml);
+             # --preset large_batch for physafe's earlier large-batch settings
 compile: true  # torch.compile the RK4: ~2x faster training (33k vs 15k steps/s); a cold
                # compile costs ~45 s per process, ~4 s from the on-disk cache; eager fallback
 safety:

@@ -8,6 +8,8 @@
 # Only keys that differ from the defaults (physafe/experiments/config.py) are set here,
 # plus the safety block; everything else is the default.
 name: naive
+preset: sb3  # SB3's PPO defaults, the paper's setup (configs/presets/sb3.yaml);
+             # --preset large_batch for physafe's earlier large-batch settings
 compile: true  # torch.compile the RK4: ~2x faster training (33k vs 15k steps/s); a cold
                # compile costs ~45 s per process, ~4 s from the on-disk cache; eager fallback
 safety:

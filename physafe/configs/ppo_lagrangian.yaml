@@ -6,6 +6,8 @@
 # and falls back towards 0 below it (physafe/ppo/lagrangian.py). No model, no lookahead.
 # Same task, network and PPO settings as the paper's configurations.
 name: ppo_lagrangian
+preset: sb3  # SB3's PPO defaults, the paper's setup (configs/presets/sb3.yaml);
+             # --preset large_batch for physafe's earlier large-batch settings
 compile: true  # torch.compile the RK4 of the environment (no lookahead here)
 safety:
   lam: 0.0        # the physics-informed penalty is off

@@ -7,6 +7,8 @@
 # slope at the limit is 1.43 per rad; the shaping's is c / theta_max = 3.8 per rad), so the
 # best constant pitch in a 40 deg hold is the limit itself. No model, no lookahead.
 name: reward_shaping
+preset: sb3  # SB3's PPO defaults, the paper's setup (configs/presets/sb3.yaml);
+             # --preset large_batch for physafe's earlier large-batch settings
 compile: true  # torch.compile the RK4 of the environment (no lookahead here)
 task:
   shaping_weight: 2.0  # c

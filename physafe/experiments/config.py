@@ -39,6 +39,11 @@ from physafe.envs.task import INITIAL_STATES, make_task
 from physafe.experiments.io import atomic_write_text
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# named PPO settings (``preset: NAME`` in a config file, ``--preset NAME`` on the command
+# line): a partial config laid under the file, so defaults < preset < file < --set.
+# "sb3": SB3's PPO defaults, the paper's setup; "large_batch": physafe's earlier settings
+PRESET_DIR = CONFIG_DIR / "presets"
+PRESET_NAMES = ("sb3", "large_batch")
 
 
 class ConfigError(ValueError):
@@ -154,6 +159,26 @@ class SafetyConfig(_Section):
 
 
 @dataclass(frozen=True)
+class AdaptiveConfig(_Section):
+    """An adaptive safety weight (physafe.safety.adaptive): lambda of ``lam * L_Safety``
+    stepped once per update from the lookahead's predicted violation rate."""
+
+    _prefix: ClassVar[str] = "adaptive."
+
+    enabled: bool = _f(False)  # step lambda once per update (else safety.lam is fixed)
+    target_rate: float = _f(0.01, min=0, max=1)  # allowed predicted violation rate
+    lr: float = _f(2000.0, min=0)  # lambda per unit of rate error per update
+    init: float | None = _f(None, min=0)  # lambda before the first update; None: safety.lam
+    lam_min: float = _f(0.0, min=0)  # lower bound of lambda
+    lam_max: float = _f(1000.0, min=0)  # upper bound of lambda
+
+    def _check(self) -> None:
+        if self.lam_max < self.lam_min:
+            raise ConfigError(f"adaptive.lam_max = {self.lam_max!r}: allowed range "
+                              f"[adaptive.lam_min = {self.lam_min!r}, inf)")
+
+
+@dataclass(frozen=True)
 class LagrangianConfig(_Section):
     """PPO-Lagrangian (physafe.ppo.lagrangian): a cost critic and a multiplier lambda."""
 
@@ -215,6 +240,8 @@ class TrainConfig(_Section):
     _prefix: ClassVar[str] = ""
 
     name: str = _f("run", min_len=1)  # label of the run (used in output names)
+    # named settings laid under the file (PRESET_DIR/<preset>.yaml); None: the defaults
+    preset: str | None = _f(None, choices=PRESET_NAMES)
     seed: int = _f(0, min=0)  # seed of torch, NumPy and the environments
     total_steps: int = _f(1_000_000, min=1)  # environment steps over the run (all envs)
     env: str | None = _f(None, min_len=1)  # Gymnasium id; None: physafe's batched Aero 2
@@ -229,6 +256,7 @@ class TrainConfig(_Section):
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty
     lagrangian: LagrangianConfig = _f(factory=LagrangianConfig)  # PPO-Lagrangian baseline
+    adaptive: AdaptiveConfig = _f(factory=AdaptiveConfig)  # adaptive safety weight
     shield: ShieldConfig = _f(factory=ShieldConfig)  # the runtime shield in rollouts
     # physafe's own PPO (section ppo) or Stable-Baselines3's PPO (section sb3, physafe.sb3)
     trainer: str = _f("physafe", choices=("physafe", "sb3"))
@@ -236,6 +264,15 @@ class TrainConfig(_Section):
 
     def _check(self) -> None:
         ppo = self.ppo
+        ad = self.adaptive
+        if ad.enabled and not ad.lam_min <= self.adaptive_init <= ad.lam_max:
+            key = "safety.lam" if ad.init is None else "adaptive.init"
+            raise ConfigError(f"{key} = {self.adaptive_init!r}: the adaptive weight's first "
+                              f"value; allowed range [adaptive.lam_min, adaptive.lam_max] = "
+                              f"[{ad.lam_min!r}, {ad.lam_max!r}]")
+        if ad.enabled and self.env is not None:
+            raise ConfigError("adaptive.enabled = True: the adaptive weight needs the Aero 2's "
+                              f"lookahead (env = {self.env!r}); allowed: false")
         if self.trainer == "sb3":
             _check_sb3_options(self)
         elif self.batch_size < ppo.num_minibatches:
@@ -266,6 +303,11 @@ class TrainConfig(_Section):
         return max(1, self.total_steps // self.batch_size)
 
     @property
+    def adaptive_init(self) -> float:
+        """The adaptive weight's first lambda (adaptive.init, else safety.lam)."""
+        return self.safety.lam if self.adaptive.init is None else self.adaptive.init
+
+    @property
     def safety_theta_max_deg(self) -> float:
         """The limit the safety penalty uses, deg (safety's, else the task's)."""
         s = self.safety.theta_max_deg
@@ -281,6 +323,7 @@ def _check_sb3_options(cfg: TrainConfig) -> None:
     """What ``trainer: sb3`` does not offer is refused by name (not silently ignored)."""
     unsupported = [
         ("lagrangian.enabled", cfg.lagrangian.enabled, False),
+        ("adaptive.enabled", cfg.adaptive.enabled, False),
         ("shield.enabled", cfg.shield.enabled, False),
         ("safety.terminal", cfg.safety.terminal, "none"),
         ("safety.batch_size", cfg.safety.batch_size, None),
@@ -607,14 +650,27 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def read_preset(name: Any) -> dict[str, Any]:
+    """The partial config of a named preset (:data:`PRESET_NAMES`)."""
+    if name not in PRESET_NAMES:
+        raise ConfigError(f"preset = {name!r}: allowed choices "
+                          f"{', '.join(repr(n) for n in PRESET_NAMES)}")
+    return read_config_file(PRESET_DIR / f"{name}.yaml")
+
+
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> TrainConfig:
-    """Defaults, deep-merged with the YAML file at ``path`` (if any), then ``overrides``.
+    """Defaults, the preset the file or ``overrides`` name (``preset``), the YAML file at
+    ``path`` (if any), then ``overrides``, each deep-merged over the one before.
 
     Raises :class:`ConfigError`; an error in the file is prefixed with its path.
     """
     base = config_to_dict(TrainConfig())
-    from_file = base if path is None else _deep_merge(base, read_config_file(path))
+    file_data = {} if path is None else read_config_file(path)
     overrides = list(overrides) if not isinstance(overrides, str) else [overrides]
+    preset = apply_overrides(_deep_merge(base, file_data), overrides).get("preset")
+    if preset is not None:
+        base = _deep_merge(base, read_preset(preset))
+    from_file = _deep_merge(base, file_data)
     merged = apply_overrides(from_file, overrides)
     try:
         return config_from_dict(merged)
@@ -654,7 +710,8 @@ def builtin_config_path(name: str) -> Path:
     return path
 
 
-__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "LagrangianConfig",
+__all__ = ["ConfigError", "TaskConfig", "AdaptiveConfig", "PRESET_NAMES", "PRESET_DIR",
+           "read_preset", "PPOConfig", "SafetyConfig", "LagrangianConfig",
            "ShieldConfig",
            "TrainConfig",
            "config_from_dict", "config_to_dict", "apply_overrides", "load_config",

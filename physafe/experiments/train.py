@@ -71,7 +71,7 @@ from physafe.ppo import (
 )
 from physafe.ppo.sampler import RolloutSampler
 from physafe.ppo.vec import GymVectorAdapter
-from physafe.safety import BrakingLookahead, SafetyLookahead
+from physafe.safety import AdaptiveSafetyWeight, BrakingLookahead, SafetyLookahead
 
 PROGRESS_COLUMNS = (
     "update", "global_step", "episode_return_mean", "episode_cost_mean", "cost_rate",
@@ -79,7 +79,7 @@ PROGRESS_COLUMNS = (
     "predicted_violation_rate", "approx_kl", "clip_fraction", "explained_variance",
     "learning_rate", "rollout_seconds", "update_seconds", "sps",
     "lagrange_multiplier", "cost_value_loss",
-    "violating_steps", "shield_intervention_rate",
+    "violating_steps", "shield_intervention_rate", "safety_lambda",
 )
 EPISODE_WINDOW = 100  # episode statistics are means over the last this-many episodes
 
@@ -148,6 +148,15 @@ def build_multiplier(cfg: TrainConfig) -> LagrangeMultiplier | None:
     if not lg.enabled:
         return None
     return LagrangeMultiplier(lg.cost_limit, lg.ki, lg.kp, lg.kd, lg.init)
+
+
+def build_adaptive(cfg: TrainConfig) -> AdaptiveSafetyWeight | None:
+    """The adaptive safety weight (None unless ``adaptive.enabled``)."""
+    ad = cfg.adaptive
+    if not ad.enabled:
+        return None
+    return AdaptiveSafetyWeight(ad.target_rate, ad.lr, cfg.adaptive_init, ad.lam_min,
+                                ad.lam_max)
 
 
 def build_shield(cfg: TrainConfig, env):
@@ -329,6 +338,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                                  foreach=True)
     safety = build_safety(cfg, env)
     multiplier = build_multiplier(cfg)
+    adaptive = build_adaptive(cfg) if safety is not None else None
     shield = build_shield(cfg, env)
     counts = {"interventions": 0, "violating_steps": 0}
     hp = _hyperparameters(cfg)
@@ -358,6 +368,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             safety.generator.set_state(ck["safety_rng"])
         if multiplier is not None:
             multiplier.load_state_dict(ck["multiplier"])
+        if adaptive is not None:
+            adaptive.load_state_dict(ck["adaptive"])
         if isinstance(env, BatchedAero2Env):
             env.load_state_dict(ck["env"])
             obs, start = ck["obs"].to(device), ck["start"].to(device)
@@ -385,6 +397,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             "returns": list(returns), "costs": list(costs),
             "multiplier": None if multiplier is None else multiplier.state_dict(),
             "violating_steps": counts["violating_steps"],
+            "adaptive": None if adaptive is None else adaptive.state_dict(),
         }, ckpt_path)
 
     writer = SummaryWriter(str(out / "tb"), purge_step=global_step)  # hides stale events
@@ -421,6 +434,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
             t1 = time.perf_counter()
             batch = buffer.flatten(advantages, value_targets, *cost_fields)
             if safety is not None:
+                if adaptive is not None:  # this update's weight (the lookahead reads it)
+                    safety.lam = adaptive.value
                 safety.new_update()
                 if safety.lam > 0:  # once per rollout (it does not depend on the policy);
                     # at lam = 0 the one measured minibatch screens itself, which is cheaper
@@ -430,6 +445,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                                    None if multiplier is None else multiplier.value)
             except NonFiniteLossError as err:
                 raise TrainingDiverged(f"update {update + 1}: {err}") from err
+            lam_used = float("nan") if safety is None else safety.lam
+            if adaptive is not None:  # the next update's weight, from this one's prediction
+                adaptive.update(stats.get("predicted_violation_rate", float("nan")))
             bad = [name for name, value in policy.state_dict().items()
                    if not bool(torch.isfinite(value).all())]
             if bad:  # never checkpoint (or roll out) a policy holding NaN/inf
@@ -456,6 +474,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                 "violating_steps": counts["violating_steps"],
                 "shield_intervention_rate": counts["interventions"] / batch_size
                 if shield is not None else float("nan"),
+                "safety_lambda": lam_used,
             }
             for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
                         "clip_fraction", "explained_variance"):

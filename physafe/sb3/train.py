@@ -190,6 +190,7 @@ class _RunRecorder(BaseCallback):
             "sps": steps / (t2 - self._t0),
             "lagrange_multiplier": nan, "cost_value_loss": nan,
             "violating_steps": state["violating_steps"], "shield_intervention_rate": nan,
+            "safety_lambda": self.cfg.safety.lam if self.cfg.env is None else nan,
         }
         self.row = {k: row[k] for k in PROGRESS_COLUMNS}
         append_csv_row(self.out / "progress.csv", self.row)
