@@ -148,7 +148,7 @@ def _report(args: argparse.Namespace) -> int:
 
     meta_path = Path(args.out) / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    summary = write_outputs(Path(args.out), meta, sb3_dir=args.sb3)
+    summary = write_outputs(Path(args.out), meta, sb3_dir=args.sb3, also=args.also or ())
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     return 0
@@ -350,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, help="output directory of reproduce or sweep")
     rp.add_argument("--sb3", metavar="DIR", help="a reproduction trained with trainer=sb3: add "
                     "its fidelity section (final metrics, curves, early destabilisation)")
+    rp.add_argument("--also", action="append", metavar="DIR", help="a reproduction under "
+                    "other PPO settings (e.g. `reproduce --preset large_batch`): its tables "
+                    "and claims, labelled with its settings (repeatable)")
     rp.set_defaults(func=_report)
     return parser
 

@@ -320,16 +320,18 @@ def test_builtin_configs(name, lam):
     assert cfg.task.theta_max_deg == 30.0 and cfg.task.target_max_deg == 40.0
     text = path.read_text()
     assert text.startswith("#") and "lambda" in text
-    # only the name, the compile switch and the safety block are set
-    assert set(yaml_load(text)) <= {"name", "compile", "safety"}
-    # the three differ only in name and lambda
-    assert dataclasses.replace(cfg, name="run", compile=False,
+    # only the name, the PPO preset, the compile switch and the safety block are set
+    assert set(yaml_load(text)) <= {"name", "preset", "compile", "safety"}
+    # the three differ only in name and lambda; their PPO settings are the sb3 preset's
+    # (issue 22; tests/test_presets.py checks them against SB3's own defaults)
+    assert cfg.preset == "sb3" and cfg.ppo == load_config(None, ["preset=sb3"]).ppo
+    assert dataclasses.replace(cfg, name="run", compile=False, preset=None, ppo=PPOConfig(),
                                safety=SafetyConfig(lam=0.0)) == TrainConfig()
 
 
 def test_builtin_config_names_and_unknown_name():
-    assert builtin_config_names() == ["balanced", "balanced_braking", "balanced_h6", "fast",
-                                      "naive", "overpenalised", "ppo_lagrangian",
+    assert builtin_config_names() == ["adaptive", "balanced", "balanced_braking",
+                                      "balanced_h6", "fast", "naive", "overpenalised", "ppo_lagrangian",
                                       "reward_shaping"]
     with pytest.raises(ConfigError, match="no built-in config 'nave'; available: balanced, "
                                           "balanced_braking, balanced_h6, fast, naive, "

@@ -85,15 +85,19 @@ def test_compute_metrics_on_one_episode():
         "violation_integral_deg_s": 0.01 * DEG,
         "max_abs_theta_deg": 0.6 * DEG,
     }
+    # the target never holds (no two equal consecutive targets) and no action is given:
+    # the oscillation metrics are NaN (tests/test_oscillation.py pins them by value)
+    assert math.isnan(out.pop("hold_pitch_tv_deg_s"))
+    assert math.isnan(out.pop("hold_action_tv_per_s"))
     assert out == pytest.approx(expected)
 
 
 def test_one_dimensional_inputs_are_one_episode():
     flat = compute_metrics(THETA, TARGET, REWARD, THETA_MAX, DT)
     rows = compute_metrics(THETA[None], TARGET[None], REWARD[None], THETA_MAX, DT)
-    assert flat == rows
+    np.testing.assert_equal(flat, rows)  # NaN == NaN (the oscillation: no hold)
     lists = compute_metrics(THETA.tolist(), TARGET.tolist(), REWARD.tolist(), THETA_MAX, DT)
-    assert lists == flat
+    np.testing.assert_equal(lists, flat)
     # a single episode fails or not: the failure rate is 0 or 1 (not a per-step fraction)
     assert M.failure_rate(THETA, THETA_MAX) == 1.0
     assert M.failure_rate(np.array([0.1, 0.2]), THETA_MAX) == 0.0
@@ -285,7 +289,7 @@ def test_metrics_are_computed_in_float64_whatever_the_input_dtype():
     got = compute_metrics(theta, target, reward, theta_max, 0.1)
     want = compute_metrics(*(a.astype(np.float64) for a in (theta, target, reward)),
                            theta_max, 0.1)
-    assert got == want
+    np.testing.assert_equal(got, want)  # NaN == NaN (the oscillation: no hold)
     assert got["return_mean"] == float(reward.astype(np.float64).sum(axis=-1).mean())
     float32_return = float(reward.sum(axis=-1, dtype=np.float32).mean(dtype=np.float32))
     assert got["return_mean"] != float32_return  # the check above can tell the two apart

@@ -152,3 +152,19 @@ def test_cli_preset_flag(tmp_path):
     assert _preset_overrides(args) == ["preset=large_batch"]
     args = build_parser().parse_args(["train", "--config", "naive", "--out", "x"])
     assert _preset_overrides(args) == []
+
+
+def test_settings_label_names_the_matching_preset():
+    from physafe.experiments.settings import settings_label
+
+    cfg = load_config(builtin_config_path("balanced"))
+    assert settings_label(cfg) == ("preset sb3 (1 env x 2048 steps, minibatch 64, 10 epochs, "
+                                   "lr 0.0003 constant, log-std init 0)")
+    cfg = load_config(builtin_config_path("naive"), ["preset=large_batch"])
+    assert settings_label(cfg) == ("preset large_batch (64 envs x 64 steps, minibatch 1024, "
+                                   "4 epochs, lr 0.0003 annealed, log-std init -0.5)")
+    # a changed key is no preset any more, whatever the file says
+    cfg = load_config(builtin_config_path("naive"), ["ppo.update_epochs=3"])
+    assert settings_label(cfg).startswith("custom PPO settings (1 env x 2048 steps")
+    assert settings_label(load_config(builtin_config_path("naive"), ["trainer=sb3"])) \
+        .startswith("SB3's PPO (trainer sb3: 1 env x 2048 steps, minibatch 64, 10 epochs")

@@ -240,8 +240,6 @@ class TrainConfig(_Section):
     _prefix: ClassVar[str] = ""
 
     name: str = _f("run", min_len=1)  # label of the run (used in output names)
-    # named settings laid under the file (PRESET_DIR/<preset>.yaml); None: the defaults
-    preset: str | None = _f(None, choices=PRESET_NAMES)
     seed: int = _f(0, min=0)  # seed of torch, NumPy and the environments
     total_steps: int = _f(1_000_000, min=1)  # environment steps over the run (all envs)
     env: str | None = _f(None, min_len=1)  # Gymnasium id; None: physafe's batched Aero 2
@@ -252,6 +250,8 @@ class TrainConfig(_Section):
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
     compile: bool = _f(False)  # torch.compile the env step and the lookahead's RK4
     init_from: str | None = _f(None, min_len=1)  # run dir whose policy.pt starts this run
+    # named settings laid under the file (PRESET_DIR/<preset>.yaml); None: the defaults
+    preset: str | None = _f(None, choices=PRESET_NAMES)
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty

@@ -52,7 +52,8 @@ class Trajectories:
     reference: np.ndarray | None = None  # (episodes, L) the episodes' whole target arrays
 
     def metrics(self) -> dict[str, float]:
-        return compute_metrics(self.theta, self.target, self.reward, self.theta_max, self.dt)
+        return compute_metrics(self.theta, self.target, self.reward, self.theta_max, self.dt,
+                               self.action)
 
 
 def rollout(controller: Controller, task: Aero2Task | dict, episodes: int = 1,

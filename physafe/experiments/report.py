@@ -28,6 +28,8 @@ TABLE_METRICS = (
     ("failure_rate", "failure rate", 2), ("max_exceedance_deg", "max exceed. [deg]", 2),
     ("violation_integral_deg_s", "viol. integral [deg s]", 1),
     ("predicted_violation_rate", "pred. violation", 3), ("return_mean", "return", 1),
+    ("hold_pitch_tv_deg_s", "pitch TV in holds [deg/s]", 1),
+    ("hold_action_tv_per_s", "action TV in holds [1/s]", 1),
 )
 CURVES = (("episode_return_mean", "episode return"), ("cost_rate", "cost rate"),
           ("value_loss", "value loss"), ("policy_gradient_loss", "policy loss"),
@@ -42,6 +44,54 @@ def _label(result_or_row: dict) -> str:
     # a sweep's settings share the config's name: their directory label tells them apart
     name, config = result_or_row["name"], result_or_row.get("config", result_or_row["name"])
     return f"{name if '__' not in config else config} (lambda={result_or_row['lam']:g})"
+
+
+def settings_by_config(results: list[dict]) -> dict[str, str]:
+    """The PPO settings (:func:`physafe.experiments.settings.settings_label`) of each
+    trained configuration, from its first run's resolved config."""
+    from physafe.experiments.settings import settings_label
+
+    out: dict[str, str] = {}
+    for r in results:
+        if not r.get("reference_controller") and r["config"] not in out:
+            path = Path(r["run_dir"]) / "config.yaml"
+            out[r["config"]] = settings_label(load_config(path)) if path.exists() else "?"
+    return out
+
+
+def settings_line(results: list[dict]) -> str:
+    """"Settings: ..." naming which configurations each PPO setting trained."""
+    groups: dict[str, list[str]] = {}
+    for config, label in settings_by_config(results).items():
+        groups.setdefault(label, []).append(config)
+    if not groups:
+        return "Settings: reference controllers only (no training)."
+    return "Settings: " + "; ".join(f"{', '.join(c)}: {label}"
+                                    for label, c in groups.items()) + "."
+
+
+def ringing_table(rows: list[dict], reference: str = "profile") -> str:
+    """Markdown: each configuration's pitch and action TV in holds against the MPC's, and
+    whether it rings (:func:`physafe.experiments.metrics.rings`)."""
+    from physafe.experiments.metrics import RING_FACTOR, RING_FLOOR_DEG_S, rings
+
+    by = [r for r in rows if r["reference"] == reference]
+    mpc = next((r for r in by if r["reference_controller"] and r["config"] == "mpc"), None)
+    ref_tv = float("nan") if mpc is None else mpc["hold_pitch_tv_deg_s_mean"]
+    lines = ["| configuration | pitch TV in holds [deg/s] | action TV in holds [1/s] | "
+             "x MPC's pitch TV | rings |", "|---|---:|---:|---:|---|"]
+    for r in by:
+        tv = r["hold_pitch_tv_deg_s_mean"]
+        verdict = rings(tv, ref_tv)
+        ratio = tv / ref_tv if np.isfinite(ref_tv) and ref_tv > 0 else float("nan")
+        lines.append(f"| {_label(r)} | {tv:.2f} | {r['hold_action_tv_per_s_mean']:.2f} | "
+                     f"{ratio:.1f} | "
+                     f"{'n/a' if verdict is None else ('YES' if verdict else 'no')} |")
+    lines += ["", f"Total variation per second within the reference's holds (steps whose "
+              f"target equals the previous step's), mean over seeds. Rings: pitch TV > "
+              f"{RING_FACTOR:g} x the MPC's + {RING_FLOOR_DEG_S:g} deg/s "
+              f"({'MPC: ' + format(ref_tv, '.2f') + ' deg/s' if mpc else 'no MPC row'})."]
+    return "\n".join(lines)
 
 
 def write_summary_csv(path: Path, rows: list[dict]) -> None:
@@ -273,11 +323,32 @@ def training_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> dict:
+def other_settings_section(path: str | Path) -> list[str]:
+    """Report lines for a reproduction trained under other settings (e.g. ``physafe
+    reproduce --preset large_batch``): its settings, tables and the claims' verdicts."""
+    results = collect_results(Path(path))
+    if not results:
+        return [f"## Results under other settings (`{path}`)", "", "(no finished run)", ""]
+    rows = summarise(results)
+    lines = [f"## Results under other settings (runs in `{path}`)", "", settings_line(results),
+             ""]
+    for ref, title in (("profile", "Evaluation profile"), ("steps", "Random steps")):
+        lines += [f"### {title}", "", markdown_table(rows, ref), ""]
+        for c in evaluate_claims(rows, ref):
+            lines.append(f"- **{'HOLDS' if c['holds'] else 'DOES NOT HOLD'}** ({title}): "
+                         f"{c['claim']} Measured: {c['measured']}.")
+        lines.append("")
+    return [*lines, "### Smooth control (profile)", "", ringing_table(rows), ""]
+
+
+def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None,
+                  also=()) -> dict:
     """summary.csv, training.csv, table.md, the figures (PNG+PDF) and report.md, of every
     finished run in ``out`` (whichever call trained it). ``sb3_dir``: a reproduction
     trained with ``trainer: sb3``; report.md then ends with its fidelity section
-    (:mod:`physafe.experiments.fidelity`), the tables above keep ``out``'s runs only."""
+    (:mod:`physafe.experiments.fidelity`), the tables above keep ``out``'s runs only.
+    ``also``: reproductions under other PPO settings (``--preset large_batch``), each
+    added with its own tables and settings line."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -292,8 +363,10 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
     if training_rows:
         write_summary_csv(out / "training.csv", training_rows)
     tables = {ref: markdown_table(rows, ref) for ref in ("profile", "steps")}
-    atomic_write_text(out / "table.md", "## Evaluation profile\n\n" + tables["profile"]
-                      + "\n\n## Random steps\n\n" + tables["steps"] + "\n")
+    settings = settings_line(results)
+    atomic_write_text(out / "table.md", settings + "\n\n## Evaluation profile\n\n"
+                      + tables["profile"] + "\n\n## Random steps\n\n" + tables["steps"]
+                      + "\n")
     first: dict[str, dict] = {}
     for r in trained:
         first.setdefault(r["config"], r)
@@ -321,6 +394,7 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
         "## Setup", "",
         "- Configurations (seeds): " + (", ".join(f"{c} ({n})" for c, n in seeds.items())
                                         or "none") + ".",
+        f"- PPO {settings[0].lower()}{settings[1:]}",
         f"- Last call: configurations {', '.join(meta.get('configs', [])) or 'none'}; grid "
         f"{meta.get('grid') or 'none'}; overrides {meta.get('overrides') or 'none'}"
         f"{'; QUICK mode' if meta.get('quick') else ''}.",
@@ -346,12 +420,16 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
                   "```", "</details>", ""]
     front = {key: front_members(rows, key) for key in ("violation_rate",
                                                        "violation_integral_deg_s")}
-    lines += ["## Results (mean ± std over seeds)", "", "### Evaluation profile", "",
+    lines += ["## Results (mean ± std over seeds)", "", settings, "",
+              "### Evaluation profile", "",
               tables["profile"], "", "### Random steps", "", tables["steps"], "",
               "RMSE: against the raw target; RMSE safe: against clip(target, ±theta_max); "
               "RMSE in-band: only where |target| <= theta_max; violation rate: fraction of "
               "steps with |theta| > theta_max; failure rate: episodes with any violation; "
-              "pred. violation: fraction of lookahead states beyond the limit.", "",
+              "pred. violation: fraction of lookahead states beyond the limit; TV in holds: "
+              "total variation per second within the reference's holds (oscillation).", "",
+              "### Smooth control: does it ring? (profile)", "", settings, "",
+              ringing_table(rows), "",
               "### Pareto front (profile; safe-target RMSE against violations)", "",
               f"- Against the violation rate: {', '.join(front['violation_rate']) or 'none'}.",
               "- Against the violation integral: "
@@ -396,6 +474,8 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None) -> d
                   f"`{sb3_dir}`) next to this reproduction's.", "",
                   fidelity_markdown(fidelity_rows, claims=claims_by_trainer(out, sb3_dir)),
                   ""]
+    for other in also:  # other settings' reproductions, each with its own tables
+        lines += other_settings_section(other)
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return {"rows": rows, "training": training_rows, "claims": claims,
             "claims_steps": claims_by_reference["steps"], "figures": figures}

@@ -82,7 +82,9 @@ def summarise(results: list[dict]) -> list[dict]:
                    "reference": reference, "n_seeds": len(runs),
                    "reference_controller": bool(runs[0].get("reference_controller", False))}
             for metric in SUMMARY_METRICS:
-                values = np.array([r[reference][metric] for r in runs], dtype=float)
+                # .get: runs evaluated before a metric existed have NaN for it
+                values = np.array([r[reference].get(metric, float("nan")) for r in runs],
+                                  dtype=float)
                 row[f"{metric}_mean"] = float(np.nanmean(values)) if np.isfinite(
                     values).any() else float("nan")
                 row[f"{metric}_std"] = float(np.nanstd(values, ddof=1)) if len(values) > 1 \
