@@ -331,10 +331,10 @@ def test_builtin_configs(name, lam):
 
 def test_builtin_config_names_and_unknown_name():
     assert builtin_config_names() == ["adaptive", "balanced", "balanced_braking",
-                                      "balanced_h6", "fast", "naive", "overpenalised", "ppo_lagrangian",
-                                      "reward_shaping"]
-    with pytest.raises(ConfigError, match="no built-in config 'nave'; available: balanced, "
-                                          "balanced_braking, balanced_h6, fast, naive, "
+                                      "balanced_h6", "fast", "naive", "overpenalised",
+                                      "ppo_lagrangian", "reward_shaping"]
+    with pytest.raises(ConfigError, match="no built-in config 'nave'; available: adaptive, "
+                                          "balanced, balanced_braking, balanced_h6, fast, naive, "
                                           "overpenalised, ppo_lagrangian, reward_shaping"):
         builtin_config_path("nave")
 
