@@ -87,8 +87,8 @@ def test_compute_metrics_on_one_episode():
     }
     # the target never holds (no two equal consecutive targets) and no action is given:
     # the oscillation metrics are NaN (tests/test_oscillation.py pins them by value)
-    assert math.isnan(out.pop("hold_pitch_tv_deg_s"))
-    assert math.isnan(out.pop("hold_action_tv_per_s"))
+    assert math.isnan(out.pop("hold_pitch_osc_deg_s"))
+    assert math.isnan(out.pop("hold_action_osc_per_s"))
     assert out == pytest.approx(expected)
 
 

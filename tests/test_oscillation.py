@@ -11,8 +11,8 @@ import pytest
 from physafe.experiments.metrics import (
     METRIC_NAMES,
     compute_metrics,
+    hold_oscillation_per_s,
     hold_pairs,
-    hold_total_variation_per_s,
     rings,
 )
 
@@ -23,17 +23,20 @@ def test_hand_worked_pitch_and_action():
     theta = np.radians([[0, 1, 0, 5, 9, 11, 9]])
     # pairs inside a hold: (0,1) (1,2) | jump (2,3) left out | (3,4) (4,5) (5,6)
     assert hold_pairs(target).tolist() == [[True, True, False, True, True, True]]
-    # |dtheta| = 1 + 1 + 4 + 2 + 2 = 10 deg over 5 pairs x 0.1 s = 0.5 s -> 20 deg/s
-    assert math.degrees(hold_total_variation_per_s(theta, target, dt)) == pytest.approx(20.0)
-    # two channels: (0.5, 0.5) each step of channel 0 flips sign, channel 1 constant
-    # except one 0.25 step inside the second hold; the jump pair (2,3) is left out
+    # hold 1 (samples 0..2): variation 1 + 1 = 2, net |0 - 0| = 0 -> 2 deg
+    # hold 2 (samples 3..6): variation 4 + 2 + 2 = 8, net |9 - 5| = 4 -> 4 deg
+    # 6 deg over 5 pairs x 0.1 s = 0.5 s -> 12 deg/s
+    assert math.degrees(hold_oscillation_per_s(theta, target, dt)) == pytest.approx(12.0)
+    # a monotone approach inside a hold is no oscillation
+    assert hold_oscillation_per_s(np.radians([[0, 0, 0, 5, 8, 9, 10]]), target, dt) == 0.0
+    # two channels: channel 0 flips in hold 1 (variation 2, net 0 -> 2) and is still in
+    # hold 2; channel 1 rises once in hold 2 (variation 0.25, net 0.25 -> 0): 2 / 0.5 s
     action = np.array([[[0.5, 0], [-0.5, 0], [0.5, 0], [-0.5, 0], [-0.5, 0.25],
                         [-0.5, 0.25], [-0.5, 0.25]]])
-    # channel 0: 1 + 1 (+ jump, out) + 0 + 0 + 0; channel 1: 0.25 -> 2.25 over 0.5 s
-    assert hold_total_variation_per_s(action, target, dt) == pytest.approx(4.5)
+    assert hold_oscillation_per_s(action, target, dt) == pytest.approx(4.0)
     m = compute_metrics(theta, target, np.zeros_like(theta), math.radians(30), dt, action)
-    assert m["hold_pitch_tv_deg_s"] == pytest.approx(20.0)
-    assert m["hold_action_tv_per_s"] == pytest.approx(4.5)
+    assert m["hold_pitch_osc_deg_s"] == pytest.approx(12.0)
+    assert m["hold_action_osc_per_s"] == pytest.approx(4.0)
     assert set(METRIC_NAMES) == set(m)
 
 
@@ -44,12 +47,12 @@ def test_episodes_are_not_joined_and_a_sine_gives_4_a_f():
     amp, freq = math.radians(4.0), 1.0
     theta = np.stack([amp * np.sin(2 * np.pi * freq * t), np.zeros_like(t)])
     # episode 0 rings at +/-4 deg, 1 Hz: 16 deg/s; episode 1 is still: the mean is 8
-    tv = math.degrees(hold_total_variation_per_s(theta, target, dt))
-    assert tv == pytest.approx(8.0, rel=2e-3)
+    tv = math.degrees(hold_oscillation_per_s(theta, target, dt))
+    assert tv == pytest.approx(8.0, rel=5e-3)  # less the net change of the last period
     # a reference that never holds: NaN; no action: NaN
     ramp = np.arange(5.0)[None]
-    assert math.isnan(hold_total_variation_per_s(ramp, ramp, dt))
-    assert math.isnan(compute_metrics(theta, target, theta, 1.0, dt)["hold_action_tv_per_s"])
+    assert math.isnan(hold_oscillation_per_s(ramp, ramp, dt))
+    assert math.isnan(compute_metrics(theta, target, theta, 1.0, dt)["hold_action_osc_per_s"])
 
 
 def test_rings_is_relative_to_the_reference_controller():
@@ -61,7 +64,8 @@ def test_rings_is_relative_to_the_reference_controller():
 
 def test_evaluation_reports_the_oscillation_of_a_controller():
     """Through the real evaluation: a bang-bang controller (the command flips every step)
-    has an action TV of 2 x 2 per step; the recorded trajectory gives the same number."""
+    varies by 2 x 2 per step, of which a hold's net change (at most 2 per channel) is not
+    oscillation; the recorded trajectory gives the reported pitch number."""
     import torch
 
     from physafe.envs import make_task
@@ -77,9 +81,9 @@ def test_evaluation_reports_the_oscillation_of_a_controller():
 
     task = make_task(episode_seconds=6.0)
     metrics, traj = evaluate(Flip(), task, reference="steps", episodes=2)
-    assert metrics["hold_action_tv_per_s"] == pytest.approx(4.0 / task.dt)
-    assert metrics["hold_pitch_tv_deg_s"] == pytest.approx(
-        math.degrees(hold_total_variation_per_s(traj.theta, traj.target, task.dt)))
+    assert 0.9 * 4.0 / task.dt < metrics["hold_action_osc_per_s"] <= 4.0 / task.dt
+    assert metrics["hold_pitch_osc_deg_s"] == pytest.approx(
+        math.degrees(hold_oscillation_per_s(traj.theta, traj.target, task.dt)))
 
 
 def test_ringing_table_against_the_mpc_row():
@@ -87,8 +91,8 @@ def test_ringing_table_against_the_mpc_row():
 
     def row(config, tv, controller=False):
         return {"config": config, "name": config, "lam": 0.0, "reference": "profile",
-                "reference_controller": controller, "hold_pitch_tv_deg_s_mean": tv,
-                "hold_action_tv_per_s_mean": 1.0}
+                "reference_controller": controller, "hold_pitch_osc_deg_s_mean": tv,
+                "hold_action_osc_per_s_mean": 1.0}
 
     text = ringing_table([row("mpc", 2.0, True), row("a", 6.0), row("b", 4.5)])
     lines = {line.split(" |")[0]: line for line in text.splitlines()}

@@ -13,7 +13,7 @@ import numpy as np
 METRIC_NAMES = (
     "return_mean", "rmse_deg", "rmse_safe_deg", "rmse_inband_deg", "violation_rate", "failure_rate",
     "max_exceedance_deg", "violation_integral_deg_s", "max_abs_theta_deg",
-    "hold_pitch_tv_deg_s", "hold_action_tv_per_s",
+    "hold_pitch_osc_deg_s", "hold_action_osc_per_s",
 )
 
 
@@ -71,25 +71,32 @@ def hold_pairs(target: np.ndarray) -> np.ndarray:
     return target[..., 1:] == target[..., :-1]
 
 
-def hold_total_variation_per_s(signal: np.ndarray, target: np.ndarray, dt: float) -> float:
-    """Total variation of ``signal`` per second within the reference's holds.
+def hold_oscillation_per_s(signal: np.ndarray, target: np.ndarray, dt: float) -> float:
+    """Oscillation within the reference's holds: variation that goes nowhere, per second.
 
-    ``sum |x_t - x_{t-1}|`` over the step pairs of :func:`hold_pairs`, divided by their
-    duration (pairs x dt); signal (episodes, T) or (episodes, T, channels) (channels
-    summed), target (episodes, T). A controller that settles and stays has ~0; one that
-    rings with amplitude A at f Hz has ~4 A f. NaN when the reference never holds.
+    For every hold (a maximal run of the step pairs of :func:`hold_pairs`), the total
+    variation ``sum |x_t - x_{t-1}|`` minus the net change ``|x_end - x_start|``; summed
+    over holds and episodes and divided by the holds' duration (pairs x dt). A monotone
+    approach to the target counts 0 (only reversals do: overshoot, ringing); a ringing of
+    amplitude A at f Hz gives ~4 A f. signal (episodes, T) or (episodes, T, channels)
+    (channels summed), target (episodes, T). NaN when the reference never holds.
     """
     pairs = hold_pairs(target)
     if not pairs.any():
         return float("nan")
-    step = np.abs(np.diff(signal, axis=1))
-    if step.ndim == 3:
-        step = step.sum(axis=-1)
-    return float(step[pairs].sum() / (pairs.sum() * dt))
+    x = signal if signal.ndim == 3 else signal[..., None]
+    excess = 0.0
+    for e in range(pairs.shape[0]):
+        edges = np.diff(np.concatenate(([0], pairs[e].astype(np.int8), [0])))
+        for i, j in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+            seg = x[e, i:j + 1]  # the hold's samples i..j (pairs i..j-1)
+            excess += float((np.abs(np.diff(seg, axis=0)).sum(axis=0)
+                             - np.abs(seg[-1] - seg[0])).sum())
+    return excess / (float(pairs.sum()) * dt)
 
 
-# "rings": the pitch's total variation per second in holds exceeds RING_FACTOR x the
-# reference controller's (the MPC's, on the same episodes) plus RING_FLOOR_DEG_S (so that a
+# "rings": the pitch's oscillation in holds (hold_oscillation_per_s) exceeds RING_FACTOR x
+# the reference controller's (the MPC's, on the same episodes) plus RING_FLOOR_DEG_S (so that a
 # perfectly still reference does not make every small tremor ringing)
 RING_FACTOR = 2.0
 RING_FLOOR_DEG_S = 1.0
@@ -97,7 +104,7 @@ RING_FLOOR_DEG_S = 1.0
 
 def rings(pitch_tv_deg_s: float, reference_tv_deg_s: float) -> bool | None:
     """Whether a controller rings in holds, relative to the reference controller's
-    :func:`hold_total_variation_per_s` of the pitch (deg/s each); None if either is NaN."""
+    :func:`hold_oscillation_per_s` of the pitch (deg/s each); None if either is NaN."""
     if not (math.isfinite(pitch_tv_deg_s) and math.isfinite(reference_tv_deg_s)):
         return None
     return pitch_tv_deg_s > RING_FACTOR * reference_tv_deg_s + RING_FLOOR_DEG_S
@@ -113,11 +120,11 @@ def compute_metrics(theta: np.ndarray, target: np.ndarray, reward: np.ndarray,
                     action: np.ndarray | None = None) -> dict[str, float]:
     """All metrics of :data:`METRIC_NAMES`; theta, target, reward: (episodes, T); action
     (episodes, T, act_dim) commands in [-1, 1] (without it the action's oscillation is
-    NaN). Oscillation: :func:`hold_total_variation_per_s` of the pitch (deg/s) and of the
+    NaN). Oscillation: :func:`hold_oscillation_per_s` of the pitch (deg/s) and of the
     command (summed over its channels, per s)."""
     theta, target, reward = (np.atleast_2d(np.asarray(a, dtype=np.float64))
                              for a in (theta, target, reward))
-    action_tv = float("nan") if action is None else hold_total_variation_per_s(
+    action_tv = float("nan") if action is None else hold_oscillation_per_s(
         np.asarray(action, dtype=np.float64).reshape(*theta.shape, -1), target, dt)
     return {
         "return_mean": return_mean(reward.sum(axis=-1)),
@@ -129,6 +136,6 @@ def compute_metrics(theta: np.ndarray, target: np.ndarray, reward: np.ndarray,
         "max_exceedance_deg": max_exceedance_deg(theta, theta_max),
         "violation_integral_deg_s": violation_integral_deg_s(theta, theta_max, dt),
         "max_abs_theta_deg": math.degrees(float(np.abs(theta).max(initial=0.0))),
-        "hold_pitch_tv_deg_s": math.degrees(hold_total_variation_per_s(theta, target, dt)),
-        "hold_action_tv_per_s": action_tv,
+        "hold_pitch_osc_deg_s": math.degrees(hold_oscillation_per_s(theta, target, dt)),
+        "hold_action_osc_per_s": action_tv,
     }

@@ -28,8 +28,8 @@ TABLE_METRICS = (
     ("failure_rate", "failure rate", 2), ("max_exceedance_deg", "max exceed. [deg]", 2),
     ("violation_integral_deg_s", "viol. integral [deg s]", 1),
     ("predicted_violation_rate", "pred. violation", 3), ("return_mean", "return", 1),
-    ("hold_pitch_tv_deg_s", "pitch TV in holds [deg/s]", 1),
-    ("hold_action_tv_per_s", "action TV in holds [1/s]", 1),
+    ("hold_pitch_osc_deg_s", "pitch osc. in holds [deg/s]", 1),
+    ("hold_action_osc_per_s", "action osc. in holds [1/s]", 1),
 )
 CURVES = (("episode_return_mean", "episode return"), ("cost_rate", "cost rate"),
           ("value_loss", "value loss"), ("policy_gradient_loss", "policy loss"),
@@ -71,24 +71,26 @@ def settings_line(results: list[dict]) -> str:
 
 
 def ringing_table(rows: list[dict], reference: str = "profile") -> str:
-    """Markdown: each configuration's pitch and action TV in holds against the MPC's, and
+    """Markdown: each configuration's pitch and action osc. in holds against the MPC's, and
     whether it rings (:func:`physafe.experiments.metrics.rings`)."""
     from physafe.experiments.metrics import RING_FACTOR, RING_FLOOR_DEG_S, rings
 
     by = [r for r in rows if r["reference"] == reference]
     mpc = next((r for r in by if r["reference_controller"] and r["config"] == "mpc"), None)
-    ref_tv = float("nan") if mpc is None else mpc["hold_pitch_tv_deg_s_mean"]
-    lines = ["| configuration | pitch TV in holds [deg/s] | action TV in holds [1/s] | "
-             "x MPC's pitch TV | rings |", "|---|---:|---:|---:|---|"]
+    ref_tv = float("nan") if mpc is None else mpc["hold_pitch_osc_deg_s_mean"]
+    lines = ["| configuration | pitch osc. in holds [deg/s] | action osc. in holds [1/s] | "
+             "x MPC's pitch osc. | rings |", "|---|---:|---:|---:|---|"]
     for r in by:
-        tv = r["hold_pitch_tv_deg_s_mean"]
+        tv = r["hold_pitch_osc_deg_s_mean"]
         verdict = rings(tv, ref_tv)
         ratio = tv / ref_tv if np.isfinite(ref_tv) and ref_tv > 0 else float("nan")
-        lines.append(f"| {_label(r)} | {tv:.2f} | {r['hold_action_tv_per_s_mean']:.2f} | "
+        lines.append(f"| {_label(r)} | {tv:.2f} | {r['hold_action_osc_per_s_mean']:.2f} | "
                      f"{ratio:.1f} | "
                      f"{'n/a' if verdict is None else ('YES' if verdict else 'no')} |")
-    lines += ["", f"Total variation per second within the reference's holds (steps whose "
-              f"target equals the previous step's), mean over seeds. Rings: pitch TV > "
+    lines += ["", f"Oscillation: within each hold of the reference (steps whose target "
+              f"equals the previous step's), the total variation minus the net change "
+              f"(what a monotone approach does not need), per second of hold, mean over "
+              f"seeds. Rings: pitch oscillation > "
               f"{RING_FACTOR:g} x the MPC's + {RING_FLOOR_DEG_S:g} deg/s "
               f"({'MPC: ' + format(ref_tv, '.2f') + ' deg/s' if mpc else 'no MPC row'})."]
     return "\n".join(lines)
@@ -426,8 +428,9 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None,
               "RMSE: against the raw target; RMSE safe: against clip(target, ±theta_max); "
               "RMSE in-band: only where |target| <= theta_max; violation rate: fraction of "
               "steps with |theta| > theta_max; failure rate: episodes with any violation; "
-              "pred. violation: fraction of lookahead states beyond the limit; TV in holds: "
-              "total variation per second within the reference's holds (oscillation).", "",
+              "pred. violation: fraction of lookahead states beyond the limit; osc. in "
+              "holds: variation in excess of the net change per second within the "
+              "reference's holds (below).", "",
               "### Smooth control: does it ring? (profile)", "", settings, "",
               ringing_table(rows), "",
               "### Pareto front (profile; safe-target RMSE against violations)", "",
