@@ -234,6 +234,14 @@ def fidelity_markdown(rows: list[dict], figure: str | None = "fidelity_curves.pn
     return "\n".join(lines)
 
 
+def _settings(path: str | Path) -> str:
+    """The "settings: ..." line of a directory's runs (which PPO settings trained them)."""
+    from physafe.experiments.report import settings_line
+
+    line = settings_line(collect_results(Path(path)))
+    return line[0].lower() + line[1:]
+
+
 def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path) -> dict:
     """``fidelity.md``, ``fidelity.csv`` and ``fidelity_curves.{png,pdf}`` into ``out``."""
     import matplotlib
@@ -248,6 +256,7 @@ def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path
     figures = plot_fidelity(out, rows)
     text = ("# Fidelity: physafe's PPO against SB3's PPO (the paper's trainer)\n\n"
             f"physafe runs: `{physafe_dir}`; SB3 runs: `{sb3_dir}`.\n\n"
+            f"physafe's {_settings(physafe_dir)}\n\nSB3's {_settings(sb3_dir)}\n\n"
             + fidelity_markdown(rows, claims=claims_by_trainer(physafe_dir, sb3_dir)) + "\n")
     atomic_write_text(out / "fidelity.md", text)
     cols = ["config", "trainer", "n", "lam", "steps", "destabilised"]

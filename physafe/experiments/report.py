@@ -475,6 +475,10 @@ def write_outputs(out: Path, meta: dict, sb3_dir: str | Path | None = None,
         lines += ["## Stable-Baselines3's PPO at its defaults (the paper's trainer)", "",
                   f"The same configurations trained by SB3 PPO (`trainer: sb3`, runs in "
                   f"`{sb3_dir}`) next to this reproduction's.", "",
+                  f"This reproduction's {settings_line(results)[0].lower()}"
+                  f"{settings_line(results)[1:]}", "",
+                  f"SB3's runs' {settings_line(collect_results(Path(sb3_dir)))[0].lower()}"
+                  f"{settings_line(collect_results(Path(sb3_dir)))[1:]}", "",
                   fidelity_markdown(fidelity_rows, claims=claims_by_trainer(out, sb3_dir)),
                   ""]
     for other in also:  # other settings' reproductions, each with its own tables
