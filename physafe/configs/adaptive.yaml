@@ -18,6 +18,9 @@ safety:
 adaptive:
   enabled: true
   target_rate: 0.01   # allowed predicted violation rate (1 % of lookahead states)
-  lr: 1000.0          # +10 lambda per update per 0.01 of predicted rate above the target
+  lr: 200.0           # +2 lambda per update per 0.01 of predicted rate above the target:
+                      # at 0.1 above it, 150 -> 1000 in ~45 updates (~90k steps). Not tuned:
+                      # with lr 1000 the untrained policy's 0.3 predicted rate (first
+                      # updates) drove lambda from 150 to 750 in 3 updates
   lam_min: 0.0
   lam_max: 1000.0     # the paper's over-penalised weight
