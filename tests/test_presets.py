@@ -168,3 +168,30 @@ def test_settings_label_names_the_matching_preset():
     assert settings_label(cfg).startswith("custom PPO settings (1 env x 2048 steps")
     assert settings_label(load_config(builtin_config_path("naive"), ["trainer=sb3"])) \
         .startswith("SB3's PPO (trainer sb3: 1 env x 2048 steps, minibatch 64, 10 epochs")
+
+
+def test_report_section_of_another_preset_says_its_settings(tmp_path):
+    """`physafe report --also DIR`: the other reproduction's tables, headed by the
+    settings its runs' resolved configs were trained with."""
+    import json
+
+    from physafe.experiments.config import save_config
+    from physafe.experiments.metrics import METRIC_NAMES
+    from physafe.experiments.report import other_settings_section, settings_line
+    from physafe.experiments.summary import collect_results
+
+    for seed in (0, 1):
+        run = tmp_path / "runs" / "naive" / f"seed_{seed}"
+        run.mkdir(parents=True)
+        save_config(load_config(builtin_config_path("naive"),
+                                ["preset=large_batch", f"seed={seed}"]), run / "config.yaml")
+        metrics = {k: 0.1 * (seed + 1) for k in (*METRIC_NAMES, "predicted_violation_rate")}
+        (run / "result.json").write_text(json.dumps(
+            {"config": "naive", "name": "naive", "lam": 0.0, "seed": seed,
+             "profile": metrics, "steps": metrics}))
+    line = settings_line(collect_results(tmp_path))
+    assert line == ("Settings: naive: preset large_batch (64 envs x 64 steps, minibatch "
+                    "1024, 4 epochs, lr 0.0003 annealed, log-std init -0.5).")
+    text = "\n".join(other_settings_section(tmp_path))
+    assert line in text and "| naive (lambda=0) | 2 |" in text
+    assert "rings" in text and "no MPC row" in text
