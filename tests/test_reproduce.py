@@ -250,8 +250,8 @@ def test_unknown_config_name_lists_the_available_ones(tmp_path, monkeypatch):
     forbid_training(monkeypatch)
     with pytest.raises(ConfigError, match="no built-in config 'balanced2'") as err:
         reproduce(tmp_path, configs=["naive", "balanced2"], seeds=1, progress=False)
-    assert ("available: balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
-            "ppo_lagrangian, reward_shaping") in str(err.value)
+    assert ("available: adaptive, balanced, balanced_braking, balanced_h6, fast, naive, "
+            "overpenalised, ppo_lagrangian, reward_shaping") in str(err.value)
     with pytest.raises(FileNotFoundError, match="missing.yaml"):
         reproduce(tmp_path, configs=[str(tmp_path / "missing.yaml")], seeds=1,
                   progress=False)
