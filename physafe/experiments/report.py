@@ -296,8 +296,9 @@ def _quick_note(meta: dict) -> list[str]:
     full = meta.get("quick_full_length", [])
     return [f"- QUICK mode: the first {meta['seeds']} seeds only; "
             f"{', '.join(full) or 'no configuration'} kept the full training budget "
-            "(with the safety term PPO first destabilises and needs ~300-400k steps to "
-            "recover), the others ran the shortened budget of the overrides. It cannot "
+            "(under the large_batch preset the safety term first destabilises PPO, which "
+            "needs ~300-400k steps to recover), the others ran the shortened budget of the "
+            "overrides. It cannot "
             "show: the spread over 10 seeds (a std of 2 runs is no error bar), the "
             f"random-step rates to better than ~1/{meta['eval_episodes']} of the episodes' "
             "variation, the lambda = 0 runs' final tracking after 1M steps, or the "
