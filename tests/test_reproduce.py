@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 # episodes end from the 2nd update on and the random-step evaluation is short: a few
 # seconds per run (the 76 s profile evaluation dominates)
 TINY = ["total_steps=8192", "compile=false", "ppo.num_envs=16", "ppo.num_steps=64",
+        "ppo.num_minibatches=4",  # the paper configs' preset has 32: too many for a test
         "ppo.update_epochs=1", "task.episode_seconds=10"]
 # in-process (workers=1, so that run_one and train can be counted); the reference
 # controllers (MPC: ~20 s) are left out here and run in the command-line test
@@ -249,8 +250,8 @@ def test_unknown_config_name_lists_the_available_ones(tmp_path, monkeypatch):
     forbid_training(monkeypatch)
     with pytest.raises(ConfigError, match="no built-in config 'balanced2'") as err:
         reproduce(tmp_path, configs=["naive", "balanced2"], seeds=1, progress=False)
-    assert ("available: balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
-            "ppo_lagrangian, reward_shaping") in str(err.value)
+    assert ("available: adaptive, balanced, balanced_braking, balanced_h6, fast, naive, "
+            "overpenalised, ppo_lagrangian, reward_shaping") in str(err.value)
     with pytest.raises(FileNotFoundError, match="missing.yaml"):
         reproduce(tmp_path, configs=[str(tmp_path / "missing.yaml")], seeds=1,
                   progress=False)

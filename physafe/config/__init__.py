@@ -7,11 +7,15 @@ from physafe.config.loading import (
     config_to_yaml,
     load_config,
     read_config_file,
+    read_preset,
     save_config,
     yaml_load,
 )
 from physafe.config.schema import (
     CONFIG_DIR,
+    PRESET_DIR,
+    PRESET_NAMES,
+    AdaptiveConfig,
     ConfigError,
     LagrangianConfig,
     PPOConfig,
@@ -25,7 +29,8 @@ from physafe.config.schema import (
     to_task_kwargs,
 )
 
-__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "LagrangianConfig",
+__all__ = ["AdaptiveConfig", "PRESET_DIR", "PRESET_NAMES", "read_preset", "ConfigError",
+           "TaskConfig", "PPOConfig", "SafetyConfig", "LagrangianConfig",
            "ShieldConfig", "SB3Config", "TrainConfig", "config_from_dict", "config_to_dict",
            "to_task_kwargs", "CONFIG_DIR", "apply_overrides", "load_config", "save_config",
            "config_to_yaml", "read_config_file", "yaml_load", "builtin_config_path",

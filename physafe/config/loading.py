@@ -16,6 +16,8 @@ import yaml
 
 from physafe.config.schema import (
     CONFIG_DIR,
+    PRESET_DIR,
+    PRESET_NAMES,
     ConfigError,
     TrainConfig,
     config_from_dict,
@@ -130,14 +132,27 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def read_preset(name: Any) -> dict[str, Any]:
+    """The partial config of a named preset (:data:`PRESET_NAMES`)."""
+    if name not in PRESET_NAMES:
+        raise ConfigError(f"preset = {name!r}: allowed choices "
+                          f"{', '.join(repr(n) for n in PRESET_NAMES)}")
+    return read_config_file(PRESET_DIR / f"{name}.yaml")
+
+
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> TrainConfig:
-    """Defaults, deep-merged with the YAML file at ``path`` (if any), then ``overrides``.
+    """Defaults, the preset the file or ``overrides`` name (``preset``), the YAML file at
+    ``path`` (if any), then ``overrides``, each deep-merged over the one before.
 
     Raises :class:`ConfigError`; an error in the file is prefixed with its path.
     """
     base = config_to_dict(TrainConfig())
-    from_file = base if path is None else _deep_merge(base, read_config_file(path))
+    file_data = {} if path is None else read_config_file(path)
     overrides = list(overrides) if not isinstance(overrides, str) else [overrides]
+    preset = apply_overrides(_deep_merge(base, file_data), overrides).get("preset")
+    if preset is not None:
+        base = _deep_merge(base, read_preset(preset))
+    from_file = _deep_merge(base, file_data)
     merged = apply_overrides(from_file, overrides)
     try:
         return config_from_dict(merged)
@@ -179,5 +194,5 @@ def builtin_config_path(name: str) -> Path:
 
 
 
-__all__ = ["apply_overrides", "load_config", "save_config", "config_to_yaml",
+__all__ = ["apply_overrides", "read_preset", "load_config", "save_config", "config_to_yaml",
            "read_config_file", "yaml_load", "builtin_config_path", "builtin_config_names"]

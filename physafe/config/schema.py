@@ -34,6 +34,11 @@ from physafe.envs.reference import REFERENCE_KINDS
 from physafe.envs.task import INITIAL_STATES, make_task
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# named PPO settings (``preset: NAME`` in a config file, ``--preset NAME`` on the command
+# line): a partial config laid under the file, so defaults < preset < file < --set.
+# "sb3": SB3's PPO defaults, the paper's setup; "large_batch": physafe's earlier settings
+PRESET_DIR = CONFIG_DIR / "presets"
+PRESET_NAMES = ("sb3", "large_batch")
 
 
 class ConfigError(ValueError):
@@ -149,6 +154,26 @@ class SafetyConfig(_Section):
 
 
 @dataclass(frozen=True)
+class AdaptiveConfig(_Section):
+    """An adaptive safety weight (physafe.safety.adaptive): lambda of ``lam * L_Safety``
+    stepped once per update from the lookahead's predicted violation rate."""
+
+    _prefix: ClassVar[str] = "adaptive."
+
+    enabled: bool = _f(False)  # step lambda once per update (else safety.lam is fixed)
+    target_rate: float = _f(0.01, min=0, max=1)  # allowed predicted violation rate
+    lr: float = _f(2000.0, min=0)  # lambda per unit of rate error per update
+    init: float | None = _f(None, min=0)  # lambda before the first update; None: safety.lam
+    lam_min: float = _f(0.0, min=0)  # lower bound of lambda
+    lam_max: float = _f(1000.0, min=0)  # upper bound of lambda
+
+    def _check(self) -> None:
+        if self.lam_max < self.lam_min:
+            raise ConfigError(f"adaptive.lam_max = {self.lam_max!r}: allowed range "
+                              f"[adaptive.lam_min = {self.lam_min!r}, inf)")
+
+
+@dataclass(frozen=True)
 class LagrangianConfig(_Section):
     """PPO-Lagrangian (physafe.ppo.lagrangian): a cost critic and a multiplier lambda."""
 
@@ -220,10 +245,13 @@ class TrainConfig(_Section):
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
     compile: bool = _f(False)  # torch.compile the env step and the lookahead's RK4
     init_from: str | None = _f(None, min_len=1)  # run dir whose policy.pt starts this run
+    # named settings laid under the file (PRESET_DIR/<preset>.yaml); None: the defaults
+    preset: str | None = _f(None, choices=PRESET_NAMES)
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters
     safety: SafetyConfig = _f(factory=SafetyConfig)  # the safety penalty
     lagrangian: LagrangianConfig = _f(factory=LagrangianConfig)  # PPO-Lagrangian baseline
+    adaptive: AdaptiveConfig = _f(factory=AdaptiveConfig)  # adaptive safety weight
     shield: ShieldConfig = _f(factory=ShieldConfig)  # the runtime shield in rollouts
     # physafe's own PPO (section ppo) or Stable-Baselines3's PPO (section sb3, physafe.sb3)
     trainer: str = _f("physafe", choices=("physafe", "sb3"))
@@ -231,6 +259,15 @@ class TrainConfig(_Section):
 
     def _check(self) -> None:
         ppo = self.ppo
+        ad = self.adaptive
+        if ad.enabled and not ad.lam_min <= self.adaptive_init <= ad.lam_max:
+            key = "safety.lam" if ad.init is None else "adaptive.init"
+            raise ConfigError(f"{key} = {self.adaptive_init!r}: the adaptive weight's first "
+                              f"value; allowed range [adaptive.lam_min, adaptive.lam_max] = "
+                              f"[{ad.lam_min!r}, {ad.lam_max!r}]")
+        if ad.enabled and self.env is not None:
+            raise ConfigError("adaptive.enabled = True: the adaptive weight needs the Aero 2's "
+                              f"lookahead (env = {self.env!r}); allowed: false")
         if self.trainer == "sb3":
             _check_sb3_options(self)
         elif self.batch_size < ppo.num_minibatches:
@@ -261,6 +298,11 @@ class TrainConfig(_Section):
         return max(1, self.total_steps // self.batch_size)
 
     @property
+    def adaptive_init(self) -> float:
+        """The adaptive weight's first lambda (adaptive.init, else safety.lam)."""
+        return self.safety.lam if self.adaptive.init is None else self.adaptive.init
+
+    @property
     def safety_theta_max_deg(self) -> float:
         """The limit the safety penalty uses, deg (safety's, else the task's)."""
         s = self.safety.theta_max_deg
@@ -276,6 +318,7 @@ def _check_sb3_options(cfg: TrainConfig) -> None:
     """What ``trainer: sb3`` does not offer is refused by name (not silently ignored)."""
     unsupported = [
         ("lagrangian.enabled", cfg.lagrangian.enabled, False),
+        ("adaptive.enabled", cfg.adaptive.enabled, False),
         ("shield.enabled", cfg.shield.enabled, False),
         ("safety.terminal", cfg.safety.terminal, "none"),
         ("safety.batch_size", cfg.safety.batch_size, None),
@@ -493,6 +536,7 @@ def to_task_kwargs(task: TaskConfig) -> dict[str, Any]:
     return kwargs
 
 
-__all__ = ["ConfigError", "TaskConfig", "PPOConfig", "SafetyConfig", "LagrangianConfig",
+__all__ = ["ConfigError", "TaskConfig", "AdaptiveConfig", "PRESET_NAMES", "PRESET_DIR",
+           "PPOConfig", "SafetyConfig", "LagrangianConfig",
            "ShieldConfig", "SB3Config", "TrainConfig", "config_from_dict", "config_to_dict",
            "to_task_kwargs", "CONFIG_DIR"]

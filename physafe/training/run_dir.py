@@ -20,7 +20,7 @@ PROGRESS_COLUMNS = (
     "predicted_violation_rate", "approx_kl", "clip_fraction", "explained_variance",
     "learning_rate", "rollout_seconds", "update_seconds", "sps",
     "lagrange_multiplier", "cost_value_loss",
-    "violating_steps", "shield_intervention_rate",
+    "violating_steps", "shield_intervention_rate", "safety_lambda",
 )
 
 
