@@ -236,7 +236,7 @@ def fidelity_markdown(rows: list[dict], figure: str | None = "fidelity_curves.pn
 
 def _settings(path: str | Path) -> str:
     """The "settings: ..." line of a directory's runs (which PPO settings trained them)."""
-    from physafe.reporting.report import settings_line
+    from physafe.reporting.summary import settings_line
 
     line = settings_line(collect_results(Path(path)))
     return line[0].lower() + line[1:]

@@ -25,6 +25,7 @@ from physafe.reporting.summary import (
     SAFE_RMSE_FACTOR,
     SAFE_VIOLATION_RATE,
     collect_results,
+    settings_line,
     summarise,
     summarise_training,
 )
@@ -51,30 +52,6 @@ def _label(result_or_row: dict) -> str:
     # a sweep's settings share the config's name: their directory label tells them apart
     name, config = result_or_row["name"], result_or_row.get("config", result_or_row["name"])
     return f"{name if '__' not in config else config} (lambda={result_or_row['lam']:g})"
-
-
-def settings_by_config(results: list[dict]) -> dict[str, str]:
-    """The PPO settings (:func:`physafe.config.settings.settings_label`) of each
-    trained configuration, from its first run's resolved config."""
-    from physafe.config.settings import settings_label
-
-    out: dict[str, str] = {}
-    for r in results:
-        if not r.get("reference_controller") and r["config"] not in out:
-            path = Path(r["run_dir"]) / "config.yaml"
-            out[r["config"]] = settings_label(load_config(path)) if path.exists() else "?"
-    return out
-
-
-def settings_line(results: list[dict]) -> str:
-    """"Settings: ..." naming which configurations each PPO setting trained."""
-    groups: dict[str, list[str]] = {}
-    for config, label in settings_by_config(results).items():
-        groups.setdefault(label, []).append(config)
-    if not groups:
-        return "Settings: reference controllers only (no training)."
-    return "Settings: " + "; ".join(f"{', '.join(c)}: {label}"
-                                    for label, c in groups.items()) + "."
 
 
 def ringing_table(rows: list[dict], reference: str = "profile") -> str:

@@ -162,6 +162,32 @@ def summarise_training(results: list[dict]) -> list[dict]:
     return rows
 
 
-__all__ = ["collect_results", "summarise", "summarise_training", "training_stats",
+def settings_by_config(results: list[dict]) -> dict[str, str]:
+    """The PPO settings (:func:`physafe.config.settings.settings_label`) of each
+    trained configuration, from its first run's resolved config."""
+    from physafe.config import load_config
+    from physafe.config.settings import settings_label
+
+    out: dict[str, str] = {}
+    for r in results:
+        if not r.get("reference_controller") and r["config"] not in out:
+            path = Path(r["run_dir"]) / "config.yaml"
+            out[r["config"]] = settings_label(load_config(path)) if path.exists() else "?"
+    return out
+
+
+def settings_line(results: list[dict]) -> str:
+    """"Settings: ..." naming which configurations each PPO setting trained."""
+    groups: dict[str, list[str]] = {}
+    for config, label in settings_by_config(results).items():
+        groups.setdefault(label, []).append(config)
+    if not groups:
+        return "Settings: reference controllers only (no training)."
+    return "Settings: " + "; ".join(f"{', '.join(c)}: {label}"
+                                    for label, c in groups.items()) + "."
+
+
+__all__ = ["settings_by_config", "settings_line", "collect_results", "summarise",
+           "summarise_training", "training_stats",
            "eval_curve", "is_safe", "safe_rmse_limit", "REFERENCES", "SUMMARY_METRICS",
            "PAPER_CONFIGS", "SAFE_VIOLATION_RATE", "SAFE_RMSE_FACTOR"]
