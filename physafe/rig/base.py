@@ -11,9 +11,10 @@ Specs for :func:`make_rig`:
   faster than real time (default 1);
 * ``sim:PATH[:SPEEDUP]`` with PATH ending in ``.yaml``/``.yml``/``.json``: the plant of a
   params file (as ``physafe identify`` writes);
-* ``quanser[:BOARD]``: a :class:`~physafe.rig.quanser.QuanserAero2Rig` on board identifier
-  BOARD (default ``"0"``, the first USB Aero 2; ``tcpip://localhost:18920`` style identifiers
-  reach Quanser Interactive Labs' virtual Aero 2).
+* ``quanser[:BOARD]``: a :class:`~physafe.rig.quanser.QuanserAero2Rig` on HIL board
+  identifier BOARD (default ``"0"``, the first USB Aero 2). Quanser Interactive Labs'
+  virtual Aero 2 is ``quanser:virtual``, i.e. ``quanser:0@tcpip://localhost:18950`` (the
+  port Quanser's own Aero 2 driver uses; any ``N@tcpip://host:port`` identifier passes).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 SIM_LEVELS = ("none", "mild", "moderate", "severe")
 SPEC_FORMS = ("sim:LEVEL:SEED[:SPEEDUP] with LEVEL in none|mild|moderate|severe",
               "sim:PATH.yaml[:SPEEDUP] (a params file)",
-              "quanser[:BOARD] (BOARD default '0', or e.g. 'tcpip://localhost:18920')")
+              "quanser[:BOARD] (BOARD default '0'; 'virtual' = '0@tcpip://localhost:18950')")
 
 
 class RigError(RuntimeError):

@@ -1,0 +1,1 @@
+"""Stand-in for Quanser's ``quanser`` package (tests only; see ../README.md)."""
