@@ -1,5 +1,5 @@
-"""physafe command line: train, evaluate, reproduce, sweep, report, demo. Thin: parses and
-delegates."""
+"""physafe command line: train, evaluate, deploy, reproduce, sweep, report, demo. Thin:
+parses and delegates."""
 
 from __future__ import annotations
 
@@ -168,6 +168,54 @@ def _finetune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _deploy(args: argparse.Namespace) -> int:
+    from physafe.rig.deploy import deploy
+
+    result = deploy(args.target, args.rig, args.out, reference=args.reference,
+                    seconds=args.seconds, shield=args.shield, shield_model=args.shield_model,
+                    shield_margin_deg=args.shield_margin, model_params=args.model_params,
+                    theta_max_deg=args.theta_max, rescale_actions=args.rescale_actions,
+                    estimator=args.estimator, hard_margin_deg=args.hard_margin,
+                    max_missed=args.max_missed, progress=not args.no_progress)
+    loop, stop = result["loop"], result["stop"]
+    print(f"{args.target} on {args.rig}: {result['steps']} steps, stop: {stop['reason']}"
+          + (f" ({stop['detail']})" if stop["detail"] else ""))
+    for key in ("rmse_deg", "rmse_safe_deg", "violation_rate", "max_exceedance_deg",
+                "shield_intervention_rate"):
+        if key in result:
+            print(f"  {key:<26} {result[key]:.4g}")
+    print(f"  compute p99 {loop['compute_ms_p99']:.3f} ms, period jitter p99 "
+          f"{loop['period_jitter_ms_p99']:.3f} ms, deadline misses {loop['deadline_misses']}")
+    print(f"wrote {args.out}/log.csv, eval.json")
+    return 0 if stop["reason"] == "completed" else 3
+
+
+def _add_deploy_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", required=True, metavar="SPEC",
+                   help="sim:LEVEL:SEED[:SPEEDUP] (a simulated rig in its own process; LEVEL "
+                        "none|mild|moderate|severe), sim:PARAMS.yaml[:SPEEDUP], or "
+                        "quanser[:BOARD] (Quanser's HIL API; BOARD default 0, or a tcpip:// "
+                        "identifier of Quanser Interactive Labs)")
+    p.add_argument("--out", required=True, help="directory for log.csv, eval.json")
+    p.add_argument("--theta-max", type=float, metavar="DEG",
+                   help="the limit on this rig (default: the target's own; a policy trained "
+                        "for another one is refused)")
+    p.add_argument("--rescale-actions", action="store_true",
+                   help="map a = +/-1 to the rig's largest voltage when the target's action "
+                        "range exceeds it (default: refuse)")
+    p.add_argument("--estimator", default="ekf", choices=("ekf", "diff"),
+                   help="pitch rate: the model's EKF fed by encoder differences (default), or "
+                        "the differences alone")
+    p.add_argument("--hard-margin", type=float, default=10.0, metavar="DEG",
+                   help="safe stop when |theta| > theta_max + this (default 10 deg)")
+    p.add_argument("--max-missed", type=int, default=2, metavar="N",
+                   help="safe stop after N consecutive missed deadlines (default 2)")
+    p.add_argument("--shield-model", metavar="YAML", help="the shield's model (params.yaml)")
+    p.add_argument("--shield-margin", type=float, metavar="DEG",
+                   help="shield margin below the limit, deg (default 0.1)")
+    p.add_argument("--no-progress", action="store_true", help="no live status line")
+
+
 def _add_runner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT "
                                      "(default: start a local Ray on this machine)")
@@ -288,6 +336,20 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--no-progress", action="store_true")
     ft.set_defaults(func=_finetune)
 
+    dp = sub.add_parser("deploy", help="run a run directory, mpc or lqi on a rig in real time "
+                                       "(log.csv for identify, eval.json)")
+    dp.add_argument("target", help="run directory (either trainer), mpc or lqi")
+    dp.add_argument("--reference", default="profile",
+                    help="profile (default), steps, or FILE.csv with a target_deg column "
+                         "(one row per 0.1 s)")
+    dp.add_argument("--seconds", type=float,
+                    help="run length (default: profile 76 s, steps 30 s, the file's length)")
+    dp.add_argument("--shield", action="store_true", help="act through the runtime shield")
+    dp.add_argument("--model-params", metavar="PARAMS.yaml",
+                    help="the controller's model (mpc, lqi), as in physafe evaluate")
+    _add_deploy_options(dp)
+    dp.set_defaults(func=_deploy)
+
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")
     rep.add_argument("--out", default="results/reproduce")
@@ -337,8 +399,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
         print(f"physafe {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except RuntimeError as err:  # a rig that fails to open (RigError), named by the rig
+        from physafe.rig.base import RigError
+
+        if not isinstance(err, RigError):
+            raise
+        print(f"physafe {args.command}: rig error: {err}", file=sys.stderr)
         return 2
 
 

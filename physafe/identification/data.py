@@ -11,6 +11,10 @@ and at most 0.1 s (10 Hz or faster); ``|voltage| <= 24 V``; every value finite. 
 experiments: an ``experiment`` column (any label; each experiment's rows contiguous, its
 time increasing; time may restart between experiments) or several files. Everything here
 is what a real Aero 2 logs: pitch encoder, rotor tachometers, commanded voltages.
+
+Columns whose names start with ``loop_`` (:data:`ANNOTATION_PREFIX`) are annotations a
+control loop adds to its log (``physafe deploy``: proposed action, shield flag, timing):
+carried in the file, never read here, so such a log is identification data unchanged.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ OPTIONAL = ("theta_dot_rad_s", "experiment")
 MAX_PERIOD = 0.1  # s: 10 Hz or faster
 MIN_SAMPLES = 20  # per experiment
 V_LIMIT = 24.0  # V
+ANNOTATION_PREFIX = "loop_"  # a control loop's own columns: carried, not read
 
 
 class DataError(ValueError):
@@ -69,7 +74,8 @@ def read_csv(path: str | Path) -> list[Experiment]:
         header = [h.strip() for h in next(reader, [])]
         _check_header(path, header)
         col = {name: i for i, name in enumerate(header)}
-        numeric = [h for h in header if h != "experiment"]
+        numeric = [h for h in header if h != "experiment"
+                   and not h.startswith(ANNOTATION_PREFIX)]
         rows, labels, lines = [], [], []
         for line, fields in enumerate(reader, start=2):
             if not fields or all(not f.strip() for f in fields):
@@ -117,7 +123,7 @@ def read_csv(path: str | Path) -> list[Experiment]:
 def _check_header(path: Path, header: list[str]) -> None:
     allowed = REQUIRED + OPTIONAL
     for name in header:
-        if name not in allowed:
+        if name not in allowed and not name.startswith(ANNOTATION_PREFIX):
             close = difflib.get_close_matches(name, allowed, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
             raise DataError(f"{path}:1: column '{name}' is not part of the format{hint}; "
@@ -193,4 +199,4 @@ def write_csv(path: str | Path, experiments: list[Experiment]) -> Path:
 
 
 __all__ = ["Experiment", "DataError", "read_csv", "read_experiments", "write_csv", "REQUIRED",
-           "OPTIONAL"]
+           "OPTIONAL", "ANNOTATION_PREFIX"]

@@ -1,0 +1,473 @@
+"""The fixed-rate loop on a rig: read, check, estimate, act, filter, write, log, every period.
+
+One period k (the rig owns the clock; ``rig.read`` blocks until sample k)::
+
+    sample_k = rig.read()                      # t_k, theta_k, omega_k (SI)
+    check(sample_k)                            # stale / NaN / jump / hard limit -> safe stop
+    x_k = estimate(sample_k, V_{k-1})          # pitch rate: EKF (default) or differences
+    a_k = act(x_k)                             # policy / MPC / LQI, normalised in [-1, 1]
+    a_k' = shield.filter(x_k, a_k)             # optional runtime filter
+    rig.write(v_scale * a_k')                  # volts, held until t_{k+1}
+    log row k                                  # appended and flushed
+
+Safe stop (``rig.safe_stop()``: zero volts, amplifiers off) happens in the period that
+detects the cause, before anything else is written, on:
+
+* ``stale``: the rig clock did not advance, advanced by more than 1.5 periods (a sample was
+  skipped: the loop lost the clock), or theta, omega0, omega1 repeat bit for bit while the
+  model predicts a change (more than ``frozen_deg`` or 5 rad/s): the data did not refresh;
+* ``nan``: a non-finite channel;
+* ``jump``: |theta_k - theta_pred| > ``jump_deg`` (default 5 deg, 40 encoder counts), where
+  theta_pred is the model's one-step prediction from x_{k-1} and the held command (one RK4
+  step, :func:`physafe.dynamics.rk4_components`); or |omega| beyond 1.5 x the rotors'
+  full-voltage speed. A spike or a dropout to 0 shows here. The model's own one-step error on
+  the ``severe`` preset (delay and quadratic thrust unmodelled) stays below 1 deg;
+* ``frozen``: theta repeats bit for bit while the model predicted a move of more than
+  ``frozen_deg`` (1 deg = 8 counts): a frozen encoder (undetectable at rest, where it is
+  also harmless);
+* ``hard_limit``: |theta_k| > theta_max + ``hard_margin_deg`` (default 10 deg: the limit is
+  a soft constraint the metrics count; the hard limit ends the run well before the end
+  stop at 70 deg);
+* ``rig_error``: any :class:`~physafe.rig.RigError` (read, write, device);
+* ``sigint`` / ``sigterm``: the handler only sets a flag, checked right after the next read
+  (<= one period); ``deadline``: ``max_missed`` consecutive missed deadlines.
+
+Missed deadline: period k misses its deadline when its compute time (read return -> write
+done) exceeds ``deadline_s`` (default: one period of wall time, ``rig.period / speedup``).
+The command is still written (late, at once: it is the freshest one and the previous one
+would otherwise be held for even longer), the row's ``loop_deadline_miss`` is 1, and after
+``max_missed`` (default 2) consecutive misses the loop stops safely (``deadline``).
+A late command on a rig that keeps sampling shows in the next sample's clock: a skipped
+sample is ``stale`` (the log's sample rate stays constant, as identification needs).
+
+Pitch rate: the Aero 2 measures no pitch rate (encoder only). Default ``estimator="ekf"``:
+the MPC's extended Kalman filter (:mod:`physafe.controllers.estimator`) on the loop's model,
+fed the encoder's backward difference as the rate "measurement" (std: the rest noise of the
+difference plus ``LAG_STD`` for its half-period lag). Why: a backward difference lags by
+dt / 2 = 50 ms; at the ~1-2 rad/s^2 of a braking manoeuvre that is 3-6 deg/s of error in the
+very quantity the shield brakes on, while the model's prediction carries no lag. When the
+model fails the filter's consistency monitor (``severe``) the filter falls back to the raw
+difference by itself. ``estimator="diff"`` uses the difference alone (no CasADi needed). A
+rig that measures the rate (``RigSample.theta_dot``) gives it in place of the difference.
+
+Sensor noise for the filter: measured in the preflight (``settle_samples`` at zero volts
+before the run, also logged), floored at the encoder's quantisation (0.125 deg / sqrt 12)
+and 0.1 rad/s for the tachometers.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, rk4_components
+from physafe.dynamics.model import SCALAR_OPS
+from physafe.identification.data import ANNOTATION_PREFIX, OPTIONAL, REQUIRED
+from physafe.rig.base import Rig, RigError, RigSample
+
+ENCODER_QUANTUM = 2 * math.pi / 2880  # rad: the pitch encoder's count (0.125 deg)
+LAG_STD = math.radians(3.0)  # rad/s: a backward difference's lag error, as noise
+OMEGA_NOISE_FLOOR = 0.1  # rad/s
+JUMP_DEG = 5.0
+FROZEN_DEG = 1.0
+STALE_OMEGA = 5.0  # rad/s: a predicted rotor change that a refreshed sample must show
+HARD_MARGIN_DEG = 10.0
+MAX_MISSED = 2
+SETTLE_SAMPLES = 10
+ESTIMATORS = ("ekf", "diff")
+STOP_REASONS = ("completed", "stale", "nan", "jump", "frozen", "hard_limit", "rig_error",
+                "sigint", "sigterm", "deadline", "error")
+PHASES = {"settle": 0, "run": 1, "hold": 2}
+P = ANNOTATION_PREFIX
+LOOP_COLUMNS = tuple(P + c for c in (
+    "phase", "step", "target_rad", "theta_dot_est", "proposed0", "proposed1", "executed0",
+    "executed1", "shield_intervened", "shield_recovering", "compute_ms", "period_ms",
+    "deadline_miss"))
+
+
+class SafeStop(RuntimeError):
+    """The loop stopped the rig safely; ``reason`` is one of :data:`STOP_REASONS`."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"safe stop ({reason}): {detail}")
+        self.reason, self.detail = reason, detail
+
+
+@dataclass
+class LoopStats:
+    """Timing of the periods so far (seconds of wall time)."""
+
+    compute: list = field(default_factory=list)  # read return -> write done, per period
+    period: list = field(default_factory=list)  # read return to read return
+    misses: int = 0
+    consecutive: int = 0
+
+    def summary(self, nominal_period: float) -> dict:
+        c = np.asarray(self.compute) * 1e3
+        p = np.asarray(self.period) * 1e3
+        jitter = np.abs(p - nominal_period * 1e3)
+
+        def q(a, k):
+            return float(np.percentile(a, k)) if a.size else float("nan")
+
+        return {"periods": int(c.size), "deadline_misses": int(self.misses),
+                "compute_ms_p50": q(c, 50), "compute_ms_p99": q(c, 99),
+                "compute_ms_max": float(c.max()) if c.size else float("nan"),
+                "period_ms_p50": q(p, 50), "period_jitter_ms_p99": q(jitter, 99),
+                "period_jitter_ms_max": float(jitter.max()) if jitter.size else float("nan")}
+
+
+class RateEstimator:
+    """Full state (4,) SI from samples: pitch rate by EKF or backward difference (module)."""
+
+    def __init__(self, kind: str, model: Aero2Params, dt: float, substeps: int):
+        if kind not in ESTIMATORS:
+            raise ValueError(f"estimator = {kind!r}: allowed {ESTIMATORS}")
+        self.kind, self.model, self.dt, self.substeps = kind, model, dt, substeps
+        self.ekf = None
+        self.prev: RigSample | None = None
+
+    def configure(self, noise_std: tuple[float, float, float, float]) -> None:
+        """Sensor noise (theta, rate measurement, omega0, omega1 std, SI) for the EKF."""
+        if self.kind == "ekf":
+            from physafe.controllers.estimator import DEFAULT_PROCESS_STD, KalmanEstimator
+            from physafe.controllers.mpc import discrete_step_function
+
+            step = discrete_step_function(self.model, self.dt, self.substeps)
+            self.ekf = KalmanEstimator(step, noise_std, DEFAULT_PROCESS_STD)
+
+    def rate_measurement(self, s: RigSample) -> float:
+        if s.theta_dot is not None:
+            return float(s.theta_dot)
+        if self.prev is None:
+            return 0.0
+        return (s.theta - self.prev.theta) / self.dt
+
+    def update(self, s: RigSample, v_applied: np.ndarray | None) -> np.ndarray:
+        y = np.array([s.theta, self.rate_measurement(s), s.omega0, s.omega1])
+        self.prev = s
+        if self.ekf is None:
+            return y
+        return self.ekf.estimate(0, y, v_applied)
+
+
+def predict(model: Aero2Params, x: np.ndarray, volts: np.ndarray, dt: float,
+            substeps: int) -> np.ndarray:
+    """The model's one control step from x (4,) SI with ``volts`` (2,) held: (4,)."""
+    out = rk4_components(tuple(float(v) for v in x), (float(volts[0]), float(volts[1])),
+                         model, dt, substeps, SCALAR_OPS)
+    return np.array(out, dtype=np.float64)
+
+
+class RigLoop:
+    """One rig, one log, one period at a time (module docstring for every rule).
+
+    ``model``: the loop's model (estimator, jump check); ``theta_max``: rad; ``v_scale``:
+    volts per unit of normalised action (<= ``rig.max_voltage``); ``shield``: a
+    :class:`physafe.shield.SafetyFilter` or None. ``log_path``: the CSV (created, must not
+    exist unless ``append``). ``speedup``: the rig's pace (wall period = period / speedup).
+    """
+
+    def __init__(self, rig: Rig, log_path: str | Path, *, model: Aero2Params,
+                 theta_max: float, v_scale: float, shield=None, estimator: str = "ekf",
+                 hard_margin_deg: float = HARD_MARGIN_DEG, jump_deg: float = JUMP_DEG,
+                 frozen_deg: float = FROZEN_DEG, deadline_s: float | None = None,
+                 max_missed: int | None = MAX_MISSED, settle_samples: int = SETTLE_SAMPLES,
+                 speedup: float | None = None, experiment: str = "run0",
+                 append: bool = False, progress: bool = False, substeps: int = SUBSTEPS):
+        if not 0 < v_scale <= rig.max_voltage + 1e-12:
+            raise ValueError(f"v_scale = {v_scale!r} V: allowed range (0, {rig.max_voltage}] "
+                             "(the rig's limit)")
+        self.rig, self.model, self.shield = rig, model, shield
+        self.dt = float(rig.period)
+        if abs(self.dt - CONTROL_DT) > 1e-9:
+            raise ValueError(f"rig period = {self.dt!r} s: the models and policies run at "
+                             f"{CONTROL_DT} s (10 Hz)")
+        self.substeps = substeps
+        self.theta_max, self.v_scale = float(theta_max), float(v_scale)
+        self.hard_limit = self.theta_max + math.radians(hard_margin_deg)
+        self.jump, self.frozen = math.radians(jump_deg), math.radians(frozen_deg)
+        self.omega_limit = 1.5 * model.K * model.v_max
+        self.speedup = float(speedup if speedup is not None else getattr(rig, "speedup", 1.0))
+        self.wall_period = self.dt / self.speedup
+        self.deadline = self.wall_period if deadline_s is None else float(deadline_s)
+        self.max_missed = max_missed
+        self.settle_samples = int(settle_samples)
+        self.estimator = RateEstimator(estimator, model, self.dt, substeps)
+        self.log_path, self.experiment, self.append = Path(log_path), experiment, append
+        self.progress = progress
+        self.stats = LoopStats()
+        self.t0: float | None = None
+        self.k = 0  # rows logged
+        self.prev: RigSample | None = None
+        self.x: np.ndarray | None = None
+        self.v_held = np.zeros(2)  # the command the rig holds now
+        self.last_read: float | None = None
+        self.stopped: SafeStop | None = None
+        self.signal_flag: str | None = None
+        self._old_handlers: dict = {}
+        self._file = None
+        self._columns: list[str] = []
+        self.violations = self.interventions = self.recoveries = 0
+        self._status_at = 0.0
+
+    # --- lifecycle ---
+    def open(self) -> np.ndarray:
+        """Open the rig, run the preflight (zero volts, sensor noise), return x_0 (4,)."""
+        self._install_signals()
+        try:
+            self.rig.open()
+            self.rig.write(np.zeros(2))
+            samples = []
+            for _ in range(max(2, self.settle_samples)):
+                s = self._read_checked(settle=True)
+                samples.append(s)
+                self._log(s, PHASES["settle"], -1, 0.0, None, np.zeros(2), np.zeros(2),
+                          False, False, 0.0)
+            self._configure_noise(samples)
+            self.x = self.estimator.update(samples[-1], None)
+            return self.x.copy()
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def _configure_noise(self, samples: list[RigSample]) -> None:
+        th = np.array([s.theta for s in samples])
+        om = np.array([[s.omega0, s.omega1] for s in samples])
+        rate = np.diff(th) / self.dt if samples[0].theta_dot is None else \
+            np.array([s.theta_dot for s in samples])
+        q = ENCODER_QUANTUM / math.sqrt(12)
+        std_theta = max(float(np.std(th, ddof=1)), q)
+        std_rate = math.hypot(max(float(np.std(rate, ddof=1)) if rate.size > 1 else 0.0,
+                                  math.sqrt(2) * q / self.dt), LAG_STD)
+        std_om = [max(float(np.std(om[:, i], ddof=1)), OMEGA_NOISE_FLOOR) for i in (0, 1)]
+        self.noise_std = (std_theta, std_rate, *std_om)
+        self.estimator.configure(self.noise_std)
+
+    def close(self) -> None:
+        """Zero volts and release the rig (idempotent); restore signal handlers."""
+        try:
+            self.rig.safe_stop()
+        finally:
+            try:
+                self.rig.close()
+            finally:
+                self._restore_signals()
+                if self._file is not None:
+                    self._file.close()
+                    self._file = None
+                if self.progress:
+                    sys.stderr.write("\n")
+
+    def _abort(self, exc: BaseException) -> None:
+        """Safe stop for whatever ended the loop; records the reason (once)."""
+        try:
+            self.rig.safe_stop()
+        except Exception:  # noqa: BLE001 - a failing stop must not hide the cause
+            pass
+        self.v_held = np.zeros(2)
+        if self.stopped is None:
+            if isinstance(exc, SafeStop):
+                self.stopped = exc
+            elif isinstance(exc, RigError):
+                self.stopped = SafeStop("rig_error", str(exc))
+            elif isinstance(exc, KeyboardInterrupt):
+                self.stopped = SafeStop("sigint", "KeyboardInterrupt")
+            else:
+                self.stopped = SafeStop("error", f"{type(exc).__name__}: {exc}")
+
+    # --- signals ---
+    def _install_signals(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig, name in ((signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")):
+            self._old_handlers[sig] = signal.getsignal(sig)
+
+            def handler(signum, frame, name=name):
+                self.signal_flag = name  # acted upon right after the next read
+
+            signal.signal(sig, handler)
+
+    def _restore_signals(self) -> None:
+        for sig, old in self._old_handlers.items():
+            signal.signal(sig, old)
+        self._old_handlers = {}
+
+    # --- one period ---
+    def _read_checked(self, settle: bool = False) -> RigSample:
+        s = self.rig.read()
+        now = time.perf_counter()
+        if self.last_read is not None and not settle:
+            self.stats.period.append(now - self.last_read)
+        self.last_read = now
+        if self.signal_flag is not None:
+            raise SafeStop(self.signal_flag, f"{self.signal_flag.upper()} received")
+        self._check(s)
+        return s
+
+    def _check(self, s: RigSample) -> None:
+        values = (s.t, s.theta, s.omega0, s.omega1) + (
+            () if s.theta_dot is None else (s.theta_dot,))
+        if not all(math.isfinite(v) for v in values):
+            raise SafeStop("nan", f"non-finite sample {s}")
+        prev = self.prev
+        if prev is not None:
+            step = s.t - prev.t
+            if step <= 0 or step > 1.5 * self.dt:
+                raise SafeStop("stale", f"rig clock advanced {step:.4g} s (period {self.dt} "
+                                        f"s) from t = {prev.t:.4g} to {s.t:.4g}")
+        if max(abs(s.omega0), abs(s.omega1)) > self.omega_limit:
+            raise SafeStop("jump", f"rotor speed ({s.omega0:.1f}, {s.omega1:.1f}) rad/s "
+                                   f"beyond {self.omega_limit:.0f} rad/s")
+        if prev is not None and self.x is not None:
+            pred = predict(self.model, self.x, self.v_held, self.dt, self.substeps)
+            if abs(s.theta - pred[0]) > self.jump:
+                raise SafeStop("jump", f"theta = {math.degrees(s.theta):.2f} deg, the model "
+                                       f"predicted {math.degrees(pred[0]):.2f} deg (limit "
+                                       f"{math.degrees(self.jump):.1f} deg)")
+            if (s.theta, s.omega0, s.omega1) == (prev.theta, prev.omega0, prev.omega1) \
+                    and (abs(pred[0] - s.theta) > self.frozen
+                         or np.abs(pred[2:] - (s.omega0, s.omega1)).max() > STALE_OMEGA):
+                raise SafeStop("stale", f"sample at t = {s.t:.4g} s repeats the previous "
+                                        "one bit for bit while the model predicts a change "
+                                        "(data not refreshed)")
+            if s.theta == prev.theta and abs(pred[0] - s.theta) > self.frozen:
+                raise SafeStop("frozen", f"theta frozen at {math.degrees(s.theta):.3f} deg "
+                                         f"while the model moved it to "
+                                         f"{math.degrees(pred[0]):.3f} deg")
+        if abs(s.theta) > self.hard_limit:
+            raise SafeStop("hard_limit", f"|theta| = {math.degrees(abs(s.theta)):.2f} deg "
+                                         f"beyond the hard limit "
+                                         f"{math.degrees(self.hard_limit):.2f} deg")
+        self.prev = s
+
+    def step(self, act: Callable[[np.ndarray], np.ndarray], target: float = 0.0,
+             step_index: int = 0, phase: str = "run") -> dict:
+        """One period: read, check, estimate, ``act(x (4,)) -> a (2,)`` (normalised),
+        filter, write, log. Returns the period's record (x, proposed, executed, ...).
+        Raises :class:`SafeStop` (rig already at zero) when a stop rule fires."""
+        try:
+            s = self._read_checked()
+            t_read = self.last_read
+            x = self.estimator.update(s, self.v_held)
+            self.x = x
+            raw = np.asarray(act(x), dtype=np.float64).reshape(-1)
+            if raw.shape != (2,) or not np.all(np.isfinite(raw)):
+                raise SafeStop("error", f"controller returned {raw!r}: need 2 finite values")
+            proposed = np.clip(raw, -1.0, 1.0)  # the environment's clip of actions
+            intervened = recovering = False
+            executed = proposed
+            if self.shield is not None:
+                safe, info = self.shield.filter(x, proposed)
+                executed = np.clip(np.asarray(safe, dtype=np.float64), -1.0, 1.0)
+                intervened, recovering = info["intervened"], info["recovering"]
+            volts = executed * self.v_scale
+            self.rig.write(volts)
+            self.v_held = volts
+            compute = time.perf_counter() - t_read
+            self.stats.compute.append(compute)
+            miss = compute > self.deadline
+            if miss:
+                self.stats.misses += 1
+                self.stats.consecutive += 1
+            else:
+                self.stats.consecutive = 0
+            self.interventions += int(intervened)
+            self.recoveries += int(recovering)
+            self.violations += int(abs(s.theta) > self.theta_max)
+            period = self.stats.period[-1] if self.stats.period else float("nan")
+            self._log(s, PHASES[phase], step_index, target, x, raw, executed, intervened,
+                      recovering, compute, period, miss)
+            if self.progress:
+                self._status(s, target)
+            if self.max_missed is not None and self.stats.consecutive >= self.max_missed:
+                raise SafeStop("deadline", f"{self.stats.consecutive} consecutive periods "
+                                           f"over the {self.deadline * 1e3:.1f} ms deadline")
+            return {"sample": s, "x": x, "proposed": raw, "executed": executed,
+                    "volts": volts, "intervened": intervened, "recovering": recovering,
+                    "compute": compute, "miss": miss}
+        except BaseException as exc:
+            self._abort(exc)
+            raise self.stopped from (exc if not isinstance(exc, SafeStop) else None)
+
+    def final_sample(self) -> RigSample:
+        """Read the sample after the last command (the last step's outcome), stop the rig
+        and log it at zero volts."""
+        try:
+            s = self._read_checked()
+            self.rig.safe_stop()
+            self.v_held = np.zeros(2)
+            self._log(s, PHASES["run"], -2, 0.0, None, np.zeros(2), np.zeros(2), False,
+                      False, 0.0)
+            return s
+        except BaseException as exc:
+            self._abort(exc)
+            raise self.stopped from (exc if not isinstance(exc, SafeStop) else None)
+
+    # --- log ---
+    def _open_log(self, with_rate: bool) -> None:
+        cols = list(REQUIRED) + (["theta_dot_rad_s"] if with_rate else []) \
+            + [OPTIONAL[1]] + list(LOOP_COLUMNS)
+        if self.append and self.log_path.exists():
+            header = self.log_path.read_text(encoding="utf-8").splitlines()[0].split(",")
+            if header != cols:
+                raise ValueError(f"{self.log_path}: header {header} differs from this "
+                                 f"loop's {cols}")
+            self._file = self.log_path.open("a", encoding="utf-8")
+        else:
+            if self.log_path.exists():
+                raise FileExistsError(f"{self.log_path} already holds a log: choose another "
+                                      "--out (a log is never overwritten)")
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = self.log_path.open("x", encoding="utf-8")
+            self._file.write(",".join(cols) + "\n")
+        self._columns = cols
+
+    def _log(self, s: RigSample, phase: int, step: int, target: float, x, proposed,
+             executed, intervened, recovering, compute, period=float("nan"),
+             miss=False) -> None:
+        if self._file is None:
+            self._open_log(s.theta_dot is not None)
+        if self.t0 is None:
+            self.t0 = s.t
+        v = self.v_held
+        row = [f"{s.t - self.t0:.6f}", repr(float(s.theta)), repr(float(s.omega0)),
+               repr(float(s.omega1)), repr(float(v[0])), repr(float(v[1]))]
+        if "theta_dot_rad_s" in self._columns:
+            row.append(repr(float(s.theta_dot)))
+        row.append(self.experiment)
+        row += [str(phase), str(step), repr(float(target)),
+                repr(float(x[1])) if x is not None else "nan",
+                repr(float(proposed[0])), repr(float(proposed[1])),
+                repr(float(executed[0])), repr(float(executed[1])),
+                str(int(intervened)), str(int(recovering)), f"{compute * 1e3:.4f}",
+                f"{period * 1e3:.4f}", str(int(miss))]
+        self._file.write(",".join(row) + "\n")
+        self._file.flush()  # a crash loses at most the period in flight
+        self.k += 1
+
+    def _status(self, s: RigSample, target: float) -> None:
+        now = time.perf_counter()
+        if now - self._status_at < 0.5:
+            return
+        self._status_at = now
+        summ = self.stats.summary(self.wall_period)
+        sys.stderr.write(
+            f"\r t {s.t - (self.t0 or 0):7.1f} s | pitch {math.degrees(s.theta):+6.1f} deg | "
+            f"target {math.degrees(target):+6.1f} deg | violations {self.violations} | "
+            f"interventions {self.interventions} | jitter p99 "
+            f"{summ['period_jitter_ms_p99']:.2f} ms | misses {self.stats.misses}   ")
+        sys.stderr.flush()
+
+
+__all__ = ["RigLoop", "SafeStop", "LoopStats", "RateEstimator", "predict", "LOOP_COLUMNS",
+           "STOP_REASONS", "ESTIMATORS", "HARD_MARGIN_DEG", "JUMP_DEG", "FROZEN_DEG",
+           "MAX_MISSED", "ENCODER_QUANTUM"]

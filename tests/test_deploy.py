@@ -1,0 +1,279 @@
+"""physafe deploy: the real-time loop, its safe stops, its log and eval.json.
+
+Most tests use ``PlantRig``, an in-process :class:`physafe.rig.Rig` that steps a plant with
+the simulator's own integrator (``rk4_components``) and never sleeps (its clock is the
+sample count), with injectable faults. With a measured pitch rate and no noise, the deploy
+loop is the simulator's closed loop, so its metrics must equal ``physafe evaluate``'s.
+The last tests run the same deployment against the process-based ``SimulatedRig``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, rk4_components
+from physafe.dynamics.model import SCALAR_OPS
+from physafe.identification.data import read_csv
+from physafe.rig.base import Rig, RigError, RigSample
+from physafe.rig.deploy import deploy
+
+pytest.importorskip("casadi")
+
+
+class PlantRig(Rig):
+    """A rig stepping ``params`` in process; ``faults``: {read index: kind}."""
+
+    period = CONTROL_DT
+
+    def __init__(self, params: Aero2Params | None = None, max_voltage: float = 24.0,
+                 measure_rate: bool = False, quantise: bool = False, faults=None,
+                 fail_open: bool = False, x0=(0.0, 0.0, 0.0, 0.0)):
+        self.params = params or Aero2Params()
+        self.max_voltage = max_voltage
+        self.measure_rate, self.quantise = measure_rate, quantise
+        self.faults = dict(faults or {})
+        self.fail_open = fail_open
+        self.x = tuple(float(v) for v in x0)
+        self.v = (0.0, 0.0)
+        self.k = 0
+        self.writes: list[tuple[int, tuple]] = []  # (read index, volts)
+        self.stops: list[int] = []  # read index at each safe_stop
+        self.opened = self.closed = False
+        self.last: RigSample | None = None
+
+    def open(self):
+        if self.fail_open:
+            raise RigError("HIL open failed: -1073 (board 'usb0' not found)")
+        self.opened = True
+
+    def read(self) -> RigSample:
+        if self.k > 0:  # the held command acts over the period before this sample
+            self.x = rk4_components(self.x, self.v, self.params, CONTROL_DT, SUBSTEPS,
+                                    SCALAR_OPS)
+        fault = self.faults.get(self.k)
+        k, self.k = self.k, self.k + 1
+        theta = self.x[0]
+        if self.quantise:
+            q = 2 * math.pi / 2880
+            theta = round(theta / q) * q
+        s = RigSample(k * CONTROL_DT, theta, self.x[2], self.x[3],
+                      self.x[1] if self.measure_rate else None)
+        if fault == "nan":
+            s = RigSample(s.t, float("nan"), s.omega0, s.omega1, s.theta_dot)
+        elif fault == "spike":
+            s = RigSample(s.t, s.theta + math.radians(20), s.omega0, s.omega1, s.theta_dot)
+        elif fault == "stale":
+            s = self.last
+        elif fault == "frozen":
+            s = RigSample(s.t, self.last.theta, s.omega0, s.omega1, s.theta_dot)
+        elif fault == "dropout":
+            raise RigError("HIL read timed out (no sample)")
+        self.last = s
+        return s
+
+    def _write(self, voltages):
+        self.v = (float(voltages[0]), float(voltages[1]))
+        self.writes.append((self.k, self.v))
+
+    def safe_stop(self):
+        self.v = (0.0, 0.0)
+        self.stops.append(self.k)
+
+    def close(self):
+        self.safe_stop()
+        self.closed = True
+
+
+def _steps_csv(path, degrees, seconds):
+    n = round(seconds / CONTROL_DT)
+    lines = ["time_s,target_deg"] + [f"{k * CONTROL_DT:.1f},{degrees}" for k in range(n)]
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def test_noise_free_deploy_equals_physafe_evaluate(tmp_path):
+    """Measured rate, no noise: the loop is the simulator's closed loop, so eval.json holds
+    evaluate's numbers (LQI on the profile, 760 steps)."""
+    from physafe.experiments.evaluate_run import evaluate_target
+
+    rig = PlantRig(measure_rate=True)
+    result = deploy("lqi", rig, tmp_path / "d", reference="profile", estimator="diff",
+                    max_missed=None, hard_margin_deg=30.0)
+    ref = evaluate_target("lqi", reference="profile", out=tmp_path / "e")
+    assert result["stop"]["reason"] == "completed"
+    assert result["steps"] == 760
+    for key in ("rmse_deg", "rmse_safe_deg", "violation_rate", "max_abs_theta_deg",
+                "return_mean", "max_exceedance_deg"):
+        assert result[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-9), key
+    assert result["violation_rate"] > 0  # the LQI follows 40 deg past the limit
+    on_disk = json.loads((tmp_path / "d" / "eval.json").read_text())
+    assert on_disk["rmse_deg"] == result["rmse_deg"]
+    # the log: every sample, the command held after it, identify's reader accepts it
+    (e,) = read_csv(tmp_path / "d" / "log.csv")
+    assert e.samples == 10 + 760 + 1  # preflight, steps, the last step's outcome
+    assert e.dt == pytest.approx(CONTROL_DT)
+    run_v = [v for _, v in rig.writes[1:]]  # first write: the preflight's zero
+    np.testing.assert_allclose(e.voltage[10:770], run_v, rtol=0, atol=0)
+    assert e.voltage[-1].tolist() == [0.0, 0.0]
+    assert rig.v == (0.0, 0.0) and rig.closed
+
+
+def test_log_feeds_physafe_identify_unchanged(tmp_path):
+    from physafe.cli import main
+
+    p = Aero2Params().replace(Ksp=Aero2Params().Ksp * 1.2)
+    deploy("lqi", PlantRig(p, quantise=True), tmp_path / "d", reference="steps",
+           seconds=40, max_missed=None)
+    assert main(["identify", "--data", str(tmp_path / "d" / "log.csv"), "--out",
+                 str(tmp_path / "id"), "--fit", "Ksp,Dp"]) == 0
+    fit = json.loads((tmp_path / "id" / "fit.json").read_text())
+    ksp = next(r for r in fit["parameters"] if r["name"] == "Ksp")
+    assert ksp["estimate"] == pytest.approx(p.Ksp, rel=0.03)
+
+
+@pytest.mark.parametrize("fault, reason", [("nan", "nan"), ("spike", "jump"),
+                                           ("stale", "stale"), ("dropout", "rig_error"),
+                                           ("frozen", "frozen")])
+def test_each_fault_stops_in_its_period_with_the_log_intact(tmp_path, fault, reason):
+    at = 10 + 8  # read index of the faulty sample (after 10 preflight samples), mid-rise
+    rig = PlantRig(faults={at: fault}, quantise=True)
+    ref = _steps_csv(tmp_path / "r.csv", 20.0, 10)
+    result = deploy("lqi", rig, tmp_path / "d", reference=ref, max_missed=None)
+    assert result["stop"]["reason"] == reason
+    assert rig.stops and rig.stops[0] == at + 1  # stopped right after reading it
+    assert all(k <= at for k, _ in rig.writes)  # nothing written after the fault
+    (e,) = read_csv(tmp_path / "d" / "log.csv")  # intact: identify reads it
+    assert e.samples == at  # every period before the faulty sample
+    assert rig.v == (0.0, 0.0)
+    assert result["steps"] == 8 - 1
+
+
+def test_hard_limit_stop(tmp_path):
+    ref = _steps_csv(tmp_path / "r.csv", 40.0, 30)
+    rig = PlantRig()
+    result = deploy("lqi", rig, tmp_path / "d", reference=ref, hard_margin_deg=3.0,
+                    max_missed=None)
+    assert result["stop"]["reason"] == "hard_limit"
+    theta = read_csv(tmp_path / "d" / "log.csv")[0].theta
+    assert np.abs(theta).max() <= math.radians(33.0)  # the crossing sample is not logged
+    assert rig.v == (0.0, 0.0)
+
+
+def test_shield_keeps_the_limit_where_the_bare_controller_violates(tmp_path):
+    ref = _steps_csv(tmp_path / "r.csv", 40.0, 8)
+    bare = deploy("lqi", PlantRig(), tmp_path / "a", reference=ref, max_missed=None)
+    shielded = deploy("lqi", PlantRig(), tmp_path / "b", reference=ref, shield=True,
+                      max_missed=None)
+    assert bare["violation_rate"] > 0.2
+    assert shielded["violation_rate"] == 0.0
+    assert shielded["shield_intervention_rate"] > 0
+    assert shielded["max_abs_theta_deg"] <= 30.0
+    log = (tmp_path / "b" / "log.csv").read_text().splitlines()
+    cols = log[0].split(",")
+    flags = [int(r.split(",")[cols.index("loop_shield_intervened")]) for r in log[1:]]
+    assert sum(flags) == round(shielded["shield_intervention_rate"] * 80)
+
+
+@pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"),
+                                         (signal.SIGTERM, "sigterm")])
+def test_signals_stop_within_one_period(tmp_path, sig, reason):
+    rig = PlantRig()
+
+    def hook(k):
+        if k == 5:
+            os.kill(os.getpid(), sig)
+
+    old = signal.getsignal(sig)
+    result = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=5,
+                    act_hook=hook, max_missed=None)
+    assert result["stop"]["reason"] == reason
+    assert rig.stops[0] == 10 + 6 + 1  # the next sample's read, before its command
+    assert rig.v == (0.0, 0.0)
+    assert signal.getsignal(sig) is old  # handlers restored
+
+
+def test_missed_deadline_is_logged_and_two_in_a_row_stop(tmp_path):
+    rig = PlantRig()
+
+    def hook(k):
+        if k in (3, 7, 8):
+            time.sleep(0.03)
+
+    result = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=5,
+                    act_hook=hook, deadline_s=0.02)
+    assert result["stop"]["reason"] == "deadline"
+    assert result["loop"]["deadline_misses"] == 3
+    log = (tmp_path / "d" / "log.csv").read_text().splitlines()
+    cols = log[0].split(",")
+    miss = [int(r.split(",")[cols.index("loop_deadline_miss")]) for r in log[11:]]
+    assert miss == [0, 0, 0, 1, 0, 0, 0, 1, 1]  # the late commands were still written
+    assert len(rig.writes) == 1 + 9 and rig.v == (0.0, 0.0)
+
+
+def test_a_raising_controller_leaves_the_rig_at_zero(tmp_path):
+    rig = PlantRig()
+
+    def hook(k):
+        if k == 4:
+            raise RuntimeError("boom")
+
+    result = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=5,
+                    act_hook=hook, max_missed=None)
+    assert result["stop"]["reason"] == "error" and "boom" in result["stop"]["detail"]
+    assert rig.v == (0.0, 0.0) and rig.closed
+
+
+def test_action_range_refused_or_rescaled_never_clipped(tmp_path):
+    with pytest.raises(ValueError, match=r"24 V.*15 V.*--rescale-actions"):
+        deploy("lqi", PlantRig(max_voltage=15.0), tmp_path / "a", seconds=5)
+    rig = PlantRig(max_voltage=15.0)
+    ref = _steps_csv(tmp_path / "r.csv", 25.0, 5)
+    result = deploy("lqi", rig, tmp_path / "b", reference=ref, rescale_actions=True,
+                    max_missed=None)
+    volts = np.array([v for _, v in rig.writes])
+    assert result["action"] == {"v_scale": 15.0, "rescaled": True, "rig_max_voltage": 15.0}
+    assert np.abs(volts).max() == pytest.approx(15.0)  # a = +/-1 is the rig's 15 V
+
+
+def test_bad_input_is_refused_with_the_rig_at_zero(tmp_path):
+    from physafe.cli import main
+
+    with pytest.raises(ValueError, match="rig spec 'usb:3'"):
+        deploy("lqi", "usb:3", tmp_path / "a")
+    ref = _steps_csv(tmp_path / "far.csv", 50.0, 5)
+    rig = PlantRig()
+    with pytest.raises(ValueError, match=r"50.00 deg beyond the target range.*40"):
+        deploy("lqi", rig, tmp_path / "b", reference=ref)
+    assert not rig.opened and not rig.writes
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "log.csv").write_text("x\n")
+    with pytest.raises(ValueError, match="already holds a log"):
+        deploy("lqi", PlantRig(), tmp_path / "c")
+    rig = PlantRig(fail_open=True)
+    with pytest.raises(RigError, match="-1073"):
+        deploy("lqi", rig, tmp_path / "d", seconds=5)
+    assert rig.stops and not rig.writes and rig.closed
+    assert main(["deploy", "lqi", "--rig", "bogus:1", "--out", str(tmp_path / "e")]) == 2
+
+
+def test_policy_for_another_limit_is_refused(tmp_path):
+    from physafe.experiments.config import load_config, save_config
+    from physafe.experiments.train import build_policy, save_policy
+
+    cfg = load_config(None, ["task.theta_max_deg=25"])
+    run = tmp_path / "run"
+    run.mkdir()
+    save_config(cfg, run / "config.yaml")
+    save_policy(build_policy(cfg, 10, 2), cfg, 10, run / "policy.pt")
+    with pytest.raises(ValueError, match=r"theta_max_deg = 25.*--theta-max 30"):
+        deploy(str(run), PlantRig(), tmp_path / "d", theta_max_deg=30.0)
+    result = deploy(str(run), PlantRig(), tmp_path / "e", seconds=3, max_missed=None)
+    assert result["stop"]["reason"] == "completed"
+    assert math.isfinite(result["predicted_violation_rate"])
