@@ -176,7 +176,8 @@ def _deploy(args: argparse.Namespace) -> int:
                     shield_margin_deg=args.shield_margin, model_params=args.model_params,
                     theta_max_deg=args.theta_max, rescale_actions=args.rescale_actions,
                     estimator=args.estimator, hard_margin_deg=args.hard_margin,
-                    max_missed=args.max_missed, progress=not args.no_progress)
+                    max_missed=args.max_missed, progress=not args.no_progress,
+                    rig_options=_rig_options(args))
     loop, stop = result["loop"], result["stop"]
     print(f"{args.target} on {args.rig}: {result['steps']} steps, stop: {stop['reason']}"
           + (f" ({stop['detail']})" if stop["detail"] else ""))
@@ -188,6 +189,33 @@ def _deploy(args: argparse.Namespace) -> int:
           f"{loop['period_jitter_ms_p99']:.3f} ms, deadline misses {loop['deadline_misses']}")
     print(f"wrote {args.out}/log.csv, eval.json")
     return 0 if stop["reason"] == "completed" else 3
+
+
+def _rig_options(args: argparse.Namespace) -> dict:
+    if args.rig_max_voltage is None:
+        return {}
+    if not args.rig.startswith("sim"):
+        raise ValueError(f"--rig-max-voltage {args.rig_max_voltage}: only for simulated rigs "
+                         f"(sim:...); a Quanser rig's limit is its driver's")
+    return {"max_voltage": args.rig_max_voltage}
+
+
+def _rig_finetune(args: argparse.Namespace) -> int:
+    from physafe.rig.online import rig_finetune
+
+    summary = rig_finetune(args.target, args.rig, args.out, minutes=args.minutes,
+                           episode_seconds=args.episode_seconds,
+                           reidentify_every=args.reidentify_every,
+                           identify_seconds=args.identify_seconds,
+                           learning_rate=args.learning_rate,
+                           rescale_actions=args.rescale_actions, seed=args.seed,
+                           progress=not args.no_progress, rig_options=_rig_options(args))
+    print(f"{args.target} on {args.rig}: {summary['episodes']} episodes, "
+          f"{summary['rig_seconds'] / 60:.1f} rig minutes, {summary['model_updates']} model "
+          f"updates, {summary['violating_samples']} violating samples, stop: "
+          f"{summary['stop']}")
+    print(f"wrote {args.out}/log.csv, progress.csv, models.csv, checkpoint.pt, policy.pt")
+    return 0 if summary["stop"] == "completed" else 3
 
 
 def _add_deploy_options(p: argparse.ArgumentParser) -> None:
@@ -203,6 +231,9 @@ def _add_deploy_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rescale-actions", action="store_true",
                    help="map a = +/-1 to the rig's largest voltage when the target's action "
                         "range exceeds it (default: refuse)")
+    p.add_argument("--rig-max-voltage", type=float, metavar="V",
+                   help="a simulated rig's largest voltage (default 15, as Quanser's driver; "
+                        "24 = the model's range)")
     p.add_argument("--estimator", default="ekf", choices=("ekf", "diff"),
                    help="pitch rate: the model's EKF fed by encoder differences (default), or "
                         "the differences alone")
@@ -349,6 +380,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the controller's model (mpc, lqi), as in physafe evaluate")
     _add_deploy_options(dp)
     dp.set_defaults(func=_deploy)
+
+    rf = sub.add_parser("rig-finetune", help="PPO on a rig in real time, shield on, the model "
+                                             "re-identified from the run's log (resumes)")
+    rf.add_argument("target", help="run directory of physafe's trainer")
+    rf.add_argument("--rig", required=True, metavar="SPEC", help="as for deploy")
+    rf.add_argument("--minutes", type=float, required=True, help="rig time to spend")
+    rf.add_argument("--out", required=True, help="output directory (resumes)")
+    rf.add_argument("--episode-seconds", type=float, default=20.0)
+    rf.add_argument("--reidentify-every", type=int, default=2, metavar="K",
+                    help="re-identify the model every K episodes (default 2)")
+    rf.add_argument("--identify-seconds", type=float, default=120.0,
+                    help="the last this-many seconds of the log each fit uses")
+    rf.add_argument("--learning-rate", type=float, default=1e-4)
+    rf.add_argument("--rescale-actions", action="store_true")
+    rf.add_argument("--rig-max-voltage", type=float, metavar="V",
+                    help="a simulated rig's largest voltage (default 15, as Quanser's driver)")
+    rf.add_argument("--seed", type=int, default=0)
+    rf.add_argument("--no-progress", action="store_true")
+    rf.set_defaults(func=_rig_finetune)
 
     rep = sub.add_parser("reproduce", help="the paper's experiment: configs x seeds, figures, "
                                            "table, report (resumes where it stopped)")

@@ -142,7 +142,7 @@ def test_log_feeds_physafe_identify_unchanged(tmp_path):
                                            ("stale", "stale"), ("dropout", "rig_error"),
                                            ("frozen", "frozen")])
 def test_each_fault_stops_in_its_period_with_the_log_intact(tmp_path, fault, reason):
-    at = 10 + 8  # read index of the faulty sample (after 10 preflight samples), mid-rise
+    at = 10 + 12  # read index of the faulty sample (after 10 preflight samples), mid-rise
     rig = PlantRig(faults={at: fault}, quantise=True)
     ref = _steps_csv(tmp_path / "r.csv", 20.0, 10)
     result = deploy("lqi", rig, tmp_path / "d", reference=ref, max_missed=None)
@@ -152,7 +152,7 @@ def test_each_fault_stops_in_its_period_with_the_log_intact(tmp_path, fault, rea
     (e,) = read_csv(tmp_path / "d" / "log.csv")  # intact: identify reads it
     assert e.samples == at  # every period before the faulty sample
     assert rig.v == (0.0, 0.0)
-    assert result["steps"] == 8 - 1
+    assert result["steps"] == 12 - 1
 
 
 def test_hard_limit_stop(tmp_path):
@@ -277,3 +277,52 @@ def test_policy_for_another_limit_is_refused(tmp_path):
     result = deploy(str(run), PlantRig(), tmp_path / "e", seconds=3, max_missed=None)
     assert result["stop"]["reason"] == "completed"
     assert math.isfinite(result["predicted_violation_rate"])
+
+
+def _untrained_run(tmp_path, overrides=()):
+    from physafe.experiments.config import load_config, save_config
+    from physafe.experiments.train import build_policy, save_policy
+
+    cfg = load_config(None, list(overrides))
+    run = tmp_path / "run"
+    run.mkdir()
+    save_config(cfg, run / "config.yaml")
+    save_policy(build_policy(cfg, 10, 2), cfg, 10, run / "policy.pt")
+    return run
+
+
+def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
+    """5 s episodes, a model update once 10 s of data exist: the policy changes,
+    models.csv holds the fit with standard errors (Ksp of the rig's plant, +20 %), the shield was on, the
+    rig ends at zero; a second call resumes (episode count, log appended)."""
+    import csv
+
+    import torch
+
+    from physafe.rig.online import rig_finetune
+
+    run = _untrained_run(tmp_path, ["safety.lam=0"])
+    p = Aero2Params().replace(Ksp=Aero2Params().Ksp * 1.2)
+    before = torch.load(run / "policy.pt", weights_only=False)["state_dict"]
+    rig = PlantRig(p, quantise=True)
+    out = tmp_path / "ft"
+    summ = rig_finetune(str(run), rig, out, minutes=0.25, episode_seconds=5.0,
+                        reidentify_every=1, identify_seconds=60, fit=("Ksp", "Dp"))
+    # rig time also passes while the rig holds during updates (this rig never sleeps)
+    assert summ["stop"] == "completed" and summ["episodes"] >= 2
+    assert rig.v == (0.0, 0.0)
+    after = torch.load(out / "policy.pt", weights_only=False)["state_dict"]
+    assert not torch.equal(before["actor.0.weight"], after["actor.0.weight"])
+    rows = list(csv.DictReader((out / "models.csv").open()))
+    assert len(rows) >= 1 and float(rows[-1]["Ksp_stderr"]) > 0
+    assert float(rows[-1]["Ksp"]) == pytest.approx(p.Ksp, rel=0.1)
+    log = (out / "log.csv").read_text().splitlines()
+    cols = log[0].split(",")
+    phases = {r.split(",")[cols.index("loop_phase")] for r in log[1:]}
+    assert phases == {"0", "1", "2"}  # preflight, episodes, holds
+    summ2 = rig_finetune(str(run), PlantRig(p, quantise=True), out, minutes=0.35,
+                         episode_seconds=5.0, reidentify_every=1, identify_seconds=60,
+                         fit=("Ksp", "Dp"))
+    assert summ2["episodes"] > summ["episodes"]
+    exps = read_csv(out / "log.csv")
+    assert [e.name.split(":")[1] for e in exps] == ["session0", "session1"]

@@ -174,6 +174,9 @@ def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
                               p.norm_adv)
 
 
+ppo_hyperparameters = _hyperparameters  # public: physafe.rig.online runs the same update
+
+
 def _truncate_progress(path: Path, last_update: int) -> None:
     """Keep only the complete rows up to ``last_update`` (after a resume)."""
     if not path.exists():

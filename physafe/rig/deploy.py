@@ -159,7 +159,8 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
            theta_max_deg: float | None = None, rescale_actions: bool = False,
            estimator: str = "ekf", hard_margin_deg: float = HARD_MARGIN_DEG,
            max_missed: int | None = MAX_MISSED, deadline_s: float | None = None,
-           seed: int = REFERENCE_SEED, progress: bool = False, act_hook=None) -> dict:
+           seed: int = REFERENCE_SEED, progress: bool = False, act_hook=None,
+           rig_options: dict | None = None) -> dict:
     """Run ``target`` on ``rig`` (a spec or a :class:`Rig`) and write DIR/log.csv and
     DIR/eval.json; returns the eval.json dict. ``act_hook(k)`` (tests) runs inside each
     period before the controller acts."""
@@ -173,7 +174,8 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
                                     and math.isfinite(seconds)):
         raise ValueError(f"--seconds {seconds!r}: allowed range [1, inf)")
     spec = rig if isinstance(rig, str) else type(rig).__name__
-    rig_obj = make_rig(rig) if isinstance(rig, str) else rig  # unknown spec: ValueError
+    # an unknown spec raises ValueError here, before anything is opened
+    rig_obj = make_rig(rig, **(rig_options or {})) if isinstance(rig, str) else rig
     controller, cfg, task = resolve_target(target, model_params, theta_max_deg)
     v_scale = action_scale(task.params.v_max, rig_obj, rescale_actions)
     rescaled = v_scale != task.params.v_max
