@@ -326,3 +326,20 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     assert summ2["episodes"] > summ["episodes"]
     exps = read_csv(out / "log.csv")
     assert [e.name.split(":")[1] for e in exps] == ["session0", "session1"]
+
+
+def test_deploy_on_the_simulated_rig_process_and_its_faults(tmp_path):
+    """The same loop against the rig in its own process (speed-up 20): a shielded LQI run
+    completes inside the limit and feeds identify's reader; a NaN injected at 2 s ends in a
+    safe stop in the period that read it, the log intact."""
+    res = deploy("lqi", "sim:moderate:11:20", tmp_path / "a", reference="steps", seconds=4,
+                 shield=True, rig_options={"max_voltage": 24.0}, max_missed=None)
+    assert res["stop"]["reason"] == "completed" and res["violation_rate"] == 0.0
+    assert read_csv(tmp_path / "a" / "log.csv")[0].samples == 10 + 40 + 1
+    res = deploy("lqi", "sim:moderate:11:20", tmp_path / "b", reference="steps", seconds=4,
+                 rig_options={"max_voltage": 24.0, "faults": "nan@2"}, max_missed=None)
+    assert res["stop"]["reason"] == "nan"
+    (e,) = read_csv(tmp_path / "b" / "log.csv")
+    assert e.samples == 20  # samples at t = 0 .. 1.9 s; the NaN at 2.0 s stopped the rig
+    with pytest.raises(ValueError, match=r"24 V.*15 V"):  # the simulated rig's default 15 V
+        deploy("lqi", "sim:moderate:11:20", tmp_path / "c", seconds=2)

@@ -135,14 +135,19 @@ class RateEstimator:
         self.ekf = None
         self.prev: RigSample | None = None
 
-    def configure(self, noise_std: tuple[float, float, float, float]) -> None:
-        """Sensor noise (theta, rate measurement, omega0, omega1 std, SI) for the EKF."""
-        if self.kind == "ekf":
+    def prepare(self) -> None:
+        """Build the EKF (CasADi, ~0.1-1 s): before the rig runs, never inside a period."""
+        if self.kind == "ekf" and self.ekf is None:
             from physafe.controllers.estimator import DEFAULT_PROCESS_STD, KalmanEstimator
             from physafe.controllers.mpc import discrete_step_function
 
             step = discrete_step_function(self.model, self.dt, self.substeps)
-            self.ekf = KalmanEstimator(step, noise_std, DEFAULT_PROCESS_STD)
+            self.ekf = KalmanEstimator(step, (1.0, 1.0, 1.0, 1.0), DEFAULT_PROCESS_STD)
+
+    def configure(self, noise_std: tuple[float, float, float, float]) -> None:
+        """Sensor noise (theta, rate measurement, omega0, omega1 std, SI) for the EKF."""
+        if self.ekf is not None:
+            self.ekf.r = np.diag(np.square(np.asarray(noise_std, dtype=float)))
 
     def rate_measurement(self, s: RigSample) -> float:
         if s.theta_dot is not None:
@@ -222,6 +227,7 @@ class RigLoop:
     # --- lifecycle ---
     def open(self) -> np.ndarray:
         """Open the rig, run the preflight (zero volts, sensor noise), return x_0 (4,)."""
+        self.estimator.prepare()
         self._install_signals()
         try:
             self.rig.open()
@@ -229,6 +235,7 @@ class RigLoop:
             samples = []
             for _ in range(max(2, self.settle_samples)):
                 s = self._read_checked(settle=True)
+                self.rig.write(np.zeros(2))  # a command every period (amplifier watchdog)
                 samples.append(s)
                 self._log(s, PHASES["settle"], -1, 0.0, None, np.zeros(2), np.zeros(2),
                           False, False, 0.0)

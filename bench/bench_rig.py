@@ -1,0 +1,183 @@
+"""Loop timing on a SimulatedRig at real time: the deploy loop vs a bare sleep-paced loop.
+
+Both in the same run, one after the other, each for ``--seconds`` of wall time:
+
+* ``deploy``: ``physafe deploy TARGET --shield`` on ``sim:LEVEL:SEED`` (speed-up 1, the rig
+  process keeps the clock): read, EKF, policy (or controller), shield, write, log;
+* ``sleep``: the peer, a loop that sleeps to the next 0.1 s tick (``time.sleep``) and does
+  nothing else: the pacing a loop gets from the OS alone.
+
+Reported per loop: period jitter (|period - 100 ms|) p50/p99/max, compute per period
+(read return -> write done; the peer has none) p50/p99/max, deadline misses; and the ratio
+of the p99 jitters. Writes bench/results/rig.{json,md}.
+
+    python bench/bench_rig.py --target RUN_DIR_OR_lqi --seconds 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def sleep_loop(seconds: float, period: float = 0.1) -> dict:
+    n = round(seconds / period)
+    start = time.perf_counter()
+    stamps = []
+    for k in range(1, n + 1):
+        delay = start + k * period - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        stamps.append(time.perf_counter())
+    p = np.diff(stamps) * 1e3
+    j = np.abs(p - period * 1e3)
+    return {"periods": int(p.size), "period_jitter_ms_p50": float(np.median(j)),
+            "period_jitter_ms_p99": float(np.percentile(j, 99)),
+            "period_jitter_ms_max": float(j.max()), "compute_ms_p99": 0.0,
+            "deadline_misses": 0}
+
+
+FAULT_KINDS = ("nan", "spike", "stale", "dropout", "freeze", "disconnect")
+
+
+def fault_study(out: Path, seed: int = 903, speedup: float = 10.0) -> list[dict]:
+    """Each injected fault at t = 5 s on sim:moderate:SEED: stop reason, stop delay in
+    periods, the log readable by identify."""
+    from physafe.identification.data import read_csv
+    from physafe.rig.deploy import deploy
+
+    rows = []
+    for kind in FAULT_KINDS:
+        d = out / f"fault_{kind}"
+        res = deploy("lqi", f"sim:moderate:{seed}:{speedup:g}", d, reference="steps",
+                     seconds=10, rig_options={"max_voltage": 24.0, "faults": f"{kind}@5"},
+                     max_missed=None)
+        try:
+            exps = read_csv(d / "log.csv")
+            last_t = float(len(exps[0].theta) - 1) * exps[0].dt
+            intact = f"yes ({exps[0].samples} samples)"
+        except ValueError as exc:
+            last_t, intact = float("nan"), f"NO: {exc}"
+        # the run starts after 10 preflight samples (1 s of rig time): the fault at rig
+        # time 5 s is step ~40; the stop is the period that read the faulty sample
+        rows.append({"fault": kind, "stop": res["stop"]["reason"],
+                     "steps_done": res["steps"], "last_logged_t": last_t, "log": intact,
+                     "detail": res["stop"]["detail"][:90]})
+    return rows
+
+
+def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
+                 speedup: float = 20.0) -> list[dict]:
+    """Per plant: a 60 s LQI deployment log (shield, nominal model) -> identify -> each
+    policy on the profile with the shield on the identified model (and, for comparison,
+    the nominal one) and the identified-model MPC."""
+    from physafe.cli import main as cli
+    from physafe.rig.deploy import deploy
+
+    rows = []
+    for level in levels:
+        spec = f"sim:{level}:{seed}:{speedup:g}"
+        base = out / f"{level}"
+        deploy("lqi", spec, base / "ident_log", reference="steps", seconds=60, shield=True,
+               rig_options={"max_voltage": 24.0}, max_missed=None)
+        t0 = time.perf_counter()
+        cli(["identify", "--data", str(base / "ident_log" / "log.csv"), "--out",
+             str(base / "id")])
+        ident_s = time.perf_counter() - t0
+        params = str(base / "id" / "params.yaml")
+        for name, run in [*runs.items(), ("mpc", "mpc")]:
+            for model in ("identified", "nominal"):
+                if name == "mpc" and model == "nominal":
+                    continue
+                kw = {"model_params": params} if name == "mpc" else {
+                    "shield_model": params if model == "identified" else None}
+                res = deploy(run, spec, base / f"{name}_{model}", reference="profile",
+                             shield=True, rig_options={"max_voltage": 24.0},
+                             max_missed=None, **kw)
+                rows.append({"plant": f"{level}:{seed}", "target": name,
+                             "shield_model": model, "identify_s": ident_s,
+                             **{k: res.get(k) for k in (
+                                 "rmse_safe_deg", "violation_rate", "max_exceedance_deg",
+                                 "max_abs_theta_deg", "shield_intervention_rate")},
+                             "stop": res["stop"]["reason"],
+                             "compute_ms_p99": res["loop"]["compute_ms_p99"]})
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--what", default="timing", choices=("timing", "faults", "deploy"))
+    ap.add_argument("--runs", nargs="*", default=[], metavar="NAME=DIR",
+                    help="policies for --what deploy")
+    ap.add_argument("--work", default=None, help="directory for the study's runs")
+    ap.add_argument("--target", default="lqi")
+    ap.add_argument("--rig", default="sim:moderate:101")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = ap.parse_args()
+    import torch
+
+    from physafe.experiments.io import atomic_write_json, atomic_write_text
+    from physafe.rig.deploy import deploy
+
+    torch.set_num_threads(1)
+    if args.what != "timing":
+        work = Path(args.work or tempfile.mkdtemp())
+        if args.what == "faults":
+            rows = fault_study(work)
+        else:
+            rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs))
+        name = f"rig_{args.what}"
+        atomic_write_json(Path(args.out) / f"{name}.json", {"rows": rows,
+                          "note": "shared 2-core machine"})
+        keys = list(rows[0])
+        md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+        md += ["| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
+                                 for k in keys) + " |" for r in rows]
+        atomic_write_text(Path(args.out) / f"{name}.md", "\n".join(md) + "\n")
+        print("\n".join(md))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = deploy(args.target, args.rig, Path(tmp) / "d", reference="steps",
+                     seconds=args.seconds, shield=True, rig_options={"max_voltage": 24.0},
+                     max_missed=None)
+        wall = time.perf_counter() - t0
+    peer = sleep_loop(args.seconds)
+    loop = res["loop"]
+    loop["jitter_p50_ms"] = loop.get("period_jitter_ms_p50")
+    out = {"target": "run directory" if Path(args.target).exists() else args.target,
+           "rig": args.rig, "seconds": args.seconds, "wall_seconds": wall,
+           "deploy": loop, "sleep": peer, "stop": res["stop"]["reason"],
+           "jitter_p99_ratio_deploy_over_sleep":
+               loop["period_jitter_ms_p99"] / max(peer["period_jitter_ms_p99"], 1e-9),
+           "machine": platform.processor() or platform.machine(),
+           "note": "shared 2-core machine, other jobs running: timings noisy"}
+    path = Path(args.out)
+    atomic_write_json(path / "rig.json", out)
+    d, s = loop, peer
+    md = ["# Rig loop timing (SimulatedRig, real time, 10 Hz)", "",
+          f"{args.seconds:g} s per loop, {args.rig}, target {out['target']}, shield on. "
+          "Shared 2-core machine (noisy).", "",
+          "| loop | periods | jitter p99 [ms] | jitter max [ms] | compute p50 [ms] | "
+          "compute p99 [ms] | deadline misses |", "|---|---|---|---|---|---|---|",
+          f"| deploy | {d['periods']} | {d['period_jitter_ms_p99']:.3f} | "
+          f"{d['period_jitter_ms_max']:.3f} | {d['compute_ms_p50']:.3f} | "
+          f"{d['compute_ms_p99']:.3f} | {d['deadline_misses']} |",
+          f"| sleep (peer) | {s['periods']} | {s['period_jitter_ms_p99']:.3f} | "
+          f"{s['period_jitter_ms_max']:.3f} | - | - | - |", "",
+          f"jitter p99 ratio deploy / sleep: {out['jitter_p99_ratio_deploy_over_sleep']:.2f}",
+          ""]
+    atomic_write_text(path / "rig.md", "\n".join(md))
+    print("\n".join(md))
+    print(json.dumps(out["deploy"], indent=1))
+
+
+if __name__ == "__main__":
+    main()
