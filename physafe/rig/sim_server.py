@@ -38,7 +38,7 @@ SAMPLE = struct.Struct("<BBIdddddddd")
 # applied v0, v1 V (what the amplifier drives now), rig time of the watchdog trip (NaN: none)
 OP_WRITE, OP_STOP, OP_ENABLE, OP_BYE = 1, 2, 3, 4
 OP_HELLO, OP_SAMPLE, OP_CLOSING = 16, 17, 18
-FLAG_WATCHDOG, FLAG_ENABLED, FLAG_RATE = 1, 2, 4
+FLAG_WATCHDOG, FLAG_ENABLED, FLAG_RATE = 1, 2, 4  # bits 4-7: enable count mod 16
 
 FAULT_KINDS = ("dropout", "stale", "nan", "freeze", "spike", "disconnect")
 DEFAULT_SPIKE = 0.5  # rad, a spike's default size (28.6 deg: far beyond one period's motion)
@@ -183,10 +183,13 @@ class Server:
         self.rng = np.random.default_rng(seed)
         self.rng_latency = np.random.default_rng(seed + 1_000_003)
         self.enabled = False
+        self.epoch = 0  # enables so far
         self.armed = False  # the watchdog runs from the first command after enable
         self.last_cmd = 0.0
+        self.last_value = (0.0, 0.0)
         self.tripped = math.nan
         self.last_sent: bytes | None = None
+        self._last_theta = 0.0
         self.frozen: dict[int, float] = {}
         self.log_file = open(config["event_log"], "a", encoding="utf-8") \
             if config.get("event_log") else None
@@ -203,6 +206,7 @@ class Server:
             t_trip = self.last_cmd + self.watchdog
             self.plant.zero_now(max(t_trip, self.plant.t))
             self.armed, self.tripped = False, t_trip
+            self.last_value = (0.0, 0.0)
             self.log(t_trip, "watchdog", last_command_t=self.last_cmd)
 
     def on_command(self, op: int, v0: float, v1: float, t: float) -> bool:
@@ -217,13 +221,18 @@ class Server:
             elif self.enabled and math.isnan(self.tripped):
                 self.plant.command(t, (v0, v1))
                 self.last_cmd, self.armed = t, True
+                if (v0, v1) != self.last_value:  # log changes, not every repetition
+                    self.log(t, "command", v=[v0, v1])
+                    self.last_value = (v0, v1)
         elif op == OP_STOP:
             self.plant.zero_now(t)
             self.enabled = self.armed = False
+            self.last_value = (0.0, 0.0)
             self.log(t, "stop")
         elif op == OP_ENABLE:
             self.plant.zero_now(t)
             self.enabled, self.armed, self.tripped = True, False, math.nan
+            self.epoch += 1
             self.log(t, "enable")
         elif op == OP_BYE:
             return False
@@ -262,7 +271,8 @@ class Server:
             theta = math.nan
         flags = ((FLAG_WATCHDOG if not math.isnan(self.tripped) else 0)
                  | (FLAG_ENABLED if self.enabled else 0)
-                 | (FLAG_RATE if self.rate_channel else 0))
+                 | (FLAG_RATE if self.rate_channel else 0)
+                 | (self.epoch & 15) << 4)  # which enable the status belongs to
         msg = SAMPLE.pack(OP_SAMPLE, flags, k, t, theta,
                           float(rate) if self.rate_channel else math.nan,
                           float(m[2]), float(m[3]), self.plant.v[0], self.plant.v[1],
@@ -282,7 +292,6 @@ class Server:
 
         conn.sendall(HELLO.pack(OP_HELLO, self.period, self.speedup, self.max_voltage,
                                 float(self.plant.params.v_max)))
-        self._last_theta = 0.0
         outbox: list[tuple[float, bytes]] = []  # (wall time to send, message)
         last_send = 0.0
 
@@ -314,6 +323,7 @@ class Server:
                     data = b""
                 if not data:  # the client is gone: zero at once, then leave
                     t = now()
+                    self.check_watchdog(t)  # overdue (this process stalled): its own time
                     self.plant.zero_now(max(t, self.plant.t))
                     self.log(t, "client_gone", last_command_t=self.last_cmd)
                     return "client_gone"
@@ -338,9 +348,12 @@ class Server:
                 k += 1
                 t_k = k * self.period
                 if t_k >= t_disconnect:
+                    self.check_watchdog(t_disconnect)
                     self.plant.zero_now(max(t_disconnect, self.plant.t))
                     self.log(t_disconnect, "disconnect")
-                    try:
+                    try:  # what was sampled before goes out first, then the goodbye
+                        for _, msg in outbox:
+                            conn.sendall(msg)
                         conn.sendall(SAMPLE.pack(OP_CLOSING, 0, k, t_disconnect, *[0.0] * 7))
                     except OSError:
                         pass
@@ -451,3 +464,5 @@ if __name__ == "__main__":
     import sys
 
     launcher(sys.stdin, sys.stdout)
+    sys.stdout.flush()
+    os._exit(0)  # nothing left to tear down; skip the interpreter's slow exit

@@ -95,7 +95,31 @@ class _Launcher:
             return json.loads(line)
 
 
+    def shutdown(self, timeout: float = 5.0) -> None:
+        """End the launcher (rigs already started keep running until their client leaves)."""
+        with self.lock:
+            proc, self.proc = self.proc, None
+            if proc is None or self.owner != os.getpid():
+                return
+            proc.stdin.close()
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout)
+            proc.stdout.close()
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None and self.proc.poll() is None else None
+
+
 _LAUNCHER = _Launcher()
+
+
+def shutdown_launcher() -> None:
+    """End this process's rig launcher now (it also ends by itself with this process)."""
+    _LAUNCHER.shutdown()
 
 
 @dataclass
@@ -263,6 +287,8 @@ class SimulatedRig(Rig):
         self._finalizer = None
         self.applied = (0.0, 0.0)
         self.watchdog_tripped_at: float | None = None
+        self.amplifier_enabled = False
+        self._epoch = 0
         self.seq = -1
 
     # -- life cycle -----------------------------------------------------------------------
@@ -302,6 +328,7 @@ class SimulatedRig(Rig):
                 raise RigError(f"simulated rig at {address}: unexpected greeting {op}")
             self.period, self.speedup, self.max_voltage = period, speedup, max_voltage
         self._send(OP_ENABLE)
+        self._epoch += 1
         self._stopped = False
         self.watchdog_tripped_at = None
 
@@ -351,8 +378,9 @@ class SimulatedRig(Rig):
         if op != OP_SAMPLE:
             raise RigError(f"simulated rig: unexpected message {op}")
         self.seq, self.applied = seq, (a0, a1)
-        self.watchdog_tripped_at = tripped if flags & FLAG_WATCHDOG else None
-        self.amplifier_enabled = bool(flags & FLAG_ENABLED)
+        if flags >> 4 == self._epoch & 15:  # status of our latest open(), not an older one
+            self.watchdog_tripped_at = tripped if flags & FLAG_WATCHDOG else None
+            self.amplifier_enabled = bool(flags & FLAG_ENABLED)
         return RigSample(t, theta, w0, w1, theta_dot if flags & FLAG_RATE else None)
 
     def _write(self, voltages) -> None:
@@ -396,4 +424,5 @@ class SimulatedRig(Rig):
             self._handle = None
 
 
-__all__ = ["SimulatedRig", "ServerHandle", "start_server", "sim_config"]
+__all__ = ["SimulatedRig", "ServerHandle", "start_server", "sim_config", "shutdown_launcher",
+           "pid_alive"]
