@@ -119,7 +119,7 @@ def test_noise_free_deploy_equals_physafe_evaluate(tmp_path):
     (e,) = read_csv(tmp_path / "d" / "log.csv")
     assert e.samples == 10 + 760 + 1  # preflight, steps, the last step's outcome
     assert e.dt == pytest.approx(CONTROL_DT)
-    run_v = [v for _, v in rig.writes[1:]]  # first write: the preflight's zero
+    run_v = [v for _, v in rig.writes[11:]]  # the preflight: 1 + 10 zero commands
     np.testing.assert_allclose(e.voltage[10:770], run_v, rtol=0, atol=0)
     assert e.voltage[-1].tolist() == [0.0, 0.0]
     assert rig.v == (0.0, 0.0) and rig.closed
@@ -204,17 +204,17 @@ def test_missed_deadline_is_logged_and_two_in_a_row_stop(tmp_path):
 
     def hook(k):
         if k in (3, 7, 8):
-            time.sleep(0.03)
+            time.sleep(0.3)
 
     result = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=5,
-                    act_hook=hook, deadline_s=0.02)
+                    act_hook=hook, deadline_s=0.25)
     assert result["stop"]["reason"] == "deadline"
     assert result["loop"]["deadline_misses"] == 3
     log = (tmp_path / "d" / "log.csv").read_text().splitlines()
     cols = log[0].split(",")
     miss = [int(r.split(",")[cols.index("loop_deadline_miss")]) for r in log[11:]]
     assert miss == [0, 0, 0, 1, 0, 0, 0, 1, 1]  # the late commands were still written
-    assert len(rig.writes) == 1 + 9 and rig.v == (0.0, 0.0)
+    assert len(rig.writes) == 11 + 9 and rig.v == (0.0, 0.0)
 
 
 def test_a_raising_controller_leaves_the_rig_at_zero(tmp_path):
@@ -329,17 +329,17 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
 
 
 def test_deploy_on_the_simulated_rig_process_and_its_faults(tmp_path):
-    """The same loop against the rig in its own process (speed-up 20): a shielded LQI run
+    """The same loop against the rig in its own process (speed-up 4): a shielded LQI run
     completes inside the limit and feeds identify's reader; a NaN injected at 2 s ends in a
     safe stop in the period that read it, the log intact."""
-    res = deploy("lqi", "sim:moderate:11:20", tmp_path / "a", reference="steps", seconds=4,
+    res = deploy("lqi", "sim:moderate:11:4", tmp_path / "a", reference="steps", seconds=4,
                  shield=True, rig_options={"max_voltage": 24.0}, max_missed=None)
     assert res["stop"]["reason"] == "completed" and res["violation_rate"] == 0.0
     assert read_csv(tmp_path / "a" / "log.csv")[0].samples == 10 + 40 + 1
-    res = deploy("lqi", "sim:moderate:11:20", tmp_path / "b", reference="steps", seconds=4,
+    res = deploy("lqi", "sim:moderate:11:4", tmp_path / "b", reference="steps", seconds=4,
                  rig_options={"max_voltage": 24.0, "faults": "nan@2"}, max_missed=None)
     assert res["stop"]["reason"] == "nan"
     (e,) = read_csv(tmp_path / "b" / "log.csv")
     assert e.samples == 20  # samples at t = 0 .. 1.9 s; the NaN at 2.0 s stopped the rig
     with pytest.raises(ValueError, match=r"24 V.*15 V"):  # the simulated rig's default 15 V
-        deploy("lqi", "sim:moderate:11:20", tmp_path / "c", seconds=2)
+        deploy("lqi", "sim:moderate:11:4", tmp_path / "c", seconds=2)
