@@ -125,7 +125,8 @@ def test_voltages_refused_never_clipped(hil):
     with QuanserAero2Rig("0") as rig:
         card = hil.CARDS[-1]
         rig.write([15.0, -15.0])
-        for bad, match in (([15.5, 0.0], r"\+/-15 V"), ([math.nan, 0.0], "NaN"),
+        for bad, match in (([15.5, 0.0], r"\+/-15 V"), ([0.0, -15.01], r"\+/-15 V"),
+                           ([math.nan, 0.0], "NaN"),
                            ([math.inf, 0.0], "NaN/inf"), ([1.0, 2.0, 3.0], r"shape \(3,\)"),
                            ("x", "not numbers")):
             with pytest.raises(RigError, match=match):

@@ -92,6 +92,23 @@ def test_watchdog_zeroes_two_periods_after_the_last_command_and_latches():
     assert s.tripped == pytest.approx(0.81) and s.plant.v == (0.0, 0.0)
 
 
+def test_client_gone_zeroes_at_once_or_at_an_overdue_watchdog(tmp_path):
+    log = tmp_path / "events.jsonl"
+    s = server(noise=False, event_log=log)
+    s.on_command(OP_ENABLE, 0, 0, 0.0)
+    s.on_command(OP_WRITE, 5.0, 5.0, 0.1)
+    s.client_gone(0.15)
+    assert s.plant.v == (0.0, 0.0) and s.plant.t == pytest.approx(0.15)
+    s = server(noise=False, event_log=log)
+    s.on_command(OP_ENABLE, 0, 0, 0.0)
+    s.on_command(OP_WRITE, 5.0, 5.0, 0.1)
+    s.client_gone(0.9)  # noticed late (the rig process stalled): zero at 0.1 + 0.2
+    assert s.tripped == pytest.approx(0.3) and s.plant.v == (0.0, 0.0)
+    s.log_file.close()
+    gone = [e for e in events(log) if e["event"] in ("watchdog", "client_gone")]
+    assert [e["t"] for e in gone] == pytest.approx([0.15, 0.3, 0.9])
+
+
 def test_watchdog_periods_and_stop():
     s = server(noise=False, watchdog_periods=3)
     s.on_command(OP_ENABLE, 0, 0, 0.0)

@@ -209,6 +209,13 @@ class Server:
             self.last_value = (0.0, 0.0)
             self.log(t_trip, "watchdog", last_command_t=self.last_cmd)
 
+    def client_gone(self, t: float) -> None:
+        """The link ended at rig time t: zero now (a watchdog already overdue, because this
+        process stalled, trips at its own time first)."""
+        self.check_watchdog(t)
+        self.plant.zero_now(max(t, self.plant.t))
+        self.log(t, "client_gone", last_command_t=self.last_cmd)
+
     def on_command(self, op: int, v0: float, v1: float, t: float) -> bool:
         """Handle one client message at rig time t; False: the client said goodbye."""
         self.check_watchdog(t)
@@ -322,10 +329,7 @@ class Server:
                 except OSError:
                     data = b""
                 if not data:  # the client is gone: zero at once, then leave
-                    t = now()
-                    self.check_watchdog(t)  # overdue (this process stalled): its own time
-                    self.plant.zero_now(max(t, self.plant.t))
-                    self.log(t, "client_gone", last_command_t=self.last_cmd)
+                    self.client_gone(now())
                     return "client_gone"
                 buf += data
                 t = now()
@@ -341,8 +345,7 @@ class Server:
                 try:
                     conn.sendall(outbox.pop(0)[1])
                 except OSError:
-                    self.plant.zero_now(max(now(), self.plant.t))
-                    self.log(now(), "client_gone", last_command_t=self.last_cmd)
+                    self.client_gone(now())
                     return "client_gone"
             while wall >= wall0 + (k + 1) * self.period * scale:  # catch up, tick by tick
                 k += 1
