@@ -53,6 +53,21 @@ from physafe.rig.sim_server import (
 PLANT_V_MAX = 24.0  # V, the model's saturation (Aero 2 user manual, Table 2)
 
 
+CAN_FORK = hasattr(os, "fork")
+
+
+def _readline(stream, timeout: float) -> str | None:
+    """One line of a pipe, "" at its end, None if none came within ``timeout`` s."""
+    if os.name == "posix":
+        ready, _, _ = select.select([stream], [], [], timeout)
+        return stream.readline() if ready else None
+    box: list[str] = []  # elsewhere select() does not take pipes: a helper thread reads
+    reader = threading.Thread(target=lambda: box.append(stream.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout)
+    return box[0] if box else None
+
+
 class _Launcher:
     """The process that starts rig processes for this process (see sim_server.launcher)."""
 
@@ -80,20 +95,20 @@ class _Launcher:
                 proc.stdin.flush()
             except OSError as exc:
                 raise RigError(f"simulated rig launcher is gone ({exc})") from None
-            ready, _, _ = select.select([proc.stdout], [], [], timeout)
-            if not ready:
+            line = _readline(proc.stdout, timeout)
+            if line is None:
                 proc.kill()
                 proc.wait(5.0)
                 self.proc = None
                 raise RigError(f"simulated rig process did not start within {timeout:g} s")
-            line = proc.stdout.readline()
             if not line:
                 code = proc.wait(5.0)
                 self.proc = None
                 raise RigError(f"simulated rig launcher died while starting (exit code "
                                f"{code})")
+            if not CAN_FORK:  # that process now serves this rig; the next gets its own
+                self.proc = None
             return json.loads(line)
-
 
     def shutdown(self, timeout: float = 5.0) -> None:
         """End the launcher (rigs already started keep running until their client leaves)."""
