@@ -17,13 +17,8 @@ import pytest
 from physafe.rig import RigError, make_rig
 from physafe.rig.base import parse_spec
 from physafe.rig.sim_server import OP_ENABLE, OP_STOP, OP_WRITE, Server, build_plant
-from physafe.rig.simulated import (
-    SimulatedRig,
-    pid_alive,
-    shutdown_launcher,
-    sim_config,
-    start_server,
-)
+import physafe.rig.simulated as simulated
+from physafe.rig.simulated import SimulatedRig, pid_alive, shutdown_launcher, sim_config
 
 ROOT = Path(__file__).resolve().parents[1]
 Q = 2 * math.pi / 2880  # one pitch encoder count, rad
@@ -33,27 +28,25 @@ Q = 2 * math.pi / 2880  # one pitch encoder count, rad
 def no_leftover_processes():
     """Every rig process this module starts is gone at its end; the launcher too."""
     pids = []
-    original = start_server
+    original = simulated.start_server
 
     def tracking(*args, **kwargs):
         handle = original(*args, **kwargs)
         pids.append(handle.pid)
         return handle
 
-    import physafe.rig.simulated as sim
-
-    sim.start_server = tracking
+    simulated.start_server = tracking  # SimulatedRig.open and the tests below go through it
     try:
         yield pids
     finally:
-        sim.start_server = original
+        simulated.start_server = original
         deadline = time.monotonic() + 5.0
         while any(pid_alive(p) for p in pids) and time.monotonic() < deadline:
             time.sleep(0.01)
         left = [p for p in pids if pid_alive(p)]
         for p in left:
             os.kill(p, signal.SIGKILL)
-        launcher = sim._LAUNCHER.pid
+        launcher = simulated._LAUNCHER.pid
         shutdown_launcher()
         assert not left, f"rig processes left running: {left}"
         assert launcher is None or not pid_alive(launcher)
@@ -99,6 +92,7 @@ def test_client_gone_zeroes_at_once_or_at_an_overdue_watchdog(tmp_path):
     s.on_command(OP_WRITE, 5.0, 5.0, 0.1)
     s.client_gone(0.15)
     assert s.plant.v == (0.0, 0.0) and s.plant.t == pytest.approx(0.15)
+    s.log_file.close()
     s = server(noise=False, event_log=log)
     s.on_command(OP_ENABLE, 0, 0, 0.0)
     s.on_command(OP_WRITE, 5.0, 5.0, 0.1)
@@ -330,7 +324,7 @@ def test_dropout_and_nan_over_the_socket_then_a_disconnect():
 
 def test_a_sigkilled_client_leaves_the_rig_at_zero_within_two_periods(tmp_path):
     log = tmp_path / "events.jsonl"
-    handle = start_server(sim_config("mild", 1, 10.0, event_log=log))
+    handle = simulated.start_server(sim_config("mild", 1, 10.0, event_log=log))
     client = textwrap.dedent(f"""
         from physafe.rig.simulated import SimulatedRig
         rig = SimulatedRig(connect={handle.address!r})
@@ -366,7 +360,7 @@ def test_a_sigkilled_client_leaves_the_rig_at_zero_within_two_periods(tmp_path):
 
 def test_rig_process_ends_when_nobody_connects(tmp_path):
     log = tmp_path / "events.jsonl"
-    handle = start_server(sim_config(event_log=log, accept_timeout=0.3))
+    handle = simulated.start_server(sim_config(event_log=log, accept_timeout=0.3))
     deadline = time.monotonic() + 10.0
     while pid_alive(handle.pid) and time.monotonic() < deadline:
         time.sleep(0.01)
