@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import physafe.rig.simulated as simulated
 from physafe.rig import RigError, make_rig
 from physafe.rig.base import parse_spec
 from physafe.rig.sim_server import OP_ENABLE, OP_STOP, OP_WRITE, Server, build_plant
-import physafe.rig.simulated as simulated
 from physafe.rig.simulated import SimulatedRig, pid_alive, shutdown_launcher, sim_config
 
 ROOT = Path(__file__).resolve().parents[1]
