@@ -227,11 +227,19 @@ def test_specs_and_their_errors(tmp_path):
     rig.close()
 
 
-def test_a_params_file_that_does_not_parse_is_named(tmp_path):
-    bad = tmp_path / "params.yaml"
+def test_a_params_file_names_the_plant(tmp_path):
+    bad = tmp_path / "bad.yaml"
     bad.write_text("Jp: -1\n")
     with pytest.raises(RigError, match="failed to start: .*Jp = -1.0: must be > 0"):
         make_rig(f"sim:{bad}:20").open()
+    good = tmp_path / "params.yaml"
+    good.write_text("Jp: 0.03\nKsp: 0.025\n")
+    with make_rig(f"sim:{good}:50", obs_noise_std=[0.0, 0.0, 0.5, 0.5]) as rig:
+        rig.read()
+        plant = rig.plant
+    assert plant["params"]["Jp"] == 0.03 and plant["params"]["Ksp"] == 0.025
+    assert plant["params"]["Kpp"] == 2.52e-4  # the rest nominal
+    assert plant["obs_noise_std"] == [0.0, 0.0, 0.5, 0.5] and plant["delay_steps"] == 0
 
 
 # -- the real processes --------------------------------------------------------------------
