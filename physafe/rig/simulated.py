@@ -264,7 +264,9 @@ class SimulatedRig(Rig):
     period (s), max_voltage (V, default 15 as Quanser's driver clips; at most the plant's
     24). latency, jitter: rig seconds from a sample's clock tick to its arrival
     (``latency + U(0, jitter)``). faults: see :func:`physafe.rig.sim_server.parse_faults`.
-    noise: False gives the exact state (no noise, no quantisation). rate_channel: the rig
+    noise: True measures as :func:`physafe.identification.excite.measure` does (the
+    preset's noise, the pitch encoder's 2880 counts/rev, 1 rad/s rotor-speed noise on a
+    noise-free preset); False gives the exact state. rate_channel: the rig
     also reports a (noisy) pitch rate, as the Aero 2's encoder velocity channel does.
     watchdog_periods: the amplifier's watchdog (zero volts when no command came within
     that many periods; latched until :meth:`open` again). event_log: a JSON-lines file
