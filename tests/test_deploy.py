@@ -34,12 +34,13 @@ class PlantRig(Rig):
 
     def __init__(self, params: Aero2Params | None = None, max_voltage: float = 24.0,
                  measure_rate: bool = False, quantise: bool = False, faults=None,
-                 fail_open: bool = False, x0=(0.0, 0.0, 0.0, 0.0)):
+                 fail_open: bool = False, x0=(0.0, 0.0, 0.0, 0.0), pace: float = 0.0):
         self.params = params or Aero2Params()
         self.max_voltage = max_voltage
         self.measure_rate, self.quantise = measure_rate, quantise
         self.faults = dict(faults or {})
         self.fail_open = fail_open
+        self.pace = pace  # wall seconds per sample (0: as fast as the loop reads)
         self.x = tuple(float(v) for v in x0)
         self.v = (0.0, 0.0)
         self.k = 0
@@ -54,6 +55,8 @@ class PlantRig(Rig):
         self.opened = True
 
     def read(self) -> RigSample:
+        if self.pace:
+            time.sleep(self.pace)
         if self.k > 0:  # the held command acts over the period before this sample
             self.x = rk4_components(self.x, self.v, self.params, CONTROL_DT, SUBSTEPS,
                                     SCALAR_OPS)
@@ -293,7 +296,7 @@ def _untrained_run(tmp_path, overrides=()):
 
 def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     """5 s episodes, a model update once 10 s of data exist: the policy changes,
-    models.csv holds the fit with standard errors (Ksp of the rig's plant, +20 %), the shield was on, the
+    models.csv holds the fit with standard errors (Ksp of the rig's plant, +20 %), the
     rig ends at zero; a second call resumes (episode count, log appended)."""
     import csv
 
@@ -304,7 +307,7 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     run = _untrained_run(tmp_path, ["safety.lam=0"])
     p = Aero2Params().replace(Ksp=Aero2Params().Ksp * 1.2)
     before = torch.load(run / "policy.pt", weights_only=False)["state_dict"]
-    rig = PlantRig(p, quantise=True)
+    rig = PlantRig(p, quantise=True, pace=0.005)  # 20x real time while it holds
     out = tmp_path / "ft"
     summ = rig_finetune(str(run), rig, out, minutes=0.25, episode_seconds=5.0,
                         reidentify_every=1, identify_seconds=60, fit=("Ksp", "Dp"))
@@ -320,7 +323,8 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     cols = log[0].split(",")
     phases = {r.split(",")[cols.index("loop_phase")] for r in log[1:]}
     assert phases == {"0", "1", "2"}  # preflight, episodes, holds
-    summ2 = rig_finetune(str(run), PlantRig(p, quantise=True), out, minutes=0.35,
+    more = summ["rig_seconds"] / 60 + 0.05  # one more episode
+    summ2 = rig_finetune(str(run), PlantRig(p, quantise=True, pace=0.005), out, minutes=more,
                          episode_seconds=5.0, reidentify_every=1, identify_seconds=60,
                          fit=("Ksp", "Dp"))
     assert summ2["episodes"] > summ["episodes"]
