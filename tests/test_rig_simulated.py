@@ -280,6 +280,30 @@ def test_rig_keeps_its_clock_and_drives_the_plant(tmp_path):
     assert kinds[:2] == ["start", "enable"] and kinds[-2:] == ["bye", "exit"]
 
 
+def test_sample_timing_is_the_environments_zero_order_hold(tmp_path):
+    from physafe.dynamics import Aero2Params, rk4_components
+
+    log = tmp_path / "events.jsonl"
+    commands = [(6.0 + k % 3, 2.0 - k % 2) for k in range(10)]
+    got = []
+    with SimulatedRig(speedup=2.0, noise=False, command_timing="sample", event_log=log,
+                      watchdog_periods=100) as rig:
+        for u in commands:
+            got.append(rig.read())
+            rig.write(u)
+        got.append(rig.read())
+    late = [e["seq"] for e in events(log) if e["event"] == "late"]
+    on_time = min(late) if late else len(commands)  # a loaded machine may miss a deadline
+    assert on_time >= 5, f"the loop missed its deadline at sample {on_time}"
+    x, p = (0.0,) * 4, Aero2Params()
+    for k in range(on_time + 1):
+        s = got[k]
+        assert (s.theta, s.omega0, s.omega1) == pytest.approx((x[0], x[2], x[3]), rel=1e-12,
+                                                              abs=1e-15)
+        if k < len(commands):
+            x = rk4_components(x, commands[k], p, 0.1, 5)
+
+
 def test_measurements_are_quantised_and_noisy_as_the_preset_says():
     with SimulatedRig("moderate", 2, 50.0, watchdog_periods=100, rate_channel=True) as rig:
         rig.write([8.0, 0.0])

@@ -15,7 +15,13 @@ Measurements are those of :func:`physafe.identification.excite.measure` (2880 co
 pitch quantisation on the plant's pitch noise; rotor-speed noise), or exact with
 ``noise=False``. Faults (see :func:`parse_faults`) act on what is sent.
 
-Wire format (little-endian structs below): client -> rig ``CMD`` (op, v0, v1); rig -> client
+Command timing (``command_timing``): ``"arrival"`` (default, what hardware does) applies a
+command when it arrives; ``"sample"`` back-dates a command that answers sample k to t_k, so
+a loop that meets its deadlines sees exactly the environments' zero-order hold
+(x_{k+1} = RK4(x_k, u_k)), reproducibly; a command that arrives after tick k+1 is late: it
+applies on arrival and the event log says so (``late``, in both modes).
+
+Wire format (little-endian structs below): client -> rig ``CMD`` (op, v0, v1, k); rig -> client
 ``HELLO`` once, then ``SAMPLE`` per period, ``BYE`` before the rig closes by itself.
 """
 
@@ -31,7 +37,7 @@ import time
 
 import numpy as np
 
-CMD = struct.Struct("<Bdd")  # op, v0 V, v1 V
+CMD = struct.Struct("<BddI")  # op, v0 V, v1 V, index of the sample the command answers
 HELLO = struct.Struct("<Bdddd")  # op, period s, speedup, max_voltage V, plant v_max V
 SAMPLE = struct.Struct("<BBIdddddddd")
 # op, flags, seq, t s, theta rad, theta_dot rad/s (NaN: not measured), omega0, omega1 rad/s,
@@ -153,6 +159,8 @@ class _Plant:
 
     def zero_now(self, t: float) -> None:
         """Amplifier output to zero at rig time t (no actuation delay: it is the output)."""
+        if self.v == (0.0, 0.0) and not self.schedule:
+            return  # already zero: nothing changes, the plant need not be integrated to t
         self.advance(t)
         self.schedule.clear()
         self.v = (0.0, 0.0)
@@ -170,6 +178,7 @@ class Server:
         self.watchdog = float(config["watchdog_periods"]) * self.period
         self.faults = [tuple(f) for f in config.get("faults", [])]
         self.noise = bool(config.get("noise", True))
+        self.sample_timing = config.get("command_timing", "arrival") == "sample"
         if self.noise:
             from physafe.identification.excite import measure
 
@@ -216,8 +225,9 @@ class Server:
         self.plant.zero_now(max(t, self.plant.t))
         self.log(t, "client_gone", last_command_t=self.last_cmd)
 
-    def on_command(self, op: int, v0: float, v1: float, t: float) -> bool:
-        """Handle one client message at rig time t; False: the client said goodbye."""
+    def on_command(self, op: int, v0: float, v1: float, t: float, seq: int = -1) -> bool:
+        """Handle one client message at rig time t (``seq``: the sample a write answers);
+        False: the client said goodbye."""
         self.check_watchdog(t)
         if op == OP_WRITE:
             ok = (math.isfinite(v0) and math.isfinite(v1) and abs(v0) <= self.max_voltage
@@ -226,7 +236,13 @@ class Server:
                 self.plant.zero_now(t)
                 self.log(t, "refused", v=[v0, v1])
             elif self.enabled and math.isnan(self.tripped):
-                self.plant.command(t, (v0, v1))
+                t_for = seq * self.period
+                on_time = seq >= 0 and t_for >= self.plant.t - 1e-9 \
+                    and t < t_for + self.period
+                if seq >= 0 and not on_time:
+                    self.log(t, "late", seq=seq)
+                t_eff = t_for if (self.sample_timing and on_time) else max(t, self.plant.t)
+                self.plant.command(t_eff, (v0, v1))
                 self.last_cmd, self.armed = t, True
                 if (v0, v1) != self.last_value:  # log changes, not every repetition
                     self.log(t, "command", v=[v0, v1])
@@ -334,9 +350,9 @@ class Server:
                 buf += data
                 t = now()
                 while len(buf) >= CMD.size:
-                    op, v0, v1 = CMD.unpack_from(buf)
+                    op, v0, v1, seq = CMD.unpack_from(buf)
                     buf = buf[CMD.size:]
-                    if not self.on_command(op, v0, v1, max(t, self.plant.t)):
+                    if not self.on_command(op, v0, v1, max(t, self.plant.t), seq):
                         self.plant.zero_now(max(t, self.plant.t))
                         self.log(t, "bye")
                         return "bye"

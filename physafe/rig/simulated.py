@@ -50,6 +50,7 @@ from physafe.rig.sim_server import (
     parse_faults,
 )
 
+COMMAND_TIMINGS = ("arrival", "sample")
 PLANT_V_MAX = 24.0  # V, the model's saturation (Aero 2 user manual, Table 2)
 
 
@@ -176,7 +177,7 @@ def sim_config(level: str = "none", seed: int = 0, speedup: float = 1.0, *,
                noise_seed: int | None = None, initial_state=None,
                obs_noise_std=None, delay_steps: int | None = None,
                watchdog_periods: float = 2.0, event_log: str | os.PathLike | None = None,
-               accept_timeout: float = 30.0) -> dict:
+               accept_timeout: float = 30.0, command_timing: str = "arrival") -> dict:
     """The validated configuration of a simulated rig (arguments as :class:`SimulatedRig`)."""
     if params_path is None:
         if level not in SIM_LEVELS:
@@ -202,7 +203,10 @@ def sim_config(level: str = "none", seed: int = 0, speedup: float = 1.0, *,
         if len(initial_state) != 4 or not all(math.isfinite(v) for v in initial_state):
             raise ValueError(f"initial_state = {initial_state!r}: need 4 finite values "
                              "[theta rad, theta_dot rad/s, omega0 rad/s, omega1 rad/s]")
+    if command_timing not in COMMAND_TIMINGS:
+        raise ValueError(f"command_timing = {command_timing!r}: allowed {COMMAND_TIMINGS}")
     cfg = {
+        "command_timing": command_timing,
         "level": level, "seed": int(seed), "params_path": params_path, "period": period,
         "speedup": speedup, "max_voltage": max_voltage, "latency": latency, "jitter": jitter,
         "faults": parse_faults(faults, period), "noise": bool(noise),
@@ -272,6 +276,10 @@ class SimulatedRig(Rig):
     that many periods; latched until :meth:`open` again). event_log: a JSON-lines file
     the rig process appends its events to (start, enable, stop, watchdog, client_gone...).
     connect: ``(host, port)`` of a server from :func:`start_server` instead of starting one.
+    command_timing: ``"arrival"`` (a command acts when it arrives, as on hardware) or
+    ``"sample"`` (a command answering sample k acts from t_k: the environments' exact
+    zero-order hold while the loop meets its deadlines; reproducible). Noise and jitter
+    draws are seeded; with ``"arrival"`` the trajectory also depends on when commands arrive.
     read_timeout: wall seconds ``read`` waits before a RigError (default: 20 periods of
     wall time, at least 2 s).
 
@@ -373,11 +381,11 @@ class SimulatedRig(Rig):
         out, self._buf = self._buf[:n], self._buf[n:]
         return out
 
-    def _send(self, op: int, v0: float = 0.0, v1: float = 0.0) -> None:
+    def _send(self, op: int, v0: float = 0.0, v1: float = 0.0, seq: int = 0) -> None:
         if self._sock is None:
             raise RigError("simulated rig is not open (call open() first)")
         try:
-            self._sock.sendall(CMD.pack(op, v0, v1))
+            self._sock.sendall(CMD.pack(op, v0, v1, seq))
         except OSError as exc:
             raise RigError(f"simulated rig: link failed while sending ({exc})") from None
 
@@ -409,7 +417,8 @@ class SimulatedRig(Rig):
             raise RigError(f"simulated rig: the watchdog zeroed the voltages at t = "
                            f"{self.watchdog_tripped_at:.3f} s (no command within "
                            "its window); safe_stop, then open() again")
-        self._send(OP_WRITE, float(voltages[0]), float(voltages[1]))
+        # the sample this command answers: the rig knows a late command when it sees one
+        self._send(OP_WRITE, float(voltages[0]), float(voltages[1]), max(self.seq, 0))
 
     def safe_stop(self) -> None:
         """Zero volts, amplifier disabled; never raises (a gone rig is at zero anyway)."""
@@ -426,7 +435,7 @@ class SimulatedRig(Rig):
         sock, self._sock = self._sock, None
         if sock is not None:
             try:
-                sock.sendall(CMD.pack(OP_BYE, 0.0, 0.0))
+                sock.sendall(CMD.pack(OP_BYE, 0.0, 0.0, 0))
             except OSError:
                 pass
             try:
