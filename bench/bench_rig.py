@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from physafe.dynamics import Aero2Params
+
 
 def sleep_loop(seconds: float, period: float = 0.1) -> dict:
     n = round(seconds / period)
@@ -46,7 +48,7 @@ def sleep_loop(seconds: float, period: float = 0.1) -> dict:
 FAULT_KINDS = ("nan", "spike", "stale", "dropout", "freeze", "disconnect")
 
 
-def fault_study(out: Path, seed: int = 903, speedup: float = 10.0) -> list[dict]:
+def fault_study(out: Path, seed: int = 903, speedup: float = 2.0) -> list[dict]:
     """Each injected fault at t = 5 s on sim:moderate:SEED: stop reason, stop delay in
     periods, the log readable by identify."""
     from physafe.identification.data import read_csv
@@ -73,7 +75,7 @@ def fault_study(out: Path, seed: int = 903, speedup: float = 10.0) -> list[dict]
 
 
 def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
-                 speedup: float = 20.0) -> list[dict]:
+                 speedup: float = 2.0) -> list[dict]:
     """Per plant: a 60 s LQI deployment log (shield, nominal model) -> identify -> each
     policy on the profile with the shield on the identified model (and, for comparison,
     the nominal one) and the identified-model MPC."""
@@ -110,9 +112,78 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
     return rows
 
 
+def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 905,
+                   minutes: float = 10.0, speedup: float = 2.0, every: int = 2) -> list[dict]:
+    """rig-finetune ``run`` on sim:LEVEL:SEED, then every ``every``-th snapshot evaluated
+    offline on the same plant (profile, shield on the run's latest identified model) against
+    the MPC on the final identified model; the model's error against the true plant."""
+    import csv
+
+    from physafe.envs.task import make_task
+    from physafe.experiments.evaluate_run import evaluate_target
+    from physafe.identification.fit import identifiable_values
+    from physafe.rig.online import rig_finetune
+
+    ft = out / "finetune"
+    t0 = time.perf_counter()
+    summ = rig_finetune(run, f"sim:{level}:{seed}:{speedup:g}", ft, minutes=minutes,
+                        rig_options={"max_voltage": 24.0}, episode_seconds=20.0,
+                        reidentify_every=2)
+    wall = time.perf_counter() - t0
+    plant = {"mismatch": level, "mismatch_seed": seed}
+    models = sorted((ft / "models").glob("model_*.yaml"))
+    final_model = str(models[-1]) if models else None
+    mpc = evaluate_target("mpc", out=out / "mpc", model_params=final_model, plant=plant)
+    progress = list(csv.DictReader((ft / "progress.csv").open()))
+    rows = []
+    truth = make_task(**plant).plant.params
+    mrows = list(csv.DictReader((ft / "models.csv").open())) if models else []
+    for prog in progress:
+        ep = int(prog["episode"])
+        if ep % every and ep != len(progress):
+            continue
+        snap = ft / "snapshots" / f"ep_{ep:04d}"
+        shield_model = None
+        done = [m for m in mrows if int(m["episode"]) <= ep]
+        if done:
+            shield_model = str(ft / "models" / f"model_{int(done[-1]['update']):04d}.yaml")
+        res = evaluate_target(str(snap), out=out / f"eval_{ep:04d}", plant=plant,
+                              shield={} if shield_model is None else {"model": shield_model})
+        row = {"episode": ep, "rig_minutes": float(prog["rig_seconds"]) / 60,
+               "rmse_safe_deg": res["rmse_safe_deg"],
+               "ratio_to_mpc": res["rmse_safe_deg"] / mpc["rmse_safe_deg"],
+               "violation_rate_eval": res["violation_rate"],
+               "episode_violation_rate": float(prog["violation_rate"]),
+               "update_s": float(prog["update_seconds"])}
+        if done:
+            m = done[-1]
+            true = identifiable_values(truth, Aero2Params().Jp, Aero2Params().Dt)
+            errs = {n: 100 * (float(m[n]) / true[n] - 1) for n in ("Kpp", "Dp", "Ksp", "K",
+                                                                     "tau") if n in m}
+            row["model_err_max_pct"] = max(abs(v) for v in errs.values())
+            row["identify_s"] = float(m["identify_seconds"])
+            row["model_update_s"] = float(m["model_update_seconds"])
+        rows.append(row)
+    rows.append({"episode": "mpc (final identified model)", "rig_minutes": float("nan"),
+                 "rmse_safe_deg": mpc["rmse_safe_deg"], "ratio_to_mpc": 1.0,
+                 "violation_rate_eval": mpc["violation_rate"],
+                 "episode_violation_rate": float("nan"), "update_s": float("nan")})
+    for r in rows:
+        for k in ("model_err_max_pct", "identify_s", "model_update_s"):
+            r.setdefault(k, float("nan"))
+    rows[0]["wall_s"] = wall
+    rows[0]["violating_samples_whole_run"] = summ["violating_samples"]
+    rows[0]["stop"] = summ["stop"]
+    for r in rows[1:]:
+        r.update(wall_s=float("nan"), violating_samples_whole_run="", stop="")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--what", default="timing", choices=("timing", "faults", "deploy"))
+    ap.add_argument("--what", default="timing",
+                    choices=("timing", "faults", "deploy", "finetune"))
+    ap.add_argument("--minutes", type=float, default=10.0, help="--what finetune: rig time")
     ap.add_argument("--runs", nargs="*", default=[], metavar="NAME=DIR",
                     help="policies for --what deploy")
     ap.add_argument("--work", default=None, help="directory for the study's runs")
@@ -131,6 +202,8 @@ def main() -> None:
         work = Path(args.work or tempfile.mkdtemp())
         if args.what == "faults":
             rows = fault_study(work)
+        elif args.what == "finetune":
+            rows = finetune_study(work, args.target, minutes=args.minutes)
         else:
             rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs))
         name = f"rig_{args.what}"

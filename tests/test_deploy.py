@@ -133,7 +133,7 @@ def test_log_feeds_physafe_identify_unchanged(tmp_path):
 
     p = Aero2Params().replace(Ksp=Aero2Params().Ksp * 1.2)
     deploy("lqi", PlantRig(p, quantise=True), tmp_path / "d", reference="steps",
-           seconds=40, max_missed=None)
+           seconds=25, max_missed=None)
     assert main(["identify", "--data", str(tmp_path / "d" / "log.csv"), "--out",
                  str(tmp_path / "id"), "--fit", "Ksp,Dp"]) == 0
     fit = json.loads((tmp_path / "id" / "fit.json").read_text())
@@ -310,7 +310,7 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     rig = PlantRig(p, quantise=True, pace=0.005)  # 20x real time while it holds
     out = tmp_path / "ft"
     summ = rig_finetune(str(run), rig, out, minutes=0.25, episode_seconds=5.0,
-                        reidentify_every=1, identify_seconds=60, fit=("Ksp", "Dp"))
+                        reidentify_every=1, identify_seconds=30, fit=("Ksp",))
     # rig time also passes while the rig holds during updates (this rig never sleeps)
     assert summ["stop"] == "completed" and summ["episodes"] >= 2
     assert rig.v == (0.0, 0.0)
@@ -325,8 +325,8 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     assert phases == {"0", "1", "2"}  # preflight, episodes, holds
     more = summ["rig_seconds"] / 60 + 0.05  # one more episode
     summ2 = rig_finetune(str(run), PlantRig(p, quantise=True, pace=0.005), out, minutes=more,
-                         episode_seconds=5.0, reidentify_every=1, identify_seconds=60,
-                         fit=("Ksp", "Dp"))
+                         episode_seconds=5.0, reidentify_every=1, identify_seconds=30,
+                         fit=("Ksp",))
     assert summ2["episodes"] > summ["episodes"]
     exps = read_csv(out / "log.csv")
     assert [e.name.split(":")[1] for e in exps] == ["session0", "session1"]

@@ -22,9 +22,11 @@ detects the cause, before anything else is written, on:
   step, :func:`physafe.dynamics.rk4_components`); or |omega| beyond 1.5 x the rotors'
   full-voltage speed. A spike or a dropout to 0 shows here. The model's own one-step error on
   the ``severe`` preset (delay and quadratic thrust unmodelled) stays below 1 deg;
-* ``frozen``: theta repeats bit for bit while the model predicted a move of more than
-  ``frozen_deg`` (1 deg = 8 counts): a frozen encoder (undetectable at rest, where it is
-  also harmless);
+* ``frozen``: theta repeats bit for bit while the model, run open loop from the last
+  state before the repeat with the commands actually held (up to 10 samples), moves it by
+  more than ``frozen_deg`` (1 deg = 8 counts): a frozen encoder. Undetectable while the
+  bar rests with no torque (where it is also harmless); detected once the loop asks for a
+  move;
 * ``hard_limit``: |theta_k| > theta_max + ``hard_margin_deg`` (default 10 deg: the limit is
   a soft constraint the metrics count; the hard limit ends the run well before the end
   stop at 70 deg);
@@ -78,6 +80,7 @@ LAG_STD = math.radians(3.0)  # rad/s: a backward difference's lag error, as nois
 OMEGA_NOISE_FLOOR = 0.1  # rad/s
 JUMP_DEG = 5.0
 FROZEN_DEG = 1.0
+FROZEN_WINDOW = 10  # samples of a repeated pitch the model's shadow is run over
 STALE_OMEGA = 5.0  # rad/s: a predicted rotor change that a refreshed sample must show
 HARD_MARGIN_DEG = 10.0
 MAX_MISSED = 2
@@ -217,6 +220,8 @@ class RigLoop:
         self.v_held = np.zeros(2)  # the command the rig holds now
         self.last_read: float | None = None
         self.stopped: SafeStop | None = None
+        self._shadow: np.ndarray | None = None  # frozen-encoder check (see _check)
+        self._shadow_n = 0
         self.signal_flag: str | None = None
         self._old_handlers: dict = {}
         self._file = None
@@ -230,7 +235,11 @@ class RigLoop:
         self.estimator.prepare()
         self._install_signals()
         try:
-            self.rig.open()
+            self.rig.open()  # a board that fails to open: its own error, raised as is
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+        try:
             self.rig.write(np.zeros(2))
             samples = []
             for _ in range(max(2, self.settle_samples)):
@@ -242,9 +251,9 @@ class RigLoop:
             self._configure_noise(samples)
             self.x = self.estimator.update(samples[-1], None)
             return self.x.copy()
-        except BaseException as exc:
+        except BaseException as exc:  # the preflight failed: a safe stop like any other
             self._abort(exc)
-            raise
+            raise self.stopped from (exc if not isinstance(exc, SafeStop) else None)
 
     def _configure_noise(self, samples: list[RigSample]) -> None:
         th = np.array([s.theta for s in samples])
@@ -346,10 +355,24 @@ class RigLoop:
                 raise SafeStop("stale", f"sample at t = {s.t:.4g} s repeats the previous "
                                         "one bit for bit while the model predicts a change "
                                         "(data not refreshed)")
-            if s.theta == prev.theta and abs(pred[0] - s.theta) > self.frozen:
-                raise SafeStop("frozen", f"theta frozen at {math.degrees(s.theta):.3f} deg "
-                                         f"while the model moved it to "
-                                         f"{math.degrees(pred[0]):.3f} deg")
+            if s.theta == prev.theta:
+                # open-loop shadow of the model from the last state before the repeat, over
+                # at most FROZEN_WINDOW samples (the estimate itself follows the frozen pitch)
+                if self._shadow is None:
+                    self._shadow, self._shadow_n = pred, 1
+                else:
+                    self._shadow = predict(self.model, self._shadow, self.v_held, self.dt,
+                                           self.substeps)
+                    self._shadow_n += 1
+                moved = self._shadow[0]
+                if abs(moved - s.theta) > self.frozen:
+                    raise SafeStop("frozen", f"theta frozen at {math.degrees(s.theta):.3f} "
+                                             f"deg for {self._shadow_n} sample(s) while the "
+                                             f"model moved it to {math.degrees(moved):.3f} deg")
+                if self._shadow_n >= FROZEN_WINDOW:
+                    self._shadow = None
+            else:
+                self._shadow = None
         if abs(s.theta) > self.hard_limit:
             raise SafeStop("hard_limit", f"|theta| = {math.degrees(abs(s.theta)):.2f} deg "
                                          f"beyond the hard limit "
