@@ -45,6 +45,10 @@ def sleep_loop(seconds: float, period: float = 0.1) -> dict:
             "deadline_misses": 0}
 
 
+# The shared machine stalls processes for up to ~0.65 s under load: the simulated amplifier's
+# watchdog gets 20 periods here (2 on an idle machine / the default) so that a stall does
+# not end a study; every stall still shows in the timing columns.
+RIG = {"max_voltage": 24.0, "watchdog_periods": 20}
 FAULT_KINDS = ("nan", "spike", "stale", "dropout", "freeze", "disconnect")
 
 
@@ -58,7 +62,7 @@ def fault_study(out: Path, seed: int = 903, speedup: float = 2.0) -> list[dict]:
     for kind in FAULT_KINDS:
         d = out / f"fault_{kind}"
         res = deploy("lqi", f"sim:moderate:{seed}:{speedup:g}", d, reference="steps",
-                     seconds=10, rig_options={"max_voltage": 24.0, "faults": f"{kind}@5"},
+                     seconds=10, rig_options={**RIG, "faults": f"{kind}@5"},
                      max_missed=None)
         try:
             exps = read_csv(d / "log.csv")
@@ -87,7 +91,7 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
         spec = f"sim:{level}:{seed}:{speedup:g}"
         base = out / f"{level}"
         deploy("lqi", spec, base / "ident_log", reference="steps", seconds=60, shield=True,
-               rig_options={"max_voltage": 24.0}, max_missed=None)
+               rig_options={**RIG}, max_missed=None)
         t0 = time.perf_counter()
         cli(["identify", "--data", str(base / "ident_log" / "log.csv"), "--out",
              str(base / "id")])
@@ -100,7 +104,7 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
                 kw = {"model_params": params} if name == "mpc" else {
                     "shield_model": params if model == "identified" else None}
                 res = deploy(run, spec, base / f"{name}_{model}", reference="profile",
-                             shield=True, rig_options={"max_voltage": 24.0},
+                             shield=True, rig_options={**RIG},
                              max_missed=None, **kw)
                 rows.append({"plant": f"{level}:{seed}", "target": name,
                              "shield_model": model, "identify_s": ident_s,
@@ -112,8 +116,9 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
     return rows
 
 
-def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 905,
-                   minutes: float = 10.0, speedup: float = 2.0, every: int = 2) -> list[dict]:
+def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901,
+                   minutes: float = 10.0, speedup: float = 2.0, every: int = 2,
+                   model_params: str | None = None) -> list[dict]:
     """rig-finetune ``run`` on sim:LEVEL:SEED, then every ``every``-th snapshot evaluated
     offline on the same plant (profile, shield on the run's latest identified model) against
     the MPC on the final identified model; the model's error against the true plant."""
@@ -127,8 +132,8 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 905
     ft = out / "finetune"
     t0 = time.perf_counter()
     summ = rig_finetune(run, f"sim:{level}:{seed}:{speedup:g}", ft, minutes=minutes,
-                        rig_options={"max_voltage": 24.0}, episode_seconds=20.0,
-                        reidentify_every=2)
+                        rig_options={**RIG}, episode_seconds=20.0,
+                        reidentify_every=2, model_params=model_params)
     wall = time.perf_counter() - t0
     plant = {"mismatch": level, "mismatch_seed": seed}
     models = sorted((ft / "models").glob("model_*.yaml"))
@@ -184,6 +189,7 @@ def main() -> None:
     ap.add_argument("--what", default="timing",
                     choices=("timing", "faults", "deploy", "finetune"))
     ap.add_argument("--minutes", type=float, default=10.0, help="--what finetune: rig time")
+    ap.add_argument("--model-params", help="--what finetune: the starting model")
     ap.add_argument("--runs", nargs="*", default=[], metavar="NAME=DIR",
                     help="policies for --what deploy")
     ap.add_argument("--work", default=None, help="directory for the study's runs")
@@ -203,7 +209,8 @@ def main() -> None:
         if args.what == "faults":
             rows = fault_study(work)
         elif args.what == "finetune":
-            rows = finetune_study(work, args.target, minutes=args.minutes)
+            rows = finetune_study(work, args.target, minutes=args.minutes,
+                                  model_params=args.model_params)
         else:
             rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs))
         name = f"rig_{args.what}"
@@ -219,7 +226,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         res = deploy(args.target, args.rig, Path(tmp) / "d", reference="steps",
-                     seconds=args.seconds, shield=True, rig_options={"max_voltage": 24.0},
+                     seconds=args.seconds, shield=True, rig_options={**RIG},
                      max_missed=None)
         wall = time.perf_counter() - t0
     peer = sleep_loop(args.seconds)

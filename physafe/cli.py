@@ -209,7 +209,8 @@ def _rig_finetune(args: argparse.Namespace) -> int:
                            identify_seconds=args.identify_seconds,
                            learning_rate=args.learning_rate,
                            rescale_actions=args.rescale_actions, seed=args.seed,
-                           progress=not args.no_progress, rig_options=_rig_options(args))
+                           progress=not args.no_progress, rig_options=_rig_options(args),
+                           model_params=args.model_params)
     print(f"{args.target} on {args.rig}: {summary['episodes']} episodes, "
           f"{summary['rig_seconds'] / 60:.1f} rig minutes, {summary['model_updates']} model "
           f"updates, {summary['violating_samples']} violating samples, stop: "
@@ -393,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--identify-seconds", type=float, default=120.0,
                     help="the last this-many seconds of the log each fit uses")
     rf.add_argument("--learning-rate", type=float, default=1e-4)
+    rf.add_argument("--model-params", metavar="PARAMS.yaml",
+                    help="starting model of the shield and the lookahead (default: the run's)")
     rf.add_argument("--rescale-actions", action="store_true")
     rf.add_argument("--rig-max-voltage", type=float, metavar="V",
                     help="a simulated rig's largest voltage (default 15, as Quanser's driver)")

@@ -70,9 +70,12 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                  identify_seconds: float = 120.0, learning_rate: float = 1e-4,
                  fit: tuple[str, ...] = DEFAULT_FIT, snapshot_every: int = 1,
                  rescale_actions: bool = False, seed: int = 0,
-                 progress: bool = False, rig_options: dict | None = None) -> dict:
+                 progress: bool = False, rig_options: dict | None = None,
+                 model_params: str | None = None) -> dict:
     """Fine-tune the policy of run directory ``target`` on ``rig`` for ``minutes`` of rig
-    time (module docstring); resumes from DIR/checkpoint.pt. Returns a summary dict."""
+    time (module docstring); resumes from DIR/checkpoint.pt. Returns a summary dict.
+    ``model_params``: the starting model of the shield and the lookahead (a params.yaml,
+    e.g. identified from a deployment log); default the run's lookahead model."""
     from physafe.experiments.config import config_to_dict, load_config, save_config, to_task_kwargs
     from physafe.experiments.policy import load_policy
     from physafe.experiments.train import lookahead_model, ppo_hyperparameters, save_policy
@@ -108,7 +111,12 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     policy = load_policy(run).model.train()
     optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate, eps=1e-5,
                                  foreach=True)
-    model = lookahead_model(cfg) or task.params
+    if model_params is not None:
+        from physafe.identification.params_io import load_params_yaml
+
+        model = load_params_yaml(model_params)
+    else:
+        model = lookahead_model(cfg) or task.params
     model = model.replace(v_max=v_scale)
     state = {"episode": 0, "rig_seconds": 0.0, "session": 0, "model_updates": 0}
     torch.manual_seed(seed)
