@@ -98,7 +98,7 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
         ident_s = time.perf_counter() - t0
         params = str(base / "id" / "params.yaml")
         for name, run in [*runs.items(), ("mpc", "mpc")]:
-            for model in ("identified", "nominal"):
+            for model in ("identified",):
                 if name == "mpc" and model == "nominal":
                     continue
                 kw = {"model_params": params} if name == "mpc" else {
@@ -190,6 +190,8 @@ def main() -> None:
                     choices=("timing", "faults", "deploy", "finetune"))
     ap.add_argument("--minutes", type=float, default=10.0, help="--what finetune: rig time")
     ap.add_argument("--model-params", help="--what finetune: the starting model")
+    ap.add_argument("--levels", nargs="+", default=["moderate", "severe"])
+    ap.add_argument("--speedup", type=float, default=2.0)
     ap.add_argument("--runs", nargs="*", default=[], metavar="NAME=DIR",
                     help="policies for --what deploy")
     ap.add_argument("--work", default=None, help="directory for the study's runs")
@@ -212,7 +214,8 @@ def main() -> None:
             rows = finetune_study(work, args.target, minutes=args.minutes,
                                   model_params=args.model_params)
         else:
-            rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs))
+            rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs),
+                                levels=tuple(args.levels), speedup=args.speedup)
         name = f"rig_{args.what}"
         atomic_write_json(Path(args.out) / f"{name}.json", {"rows": rows,
                           "note": "shared 2-core machine"})

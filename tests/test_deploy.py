@@ -61,6 +61,8 @@ class PlantRig(Rig):
             self.x = rk4_components(self.x, self.v, self.params, CONTROL_DT, SUBSTEPS,
                                     SCALAR_OPS)
         fault = self.faults.get(self.k)
+        if fault == "frozen":  # a frozen encoder stays frozen
+            self.faults[self.k + 1] = "frozen"
         k, self.k = self.k, self.k + 1
         theta = self.x[0]
         if self.quantise:
@@ -150,12 +152,15 @@ def test_each_fault_stops_in_its_period_with_the_log_intact(tmp_path, fault, rea
     ref = _steps_csv(tmp_path / "r.csv", 20.0, 10)
     result = deploy("lqi", rig, tmp_path / "d", reference=ref, max_missed=None)
     assert result["stop"]["reason"] == reason
-    assert rig.stops and rig.stops[0] == at + 1  # stopped right after reading it
-    assert all(k <= at for k, _ in rig.writes)  # nothing written after the fault
+    # stopped right after reading the faulty sample; a frozen encoder once the model's
+    # shadow has moved 3 deg away (within its 5-sample window)
+    late = rig.stops[0] - (at + 1)
+    assert late == 0 if fault != "frozen" else 0 <= late < 5  # FROZEN_WINDOW
+    assert all(k <= at + late for k, _ in rig.writes)  # nothing written after the stop
     (e,) = read_csv(tmp_path / "d" / "log.csv")  # intact: identify reads it
-    assert e.samples == at  # every period before the faulty sample
+    assert e.samples == at + late  # every period before the stopping sample
     assert rig.v == (0.0, 0.0)
-    assert result["steps"] == 12 - 1
+    assert result["steps"] == 12 - 1 + late
 
 
 def test_hard_limit_stop(tmp_path):
@@ -332,16 +337,21 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     assert [e.name.split(":")[1] for e in exps] == ["session0", "session1"]
 
 
+# the shared test machine stalls processes for tenths of a second: a longer amplifier
+# watchdog than the real rig's two periods, so that a stall is not a test failure
+RIG = {"max_voltage": 24.0, "watchdog_periods": 20}
+
+
 def test_deploy_on_the_simulated_rig_process_and_its_faults(tmp_path):
     """The same loop against the rig in its own process (speed-up 4): a shielded LQI run
     completes inside the limit and feeds identify's reader; a NaN injected at 2 s ends in a
     safe stop in the period that read it, the log intact."""
     res = deploy("lqi", "sim:moderate:11:4", tmp_path / "a", reference="steps", seconds=4,
-                 shield=True, rig_options={"max_voltage": 24.0}, max_missed=None)
+                 shield=True, rig_options=RIG, max_missed=None)
     assert res["stop"]["reason"] == "completed" and res["violation_rate"] == 0.0
     assert read_csv(tmp_path / "a" / "log.csv")[0].samples == 10 + 40 + 1
     res = deploy("lqi", "sim:moderate:11:4", tmp_path / "b", reference="steps", seconds=4,
-                 rig_options={"max_voltage": 24.0, "faults": "nan@2"}, max_missed=None)
+                 rig_options={**RIG, "faults": "nan@2"}, max_missed=None)
     assert res["stop"]["reason"] == "nan"
     (e,) = read_csv(tmp_path / "b" / "log.csv")
     assert e.samples == 20  # samples at t = 0 .. 1.9 s; the NaN at 2.0 s stopped the rig

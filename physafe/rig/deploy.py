@@ -269,6 +269,7 @@ def _result(target, spec, reference, task, thetas, actions, states, ref, loop, s
         steps = max(len(loop.stats.compute), 1)
         result.update({"shield_intervention_rate": loop.interventions / steps,
                        "shield_recovery_rate": loop.recoveries / steps,
+                       "shield_action_change_mean": loop.change_sum / (2 * steps),
                        "shield_margin_deg": filt.margin_deg, "shield_horizon": filt.horizon,
                        "shield_model": None if shield_model is None else str(shield_model)})
     result["model_params"] = None if model_params is None else str(model_params)

@@ -23,8 +23,9 @@ detects the cause, before anything else is written, on:
   full-voltage speed. A spike or a dropout to 0 shows here. The model's own one-step error on
   the ``severe`` preset (delay and quadratic thrust unmodelled) stays below 1 deg;
 * ``frozen``: theta repeats bit for bit while the model, run open loop from the last
-  state before the repeat with the commands actually held (up to 10 samples), moves it by
-  more than ``frozen_deg`` (1 deg = 8 counts): a frozen encoder. Undetectable while the
+  state before the repeat with the commands actually held (up to 5 samples), moves it by
+  more than ``frozen_deg`` (3 deg = 24 counts; 1 deg gave false stops on a noisy, quantised
+  moderate plant with the nominal model): a frozen encoder. Undetectable while the
   bar rests with no torque (where it is also harmless); detected once the loop asks for a
   move;
 * ``hard_limit``: |theta_k| > theta_max + ``hard_margin_deg`` (default 10 deg: the limit is
@@ -79,8 +80,8 @@ ENCODER_QUANTUM = 2 * math.pi / 2880  # rad: the pitch encoder's count (0.125 de
 LAG_STD = math.radians(3.0)  # rad/s: a backward difference's lag error, as noise
 OMEGA_NOISE_FLOOR = 0.1  # rad/s
 JUMP_DEG = 5.0
-FROZEN_DEG = 1.0
-FROZEN_WINDOW = 10  # samples of a repeated pitch the model's shadow is run over
+FROZEN_DEG = 3.0
+FROZEN_WINDOW = 5  # samples of a repeated pitch the model's shadow is run over
 STALE_OMEGA = 5.0  # rad/s: a predicted rotor change that a refreshed sample must show
 HARD_MARGIN_DEG = 10.0
 MAX_MISSED = 2
@@ -227,6 +228,7 @@ class RigLoop:
         self._file = None
         self._columns: list[str] = []
         self.violations = self.interventions = self.recoveries = 0
+        self.change_sum = 0.0  # sum of |executed - proposed| (shield statistics)
         self._status_at = 0.0
 
     # --- lifecycle ---
@@ -412,6 +414,7 @@ class RigLoop:
                 self.stats.consecutive = 0
             self.interventions += int(intervened)
             self.recoveries += int(recovering)
+            self.change_sum += float(np.abs(executed - proposed).sum())
             self.violations += int(abs(s.theta) > self.theta_max)
             period = self.stats.period[-1] if self.stats.period else float("nan")
             self._log(s, PHASES[phase], step_index, target, x, raw, executed, intervened,
