@@ -215,7 +215,7 @@ def test_missed_deadline_is_logged_and_two_in_a_row_stop(tmp_path):
             time.sleep(0.3)
 
     result = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=5,
-                    act_hook=hook, deadline_s=0.25)
+                    act_hook=hook, deadline_s=0.25, max_lag_periods=None)
     assert result["stop"]["reason"] == "deadline"
     assert result["loop"]["deadline_misses"] == 3
     log = (tmp_path / "d" / "log.csv").read_text().splitlines()
@@ -223,6 +223,31 @@ def test_missed_deadline_is_logged_and_two_in_a_row_stop(tmp_path):
     miss = [int(r.split(",")[cols.index("loop_deadline_miss")]) for r in log[11:]]
     assert miss == [0, 0, 0, 1, 0, 0, 0, 1, 1]  # the late commands were still written
     assert len(rig.writes) == 11 + 9 and rig.v == (0.0, 0.0)
+
+
+def test_a_loop_behind_the_rig_clock_stops(tmp_path):
+    """A stall of 0.3 s on a real-time rig clock: the next samples arrive late -> stale."""
+    class RealTimeRig(PlantRig):
+        def open(self):
+            super().open()
+            self.t_wall = time.perf_counter()
+
+        def read(self):
+            s = super().read()
+            delay = self.t_wall + s.t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            return s
+
+    def hook(k):
+        if k == 3:
+            time.sleep(0.3)
+
+    rig = RealTimeRig()
+    result = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=2,
+                    act_hook=hook, max_missed=None)
+    assert result["stop"]["reason"] == "stale" and "behind" in result["stop"]["detail"]
+    assert rig.v == (0.0, 0.0)
 
 
 def test_a_raising_controller_leaves_the_rig_at_zero(tmp_path):

@@ -160,7 +160,7 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
            estimator: str = "ekf", hard_margin_deg: float = HARD_MARGIN_DEG,
            max_missed: int | None = MAX_MISSED, deadline_s: float | None = None,
            seed: int = REFERENCE_SEED, progress: bool = False, act_hook=None,
-           rig_options: dict | None = None) -> dict:
+           rig_options: dict | None = None, max_lag_periods: float | None = 1.0) -> dict:
     """Run ``target`` on ``rig`` (a spec or a :class:`Rig`) and write DIR/log.csv and
     DIR/eval.json; returns the eval.json dict. ``act_hook(k)`` (tests) runs inside each
     period before the controller acts."""
@@ -207,7 +207,8 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
     loop = RigLoop(rig_obj, out / "log.csv", model=model, theta_max=task.theta_max,
                    v_scale=v_scale, shield=filt, estimator=estimator,
                    hard_margin_deg=hard_margin_deg, max_missed=max_missed,
-                   deadline_s=deadline_s, progress=progress, substeps=task.substeps)
+                   deadline_s=deadline_s, progress=progress, substeps=task.substeps,
+                   max_lag_periods=max_lag_periods)
     scale = task.obs_scale()
     controller.reset(1)
     window_len = task.preview + 1

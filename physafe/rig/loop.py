@@ -32,6 +32,10 @@ detects the cause, before anything else is written, on:
   a soft constraint the metrics count; the hard limit ends the run well before the end
   stop at 70 deg);
 * ``rig_error``: any :class:`~physafe.rig.RigError` (read, write, device);
+* ``stale`` also when a sample arrives more than ``max_lag_periods`` (default 1) wall
+  periods later against the rig clock than the earliest one did: the process stalled and
+  the loop is reading buffered, old samples (a buffered task read, as Quanser's, or the
+  simulated rig's socket, delivers them in order without a gap);
 * ``sigint`` / ``sigterm``: the handler only sets a flag, checked right after the next read
   (<= one period); ``deadline``: ``max_missed`` consecutive missed deadlines.
 
@@ -190,6 +194,7 @@ class RigLoop:
                  hard_margin_deg: float = HARD_MARGIN_DEG, jump_deg: float = JUMP_DEG,
                  frozen_deg: float = FROZEN_DEG, deadline_s: float | None = None,
                  max_missed: int | None = MAX_MISSED, settle_samples: int = SETTLE_SAMPLES,
+                 max_lag_periods: float | None = 1.0,
                  speedup: float | None = None, experiment: str = "run0",
                  append: bool = False, progress: bool = False, substeps: int = SUBSTEPS):
         if not 0 < v_scale <= rig.max_voltage + 1e-12:
@@ -209,6 +214,8 @@ class RigLoop:
         self.wall_period = self.dt / self.speedup
         self.deadline = self.wall_period if deadline_s is None else float(deadline_s)
         self.max_missed = max_missed
+        self.max_lag = None if max_lag_periods is None else max_lag_periods * self.wall_period
+        self._lag_floor: float | None = None
         self.settle_samples = int(settle_samples)
         self.estimator = RateEstimator(estimator, model, self.dt, substeps)
         self.log_path, self.experiment, self.append = Path(log_path), experiment, append
@@ -328,6 +335,17 @@ class RigLoop:
         self.last_read = now
         if self.signal_flag is not None:
             raise SafeStop(self.signal_flag, f"{self.signal_flag.upper()} received")
+        if self.max_lag is not None and math.isfinite(s.t):
+            # how late this sample arrives against the rig clock; the smallest lag seen is
+            # the link's own latency. More than max_lag beyond it: the loop fell behind and
+            # reads buffered, old samples (a stalled process), so it acts on the past
+            lag = now - s.t / self.speedup
+            self._lag_floor = lag if self._lag_floor is None else min(self._lag_floor, lag)
+            if lag - self._lag_floor > self.max_lag:
+                raise SafeStop("stale", f"sample t = {s.t:.3f} s arrived "
+                                        f"{(lag - self._lag_floor) * 1e3:.0f} ms behind the rig "
+                                        f"clock (allowed {self.max_lag * 1e3:.0f} ms): the "
+                                        "loop fell behind")
         self._check(s)
         return s
 
