@@ -88,10 +88,11 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
 
     rows = []
     for level in levels:
-        spec = f"sim:{level}:{seed}:{speedup:g}"
+        spec = f"sim:{level}:{seed}:{speedup:g}" if speedup else f"lockstep:{level}:{seed}"
+        rig_options = RIG if speedup else {}
         base = out / f"{level}"
         deploy("lqi", spec, base / "ident_log", reference="steps", seconds=60, shield=True,
-               rig_options={**RIG}, max_missed=None)
+               rig_options=rig_options, max_missed=None)
         t0 = time.perf_counter()
         cli(["identify", "--data", str(base / "ident_log" / "log.csv"), "--out",
              str(base / "id")])
@@ -104,7 +105,7 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
                 kw = {"model_params": params} if name == "mpc" else {
                     "shield_model": params if model == "identified" else None}
                 res = deploy(run, spec, base / f"{name}_{model}", reference="profile",
-                             shield=True, rig_options={**RIG},
+                             shield=True, rig_options=rig_options,
                              max_missed=None, **kw)
                 rows.append({"plant": f"{level}:{seed}", "target": name,
                              "shield_model": model, "identify_s": ident_s,
@@ -131,8 +132,9 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
 
     ft = out / "finetune"
     t0 = time.perf_counter()
-    summ = rig_finetune(run, f"sim:{level}:{seed}:{speedup:g}", ft, minutes=minutes,
-                        rig_options={**RIG}, episode_seconds=20.0,
+    spec = f"sim:{level}:{seed}:{speedup:g}" if speedup else f"lockstep:{level}:{seed}"
+    summ = rig_finetune(run, spec, ft, minutes=minutes,
+                        rig_options=RIG if speedup else {}, episode_seconds=20.0,
                         reidentify_every=2, model_params=model_params)
     wall = time.perf_counter() - t0
     plant = {"mismatch": level, "mismatch_seed": seed}
@@ -191,7 +193,8 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0, help="--what finetune: rig time")
     ap.add_argument("--model-params", help="--what finetune: the starting model")
     ap.add_argument("--levels", nargs="+", default=["moderate", "severe"])
-    ap.add_argument("--speedup", type=float, default=2.0)
+    ap.add_argument("--speedup", type=float, default=2.0,
+                    help="SimulatedRig speed-up; 0: the lockstep rig (no clock)")
     ap.add_argument("--runs", nargs="*", default=[], metavar="NAME=DIR",
                     help="policies for --what deploy")
     ap.add_argument("--work", default=None, help="directory for the study's runs")
@@ -212,7 +215,7 @@ def main() -> None:
             rows = fault_study(work)
         elif args.what == "finetune":
             rows = finetune_study(work, args.target, minutes=args.minutes,
-                                  model_params=args.model_params)
+                                  model_params=args.model_params, speedup=args.speedup)
         else:
             rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs),
                                 levels=tuple(args.levels), speedup=args.speedup)

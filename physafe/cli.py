@@ -194,7 +194,7 @@ def _deploy(args: argparse.Namespace) -> int:
 def _rig_options(args: argparse.Namespace) -> dict:
     if args.rig_max_voltage is None:
         return {}
-    if not args.rig.startswith("sim"):
+    if not args.rig.startswith(("sim", "lockstep")):
         raise ValueError(f"--rig-max-voltage {args.rig_max_voltage}: only for simulated rigs "
                          f"(sim:...); a Quanser rig's limit is its driver's")
     return {"max_voltage": args.rig_max_voltage}
@@ -224,7 +224,8 @@ def _add_deploy_options(p: argparse.ArgumentParser) -> None:
                    help="sim:LEVEL:SEED[:SPEEDUP] (a simulated rig in its own process; LEVEL "
                         "none|mild|moderate|severe), sim:PARAMS.yaml[:SPEEDUP], or "
                         "quanser[:BOARD] (Quanser's HIL API; BOARD default 0, or a tcpip:// "
-                        "identifier of Quanser Interactive Labs)")
+                        "identifier of Quanser Interactive Labs), or lockstep:LEVEL:SEED (the "
+                        "simulator's plant in this process, no clock: control studies)")
     p.add_argument("--out", required=True, help="directory for log.csv, eval.json")
     p.add_argument("--theta-max", type=float, metavar="DEG",
                    help="the limit on this rig (default: the target's own; a policy trained "

@@ -382,3 +382,20 @@ def test_deploy_on_the_simulated_rig_process_and_its_faults(tmp_path):
     assert e.samples == 20  # samples at t = 0 .. 1.9 s; the NaN at 2.0 s stopped the rig
     with pytest.raises(ValueError, match=r"24 V.*15 V"):  # the simulated rig's default 15 V
         deploy("lqi", "sim:moderate:11:4", tmp_path / "c", seconds=2)
+
+
+def test_lockstep_rig_is_the_evaluated_plant(tmp_path):
+    """lockstep:LEVEL:SEED steps the plant of physafe evaluate --mismatch LEVEL
+    --mismatch-seed SEED: zero volts from rest leave it at rest; a command moves it as the
+    env's step does (same preset, same seed)."""
+    from physafe.envs import make_task
+    from physafe.rig.deploy import open_spec
+
+    rig = open_spec("lockstep:moderate:3")
+    assert rig.task.plant == make_task(mismatch="moderate", mismatch_seed=3).plant
+    res = deploy("lqi", rig, tmp_path / "d", reference="steps", seconds=5, shield=True,
+                 max_missed=None)
+    assert res["stop"]["reason"] == "completed" and res["violation_rate"] == 0.0
+    assert read_csv(tmp_path / "d" / "log.csv")[0].samples == 10 + 50 + 1
+    with pytest.raises(ValueError, match="lockstep:LEVEL:SEED"):
+        open_spec("lockstep:moderate")

@@ -47,6 +47,16 @@ DEFAULT_STEPS_SECONDS = 30.0
 REFERENCE_SEED = 1_000_000  # the evaluation seed offset of physafe evaluate
 
 
+def open_spec(spec: str, options: dict | None = None) -> Rig:
+    """The rig of a spec (not opened): ``lockstep:LEVEL:SEED`` (:mod:`physafe.rig.lockstep`)
+    or any :func:`physafe.rig.make_rig` spec."""
+    if spec.startswith("lockstep:"):
+        from physafe.rig.lockstep import make_lockstep
+
+        return make_lockstep(spec, **(options or {}))
+    return make_rig(spec, **(options or {}))
+
+
 def read_reference_csv(path: str | Path, dt: float) -> np.ndarray:
     """Targets (rad, (T,)) from a CSV with a ``target_deg`` column, one row per control
     step (an optional ``time_s`` column must step by ``dt``)."""
@@ -175,7 +185,7 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
         raise ValueError(f"--seconds {seconds!r}: allowed range [1, inf)")
     spec = rig if isinstance(rig, str) else type(rig).__name__
     # an unknown spec raises ValueError here, before anything is opened
-    rig_obj = make_rig(rig, **(rig_options or {})) if isinstance(rig, str) else rig
+    rig_obj = open_spec(rig, rig_options) if isinstance(rig, str) else rig
     controller, cfg, task = resolve_target(target, model_params, theta_max_deg)
     v_scale = action_scale(task.params.v_max, rig_obj, rescale_actions)
     rescaled = v_scale != task.params.v_max

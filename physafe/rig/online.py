@@ -44,7 +44,7 @@ import torch
 
 from physafe.envs.task import make_task, observe, safety_cost, tracking_reward
 from physafe.experiments.io import append_csv_row, atomic_torch_save, atomic_write_json
-from physafe.rig.base import Rig, make_rig
+from physafe.rig.base import Rig
 from physafe.rig.loop import RigLoop, SafeStop
 
 DEFAULT_FIT = ("Kpp", "Dp", "Ksp", "K", "tau")
@@ -80,7 +80,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     from physafe.experiments.policy import load_policy
     from physafe.experiments.train import lookahead_model, ppo_hyperparameters, save_policy
     from physafe.ppo import RolloutBuffer, ppo_update
-    from physafe.rig.deploy import action_scale
+    from physafe.rig.deploy import action_scale, open_spec
     from physafe.safety import SafetyLookahead
     from physafe.shield import SafetyFilter
 
@@ -106,7 +106,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
         raise ValueError(f"--out {out}: holds a log but no checkpoint; choose another "
                          "directory")
     task = make_task(**to_task_kwargs(cfg.task))
-    rig_obj = make_rig(rig, **(rig_options or {})) if isinstance(rig, str) else rig
+    rig_obj = open_spec(rig, rig_options) if isinstance(rig, str) else rig
     v_scale = action_scale(task.params.v_max, rig_obj, rescale_actions)
     policy = load_policy(run).model.train()
     optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate, eps=1e-5,
@@ -156,6 +156,9 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                    append=resume, progress=progress, max_missed=None,
                    substeps=task.substeps)
     history: list = []
+    # a lockstep rig has no clock: its holds are paced here, so that rig time spent
+    # holding is the update's real duration (as on a real rig)
+    paced = bool(getattr(rig_obj, "lockstep", False))
     budget = minutes * 60.0
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.001)
@@ -270,6 +273,8 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
             worker.start()
             holds = 0
             while worker.is_alive() or holds < 1:
+                if paced:  # a rig without a clock: hold periods at the real-time pace
+                    time.sleep(max(0.0, t_hold + holds * task.dt - time.perf_counter()))
                 hold_step()
                 holds += 1
                 state["rig_seconds"] += task.dt
