@@ -324,6 +324,7 @@ def _untrained_run(tmp_path, overrides=()):
     return run
 
 
+@pytest.mark.slow  # ~10 s CPU: real PPO updates and identifications while the rig holds
 def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     """5 s episodes, a model update once 10 s of data exist: the policy changes,
     models.csv holds the fit with standard errors (Ksp of the rig's plant, +20 %), the

@@ -214,7 +214,9 @@ class RigLoop:
         self.wall_period = self.dt / self.speedup
         self.deadline = self.wall_period if deadline_s is None else float(deadline_s)
         self.max_missed = max_missed
-        self.max_lag = None if max_lag_periods is None else max_lag_periods * self.wall_period
+        no_clock = bool(getattr(rig, "lockstep", False))  # physafe.rig.lockstep: no clock
+        self.max_lag = None if max_lag_periods is None or no_clock \
+            else max_lag_periods * self.wall_period
         self._lag_floor: float | None = None
         self.settle_samples = int(settle_samples)
         self.estimator = RateEstimator(estimator, model, self.dt, substeps)
