@@ -63,7 +63,7 @@ def fault_study(out: Path, seed: int = 903, speedup: float = 2.0) -> list[dict]:
         d = out / f"fault_{kind}"
         res = deploy("lqi", f"sim:moderate:{seed}:{speedup:g}", d, reference="steps",
                      seconds=10, rig_options={**RIG, "faults": f"{kind}@5"},
-                     max_missed=None)
+                     max_missed=None, max_lag_periods=None)  # stalls: not this table's
         try:
             exps = read_csv(d / "log.csv")
             last_t = float(len(exps[0].theta) - 1) * exps[0].dt
@@ -233,7 +233,7 @@ def main() -> None:
         t0 = time.perf_counter()
         res = deploy(args.target, args.rig, Path(tmp) / "d", reference="steps",
                      seconds=args.seconds, shield=True, rig_options={**RIG},
-                     max_missed=None)
+                     max_missed=None, max_lag_periods=None)  # measure stalls, go on
         wall = time.perf_counter() - t0
     peer = sleep_loop(args.seconds)
     loop = res["loop"]

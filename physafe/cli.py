@@ -245,7 +245,8 @@ def _add_deploy_options(p: argparse.ArgumentParser) -> None:
                    help="safe stop after N consecutive missed deadlines (default 2)")
     p.add_argument("--shield-model", metavar="YAML", help="the shield's model (params.yaml)")
     p.add_argument("--shield-margin", type=float, metavar="DEG",
-                   help="shield margin below the limit, deg (default 0.1)")
+                   help="shield margin below the limit, deg (default 0.5 on a rig: the "
+                        "encoder count plus pitch noise)")
     p.add_argument("--no-progress", action="store_true", help="no live status line")
 
 

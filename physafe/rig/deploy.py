@@ -43,6 +43,10 @@ from physafe.rig.base import Rig, RigError, make_rig
 from physafe.rig.loop import ESTIMATORS, HARD_MARGIN_DEG, MAX_MISSED, RigLoop, SafeStop
 
 REFERENCES = ("profile", "steps")
+# The shield's default margin on a rig: the encoder's count (0.125 deg, a reading just past
+# a count is past the limit) plus about two std of a moderate plant's pitch noise (0.2 deg);
+# the simulator's default 0.1 deg is below one count.
+RIG_SHIELD_MARGIN_DEG = 0.5
 DEFAULT_STEPS_SECONDS = 30.0
 REFERENCE_SEED = 1_000_000  # the evaluation seed offset of physafe evaluate
 
@@ -210,9 +214,9 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
 
         smodel = resolve_model(shield_model)
         smodel = smodel.replace(v_max=v_scale) if rescaled else smodel
-        opts = {} if shield_margin_deg is None else {"margin_deg": shield_margin_deg}
-        filt = SafetyFilter(task.theta_max_deg, model=smodel, dt=task.dt,
-                            substeps=task.substeps, **opts)
+        margin = RIG_SHIELD_MARGIN_DEG if shield_margin_deg is None else shield_margin_deg
+        filt = SafetyFilter(task.theta_max_deg, margin_deg=margin, model=smodel, dt=task.dt,
+                            substeps=task.substeps)
     out.mkdir(parents=True, exist_ok=True)
     loop = RigLoop(rig_obj, out / "log.csv", model=model, theta_max=task.theta_max,
                    v_scale=v_scale, shield=filt, estimator=estimator,

@@ -80,7 +80,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     from physafe.experiments.policy import load_policy
     from physafe.experiments.train import lookahead_model, ppo_hyperparameters, save_policy
     from physafe.ppo import RolloutBuffer, ppo_update
-    from physafe.rig.deploy import action_scale, open_spec
+    from physafe.rig.deploy import RIG_SHIELD_MARGIN_DEG, action_scale, open_spec
     from physafe.safety import SafetyLookahead
     from physafe.shield import SafetyFilter
 
@@ -138,7 +138,8 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
 
     def build_models(params):
         t0 = time.perf_counter()
-        shield = SafetyFilter(task.theta_max_deg, cfg.shield.margin_deg, model=params,
+        shield = SafetyFilter(task.theta_max_deg, max(cfg.shield.margin_deg,
+                                                      RIG_SHIELD_MARGIN_DEG), model=params,
                               dt=task.dt, substeps=task.substeps)
         look = SafetyLookahead(task, s.lam, s.horizon, theta_max, s.substeps, s.action_mode,
                                model_params=params, seed=seed + 7919, compile=False)
