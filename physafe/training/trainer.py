@@ -172,6 +172,9 @@ def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
                               p.norm_adv)
 
 
+ppo_hyperparameters = _hyperparameters  # public: physafe.rig.online runs the same update
+
+
 def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.Tensor,
                     start: torch.Tensor, gamma: float, window_length: int | None = None,
                     returns: list | None = None, costs: list | None = None,
