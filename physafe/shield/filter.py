@@ -174,8 +174,25 @@ class SafetyFilter:
         if uncertainty is not None:
             check_models = _check_models(self.params, uncertainty)
             noise = uncertainty.state_radius
-        self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
-                                       check_models=check_models, noise_radius=noise)
+        self.terminal_covers_noise = noise is not None
+        try:
+            self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
+                                           check_models=check_models, noise_radius=noise)
+        except RuntimeError:
+            if noise is None:
+                raise
+            # a noise box too large for C_T's invariance with the backup acting on the noisy
+            # measurement (e.g. 'severe' sensors): C_T is then checked for the model set
+            # only, and that part of the guarantee is lost; said here and in the report
+            import warnings
+
+            warnings.warn("shield: the terminal set is not invariant with the backup acting "
+                          f"on measurements off by the state box {noise}; it is checked for "
+                          "the parameter set only (terminal_covers_noise = False)",
+                          RuntimeWarning, stacklevel=2)
+            self.terminal_covers_noise = False
+            self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
+                                           check_models=check_models)
         # per-step bounds of the centre rollout, index s = 1, 2, ... after the measurement
         self.robust = uncertainty is not None or self.delay_steps > 0
         self._max_steps = MAX_HORIZON + 1 + self.delay_steps

@@ -207,5 +207,7 @@ class ShieldedController:
                 "shield_margin_deg": self.shield.margin_deg,
                 "shield_horizon": self.shield.horizon,
                 "shield_delay_steps": getattr(self.shield, "delay_steps", 0),
+                "shield_terminal_covers_noise": getattr(self.shield, "terminal_covers_noise",
+                                                        None),
                 "shield_uncertainty": None if getattr(self.shield, "uncertainty", None)
                 is None else self.shield.uncertainty.to_dict()}

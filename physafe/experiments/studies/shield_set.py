@@ -122,6 +122,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str 
             "truth_inside_all": all(inside.values()), "delay_steps": fit.delay_steps,
             "sensor_noise_std": list(noise),
             "tube_theta_deg_max": max(shields["identified + uncertainty"].tube_theta_deg),
+            "terminal_covers_noise": shields["identified + uncertainty"].terminal_covers_noise,
             "seconds": time.perf_counter() - t0}
 
 
