@@ -303,3 +303,12 @@ def test_cli_evaluate_with_an_identified_shield_model(tmp_path):
                  "--out", str(tmp_path / "ev2")]) == 0
     result = json.loads((tmp_path / "ev2" / "eval_shield.json").read_text())
     assert result["shield_uncertainty"] is None
+
+
+def test_noise_box_too_large_for_the_terminal_set_is_reported():
+    # a 0.3 rad/s rate box (~1 normalised volt of backup command): C_T cannot be invariant
+    # with the backup acting on such measurements; the filter says so instead of failing
+    with pytest.warns(RuntimeWarning, match="terminal set is not invariant"):
+        sh = SafetyFilter(LIMIT_DEG, uncertainty=ShieldUncertainty((0.0, 0.3, 0.0, 0.0)))
+    assert sh.terminal_covers_noise is False
+    assert SafetyFilter(LIMIT_DEG).terminal_covers_noise is False  # no box: nothing to cover
