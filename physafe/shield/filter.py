@@ -175,6 +175,7 @@ class SafetyFilter:
             check_models = _check_models(self.params, uncertainty)
             noise = uncertainty.state_radius
         self.terminal_covers_noise = noise is not None
+        self.terminal_covers_set = uncertainty is not None
         try:
             self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
                                            check_models=check_models, noise_radius=noise)
@@ -191,8 +192,16 @@ class SafetyFilter:
                           "the parameter set only (terminal_covers_noise = False)",
                           RuntimeWarning, stacklevel=2)
             self.terminal_covers_noise = False
-            self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
-                                           check_models=check_models)
+            try:
+                self.backup = BackupController(self.params, self.theta_limit, dt, substeps,
+                                               check_models=check_models)
+            except RuntimeError:  # not even for the parameter box: the centre model only
+                warnings.warn("shield: the terminal set is not invariant for every model of "
+                              "the parameter box either; it is checked for the centre model "
+                              "only (terminal_covers_set = False)", RuntimeWarning,
+                              stacklevel=2)
+                self.terminal_covers_set = False
+                self.backup = BackupController(self.params, self.theta_limit, dt, substeps)
         # per-step bounds of the centre rollout, index s = 1, 2, ... after the measurement
         self.robust = uncertainty is not None or self.delay_steps > 0
         self._max_steps = MAX_HORIZON + 1 + self.delay_steps

@@ -123,6 +123,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str 
             "sensor_noise_std": list(noise),
             "tube_theta_deg_max": max(shields["identified + uncertainty"].tube_theta_deg),
             "terminal_covers_noise": shields["identified + uncertainty"].terminal_covers_noise,
+            "terminal_covers_set": shields["identified + uncertainty"].terminal_covers_set,
             "seconds": time.perf_counter() - t0}
 
 
