@@ -95,7 +95,12 @@ def _common_mode_record(seconds=30.0):
         states.append(x)
         x = rk4_step(x, np.array([v[k, 0], v[k, 0]]), P)
     s = np.array(states)
-    return Experiment("common", 0.1, s[:, 0], s[:, 2:], np.hstack([v, v]))
+    # measured as a rig measures it (0.125 deg encoder steps, 1 rad/s tachometer noise): on
+    # noise-free data the residual, and with it every standard error, is ~0, and whether Kpp
+    # is flagged rested on round-off (it was not, on this project's 2026-12 machines)
+    q = math.radians(0.125)
+    omega = s[:, 2:] + np.random.default_rng(1).normal(0.0, 1.0, (n, 2))
+    return Experiment("common", 0.1, np.round(s[:, 0] / q) * q, omega, np.hstack([v, v]))
 
 
 def test_poor_excitation_warns():

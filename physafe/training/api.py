@@ -73,9 +73,9 @@ def trainer_of_run(run_dir: str | Path) -> str:
     for name in names:
         if any((run / f).exists() for f in TRAINERS[name].run_files):
             return name
-    raise FileNotFoundError(f"{run}: no policy or checkpoint of any trainer "
-                            f"({', '.join(f for n in names for f in TRAINERS[n].run_files)}); "
-                            "is it a run directory?")
+    others = "; ".join(f"{n}: {' or '.join(TRAINERS[n].run_files)}" for n in names[:-1])
+    raise FileNotFoundError(f"{run}: no {' or '.join(TRAINERS[DEFAULT_TRAINER].run_files)} "
+                            f"(nor another trainer's run files, {others}); is it a run dir?")
 
 
 def train(cfg, out_dir: str | Path, *, progress: bool = True, max_updates: int | None = None,
