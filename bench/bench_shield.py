@@ -183,7 +183,7 @@ def run(out_dir: Path, identified: str | None, train_steps: int,
     result = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
               "machine": {"python": sys.version.split()[0], "platform": platform.platform(),
                           "cpu_count": os.cpu_count(), "load_at_start": os.getloadavg()},
-              "before_commit": BEFORE, "identified": identified and Path(identified).name,  # no machine path
+              "before_commit": BEFORE, "identified": identified and Path(identified).name,
               "identified_build_s": build_s if identified else None}
     result["per_step"] = per_step(filters, tasks)
     result["batched_128"] = batched(filters["before (nominal)"], filters["today (nominal)"])
