@@ -1,4 +1,7 @@
-"""Typed configuration of a training run: defaults, YAML files and ``--set`` overrides.
+"""Typed configuration of a training run: sections, fields, defaults, ranges, validation.
+
+Longer than ~500 lines on purpose: every field of every section, with its range, is
+defined here once, next to the one validator that enforces it.
 
 A run is one :class:`TrainConfig` with three sections (``task``, ``ppo``, ``safety``).
 Every field's range or allowed choices live once, in its ``dataclasses.field`` metadata,

@@ -1,5 +1,8 @@
 """The fixed-rate loop on a rig: read, check, estimate, act, filter, write, log, every period.
 
+Longer than ~500 lines on purpose: one period's checks, safe stops and log row are read
+top to bottom in one place, as the loop runs them.
+
 One period k (the rig owns the clock; ``rig.read`` blocks until sample k)::
 
     sample_k = rig.read()                      # t_k, theta_k, omega_k (SI)

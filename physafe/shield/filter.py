@@ -1,5 +1,9 @@
 """The runtime safety filter: certify the proposed action on the model, or correct it.
 
+Longer than ~500 lines on purpose: the scalar and the vectorised certification of one
+filter live side by side because they must take the same decisions in the same order
+(tests/test_shield_uncertainty.py compares them); splitting them would invite drift.
+
 ``u_safe = SafetyFilter(...).filter(x, u_proposed)``, for any controller (a policy, the LQI,
 the MPC, raw joystick actions). From the measured state x it simulates, on the model and
 with the one integrator (:func:`physafe.dynamics.rk4_components`), the proposed action for

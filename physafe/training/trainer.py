@@ -1,5 +1,8 @@
 """One training run: PPO (+ the physics-informed safety loss on the Aero 2) into a directory.
 
+Slightly over ~500 lines on purpose: the whole training loop reads top to bottom in one
+function, as in CleanRL (the run-directory contract is in :mod:`physafe.training.run_dir`).
+
 A run directory holds ``config.yaml`` (resolved), ``progress.csv``, TensorBoard events in
 ``tb/``, ``checkpoint.pt`` (everything needed to continue bit-for-bit: policy, optimiser,
 environment state, every RNG) and, once finished, ``policy.pt``. Restarting the same
