@@ -43,6 +43,54 @@ def explained_variance(y_pred: torch.Tensor, y_true: torch.Tensor) -> float:
     return float("nan") if var_y == 0 else float(1 - torch.var(y_true - y_pred) / var_y)
 
 
+STAT_KEYS = ("policy_gradient_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+
+
+def ppo_losses(policy, mb: dict, hp: PPOHyperparameters,
+               cost_multiplier: float | torch.Tensor | None = None) -> dict:
+    """The loss terms of one minibatch (no auxiliary loss), as 0-d tensors.
+
+    ``policy``: an :class:`ActorCritic` or anything with its ``distribution``/``value``/
+    ``cost_value`` methods (the fused update passes explicit parameters). Returns ``loss``
+    (surrogate - ent_coef * entropy + vf_coef * value loss [+ vf_coef * cost value loss]),
+    the :data:`STAT_KEYS` terms (``approx_kl`` and ``clip_fraction`` without a graph),
+    ``cost_value_loss`` with ``cost_multiplier`` and ``dist``, the action distribution.
+    """
+    dist = policy.distribution(mb["obs"])
+    logprob = dist.log_prob(mb["actions"]).sum(-1)
+    entropy = dist.entropy().sum(-1).mean()
+    log_ratio = logprob - mb["logprobs"]
+    ratio = log_ratio.exp()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - log_ratio).mean()
+        clip_frac = ((ratio - 1.0).abs() > hp.clip_coef).float().mean()
+    adv = mb["advantages"]
+    if cost_multiplier is not None:
+        adv = combined_advantage(adv, mb["cost_advantages"], cost_multiplier,
+                                 hp.norm_adv)
+    elif hp.norm_adv and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg_loss = torch.max(-adv * ratio,
+                        -adv * ratio.clamp(1 - hp.clip_coef, 1 + hp.clip_coef)).mean()
+    value = policy.value(mb["obs"])
+    if hp.clip_vloss:
+        clipped = mb["values"] + (value - mb["values"]).clamp(-hp.clip_coef,
+                                                               hp.clip_coef)
+        v_loss = 0.5 * torch.max((value - mb["returns"]).square(),
+                                 (clipped - mb["returns"]).square()).mean()
+    else:
+        v_loss = 0.5 * (value - mb["returns"]).square().mean()
+    loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
+    out = {"dist": dist, "policy_gradient_loss": pg_loss, "value_loss": v_loss,
+           "entropy": entropy, "approx_kl": approx_kl, "clip_fraction": clip_frac}
+    if cost_multiplier is not None:
+        c_loss = 0.5 * (policy.cost_value(mb["obs"]) - mb["cost_returns"]).square().mean()
+        loss = loss + hp.vf_coef * c_loss
+        out["cost_value_loss"] = c_loss
+    out["loss"] = loss
+    return out
+
+
 def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dict,
                hp: PPOHyperparameters, generator: torch.Generator,
                aux_actor_loss: AuxActorLoss | None = None,
@@ -68,38 +116,11 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
         for start in range(0, size - mb_size + 1, mb_size):
             idx = order[start:start + mb_size]
             mb = {k: v[idx] for k, v in batch.items()}
-            dist = policy.distribution(mb["obs"])
-            logprob = dist.log_prob(mb["actions"]).sum(-1)
-            entropy = dist.entropy().sum(-1).mean()
-            log_ratio = logprob - mb["logprobs"]
-            ratio = log_ratio.exp()
-            with torch.no_grad():
-                approx_kl = ((ratio - 1) - log_ratio).mean()
-                clip_frac = ((ratio - 1.0).abs() > hp.clip_coef).float().mean()
-            adv = mb["advantages"]
+            terms = ppo_losses(policy, mb, hp, cost_multiplier)
+            loss, dist = terms["loss"], terms["dist"]
+            stats = {k: terms[k].item() for k in STAT_KEYS}
             if cost_multiplier is not None:
-                adv = combined_advantage(adv, mb["cost_advantages"], cost_multiplier,
-                                         hp.norm_adv)
-            elif hp.norm_adv and adv.numel() > 1:
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            pg_loss = torch.max(-adv * ratio,
-                                -adv * ratio.clamp(1 - hp.clip_coef, 1 + hp.clip_coef)).mean()
-            value = policy.value(mb["obs"])
-            if hp.clip_vloss:
-                clipped = mb["values"] + (value - mb["values"]).clamp(-hp.clip_coef,
-                                                                       hp.clip_coef)
-                v_loss = 0.5 * torch.max((value - mb["returns"]).square(),
-                                         (clipped - mb["returns"]).square()).mean()
-            else:
-                v_loss = 0.5 * (value - mb["returns"]).square().mean()
-            loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
-            stats = {"policy_gradient_loss": pg_loss.item(), "value_loss": v_loss.item(),
-                     "entropy": entropy.item(), "approx_kl": approx_kl.item(),
-                     "clip_fraction": clip_frac.item()}
-            if cost_multiplier is not None:
-                c_loss = 0.5 * (policy.cost_value(mb["obs"]) - mb["cost_returns"]).square().mean()
-                loss = loss + hp.vf_coef * c_loss
-                stats["cost_value_loss"] = c_loss.item()
+                stats["cost_value_loss"] = terms["cost_value_loss"].item()
             if aux_actor_loss is not None:
                 aux, aux_stats = aux_actor_loss(
                     policy, {**mb, "actor_mean": dist.loc, "actor_std": dist.scale})
@@ -125,7 +146,7 @@ def ppo_update(policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
                 sums[k] = sums.get(k, 0.0) + v
                 counts[k] = counts.get(k, 0) + 1
             count += 1
-            if hp.target_kl is not None and approx_kl.item() > hp.target_kl:
+            if hp.target_kl is not None and terms["approx_kl"].item() > hp.target_kl:
                 stop = True
                 break
         if stop:

@@ -32,10 +32,15 @@ from physafe.safety.screen import make_screen
 
 
 class _ClipStraightThrough(torch.autograd.Function):
+    # forward and setup_context apart (not forward(ctx, a)): the form torch.func
+    # transforms accept (the fused update differentiates the lookahead with torch.func.grad)
     @staticmethod
-    def forward(ctx, a):
-        ctx.save_for_backward(a)
+    def forward(a):
         return a.clamp(-1.0, 1.0)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(inputs[0])
 
     @staticmethod
     def backward(ctx, grad):
@@ -141,6 +146,7 @@ class SafetyLookahead:
                 return steps(rk4, policy, x0, window, noise, mean0, std0, scale)
 
             self._compiled_unroll = compile_with_fallback(unroll_graph, dynamic=True)
+        self._plain_rk4 = torch_integrator(self.params, task.dt, self.substeps)  # fused graph
         self._measured = False  # lam == 0: measured already in this update?
         self.use_screen = bool(screen)
         self._screen = make_screen(self.params, task.dt, self.substeps, horizon,
@@ -290,3 +296,113 @@ class SafetyLookahead:
         states, _ = self.unroll(policy, xs, ws, noise, first=first)
         pen = self.penalty(states[..., 0])
         return pen.new_zeros((n, self.horizon)).index_put((idx,), pen)
+
+    # ------------------------------------------------------------------ fused update
+    # physafe.ppo.fused.FusedUpdate runs each minibatch step as one function of tensors:
+    # the random draws and the screen's row selection stay eager (fused_inputs, in
+    # __call__'s order), the loss is traced into the step (fused_loss_function).
+
+    fused_stat_names = ("safety_loss", "predicted_violation_rate")
+
+    @property
+    def fused_supported(self) -> bool:
+        """Whether the fused update computes this module's loss (a subclass that changes
+        :meth:`__call__`, such as the braking lookahead, is not covered)."""
+        return type(self).__call__ is SafetyLookahead.__call__
+
+    def fused_inputs(self, minibatch: dict, dtype: torch.dtype, gather: bool) -> dict | None:
+        """The eager part of one minibatch of the fused update; None at lam = 0 (no loss:
+        :meth:`fused_measure` measures instead).
+
+        Draws what :meth:`__call__` draws, in its order (the subsample, then the noise), and
+        applies the screen. ``gather``: unroll only the rows that could violate (exactly
+        :meth:`__call__`'s arithmetic); else every row, static shapes for a compiled step
+        (the rows the screen clears contribute exact zeros, loss and gradient, whatever
+        the policy does, so the sum is the same up to float rounding of the graph).
+        """
+        if self.lam == 0.0:
+            return None
+        x0, window = minibatch["physical_state"], minibatch["reference_window"]
+        active, obs = minibatch.get("could_violate"), minibatch.get("obs")
+        matches = minibatch.get("first_obs_matches")
+        keep = None
+        if self.batch_size is not None and x0.shape[0] > self.batch_size:
+            keep = torch.randperm(x0.shape[0], generator=self.generator,
+                                  device="cpu")[:self.batch_size].to(x0.device)
+            x0, window = x0[keep], window[keep]
+            active = None if active is None else active[keep]
+            obs = None if obs is None else obs[keep]
+            matches = None if matches is None else matches[keep]
+        n = x0.shape[0]
+        if active is None:
+            active = self.screen(x0)
+        rows = active.nonzero()[:, 0]
+        count = int(rows.numel())
+        self.screened[0] += n - count
+        self.screened[1] += n
+        noise = None
+        if self.action_mode == "sample":
+            noise = torch.stack([torch.randn((n, 2), generator=self.generator, dtype=dtype,
+                                             device="cpu") for _ in range(self.horizon)],
+                                dim=1).to(x0.device)
+        reuse = False  # PPO's h = 0 mean, where its observation is the lookahead's
+        if obs is not None and (count or not gather):
+            if matches is None:
+                matches = (observe(x0, window[:, :self.task.preview + 1],
+                                   self._scale.to(x0.device, x0.dtype)) == obs).all(dim=1)
+            # gather: over the unrolled rows, as __call__; all rows: the rows the screen
+            # clears contribute zero whatever their first action, so they need not match
+            reuse = bool(matches[rows].all()) if gather else bool((matches | ~active).all())
+        if gather:
+            noise = None if noise is None else noise[rows]
+        return {"keep": keep, "rows": rows if gather else None, "empty": count == 0,
+                "noise": noise, "reuse": reuse,
+                "scale": self._scale.to(x0.device, x0.dtype)}
+
+    def fused_loss_function(self):
+        """``loss(policy, minibatch, inputs) -> (lam * L_Safety, stats)`` for the fused
+        step: :meth:`__call__`'s arithmetic on :meth:`fused_inputs`' draws, traceable
+        (no Python numbers read from tensors). ``minibatch`` carries ``actor_mean`` and
+        ``actor_std`` (PPO's distribution on ``obs``); stats: 0-d tensors named by
+        :attr:`fused_stat_names`. Closes over this module's constants only (not over the
+        module), so equal lookaheads share compiled steps."""
+        steps, rk4, lam, horizon = self._steps, self._plain_rk4, self.lam, self.horizon
+        theta_max = self.theta_max
+
+        def loss(policy, minibatch, inputs):
+            x0, window = minibatch["physical_state"], minibatch["reference_window"]
+            mean0, std0 = minibatch["actor_mean"], minibatch["actor_std"]
+            keep, rows = inputs["keep"], inputs["rows"]
+            if keep is not None:
+                x0, window, mean0, std0 = x0[keep], window[keep], mean0[keep], std0[keep]
+            n = x0.shape[0]
+            if rows is not None and inputs["empty"]:
+                excess = x0.new_zeros((n, horizon))
+            else:
+                if rows is not None:
+                    x0, window, mean0, std0 = x0[rows], window[rows], mean0[rows], std0[rows]
+                if not inputs["reuse"]:
+                    mean0 = std0 = None
+                states, _ = steps(rk4, policy, x0, window, inputs["noise"], mean0, std0,
+                                  inputs["scale"])
+                pen = exceedance_penalty(states[..., 0], theta_max)
+                excess = pen if rows is None else pen.new_zeros((n, horizon)).index_put(
+                    (rows,), pen)
+            safety_loss = excess.mean()
+            stats = {"safety_loss": safety_loss,
+                     "predicted_violation_rate": (excess > 0).float().mean()}
+            return lam * safety_loss, stats
+
+        return loss
+
+    def fused_measure(self, policy, minibatch: dict) -> dict[str, float]:
+        """lam = 0 in the fused update: :meth:`__call__`'s measurement (the first
+        minibatch after :meth:`new_update`; {} otherwise), without a graph. ``policy``:
+        anything with :class:`~physafe.ppo.policy.ActorCritic`'s methods."""
+        if self.lam != 0.0 or self._measured:
+            return {}
+        with torch.no_grad():
+            dist = policy.distribution(minibatch["obs"])
+            _, stats = self(policy, {**minibatch, "actor_mean": dist.loc,
+                                     "actor_std": dist.scale})
+        return stats
