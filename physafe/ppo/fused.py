@@ -153,28 +153,42 @@ class FusedUpdate:
 
     @staticmethod
     def layout(policy: ActorCritic) -> dict:
-        """The policy's structure as static values (indices into ``parameters()``)."""
+        """The policy's structure as static values: for each MLP its layers (indices into
+        ``parameters()``), the index of ``log_std``, the normalisation's clip, and each
+        parameter's shape and offset in the flat vector the step works on."""
         params = list(policy.parameters())
         index = {id(p): i for i, p in enumerate(params)}
+        sizes = [p.numel() for p in params]
+        offsets = [sum(sizes[:i]) for i in range(len(sizes) + 1)]
         return {"actor": _layout(policy.actor, index), "critic": _layout(policy.critic, index),
                 "cost_critic": None if policy.cost_critic is None
                 else _layout(policy.cost_critic, index),
                 "log_std": index[id(policy.log_std)], "clip": float(policy.obs_norm.clip),
-                "n": len(params)}
+                "shapes": tuple(tuple(p.shape) for p in params), "offsets": tuple(offsets)}
+
+    @staticmethod
+    def _split(layout: dict, flat: torch.Tensor) -> list:
+        """Views of the flat vector in the parameters' shapes."""
+        o = layout["offsets"]
+        return [flat[o[i]:o[i + 1]].view(shape) for i, shape in enumerate(layout["shapes"])]
 
     def _make_step(self):
         hp, aux_loss, cost_critic = self.hp, self._aux_loss, self.cost_critic
+        aux_names, split = self._aux_names, self._split
         max_norm = float(hp.max_grad_norm)
 
-        def step(layout, w, avg, sq, mb, norm, aux_inputs, cost_multiplier, adam):
-            """One minibatch: (params, moments) -> (new params, new moments, stats, flags).
+        def step(layout, w, avg, sq, batch, idx, norm, aux_inputs, cost_multiplier, adam):
+            """One minibatch: flat (P,) parameters and Adam moments -> new ones, the
+            statistics (K,) and flags (2,) bool (loss finite, gradient norm finite).
 
-            adam: (lr, beta1, beta2, eps) floats are constants of the run; ``scalars``
-            float64 (2,): Adam's step size -lr / (1 - beta1^t) and sqrt(1 - beta2^t)."""
+            batch: the update's (B, ...) tensors, idx (M,) the minibatch's rows;
+            adam: (scalars, (beta1, beta2, eps)), scalars float64 (2,): the step's
+            -lr / (1 - beta1^t) and sqrt(1 - beta2^t), computed as Adam computes them."""
             scalars, (beta1, beta2, eps) = adam
+            mb = {k: v[idx] for k, v in batch.items()}
 
-            def loss_fn(params):
-                policy = FunctionalPolicy(layout, params, norm)
+            def loss_fn(flat):
+                policy = FunctionalPolicy(layout, split(layout, flat), norm)
                 terms = ppo_losses(policy, mb, hp, cost_multiplier if cost_critic else None)
                 loss = terms["loss"]
                 stats = [terms[k] for k in STAT_KEYS]
@@ -189,26 +203,23 @@ class FusedUpdate:
                     stats += [aux_stats[k] for k in aux_names] + [aux]
                 return loss, (loss.detach(), torch.stack([s.detach() for s in stats]))
 
-            grads, (loss, stats) = torch.func.grad(loss_fn, has_aux=True)(w)
-            grads = list(grads)
-            # clip_grad_norm_ (foreach): norms per tensor, their norm, the clamped factor
-            total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
+            grad, (loss, stats) = torch.func.grad(loss_fn, has_aux=True)(w)
+            # clip_grad_norm_ (foreach): norm per parameter, their norm, the clamped factor
+            o = layout["offsets"]
+            norms = torch._foreach_norm([grad[o[i]:o[i + 1]] for i in range(len(o) - 1)], 2.0)
+            total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
             coef = torch.clamp(max_norm / (total + 1e-6), max=1.0)
-            grads = torch._foreach_mul(grads, coef)
-            # torch.optim.Adam (foreach, not capturable), out of place
-            avg = torch._foreach_lerp(avg, grads, 1 - beta1)
-            sq = torch._foreach_mul(sq, beta2)
-            sq = torch._foreach_addcmul(sq, grads, grads, 1 - beta2)
-            denom = torch._foreach_sqrt(sq)
-            denom = torch._foreach_div(denom, scalars[1].to(denom[0].dtype))
-            denom = torch._foreach_add(denom, eps)
-            step_size = scalars[0].to(denom[0].dtype)
+            grad = grad * coef
+            # torch.optim.Adam (not capturable), elementwise, so one flat vector gives the
+            # per-parameter numbers
+            avg = torch.lerp(avg, grad, 1 - beta1)
+            sq = torch.addcmul(sq * beta2, grad, grad, value=1 - beta2)
+            denom = sq.sqrt() / scalars[1].to(sq.dtype) + eps
             # addcdiv(p, m, d, value=s) computes p + s * m / d, in this order
-            w = [p + (step_size * m) / d for p, m, d in zip(w, avg, denom)]
+            w = w + (scalars[0].to(sq.dtype) * avg) / denom
             flags = torch.stack((torch.isfinite(loss), torch.isfinite(total)))
             return w, avg, sq, stats, flags
 
-        aux_names = self._aux_names
         return step
 
     def __call__(self, policy: ActorCritic, optimizer: torch.optim.Optimizer, batch: dict,
@@ -238,52 +249,51 @@ class FusedUpdate:
         if len(steps) != 1:
             raise ValueError(f"Adam step counts differ between parameters: {sorted(steps)}")
         step_count = steps.pop()
-        w = [p.detach() for p in params]
-        avg = [s["exp_avg"] for s in state]
-        sq = [s["exp_avg_sq"] for s in state]
-        norm = None
-        if policy.obs_norm.enabled:
-            with torch.no_grad():
-                norm = policy.obs_norm.operands(batch["obs"].dtype)
+        with torch.no_grad():
+            w = torch.cat([p.detach().reshape(-1) for p in params])
+            avg = torch.cat([s["exp_avg"].reshape(-1) for s in state])
+            sq = torch.cat([s["exp_avg_sq"].reshape(-1) for s in state])
+            norm = policy.obs_norm.operands(batch["obs"].dtype) if policy.obs_norm.enabled \
+                else None
         cm = None if cost_multiplier is None else torch.tensor(float(cost_multiplier),
                                                                dtype=torch.float64)
-        dtype = w[0].dtype
         size = batch["obs"].shape[0]
         mb_size = max(1, size // hp.num_minibatches)
-        records: list = []  # per step: (stats tensor, eager aux stats)
-        count, stop, committed = 0, False, 0
+        records: list = []  # per step: (stats tensor, eager aux stats, aux outside graph)
+        count, stop = 0, False
         try:
             for _ in range(hp.update_epochs):
                 order = torch.randperm(size, generator=generator,
                                        device="cpu").to(batch["obs"].device)
                 for start in range(0, size - mb_size + 1, mb_size):
                     idx = order[start:start + mb_size]
-                    mb = {k: v[idx] for k, v in batch.items()}
                     aux_inputs, measured = None, {}
                     if aux is not None:
-                        aux_inputs = aux.fused_inputs(mb, dtype, gather=not self.compiled)
+                        aux_inputs = aux.fused_inputs(batch, idx, w.dtype,
+                                                      gather=not self.compiled)
                         if aux_inputs is None:
-                            measured = aux.fused_measure(FunctionalPolicy(layout, w, norm), mb)
+                            measured = aux.fused_measure(
+                                FunctionalPolicy(layout, self._split(layout, w), norm),
+                                batch, idx)
                     t = step_count + count + 1
                     scalars = torch.tensor([(lr / (1 - beta1 ** t)) * -1,
                                             (1 - beta2 ** t) ** 0.5], dtype=torch.float64)
                     new_w, new_avg, new_sq, stats, flags = self._step(
-                        layout, w, avg, sq, mb, norm, aux_inputs, cm,
+                        layout, w, avg, sq, batch, idx, norm, aux_inputs, cm,
                         (scalars, (beta1, beta2, eps)))
                     loss_ok, grad_ok = flags.tolist()
                     if not (loss_ok and grad_ok):
                         self._raise(stats, aux_inputs, loss_ok)
                     w, avg, sq = new_w, new_avg, new_sq
                     count += 1
-                    committed = count
                     records.append((stats, measured, aux_inputs is None))
                     if hp.target_kl is not None and float(stats[3]) > hp.target_kl:
                         stop = True
                         break
                 if stop:
                     break
-        finally:
-            self._write_back(params, state, w, avg, sq, step_count + committed)
+        finally:  # the steps taken so far, as the eager update leaves them
+            self._write_back(layout, params, state, w, avg, sq, step_count + count)
         out = self._averages(records)
         out["explained_variance"] = explained_variance(batch["values"], batch["returns"])
         out["minibatch_updates"] = float(count)
@@ -322,12 +332,11 @@ class FusedUpdate:
         raise NonFiniteLossError("non-finite gradient (the total norm of the gradients "
                                  "is non-finite): stopping; the last good checkpoint is kept")
 
-    @staticmethod
-    def _write_back(params, state, w, avg, sq, step_count: float) -> None:
+    @classmethod
+    def _write_back(cls, layout, params, state, w, avg, sq, step_count: float) -> None:
         with torch.no_grad():
-            for p, new in zip(params, w):
-                if new is not p:
-                    p.copy_(new)
-        for s, a, q in zip(state, avg, sq):
-            s["exp_avg"], s["exp_avg_sq"] = a, q
+            for p, new in zip(params, cls._split(layout, w)):
+                p.copy_(new)
+        for s, a, q in zip(state, cls._split(layout, avg), cls._split(layout, sq)):
+            s["exp_avg"], s["exp_avg_sq"] = a.clone(), q.clone()
             s["step"] = torch.tensor(float(step_count), dtype=torch.float32)

@@ -310,9 +310,10 @@ class SafetyLookahead:
         :meth:`__call__`, such as the braking lookahead, is not covered)."""
         return type(self).__call__ is SafetyLookahead.__call__
 
-    def fused_inputs(self, minibatch: dict, dtype: torch.dtype, gather: bool) -> dict | None:
-        """The eager part of one minibatch of the fused update; None at lam = 0 (no loss:
-        :meth:`fused_measure` measures instead).
+    def fused_inputs(self, batch: dict, idx: torch.Tensor, dtype: torch.dtype,
+                     gather: bool) -> dict | None:
+        """The eager part of the minibatch ``idx`` (M,) of ``batch`` (B, ...) in the fused
+        update; None at lam = 0 (no loss: :meth:`fused_measure` measures instead).
 
         Draws what :meth:`__call__` draws, in its order (the subsample, then the noise), and
         applies the screen. ``gather``: unroll only the rows that could violate (exactly
@@ -322,42 +323,45 @@ class SafetyLookahead:
         """
         if self.lam == 0.0:
             return None
-        x0, window = minibatch["physical_state"], minibatch["reference_window"]
-        active, obs = minibatch.get("could_violate"), minibatch.get("obs")
-        matches = minibatch.get("first_obs_matches")
+        rows_of = idx  # the minibatch's rows of batch (after the subsample: its rows)
+        n = int(idx.shape[0])
         keep = None
-        if self.batch_size is not None and x0.shape[0] > self.batch_size:
-            keep = torch.randperm(x0.shape[0], generator=self.generator,
-                                  device="cpu")[:self.batch_size].to(x0.device)
-            x0, window = x0[keep], window[keep]
-            active = None if active is None else active[keep]
-            obs = None if obs is None else obs[keep]
-            matches = None if matches is None else matches[keep]
-        n = x0.shape[0]
+        if self.batch_size is not None and n > self.batch_size:
+            keep = torch.randperm(n, generator=self.generator,
+                                  device="cpu")[:self.batch_size].to(idx.device)
+            rows_of, n = idx[keep], self.batch_size
+
+        def take(key):  # only the keys needed here are gathered eagerly
+            value = batch.get(key)
+            return None if value is None else value[rows_of]
+
+        active, matches = take("could_violate"), take("first_obs_matches")
         if active is None:
-            active = self.screen(x0)
+            active = self.screen(take("physical_state"))
         rows = active.nonzero()[:, 0]
         count = int(rows.numel())
         self.screened[0] += n - count
         self.screened[1] += n
+        device, float_dtype = idx.device, batch["physical_state"].dtype
         noise = None
         if self.action_mode == "sample":
             noise = torch.stack([torch.randn((n, 2), generator=self.generator, dtype=dtype,
                                              device="cpu") for _ in range(self.horizon)],
-                                dim=1).to(x0.device)
+                                dim=1).to(device)
         reuse = False  # PPO's h = 0 mean, where its observation is the lookahead's
-        if obs is not None and (count or not gather):
+        if batch.get("obs") is not None and (count or not gather):
             if matches is None:
-                matches = (observe(x0, window[:, :self.task.preview + 1],
-                                   self._scale.to(x0.device, x0.dtype)) == obs).all(dim=1)
+                x0, window = take("physical_state"), take("reference_window")
+                first_obs = observe(x0, window[:, :self.task.preview + 1],
+                                    self._scale.to(device, float_dtype))
+                matches = (first_obs == take("obs")).all(dim=1)
             # gather: over the unrolled rows, as __call__; all rows: the rows the screen
             # clears contribute zero whatever their first action, so they need not match
             reuse = bool(matches[rows].all()) if gather else bool((matches | ~active).all())
         if gather:
             noise = None if noise is None else noise[rows]
         return {"keep": keep, "rows": rows if gather else None, "empty": count == 0,
-                "noise": noise, "reuse": reuse,
-                "scale": self._scale.to(x0.device, x0.dtype)}
+                "noise": noise, "reuse": reuse, "scale": self._scale.to(device, float_dtype)}
 
     def fused_loss_function(self):
         """``loss(policy, minibatch, inputs) -> (lam * L_Safety, stats)`` for the fused
@@ -395,12 +399,14 @@ class SafetyLookahead:
 
         return loss
 
-    def fused_measure(self, policy, minibatch: dict) -> dict[str, float]:
-        """lam = 0 in the fused update: :meth:`__call__`'s measurement (the first
-        minibatch after :meth:`new_update`; {} otherwise), without a graph. ``policy``:
-        anything with :class:`~physafe.ppo.policy.ActorCritic`'s methods."""
+    def fused_measure(self, policy, batch: dict, idx: torch.Tensor) -> dict[str, float]:
+        """lam = 0 in the fused update: :meth:`__call__`'s measurement on the minibatch
+        ``idx`` of ``batch`` (the first minibatch after :meth:`new_update`; {} otherwise),
+        without a graph. ``policy``: anything with
+        :class:`~physafe.ppo.policy.ActorCritic`'s methods."""
         if self.lam != 0.0 or self._measured:
             return {}
+        minibatch = {k: v[idx] for k, v in batch.items()}
         with torch.no_grad():
             dist = policy.distribution(minibatch["obs"])
             _, stats = self(policy, {**minibatch, "actor_mean": dist.loc,
