@@ -128,13 +128,16 @@ class FusedUpdate:
 
     ``hp``: the update's hyper-parameters; ``aux``: an auxiliary actor loss with the fused
     protocol (:class:`~physafe.safety.SafetyLookahead`: ``fused_supported``,
-    ``fused_stat_names``, ``fused_inputs``, ``fused_loss_function``, ``fused_measure``) or
+    ``fused_stat_names``, ``fused_inputs``, ``fused_loss_function``, ``fused_measuring``,
+    ``fused_measure``) or
     None; ``cost_critic``: PPO-Lagrangian (pass ``cost_multiplier`` to each call).
     ``compile``: torch.compile the step (one graph; within float32 rounding of the eager
     update); False runs it uncompiled (the eager update's numbers bit for bit, slower).
     Call it as ``ppo_update`` without the hyper-parameters:
     ``fused(policy, optimizer, batch, generator, cost_multiplier=None)``.
     """
+
+    _OPTIONS = {"cpp_wrapper": True}
 
     def __init__(self, hp: PPOHyperparameters, aux=None, *, cost_critic: bool = False,
                  compile: bool = True):
@@ -148,7 +151,7 @@ class FusedUpdate:
         if compile:
             from physafe.dynamics.model import compile_with_fallback
 
-            step = compile_with_fallback(step)
+            step = compile_with_fallback(step, options=self._OPTIONS)
         self._step = step
 
     @staticmethod
@@ -204,9 +207,11 @@ class FusedUpdate:
                 return loss, (loss.detach(), torch.stack([s.detach() for s in stats]))
 
             grad, (loss, stats) = torch.func.grad(loss_fn, has_aux=True)(w)
-            # clip_grad_norm_ (foreach): norm per parameter, their norm, the clamped factor
+            # clip_grad_norm_: norm per parameter (vector_norm: the numbers of its
+            # _foreach_norm, and a reduction Inductor compiles), their norm, the factor
             o = layout["offsets"]
-            norms = torch._foreach_norm([grad[o[i]:o[i + 1]] for i in range(len(o) - 1)], 2.0)
+            norms = [torch.linalg.vector_norm(grad[o[i]:o[i + 1]], 2.0)
+                     for i in range(len(o) - 1)]
             total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
             coef = torch.clamp(max_norm / (total + 1e-6), max=1.0)
             grad = grad * coef
@@ -271,7 +276,7 @@ class FusedUpdate:
                     if aux is not None:
                         aux_inputs = aux.fused_inputs(batch, idx, w.dtype,
                                                       gather=not self.compiled)
-                        if aux_inputs is None:
+                        if aux_inputs is None and aux.fused_measuring:
                             measured = aux.fused_measure(
                                 FunctionalPolicy(layout, self._split(layout, w), norm),
                                 batch, idx)

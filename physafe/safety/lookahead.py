@@ -399,6 +399,11 @@ class SafetyLookahead:
 
         return loss
 
+    @property
+    def fused_measuring(self) -> bool:
+        """Whether :meth:`fused_measure` would measure the next minibatch."""
+        return self.lam == 0.0 and not self._measured
+
     def fused_measure(self, policy, batch: dict, idx: torch.Tensor) -> dict[str, float]:
         """lam = 0 in the fused update: :meth:`__call__`'s measurement on the minibatch
         ``idx`` of ``batch`` (the first minibatch after :meth:`new_update`; {} otherwise),
