@@ -224,6 +224,10 @@ class TrainConfig(_Section):
     torch_threads: int = _f(1, min=1)  # torch.set_num_threads
     checkpoint_every: int = _f(10, min=1)  # updates between checkpoints
     compile: bool = _f(False)  # torch.compile the env step and the lookahead's RK4
+    # each PPO minibatch step (losses, lookahead, backward, clipping, Adam) as one compiled
+    # graph (physafe.ppo.fused; float32 rounding of the eager update); None: with compile
+    # where supported (CPU, no braking terminal), false: the eager update
+    compile_update: bool | None = _f(None)
     init_from: str | None = _f(None, min_len=1)  # run dir whose policy.pt starts this run
     task: TaskConfig = _f(factory=TaskConfig)  # the tracking task
     ppo: PPOConfig = _f(factory=PPOConfig)  # PPO hyper-parameters

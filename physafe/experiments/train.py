@@ -167,6 +167,26 @@ def build_shield(cfg: TrainConfig, env):
         raise ConfigError(f"shield.{exc}") from None
 
 
+def build_update(cfg: TrainConfig, safety, multiplier):
+    """The update of a run: ``fn(policy, optimizer, batch, generator, cost_multiplier)``,
+    the compiled fused step (``compile_update``, :mod:`physafe.ppo.fused`) or
+    :func:`ppo_update`."""
+    hp = _hyperparameters(cfg)
+    fused_ok = safety is None or safety.fused_supported
+    use = cfg.compile_update
+    if use is None:  # follow compile where the fused step covers the run
+        use = cfg.compile and fused_ok and training_device(cfg).type == "cpu"
+    elif use and not fused_ok:
+        raise ConfigError(f"compile_update = true: not available with safety.terminal = "
+                          f"{cfg.safety.terminal!r}; allowed: false or null")
+    if use:
+        from physafe.ppo.fused import FusedUpdate
+
+        return FusedUpdate(hp, safety, cost_critic=multiplier is not None)
+    return lambda policy, optimizer, batch, generator, cm: ppo_update(
+        policy, optimizer, batch, hp, generator, safety, cm)
+
+
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
     p = cfg.ppo
     return PPOHyperparameters(p.num_minibatches, p.update_epochs, p.clip_coef, p.clip_vloss,
@@ -331,7 +351,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
     multiplier = build_multiplier(cfg)
     shield = build_shield(cfg, env)
     counts = {"interventions": 0, "violating_steps": 0}
-    hp = _hyperparameters(cfg)
+    update_fn = build_update(cfg, safety, multiplier)
     shuffle = torch.Generator().manual_seed(cfg.seed + 104729)
     p = cfg.ppo
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
@@ -426,8 +446,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = True,
                     # at lam = 0 the one measured minibatch screens itself, which is cheaper
                     batch.update(safety.rollout_keys(batch))
             try:
-                stats = ppo_update(policy, optimizer, batch, hp, shuffle, safety,
-                                   None if multiplier is None else multiplier.value)
+                stats = update_fn(policy, optimizer, batch, shuffle,
+                                  None if multiplier is None else multiplier.value)
             except NonFiniteLossError as err:
                 raise TrainingDiverged(f"update {update + 1}: {err}") from err
             bad = [name for name, value in policy.state_dict().items()

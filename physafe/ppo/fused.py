@@ -190,8 +190,8 @@ class FusedUpdate:
             scalars, (beta1, beta2, eps) = adam
             mb = {k: v[idx] for k, v in batch.items()}
 
-            def loss_fn(flat):
-                policy = FunctionalPolicy(layout, split(layout, flat), norm)
+            def loss_fn(params):
+                policy = FunctionalPolicy(layout, params, norm)
                 terms = ppo_losses(policy, mb, hp, cost_multiplier if cost_critic else None)
                 loss = terms["loss"]
                 stats = [terms[k] for k in STAT_KEYS]
@@ -206,7 +206,11 @@ class FusedUpdate:
                     stats += [aux_stats[k] for k in aux_names] + [aux]
                 return loss, (loss.detach(), torch.stack([s.detach() for s in stats]))
 
-            grad, (loss, stats) = torch.func.grad(loss_fn, has_aux=True)(w)
+            # each parameter its own tensor (a copy: BLAS rounds some products of a view into
+            # the flat vector differently, its memory aligned otherwise than a parameter's)
+            params = [p.clone() for p in split(layout, w)]
+            grads, (loss, stats) = torch.func.grad(loss_fn, has_aux=True)(params)
+            grad = torch.cat([g.reshape(-1) for g in grads])
             # clip_grad_norm_: norm per parameter (vector_norm: the numbers of its
             # _foreach_norm, and a reduction Inductor compiles), their norm, the factor
             o = layout["offsets"]
