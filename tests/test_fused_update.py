@@ -190,3 +190,43 @@ def test_the_fused_update_refuses_what_it_does_not_compute():
             fused(policy, opt, batch, torch.Generator())
     with pytest.raises(ValueError, match="cost_multiplier"):
         fused(policy, torch.optim.Adam(policy.parameters()), batch, torch.Generator(), 0.5)
+
+
+# --------------------------------------------------------------------------- compiled
+# The compiled step rounds differently (Inductor's fused reductions and kernels, not
+# ATen's): after 2 updates (8 minibatch steps) of this case the statistics agree to a
+# relative 1e-4 and the parameters to 1e-5 absolute (measured: ~1e-7 at the paper's 320
+# steps per update). A stale graph (old parameters, old model) fails by orders of magnitude.
+STATS_RTOL, PARAMS_ATOL = 1e-4, 1e-5
+
+
+def assert_close_run(a, b):
+    (sa, pa, _), (sb, pb, _) = a, b
+    for x, y in zip(sa, sb):
+        assert x.keys() == y.keys()
+        for k in x:
+            assert x[k] == pytest.approx(y[k], rel=STATS_RTOL, abs=1e-7), k
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], rtol=0, atol=PARAMS_ATOL)
+
+
+@pytest.mark.slow  # compiles the whole step cold: minutes on a loaded 2-core machine
+@pytest.mark.parametrize("case", ["naive", "balanced"])
+def test_compiled_fused_update_within_tolerance_and_never_stale(case):
+    hp, look, pol, bat = CASES[case]
+    policy = make_policy(**pol)
+    batch = rollout_batch(policy, look["lam"], **bat)
+    assert_close_run(run_updates("eager", policy, batch, hp, look),
+                     run_updates("compiled", policy, batch, hp, look))
+    # new parameter values (another seed's policy): the same graph, the new numbers
+    other = make_policy(seed=3, **pol)
+    eager_other = run_updates("eager", other, batch, hp, look)
+    assert_close_run(eager_other, run_updates("compiled", other, batch, hp, look))
+    # another lookahead model: a new graph (guarded by value), not the old one's numbers
+    if look["lam"] > 0:
+        heavy = {**look, "model_params": TASK.params.__class__(
+            **{**TASK.params.__dict__, "Jp": 2.0 * TASK.params.Jp})}
+        eager_heavy = run_updates("eager", policy, batch, hp, heavy)
+        assert eager_heavy[0][0]["safety_loss"] != pytest.approx(
+            run_updates("eager", policy, batch, hp, look)[0][0]["safety_loss"], rel=1e-3)
+        assert_close_run(eager_heavy, run_updates("compiled", policy, batch, hp, heavy))

@@ -1,0 +1,212 @@
+"""The PPO update at the paper's settings (SB3's): eager ppo_update vs the fused compiled
+step (physafe.ppo.fused), and SB3's PPO on the same env, in one benchmark run.
+
+Settings: one Aero 2 env, 2,048 steps per rollout, 32 minibatches of 64, 10 epochs
+(320 minibatch steps per update), constant lr, log-std 0: physafe's trainer with
+``--set ppo.num_envs=1 ppo.num_steps=2048 ppo.num_minibatches=32 ppo.update_epochs=10
+ppo.anneal_lr=false ppo.init_log_std=0.0`` and SB3's ``PPO("MlpPolicy")`` defaults.
+
+* ``update``: one process per config (``naive``, ``balanced``): one fixed rollout batch
+  (built as train.py builds it), then ``--repeats`` updates of the eager ``ppo_update``
+  and of ``FusedUpdate(compile=True)`` interleaved (policy and optimiser reset before each;
+  the first, compiling, call excluded); medians of process CPU time and wall time.
+* ``sb3``: one process: ``PPO("MlpPolicy", Aero2TrackingEnv())``, ``learn(2048)`` warm-up,
+  then ``learn(--sb3-steps)`` timed (rollouts + updates).
+* ``physafe``: one process per (config, compile_update): ``train(..., max_updates=k)`` at
+  the same settings; medians of ``update_seconds`` and ``rollout_seconds`` after the first.
+
+Run: ``python bench/bench_update.py [--configs naive balanced] [--repeats 5]``. Writes
+``bench/results/update.{json,md}``. On a shared machine the wall times are noisy: compare
+rows of one run only (the CPU times are steadier than the wall times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BENCH = Path(__file__).resolve()
+PAPER = ["ppo.num_envs=1", "ppo.num_steps=2048", "ppo.num_minibatches=32",
+         "ppo.update_epochs=10", "ppo.anneal_lr=false", "ppo.init_log_std=0.0"]
+
+
+def worker_update(job: dict) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from physafe.experiments.config import builtin_config_path, load_config
+    from physafe.experiments.train import (
+        _hyperparameters,
+        build_env,
+        build_policy,
+        build_safety,
+        collect_rollout,
+    )
+    from physafe.ppo import RolloutBuffer, ppo_update
+    from physafe.ppo.fused import FusedUpdate
+
+    cfg = load_config(builtin_config_path(job["config"]), PAPER + ["seed=0"])
+    p = cfg.ppo
+    torch.manual_seed(0)
+    env = build_env(cfg)
+    policy = build_policy(cfg, env.obs_dim, 2)
+    safety = build_safety(cfg, env)
+    buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, 2,
+                           {"physical_state": (4,), "reference_window": (safety.window_length,)})
+    obs, start = collect_rollout(env, policy, buffer, env.reset(seed=0), torch.ones(1),
+                                 p.gamma, safety.window_length)
+    with torch.no_grad():
+        last = policy.value(obs)
+    batch = buffer.flatten(*buffer.compute_advantages(last, start, p.gamma, p.gae_lambda))
+    if safety.lam > 0:
+        batch.update(safety.rollout_keys(batch))
+    hp = _hyperparameters(cfg)
+    fused = FusedUpdate(hp, safety, compile=True)
+    state0 = copy.deepcopy(policy.state_dict())
+    times: dict = {"eager": [], "fused": []}
+    first = None
+    for rep in range(job["repeats"] + 1):
+        for kind in ("eager", "fused"):
+            policy.load_state_dict(state0)
+            opt = torch.optim.Adam(policy.parameters(), lr=p.learning_rate, eps=1e-5,
+                                   foreach=True)
+            gen = torch.Generator().manual_seed(1)
+            safety.new_update()
+            c, w = time.process_time(), time.perf_counter()
+            if kind == "eager":
+                ppo_update(policy, opt, batch, hp, gen, safety)
+            else:
+                fused(policy, opt, batch, gen)
+            c, w = time.process_time() - c, time.perf_counter() - w
+            if rep == 0 and kind == "fused":
+                first = w
+            elif rep > 0:
+                times[kind].append((c, w))
+    steps = hp.num_minibatches * hp.update_epochs
+    out = {"config": job["config"], "minibatch_steps": steps, "first_fused_call_s": first}
+    for kind, ts in times.items():
+        out[kind] = {"cpu_s": statistics.median(t[0] for t in ts),
+                     "wall_s": statistics.median(t[1] for t in ts)}
+        out[kind]["ms_per_step_cpu"] = 1e3 * out[kind]["cpu_s"] / steps
+        out[kind]["ms_per_step_wall"] = 1e3 * out[kind]["wall_s"] / steps
+    out["speedup_cpu"] = out["eager"]["cpu_s"] / out["fused"]["cpu_s"]
+    return out
+
+
+def worker_sb3(job: dict) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from stable_baselines3 import PPO
+
+    from physafe.envs import Aero2TrackingEnv
+
+    model = PPO("MlpPolicy", Aero2TrackingEnv(), seed=0, device="cpu")
+    model.learn(2048)
+    c, w = time.process_time(), time.perf_counter()
+    model.learn(job["steps"], reset_num_timesteps=False)
+    c, w = time.process_time() - c, time.perf_counter() - w
+    return {"steps": job["steps"], "cpu_s": c, "wall_s": w,
+            "s_per_2048_cpu": c * 2048 / job["steps"], "s_per_2048_wall": w * 2048 / job["steps"]}
+
+
+def worker_physafe(job: dict) -> dict:
+    import csv
+
+    import torch
+
+    torch.set_num_threads(1)
+    from physafe.experiments.config import builtin_config_path, load_config
+    from physafe.experiments.train import train
+
+    cfg = load_config(builtin_config_path(job["config"]),
+                      PAPER + [f"compile_update={job['compile_update']}"])
+    out = Path(tempfile.mkdtemp(prefix="bench_update_"))
+    c = time.process_time()
+    train(cfg, out, progress=False, max_updates=job["updates"])
+    c = time.process_time() - c
+    with open(out / "progress.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))[1:]
+    upd = statistics.median(float(r["update_seconds"]) for r in rows)
+    roll = statistics.median(float(r["rollout_seconds"]) for r in rows)
+    return {**job, "update_s": upd, "rollout_s": roll, "s_per_2048": upd + roll,
+            "process_cpu_s": c, "min_per_1M": (upd + roll) * 1e6 / 2048 / 60}
+
+
+WORKERS = {"update": worker_update, "sb3": worker_sb3, "physafe": worker_physafe}
+
+
+def run(kind: str, job: dict) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    proc = subprocess.run([sys.executable, str(BENCH), "_worker", kind, json.dumps(job)],
+                          capture_output=True, text=True, check=False, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{kind} {job}: {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", nargs="+", default=["naive", "balanced"])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--sb3-steps", type=int, default=10240)
+    ap.add_argument("--train-updates", type=int, default=6)
+    ap.add_argument("--out", default=str(BENCH.parent / "results"))
+    args = ap.parse_args()
+    started, load0 = time.strftime("%Y-%m-%dT%H:%M:%S%z"), os.getloadavg()
+    res: dict = {"command": "python bench/bench_update.py " + " ".join(sys.argv[1:]),
+                 "started": started, "load_start": load0, "update": [], "physafe": []}
+    for config in args.configs:
+        res["update"].append(run("update", {"config": config, "repeats": args.repeats}))
+        print(json.dumps(res["update"][-1]), flush=True)
+    res["sb3"] = run("sb3", {"steps": args.sb3_steps})
+    print(json.dumps(res["sb3"]), flush=True)
+    for config in args.configs:
+        for cu in ("false", "true"):
+            res["physafe"].append(run("physafe", {"config": config, "compile_update": cu,
+                                                  "updates": args.train_updates}))
+            print(json.dumps(res["physafe"][-1]), flush=True)
+    res["load_end"] = os.getloadavg()
+    sb3 = res["sb3"]["s_per_2048_wall"]
+    for r in res["physafe"]:
+        r["ratio_to_sb3"] = sb3 / r["s_per_2048"]  # > 1: physafe faster
+    from physafe.experiments.io import atomic_write_text
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "update.json", json.dumps(res, indent=2) + "\n")
+    lines = ["# PPO update at the paper's settings (bench/bench_update.py)", "",
+             f"{started}; load average at start / end "
+             f"{', '.join(f'{x:.1f}' for x in load0)} / "
+             f"{', '.join(f'{x:.1f}' for x in res['load_end'])} (2 cores, shared: "
+             "compare rows of this run only).", "", f"Command: `{res['command']}`", "",
+             "| config | eager ms/step (CPU) | fused ms/step (CPU) | speed-up |",
+             "|---|---:|---:|---:|"]
+    for r in res["update"]:
+        lines.append(f"| {r['config']} | {r['eager']['ms_per_step_cpu']:.2f} | "
+                     f"{r['fused']['ms_per_step_cpu']:.2f} | {r['speedup_cpu']:.2f}x |")
+    lines += ["", "Whole training (rollout + update per 2,048 steps, wall, medians):", "",
+              "| run | s / 2,048 steps | min / 1M steps | SB3 / physafe |",
+              "|---|---:|---:|---:|",
+              f"| SB3 PPO defaults | {sb3:.2f} | {sb3 * 1e6 / 2048 / 60:.1f} | 1.00x |"]
+    for r in res["physafe"]:
+        lines.append(f"| {r['config']}, compile_update {r['compile_update']} | "
+                     f"{r['s_per_2048']:.2f} | {r['min_per_1M']:.1f} | "
+                     f"{r['ratio_to_sb3']:.2f}x |")
+    atomic_write_text(out / "update.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 4 and sys.argv[1] == "_worker":
+        print(json.dumps(WORKERS[sys.argv[2]](json.loads(sys.argv[3]))), flush=True)
+    else:
+        main()
