@@ -10,6 +10,7 @@ tests, which compile cold once per machine (their graphs are cached on disk).
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -224,8 +225,8 @@ def test_compiled_fused_update_within_tolerance_and_never_stale(case):
     assert_close_run(eager_other, run_updates("compiled", other, batch, hp, look))
     # another lookahead model: a new graph (guarded by value), not the old one's numbers
     if look["lam"] > 0:
-        heavy = {**look, "model_params": TASK.params.__class__(
-            **{**TASK.params.__dict__, "Jp": 2.0 * TASK.params.Jp})}
+        heavy = {**look, "model_params": dataclasses.replace(TASK.params,
+                                                             Jp=2.0 * TASK.params.Jp)}
         eager_heavy = run_updates("eager", policy, batch, hp, heavy)
         assert eager_heavy[0][0]["safety_loss"] != pytest.approx(
             run_updates("eager", policy, batch, hp, look)[0][0]["safety_loss"], rel=1e-3)
