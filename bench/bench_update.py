@@ -42,16 +42,16 @@ def worker_update(job: dict) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import (
+    from physafe.config import builtin_config_path, load_config
+    from physafe.ppo import RolloutBuffer, ppo_update
+    from physafe.ppo.fused import FusedUpdate
+    from physafe.training import (
         _hyperparameters,
         build_env,
         build_policy,
         build_safety,
         collect_rollout,
     )
-    from physafe.ppo import RolloutBuffer, ppo_update
-    from physafe.ppo.fused import FusedUpdate
 
     cfg = load_config(builtin_config_path(job["config"]), PAPER + ["seed=0"])
     p = cfg.ppo
@@ -124,8 +124,8 @@ def worker_physafe(job: dict) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from physafe.experiments.config import builtin_config_path, load_config
-    from physafe.experiments.train import train
+    from physafe.config import builtin_config_path, load_config
+    from physafe.training import train
 
     cfg = load_config(builtin_config_path(job["config"]),
                       PAPER + [f"compile_update={job['compile_update']}"])
@@ -178,7 +178,7 @@ def main() -> None:
     sb3 = res["sb3"]["s_per_2048_wall"]
     for r in res["physafe"]:
         r["ratio_to_sb3"] = sb3 / r["s_per_2048"]  # > 1: physafe faster
-    from physafe.experiments.io import atomic_write_text
+    from physafe.io import atomic_write_text
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,6 @@ import pytest
 import torch
 
 from physafe.envs import BatchedAero2Env, make_task
-from physafe.experiments.train import collect_rollout
 from physafe.ppo import (
     ActorCritic,
     NonFiniteLossError,
@@ -26,6 +25,7 @@ from physafe.ppo import (
 )
 from physafe.ppo.fused import FusedUpdate
 from physafe.safety import BrakingLookahead, SafetyLookahead
+from physafe.training import collect_rollout
 
 TASK = make_task(episode_seconds=2.0)
 N_ENVS, N_STEPS = 16, 32  # 512 samples
@@ -211,6 +211,7 @@ def assert_close_run(a, b):
         torch.testing.assert_close(pa[k], pb[k], rtol=0, atol=PARAMS_ATOL)
 
 
+@pytest.mark.compile
 @pytest.mark.slow  # compiles the whole step cold: minutes on a loaded 2-core machine
 @pytest.mark.parametrize("case", ["naive", "balanced"])
 def test_compiled_fused_update_within_tolerance_and_never_stale(case):
