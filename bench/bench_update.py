@@ -45,7 +45,7 @@ def worker_update(job: dict) -> dict:
     from physafe.config import builtin_config_path, load_config
     from physafe.ppo import RolloutBuffer, ppo_update
     from physafe.ppo.fused import FusedUpdate
-    from physafe.training import (
+    from physafe.training.trainer import (
         _hyperparameters,
         build_env,
         build_policy,

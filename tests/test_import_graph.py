@@ -127,3 +127,32 @@ def test_no_room_imports_a_higher_room():
         f"{m} -> {t}" for m, targets in graph().items() for t in targets
         if LEVELS[room(t)] > LEVELS[room(m)])
     assert not upward, "imports from a lower room into a higher one:\n" + "\n".join(upward)
+
+
+def test_every_name_imported_from_physafe_exists():
+    """Every ``from physafe... import name`` in the package, the tests and the benchmarks
+    names something that exists (a moved or renamed name fails here, not at run time)."""
+    import importlib
+    import warnings
+
+    root = PACKAGE.parent
+    files = [*PACKAGE.rglob("*.py"), *(root / "tests").rglob("*.py"),
+             *(root / "bench").glob("*.py")]
+    missing = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for path in files:
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if not (isinstance(node, ast.ImportFrom) and node.level == 0 and node.module
+                        and node.module.split(".")[0] == "physafe"):
+                    continue
+                module = importlib.import_module(node.module)
+                for alias in node.names:
+                    if hasattr(module, alias.name):
+                        continue
+                    try:
+                        importlib.import_module(f"{node.module}.{alias.name}")
+                    except ImportError:
+                        missing.append(f"{path.relative_to(root)}:{node.lineno}: "
+                                       f"{node.module}.{alias.name}")
+    assert not missing, "imported names that do not exist:\n" + "\n".join(missing)

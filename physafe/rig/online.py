@@ -82,7 +82,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     from physafe.rig.deploy import RIG_SHIELD_MARGIN_DEG, action_scale, open_spec
     from physafe.safety import SafetyLookahead
     from physafe.shield import SafetyFilter
-    from physafe.training import lookahead_model, ppo_hyperparameters, save_policy
+    from physafe.training.trainer import lookahead_model, ppo_hyperparameters, save_policy
 
     if not (isinstance(minutes, (int, float)) and minutes > 0 and math.isfinite(minutes)):
         raise ValueError(f"--minutes {minutes!r}: allowed range (0, inf)")
