@@ -1,8 +1,9 @@
 # Two commands do all set-up on a fresh machine:
 #   make reproduce   the main job (creates .venv, installs, runs)
-#   make test        lint + the test suite but its compile tests (creates .venv, installs, runs)
-# CI (.ci/run) runs `make test`, then `make test-compile` (the tests that torch.compile graphs:
-# minutes with an empty compile cache) and `make docs` (the site, --strict).
+#   make test        lint + the test suite but its slow and compile tests (creates .venv, ...)
+# CI (.ci/run) runs `make test`, then `make test-slow` (the end-to-end tests marked slow and the
+# tests that torch.compile graphs, marked compile: minutes with an empty compile cache) and
+# `make docs` (the site, --strict). `make ci` runs all three.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -10,7 +11,7 @@ PIP := $(VENV)/bin/pip
 OUT ?= results/reproduce
 ARGS ?=
 
-.PHONY: venv reproduce test test-compile ci lint bench mutation docs docs-results clean
+.PHONY: venv reproduce test test-slow ci lint bench mutation docs docs-results clean
 
 $(VENV)/.installed: pyproject.toml requirements/constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -28,12 +29,12 @@ lint: venv
 	$(VENV)/bin/ruff check physafe tests bench
 
 test: lint
-	$(PY) -m pytest -q -n 2 -m "not compile" $(ARGS)
+	$(PY) -m pytest -q -n 2 -m "not slow and not compile" $(ARGS)
 
-test-compile: venv
-	$(PY) -m pytest -q -n 2 -m compile $(ARGS)
+test-slow: venv
+	$(PY) -m pytest -q -n 2 -m "slow or compile" $(ARGS)
 
-ci: test test-compile docs
+ci: test test-slow docs
 
 # Mutation testing (mutmut; not part of `make test`: ~1 s of CPU per mutant, ~1,500 mutants).
 # The files it mutates and the tests it runs are in pyproject.toml [tool.mutmut]; MUTATE

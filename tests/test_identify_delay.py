@@ -29,6 +29,7 @@ def test_shifted_aligns_state_with_the_delayed_command():
         identify_with_delay([record], DEFAULT_FIT, (0, 0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("true_delay, noise", [(1, False), (2, True)])
 def test_delay_of_a_simulated_plant_is_found(true_delay, noise):
     # a plant (+4 % gain, slower rotors) that applies each command k steps late; noise:
@@ -45,6 +46,7 @@ def test_delay_of_a_simulated_plant_is_found(true_delay, noise):
     assert fit.estimate["tau"] == pytest.approx(0.175, rel=0.01)
 
 
+@pytest.mark.slow
 def test_identify_cli_reports_no_delay_on_a_prompt_plant(tmp_path):
     record, _ = record_excitation(make_task(), 15.0, seed=4, noise=False)
     write_csv(tmp_path / "rec.csv", [record])

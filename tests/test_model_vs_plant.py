@@ -130,6 +130,7 @@ def test_screen_skips_nothing_for_effects_it_does_not_cover():
         assert could_violate(x0, p.replace(**change), 0.1, 5, 3, 0.5).all()
 
 
+@pytest.mark.slow
 def test_robustness_plans_one_none_plant_and_mpc_plants(tmp_path, source_run):
     from physafe.studies.robustness import robustness
 
@@ -160,6 +161,7 @@ def test_robustness_plans_one_none_plant_and_mpc_plants(tmp_path, source_run):
     assert record.splitlines()[-1].startswith("14.900000,")
 
 
+@pytest.mark.slow
 def test_finetune_cli_identified_vs_nominal(tmp_path, source_run):
     from physafe.evaluation.policy import load_policy
     from physafe.evaluation.rollout import evaluate

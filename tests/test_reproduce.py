@@ -150,6 +150,7 @@ def check_outputs(out: Path, summary: dict, configs: list[str], seeds: int) -> N
     assert meta["configs"] == configs and meta["seeds"] == seeds and meta["quick"]
 
 
+@pytest.mark.slow
 def test_quick_reproduction_end_to_end_then_resume(tmp_path, monkeypatch):
     """--quick (tiny budget) writes everything; a rerun after an interruption redoes only
     what is missing, and adding a user configuration trains only that one."""
@@ -366,6 +367,7 @@ def test_claims_need_the_three_paper_configurations():
 # (last in the file, so that pytest-xdist tends to run it beside the end-to-end test)
 
 
+@pytest.mark.slow
 def test_cli_reproduce_with_a_process_pool(tmp_path):
     out = tmp_path / "cli"
     cmd = [sys.executable, "-m", "physafe.cli", "reproduce", "--quick", "--seeds", "1",

@@ -190,6 +190,7 @@ def _read_summary(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_sweep_on_local_ray_survives_a_killed_driver(tmp_path):
     """Two runs as Ray tasks (a short and a long one). The driver is killed (SIGKILL) once
     the short run has finished; the rerun skips it untouched, resumes the long one from its
