@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -244,13 +245,13 @@ def main() -> None:
            "jitter_p99_ratio_deploy_over_sleep":
                loop["period_jitter_ms_p99"] / max(peer["period_jitter_ms_p99"], 1e-9),
            "machine": platform.processor() or platform.machine(),
-           "note": "shared 2-core machine, other jobs running: timings noisy"}
+           "load_average_at_end": os.getloadavg()}
     path = Path(args.out)
     atomic_write_json(path / "rig.json", out)
     d, s = loop, peer
     md = ["# Rig loop timing (SimulatedRig, real time, 10 Hz)", "",
           f"{args.seconds:g} s per loop, {args.rig}, target {out['target']}, shield on. "
-          "Shared 2-core machine (noisy).", "",
+          f"Load average at the end: {out['load_average_at_end'][0]:.2f} (2 cores).", "",
           "| loop | periods | jitter p99 [ms] | jitter max [ms] | compute p50 [ms] | "
           "compute p99 [ms] | deadline misses |", "|---|---|---|---|---|---|---|",
           f"| deploy | {d['periods']} | {d['period_jitter_ms_p99']:.3f} | "
