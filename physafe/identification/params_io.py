@@ -14,10 +14,22 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from physafe.dynamics import Aero2Params
 from physafe.io import atomic_write_text
+
+MAX_DELAY = 10  # control steps (the plants' own limit)
+
+
+def check_delay(value, where: str = "delay_steps") -> int:
+    """A delay in control steps: an integer in [0, MAX_DELAY] (else ValueError)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) \
+            or not 0 <= int(value) <= MAX_DELAY:
+        raise ValueError(f"{where} = {value!r}: must be an integer in [0, {MAX_DELAY}] "
+                         "(control steps)")
+    return int(value)
 
 
 def params_from_mapping(data, where: str = "params") -> Aero2Params:
@@ -28,10 +40,7 @@ def params_from_mapping(data, where: str = "params") -> Aero2Params:
     fields = {f.name: f for f in dataclasses.fields(Aero2Params)}
     if "delay_steps" in data:  # the actuation delay (identify --delays): not a parameter
         data = dict(data)
-        delay = data.pop("delay_steps")
-        if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= 10:
-            raise ValueError(f"{where}: delay_steps = {delay!r}: must be an integer in "
-                             "[0, 10] (control steps)")
+        check_delay(data.pop("delay_steps"), f"{where}: delay_steps")
     unknown = sorted(str(k) for k in data if k not in fields)
     if unknown:
         raise ValueError(f"{where}: unknown Aero2Params field(s) {unknown}; allowed: "

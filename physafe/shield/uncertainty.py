@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from physafe.dynamics import Aero2Params, rk4_components
+from physafe.identification.params_io import check_delay
 
 STATE_NAMES = ("theta", "theta_dot", "omega0", "omega1")
 QUANTISATION_DEG = 0.125  # pitch encoder, 2880 counts/rev (physafe.identification.excite)
 DEFAULT_SE_FACTOR = 3.0  # standard errors on each side of the estimate
 DEFAULT_NOISE_FACTOR = 3.0  # noise std on each side of the measurement
 RATE_PER_PITCH_NOISE = 5.0  # 1/s: the presets' rate noise per pitch noise
-MAX_DELAY = 10  # control steps (the plants' own limit)
 # parameters with a physical upper bound (Aero2Params' own ranges)
 UPPER = {"reverse_thrust_ratio": 1.0}
 NONNEGATIVE = ("Dp", "Ksp", "v_deadzone", "Dc")  # may be 0; every other real field is > 0
@@ -51,15 +51,6 @@ def _real(where: str, name: str, value, lo: float = -math.inf, lo_open: bool = F
         rng = f"{'(' if lo_open else '['}{lo}, {hi}]"
         raise ValueError(f"{where}: {name} = {value!r}: allowed range {rng}")
     return float(value)
-
-
-def check_delay(value, where: str = "delay_steps") -> int:
-    """A delay in control steps: an integer in [0, MAX_DELAY] (else ValueError)."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) \
-            or not 0 <= int(value) <= MAX_DELAY:
-        raise ValueError(f"{where} = {value!r}: must be an integer in [0, {MAX_DELAY}] "
-                         "(control steps)")
-    return int(value)
 
 
 def load_shield_model(path: str | Path) -> tuple[Aero2Params, int]:
