@@ -234,3 +234,85 @@ def test_stand_in_plant_follows_the_model_integrator(hil):
     assert abs(s.theta - ref[0]) <= math.pi / 2880 + 1e-5
     assert s.omega0 == pytest.approx(ref[2], rel=1e-5)
     assert s.omega1 == pytest.approx(ref[3], rel=1e-5)
+
+
+class _FakeClock:
+    """The stand-in board's watchdog time, advanced by hand (no sleeping in tests)."""
+
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_watchdog_armed_before_the_amplifiers_with_zero_volt_expiration(hil):
+    from physafe.rig.quanser import QuanserAero2Rig
+
+    rig = QuanserAero2Rig("0", period=0.05)
+    rig.open()
+    card = hil.CARDS[-1]
+    names = [c[0] for c in card.calls]
+    # the expiration states first, then the timer, then the enables (Quanser's docstring)
+    assert names.index("watchdog_set_analog_expiration_state") < names.index("watchdog_start")
+    assert names.index("watchdog_set_digital_expiration_state") < names.index("watchdog_start")
+    assert names.index("watchdog_start") < names.index("write_digital")
+    assert card.wd_analog == {0: 0.0, 1: 0.0}
+    assert card.wd_digital == {0: hil.DigitalState.LOW, 1: hil.DigitalState.LOW}
+    assert card.wd_timeout == pytest.approx(2 * 0.05)  # two sample periods
+    for _ in range(3):
+        rig.read()
+    assert [c[0] for c in card.calls].count("watchdog_reload") == 3  # once per sample
+    rig.close()
+    assert card.wd_timeout is None  # stopped before the board closed
+
+
+def test_a_stalled_host_is_stopped_by_the_board_itself(hil):
+    from physafe.rig.quanser import QuanserAero2Rig
+
+    clock = _FakeClock()
+    hil.CLOCK = clock
+    rig = QuanserAero2Rig("0", period=0.1)
+    rig.open()
+    card = hil.CARDS[-1]
+    rig.write([6.0, -4.0])
+    rig.read()
+    clock.now += 0.15  # within two periods of the last reload: still driving
+    assert card.applied == (6.0, -4.0)
+    clock.now += 0.1  # 0.25 s > 0.2 s: the board's timer expires with no host call at all
+    assert card.applied == (0.0, 0.0) and card.analog == [0.0, 0.0] and card.digital == [0, 0]
+    with pytest.raises(RigError, match="watchdog expired"):
+        rig.read()
+    with pytest.raises(RigError, match="stopped"):
+        rig.write([1.0, 1.0])
+    rig.safe_stop()  # the board refuses access, but it is at 0 V already: no error
+    rig.open()  # clears the expired watchdog and arms it again
+    assert not card.wd_expired and card.digital == [1, 1]
+    rig.write([2.0, 2.0])
+    assert card.applied == (2.0, 2.0)
+    rig.close()
+    assert card.applied == (0.0, 0.0)
+
+
+def test_watchdog_off_and_bad_timeouts(hil):
+    from physafe.rig.quanser import QuanserAero2Rig
+
+    with QuanserAero2Rig("0", watchdog_periods=0) as rig:
+        rig.read()
+    assert not any(c[0].startswith("watchdog") for c in hil.CARDS[-1].calls)
+    for bad in (1.0, -2, 51, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="watchdog_periods"):
+            QuanserAero2Rig("0", watchdog_periods=bad)
+
+
+def test_a_board_that_refuses_the_watchdog_is_closed_at_zero_volts(hil):
+    from physafe.rig.quanser import QuanserAero2Rig
+
+    hil.FAIL["watchdog_start"] = "stand-in: this board has no watchdog timer"
+    rig = QuanserAero2Rig("0")
+    with pytest.raises(RigError, match="arming the board's watchdog.*no watchdog timer"):
+        rig.open()
+    card = hil.CARDS[-1]
+    assert not rig.is_open and not card.is_valid() and card.applied == (0.0, 0.0)
+    # the amplifiers were never enabled
+    assert not [c for c in card.calls if c[0] == "write_digital" and c[-1] == [1, 1]]

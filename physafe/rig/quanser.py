@@ -25,6 +25,17 @@ Facts used (Quanser's public material; read, not copied):
   reset (``set_encoder_counts``), as the SDK's Qube control example does.
 * errors: ``HILError.get_error_message()`` carries Quanser's text; it is kept in every
   :class:`RigError`.
+* the board's watchdog (the HIL API's docstrings of ``watchdog_start`` / ``watchdog_reload``
+  in Quanser's Python package ``quanser.hardware``): the expiration states are set first,
+  ``watchdog_set_analog_expiration_state(channels, n, voltages)`` and
+  ``watchdog_set_digital_expiration_state(channels, n, states)`` with
+  ``DigitalState.LOW``; then ``watchdog_start(timeout_s)``; the loop calls
+  ``watchdog_reload()`` once per sample, which returns False if the timer had already
+  expired (the board has then put the outputs into their expiration states and refuses
+  further access until ``watchdog_clear()``); ``watchdog_stop()`` before closing. Here the
+  timeout is ``watchdog_periods`` sample periods (default 2): if this process hangs or
+  dies between two reads, the board itself sets both motors to 0 V and the amplifier
+  enables low, without any help from the host.
 * limits: Quanser's driver clips commands to +/-15 V (``write_voltage``); the amplifier's
   recommended range is +/-18 V and its maximum +/-24 V (user manual, Table 2). Here
   ``max_voltage`` (default 15) refuses larger commands; it never clips.
@@ -90,11 +101,11 @@ def counts_to_rad(counts, counts_per_rev: int = PITCH_COUNTS_PER_REV):
 
 def _sdk():
     try:
-        from quanser.hardware import HIL, Clock, HILError
+        from quanser.hardware import HIL, Clock, DigitalState, HILError
         from quanser.hardware.enumerations import BufferOverflowMode
     except ImportError as exc:
         raise QuanserSDKMissing(f"{SDK_HELP} (import failed: {exc})") from None
-    return HIL, HILError, Clock, BufferOverflowMode
+    return HIL, HILError, Clock, BufferOverflowMode, DigitalState
 
 
 def _text(err) -> str:
@@ -114,13 +125,18 @@ class QuanserAero2Rig(Rig):
     motors: ``"both"`` (1 DOF VTOL set-up, the paper's model) or ``"rotor0"`` (Quanser's
     oneDOF convention; see the module docstring). pitch_sign: +1 or -1 (encoder direction).
     rate_channel: also report the pitch rate from channel 14002 as ``theta_dot``.
+    watchdog_periods: the board watchdog's timeout in sample periods, in [1.5, 50] (default
+    2: the outputs go to 0 V within two periods of the last read); 0 leaves the board's
+    watchdog off (only for a board that has none: the host's own checks remain).
     Raises :class:`QuanserSDKMissing` when the SDK is absent.
     """
 
     def __init__(self, board: str = "0", *, period: float = 0.1,
                  max_voltage: float = QUANSER_CLIP, motors: str = "both",
-                 pitch_sign: int = 1, rate_channel: bool = True):
-        self.HIL, self.HILError, self.Clock, self.BufferOverflowMode = _sdk()
+                 pitch_sign: int = 1, rate_channel: bool = True,
+                 watchdog_periods: float = 2.0):
+        self.HIL, self.HILError, self.Clock, self.BufferOverflowMode, self.DigitalState = \
+            _sdk()
         if not isinstance(board, str) or not board:
             raise ValueError(f"board = {board!r}: a HIL board identifier such as '0' or "
                              f"'{VIRTUAL_BOARD}'")
@@ -144,6 +160,14 @@ class QuanserAero2Rig(Rig):
             raise ValueError(f"pitch_sign = {pitch_sign!r}: allowed 1 or -1")
         self.pitch_sign = pitch_sign
         self.rate_channel = bool(rate_channel)
+        if not (isinstance(watchdog_periods, (int, float)) and not isinstance(
+                watchdog_periods, bool) and (watchdog_periods == 0
+                                             or 1.5 <= watchdog_periods <= 50)):
+            raise ValueError(f"watchdog_periods = {watchdog_periods!r}: allowed 0 (off) or "
+                             "the range [1.5, 50] sample periods (a reload comes once per "
+                             "period, so less than 1.5 expires on ordinary jitter)")
+        self.watchdog_timeout = float(watchdog_periods) * self.period
+        self.watchdog_armed = False
         self.card = None
         self.task = None
         self._k = 0
@@ -158,6 +182,26 @@ class QuanserAero2Rig(Rig):
     def _write_analog(self, v0: float, v1: float) -> None:
         channels = np.array(ANALOG_OUT, dtype=np.uint32)
         self.card.write_analog(channels, len(channels), np.array([v0, v1], dtype=np.float64))
+
+    def _arm_watchdog(self) -> None:
+        """Expiration states (0 V, enables low), then start the board's timer."""
+        card = self.card
+        if card.watchdog_is_expired():  # left expired by an earlier run or a stall
+            card.watchdog_clear()
+        analog = np.array(ANALOG_OUT, dtype=np.uint32)
+        card.watchdog_set_analog_expiration_state(analog, len(analog),
+                                                  np.zeros(len(analog), dtype=np.float64))
+        digital = np.array(DIGITAL_OUT, dtype=np.uint32)
+        card.watchdog_set_digital_expiration_state(
+            digital, len(digital), np.full(len(digital), int(self.DigitalState.LOW),
+                                           dtype=np.int32))
+        card.watchdog_start(self.watchdog_timeout)
+        self.watchdog_armed = True
+
+    def _disarm_watchdog(self) -> None:
+        if self.watchdog_armed:
+            self.watchdog_armed = False
+            self.card.watchdog_stop()
 
     def _write_enable(self, on: bool) -> None:
         channels = np.array(DIGITAL_OUT, dtype=np.uint32)
@@ -175,6 +219,9 @@ class QuanserAero2Rig(Rig):
         if self.card is not None:
             if not self._enabled:
                 try:
+                    if self.watchdog_timeout > 0:  # first: an expired one refuses writes
+                        self._disarm_watchdog()
+                        self._arm_watchdog()
                     self._write_analog(0.0, 0.0)
                     self._write_enable(True)
                 except self.HILError as err:
@@ -194,6 +241,10 @@ class QuanserAero2Rig(Rig):
             step = "resetting the pitch encoder"
             enc = np.array([PITCH_ENCODER], dtype=np.uint32)
             card.set_encoder_counts(enc, 1, np.zeros(1, dtype=np.int32))
+            if self.watchdog_timeout > 0:
+                step = ("arming the board's watchdog (watchdog_periods=0 runs without it, "
+                        "only on a board that has none)")
+                self._arm_watchdog()
             step = "enabling the amplifiers"
             self._write_enable(True)
             self._enabled = True
@@ -224,6 +275,17 @@ class QuanserAero2Rig(Rig):
         if n != 1:
             raise RigError(f"Quanser Aero 2 (board {self.board!r}): the clocked reader "
                            f"returned {n} samples (task stopped?)")
+        if self.watchdog_armed:
+            try:
+                reloaded = self.card.watchdog_reload()
+            except self.HILError as err:
+                raise self._fail("reloading the watchdog", err) from None
+            if not reloaded:
+                self._enabled = False  # the board already holds 0 V, enables low
+                raise RigError(
+                    f"Quanser Aero 2 (board {self.board!r}): the board's watchdog expired "
+                    f"(no read within {self.watchdog_timeout:.3f} s): it has set the motors "
+                    "to 0 V and disabled the amplifiers; open() again to continue")
         t = self._k * self.period
         self._k += 1
         theta = self.pitch_sign * float(counts_to_rad(self._encoder_buf[0]))
@@ -258,6 +320,12 @@ class QuanserAero2Rig(Rig):
             except self.HILError as err:
                 errors.append(f"{what}: {_text(err)}")
         self._enabled = False
+        if errors and self.watchdog_armed:
+            try:  # an expired watchdog refuses access: it has already set 0 V, enables low
+                if self.card.watchdog_is_expired():
+                    return
+            except self.HILError:
+                pass
         if errors:
             raise RigError(f"Quanser Aero 2 (board {self.board!r}): safe stop incomplete ("
                            + "; ".join(errors) + "): switch the amplifier off by hand")
@@ -270,6 +338,10 @@ class QuanserAero2Rig(Rig):
         try:
             self.safe_stop()
         finally:
+            try:
+                self._disarm_watchdog()
+            except self.HILError:
+                pass
             if self.task is not None:
                 for action in (card.task_stop, card.task_delete):
                     try:

@@ -5,7 +5,13 @@ is physafe's simulation (:func:`physafe.dynamics.rk4_components` on a
 Implemented: ``HIL()``, ``open``, ``close``, ``is_valid``, ``set_encoder_counts``,
 ``write_analog``, ``write_digital``, ``task_create_reader``, ``task_set_buffer_overflow_mode``,
 ``task_start``, ``task_read``, ``task_stop``, ``task_delete``, ``HIL.INFINITE``;
-``HILError.get_error_message``. Channel numbers as Quanser's Aero 2 driver uses them:
+``HILError.get_error_message``; the watchdog: ``watchdog_set_analog_expiration_state``,
+``watchdog_set_digital_expiration_state`` (``DigitalState``), ``watchdog_start(timeout)``,
+``watchdog_reload() -> bool``, ``watchdog_is_expired``, ``watchdog_clear``,
+``watchdog_stop``. The watchdog runs on ``CLOCK()`` (wall time, ``time.monotonic``; tests
+may replace it): past its timeout since the last reload it expires, puts the outputs into
+their expiration states and refuses writes until ``watchdog_clear``.
+Channel numbers as Quanser's Aero 2 driver uses them:
 analog out 0/1 (motor voltages), digital out 0/1 (amplifier enables), encoder in 0-3 (motor
 0, motor 1, pitch 2880 counts/rev, yaw), other in 14000/14001 (motor speeds, counts/s of
 the 2048-count motor encoders) and 14002 (pitch rate, counts/s of the pitch encoder).
@@ -22,10 +28,11 @@ error text: that call raises HILError), ``PLANT`` (the :class:`Plant` a new card
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
-from quanser.hardware.enumerations import BufferOverflowMode, Clock  # noqa: F401
+from quanser.hardware.enumerations import BufferOverflowMode, Clock, DigitalState  # noqa: F401
 
 BOARD_TYPE = "quanser_aero2_usb"
 BOARDS = {"0", "0@tcpip://localhost:18950"}
@@ -33,6 +40,7 @@ FAIL: dict[str, str] = {}
 FORCE: dict = {}
 PLANT = None
 CARDS: list = []
+CLOCK = time.monotonic  # the board watchdog's time source, s
 
 ANALOG_OUT = (0, 1)
 DIGITAL_OUT = (0, 1)
@@ -46,6 +54,7 @@ ERR_NOT_OPEN = -1002
 ERR_BAD_CHANNEL = -1003
 ERR_BUFFER = -1004
 ERR_TASK = -1005
+ERR_WATCHDOG = -1006
 ERR_INJECTED = -1099
 MESSAGES = {
     ERR_INVALID_CARD: "stand-in: the board could not be found (card type or identifier)",
@@ -53,12 +62,15 @@ MESSAGES = {
     ERR_BAD_CHANNEL: "stand-in: a channel number is not valid for this board",
     ERR_BUFFER: "stand-in: the buffer does not hold num_channels values",
     ERR_TASK: "stand-in: invalid task",
+    ERR_WATCHDOG: "stand-in: the watchdog has expired; outputs are protected until "
+                  "watchdog_clear",
 }
 
 
 def reset() -> None:
     """Back to a fresh board (tests call it between cases)."""
-    global PLANT
+    global PLANT, CLOCK
+    CLOCK = time.monotonic
     BOARDS.clear()
     BOARDS.update({"0", "0@tcpip://localhost:18950"})
     FAIL.clear()
@@ -112,6 +124,11 @@ class HIL:
     def __init__(self, card_type: str | None = None, card_identifier: str = "0"):
         self.calls: list[tuple] = []
         self._open = False
+        self.wd_timeout = None  # s while the watchdog runs
+        self.wd_last = None
+        self.wd_expired = False
+        self.wd_analog: dict[int, float] = {}
+        self.wd_digital: dict[int, int] = {}
         self.tasks: list[_Task] = []
         CARDS.append(self)
         if card_type is not None:
@@ -124,6 +141,73 @@ class HIL:
             raise HILError(ERR_INJECTED, FAIL[name])
         if needs_open and not self._open:
             raise HILError(ERR_NOT_OPEN)
+        self._check_watchdog()
+
+    def _check_watchdog(self) -> None:
+        """Expire the watchdog once its timeout has passed since the last reload."""
+        if self.wd_timeout is None or self.wd_expired or not self._open:
+            return
+        if CLOCK() - self.wd_last > self.wd_timeout:
+            self.wd_expired = True
+            for c, v in self.wd_analog.items():
+                self.analog[c] = v
+            for c, state in self.wd_digital.items():
+                if state == DigitalState.LOW:
+                    self.digital[c] = 0
+                elif state == DigitalState.HIGH:
+                    self.digital[c] = 1
+                elif state == DigitalState.TRISTATE:
+                    self.digital[c] = 0  # a floating enable line: amplifier off
+
+    def _protected(self) -> None:
+        if self.wd_expired:
+            raise HILError(ERR_WATCHDOG)
+
+    # -- the watchdog ---------------------------------------------------------------------
+    def watchdog_set_analog_expiration_state(self, channels, num_channels, voltages) -> None:
+        self._enter("watchdog_set_analog_expiration_state", list(np.asarray(channels)),
+                    num_channels)
+        ch = _channels(channels, num_channels, ANALOG_OUT, "analog output")
+        values = [float(v) for v in np.asarray(voltages, dtype=np.float64).ravel()]
+        if len(values) != num_channels:
+            raise HILError(ERR_BUFFER)
+        self.wd_analog.update(zip(ch, values))
+
+    def watchdog_set_digital_expiration_state(self, channels, num_channels, states) -> None:
+        self._enter("watchdog_set_digital_expiration_state", list(np.asarray(channels)),
+                    num_channels)
+        ch = _channels(channels, num_channels, DIGITAL_OUT, "digital output")
+        values = [DigitalState(int(v)) for v in np.asarray(states).ravel()]
+        if len(values) != num_channels:
+            raise HILError(ERR_BUFFER)
+        self.wd_digital.update(zip(ch, values))
+
+    def watchdog_start(self, timeout) -> None:
+        self._enter("watchdog_start", timeout)
+        if not float(timeout) > 0:
+            raise HILError(ERR_TASK, "stand-in: the watchdog timeout must be > 0 s")
+        self.wd_timeout, self.wd_last = float(timeout), CLOCK()
+
+    def watchdog_reload(self) -> bool:
+        self._enter("watchdog_reload")
+        if self.wd_expired:
+            return False
+        self.wd_last = CLOCK()
+        return True
+
+    def watchdog_is_expired(self) -> bool:
+        self._enter("watchdog_is_expired")
+        return self.wd_expired
+
+    def watchdog_clear(self) -> None:
+        self._enter("watchdog_clear")
+        self.wd_expired = False
+        if self.wd_timeout is not None:
+            self.wd_last = CLOCK()
+
+    def watchdog_stop(self) -> None:
+        self._enter("watchdog_stop")
+        self.wd_timeout = None
 
     # -- the API subset -------------------------------------------------------------------
     def open(self, card_type: str, card_identifier: str) -> None:
@@ -159,6 +243,7 @@ class HIL:
     def write_analog(self, channels, num_channels, buffer) -> None:
         values = [float(v) for v in np.asarray(buffer, dtype=np.float64).ravel()]
         self._enter("write_analog", list(np.asarray(channels)), num_channels, values)
+        self._protected()
         ch = _channels(channels, num_channels, ANALOG_OUT, "analog output")
         if len(values) != num_channels:
             raise HILError(ERR_BUFFER)
@@ -168,6 +253,7 @@ class HIL:
     def write_digital(self, channels, num_channels, buffer) -> None:
         values = [int(v) for v in np.asarray(buffer).ravel()]
         self._enter("write_digital", list(np.asarray(channels)), num_channels, values)
+        self._protected()
         ch = _channels(channels, num_channels, DIGITAL_OUT, "digital output")
         if len(values) != num_channels:
             raise HILError(ERR_BUFFER)
@@ -235,6 +321,7 @@ class HIL:
     @property
     def applied(self) -> tuple[float, float]:
         """Volts the motors get: the analog command where the amplifier is enabled."""
+        self._check_watchdog()  # the board's own timer acts without any call from the host
         return tuple(v if on else 0.0 for v, on in zip(self.analog, self.digital))
 
     def _advance(self, dt: float) -> None:

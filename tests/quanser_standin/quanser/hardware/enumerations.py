@@ -16,3 +16,10 @@ class Clock(enum.IntEnum):
     SYSTEM_CLOCK_1 = -1
     HARDWARE_CLOCK_0 = 0
     HARDWARE_CLOCK_1 = 1
+
+
+class DigitalState(enum.IntEnum):
+    LOW = 0
+    HIGH = 1
+    TRISTATE = 2
+    NO_CHANGE = 3
