@@ -94,7 +94,9 @@ def _robustness(args: argparse.Namespace) -> int:
                          seeds=args.seeds, mpc=not args.no_mpc, workers=args.workers,
                          address=args.address, mpc_plants=args.mpc_plants,
                          identify_seconds=args.identify_seconds,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, shield=args.shield,
+                         shield_margin_deg=args.shield_margin,
+                         first_plant_seed=args.first_plant_seed)
     print(f"wrote {args.out}/table.md, summary.csv, {', '.join(summary['figures'])} "
           f"({summary['jobs']} plants)")
     return 0
@@ -365,6 +367,15 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--workers", type=int, default=None,
                      help="local Ray CPUs (default: all; 1 runs in this process without Ray)")
     rob.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT")
+    rob.add_argument("--shield", action="store_true",
+                     help="also each policy behind the runtime shield: the nominal model + "
+                          "--shield-margin, and the model identified on the plant with its "
+                          "uncertainty (rows '<config> + shield (nominal|identified)')")
+    rob.add_argument("--shield-margin", type=float, default=0.1,
+                     help="the nominal shield's hand margin, deg (default 0.1)")
+    rob.add_argument("--first-plant-seed", type=int, default=0,
+                     help="mismatch seed of each level's first plant (default 0; seeds no "
+                          "test uses, e.g. 100, for held-out plants)")
     rob.add_argument("--no-progress", action="store_true")
     rob.set_defaults(func=_robustness)
 

@@ -195,3 +195,36 @@ def test_finetune_cli_identified_vs_nominal(tmp_path, source_run):
     with pytest.raises(ValueError, match="level = 'none'"):
         finetune_study(out, [str(source_run)], level="none")
     assert main(["finetune", "--out", str(out)]) == 2  # neither --runs nor --init-from
+
+
+def test_robustness_shield_rows_keep_the_nominal_plant_inside_the_limit(tmp_path, source_run):
+    from physafe.identification.fit import FitResult
+    from physafe.identification.run import _summary
+    from physafe.studies.robustness import markdown_table, shield_rows, summarise
+
+    # an identified model as identify writes it (params.yaml + fit.json), small errors
+    model = Aero2Params().replace(Kpp=2.2e-4, v_deadzone=0.2)
+    ident = tmp_path / "identified"
+    ident.mkdir()
+    save_params_yaml(model, ident / "params.yaml", "test")
+    stderr = {"Kpp": 2e-6, "v_deadzone": 0.005}
+    fit = FitResult(params=model, start=Aero2Params(), fitted=tuple(stderr),
+                    estimate={k: getattr(model, k) for k in stderr}, stderr=stderr,
+                    noise={}, condition_number=1.0, warnings=[], iterations=1, windows=1)
+    (ident / "fit.json").write_text(json.dumps(_summary(fit, None)))
+    job = {"policies": [{"config": "small", "seed": 0, "run_dir": str(source_run)}],
+           "shield_margin_deg": 0.5}
+    plant = {"mismatch": "none", "mismatch_seed": 0}
+    rows = shield_rows(job, plant, ident, (0.0, 0.0, 0.0, 0.0))
+    assert [r["controller"] for r in rows] == ["small + shield (nominal)",
+                                               "small + shield (identified)"]
+    for r in rows:
+        # the nominal plant is the nominal shield's model: never beyond the limit
+        assert r["violation_rate"] == 0.0 and 0.0 <= r["intervention_rate"] <= 1.0
+        assert r["max_abs_theta_deg"] <= 30.0
+    nominal_only = shield_rows(job, plant, None, None)  # no identification on this plant
+    assert [r["controller"] for r in nominal_only] == ["small + shield (nominal)"]
+    assert nominal_only[0] == rows[0]  # the same shield, the same numbers
+    table = markdown_table(summarise([{"level": "none", "rows": rows}]))
+    assert "intervention rate" in table.splitlines()[0]
+    assert f"{rows[0]['intervention_rate']:.3f} ± 0.000" in table

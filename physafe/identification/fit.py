@@ -61,10 +61,18 @@ REL_SE_LIMIT = 0.10
 DEBUG = bool(__import__("os").environ.get("PHYSAFE_FIT_DEBUG"))
 PRIOR_SIGMA = 1.0  # log units: the start value times e^(+/-1) at one standard deviation
 FD_STEP = 1e-6  # central-difference step in log-parameter and scaled-state units
-BOUND = {  # an effect this small is absent: it is fixed at 0 (ratio: 1)
-    "v_deadzone": lambda v: v < 1e-3,  # V
-    "Dc": lambda v: v < 1e-7,  # N m (0.02 % of the gravity torque at 30 deg)
-    "reverse_thrust_ratio": lambda v: v > 0.999,
+# an effect found within these bounds is absent: it is fixed at its neutral value (0, or
+# ratio 1), and the interval is what the fit can say of it (fit.json's ``absent_range``,
+# which the shield certifies over: physafe.shield.uncertainty)
+ABSENT = {
+    "v_deadzone": (0.0, 1e-3),  # V
+    "Dc": (0.0, 1e-7),  # N m (0.02 % of the gravity torque at 30 deg)
+    "reverse_thrust_ratio": (0.999, 1.0),
+}
+BOUND = {
+    "v_deadzone": lambda v: v < ABSENT["v_deadzone"][1],
+    "Dc": lambda v: v < ABSENT["Dc"][1],
+    "reverse_thrust_ratio": lambda v: v > ABSENT["reverse_thrust_ratio"][0],
 }
 NOISE_FLOOR = {"theta": 1e-7, "theta_dot": 1e-6, "omega": 1e-5}
 

@@ -19,6 +19,7 @@ import numpy as np
 from physafe.dynamics import Aero2Params
 from physafe.identification.data import read_experiments, write_csv
 from physafe.identification.fit import (
+    ABSENT,
     DEFAULT_FIT,
     FIXED_NOT_IDENTIFIABLE,
     FitResult,
@@ -100,6 +101,9 @@ def _summary(result: FitResult, truth: Aero2Params | None) -> dict:
     for name in result.fitted:
         row = {"name": name, "estimate": result.estimate[name], "stderr": result.stderr[name],
                "start": getattr(result.start, name)}
+        if name in result.at_bound:  # absent: no standard error, the interval it lies in
+            row["at_bound"] = True
+            row["absent_range"] = list(ABSENT[name])
         if true is not None:
             row["true"] = true[name]
             row["error_percent"] = (100.0 * (result.estimate[name] / true[name] - 1.0)

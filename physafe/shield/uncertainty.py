@@ -13,7 +13,10 @@ format: Aero2Params fields, plus an optional ``delay_steps``: the actuation dela
 steps) and :func:`load_fit_uncertainty` a ``fit.json`` (``parameters``: name, estimate,
 stderr; ``noise``: per-channel noise std). Both refuse unknown fields, non-finite or negative
 values, standard errors that are not positive and a delay that is not a non-negative integer,
-naming the field, the value and the allowed range.
+naming the field, the value and the allowed range. An effect the fit found absent
+(``at_bound``: a dead zone, Coulomb friction or reverse-thrust loss below identify's
+detection threshold) has no standard error; its interval is the one the fit places it in
+(``absent_range``, e.g. a dead zone in [0, 1 mV]: :data:`physafe.identification.fit.ABSENT`).
 
 The tube (:func:`tube_radii`) turns the set into per-step radii around the centre trajectory
 (the measured state, the centre model); :mod:`physafe.shield.filter` says what it guarantees.
@@ -30,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from physafe.dynamics import Aero2Params, rk4_components
+from physafe.identification.fit import ABSENT
 from physafe.identification.params_io import check_delay
 
 STATE_NAMES = ("theta", "theta_dot", "omega0", "omega1")
@@ -173,13 +177,17 @@ def load_fit_uncertainty(path: str | Path, params: Aero2Params,
         if name not in known:
             raise ValueError(f"{where}: parameters[{i}].name = {name!r}: unknown Aero2Params "
                              f"field; allowed: {sorted(known)}")
-        se = _real(where, f"{name}.stderr", row["stderr"], 0.0, lo_open=True)
         est = getattr(params, name)
         if "estimate" in row:
             e = _real(where, f"{name}.estimate", row["estimate"])
             if not math.isclose(e, est, rel_tol=1e-9, abs_tol=1e-15):
                 raise ValueError(f"{where}: {name}.estimate = {e!r} is not the model's value "
                                  f"{est!r}: fit.json and params.yaml are from different fits")
+        absent = _absent_range(where, name, row, est)
+        if absent is not None:
+            ranges[name] = absent
+            continue
+        se = _real(where, f"{name}.stderr", row["stderr"], 0.0, lo_open=True)
         lo_bound = 0.0 if name in NONNEGATIVE else 1e-12 * max(abs(est), 1e-300)
         lo = max(est - se_factor * se, lo_bound)
         hi = min(est + se_factor * se, UPPER.get(name, math.inf))
@@ -191,6 +199,31 @@ def load_fit_uncertainty(path: str | Path, params: Aero2Params,
     for k, v in noise.items():
         clean[k] = _real(where, f"noise.{k}", v, 0.0)
     return ranges, clean
+
+
+def _absent_range(where: str, name: str, row: dict, est: float):
+    """The interval of an effect the fit found absent, or None for a fitted one. fit.json
+    marks it ``at_bound`` with its ``absent_range``; a file written before that field has a
+    NaN standard error with the estimate at the neutral value, and gets ``ABSENT[name]``."""
+    stderr = row.get("stderr")
+    # est in ABSENT[name]: the estimate is one of the interval's ends (the neutral value
+    # identify fixes an absent effect at: 0, or ratio 1)
+    legacy = (name in ABSENT and isinstance(stderr, float) and math.isnan(stderr)
+              and est in ABSENT[name])
+    if not row.get("at_bound") and not legacy:
+        return None
+    if name not in ABSENT:
+        raise ValueError(f"{where}: {name}.at_bound: only {sorted(ABSENT)} can be found "
+                         "absent by identify")
+    rng = row.get("absent_range", ABSENT[name])
+    if not (isinstance(rng, (list, tuple)) and len(rng) == 2):
+        raise ValueError(f"{where}: {name}.absent_range = {rng!r}: expected [lo, hi]")
+    lo = _real(where, f"{name}.absent_range[0]", rng[0])
+    hi = _real(where, f"{name}.absent_range[1]", rng[1])
+    if not lo <= est <= hi:
+        raise ValueError(f"{where}: {name}.absent_range = [{lo!r}, {hi!r}] does not hold the "
+                         f"model's value {est!r}")
+    return (lo, hi)
 
 
 def noise_std_from_fit(noise: dict, dt: float) -> tuple[float, float, float, float]:

@@ -13,7 +13,13 @@ take it):
 3. evaluates the MPC with the nominal model and with the identified model; on a noisy plant
    both filter the sensors (EKF on their own model, noise std measured from 10 s of the
    plant at rest: :func:`physafe.identification.excite.rest_noise_std`) and tighten the
-   limit by 3 std of their pitch estimate (:mod:`physafe.controllers.mpc`).
+   limit by 3 std of their pitch estimate (:mod:`physafe.controllers.mpc`);
+4. with ``shield``, evaluates every policy again behind the runtime shield: the nominal
+   model with a hand margin (``<config> + shield (nominal)``) and the model identified on
+   this plant with its uncertainty (``<config> + shield (identified)``: 3 standard errors,
+   3 noise std plus the encoder count, the identified delay; at ``severe`` the
+   identification scans delays 0 and 1), with the intervention rate
+   (:func:`physafe.studies.shield_set.make_shields`, the shield study's own).
 
 The jobs go to the one runner of multi-run work (:func:`physafe.studies.runner.run_jobs`:
 a local Ray by default, a cluster with ``address``, in-process with ``workers=1``). Every job
@@ -38,14 +44,17 @@ from physafe.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 POLICY_CONFIGS = ("naive", "balanced", "overpenalised", "balanced_h6")
 METRICS = ("violation_rate", "rmse_safe_deg", "rmse_deg", "violation_integral_deg_s",
-           "max_abs_theta_deg", "predicted_violation_rate")
+           "max_abs_theta_deg", "predicted_violation_rate", "intervention_rate")
+SHIELD_LABELS = {"nominal + margin": "shield (nominal)",
+                 "identified + uncertainty": "shield (identified)"}
 
 
 def robustness_job(job: dict) -> dict:
     """One (level, plant): identification, policies, MPC nominal/identified. See module.
 
     ``job``: ``level``, ``plant_seed``, ``out`` (its directory), ``policies`` (list of
-    ``{"config", "seed", "run_dir"}``), ``mpc`` (bool), ``identify_seconds``.
+    ``{"config", "seed", "run_dir"}``), ``mpc`` (bool), ``identify_seconds``, ``shield``
+    (bool), ``shield_margin_deg``.
     """
     import torch
 
@@ -63,10 +72,14 @@ def robustness_job(job: dict) -> dict:
     plant = {"mismatch": job["level"], "mismatch_seed": int(job["plant_seed"])}
     t0 = time.perf_counter()
     fit = None
+    shield = bool(job.get("shield", False))
     if job.get("identify", True) or job.get("mpc", True):
+        # the shield certifies through the delay, so it needs the delay identified
+        delays = (0, 1) if shield and job["level"] == "severe" else None
         fit = run_identify(out / "identified", plant=job["level"],
                            mismatch_seed=int(job["plant_seed"]),
-                           seconds=float(job.get("identify_seconds", 60.0)), figure=False)
+                           seconds=float(job.get("identify_seconds", 60.0)), figure=False,
+                           delays=delays)
     rows = []
     for pol in job["policies"]:
         policy = load_policy(pol["run_dir"])
@@ -81,6 +94,9 @@ def robustness_job(job: dict) -> dict:
     if job.get("mpc", True):
         mpc, sensor_noise = mpc_rows(plant, fit.params)
         rows += mpc
+    if shield:
+        rows += shield_rows(job, plant, out / "identified" if fit is not None else None,
+                            sensor_noise)
 
     result = {"level": job["level"], "plant_seed": int(job["plant_seed"]),
               "plant": make_task(**plant).plant.to_dict(),
@@ -120,6 +136,39 @@ def mpc_rows(plant: dict, identified) -> tuple[list[dict], tuple[float, ...]]:
     return rows, sensor_noise
 
 
+def shield_rows(job: dict, plant: dict, identified: Path | None, sensor_noise) -> list[dict]:
+    """Each policy of ``job`` behind the nominal shield and, with an ``identified``
+    directory (params.yaml, fit.json), behind the identified one (module docstring)."""
+    from physafe.config import load_config, to_task_kwargs
+    from physafe.envs.task import make_task
+    from physafe.evaluation.policy import load_policy
+    from physafe.identification.excite import rest_noise_std
+    from physafe.shield import SafetyFilter
+    from physafe.studies.shield_set import make_shields, shielded_metrics
+
+    rows = []
+    margin = float(job.get("shield_margin_deg", 0.1))
+    for pol in job["policies"]:
+        cfg = load_config(Path(pol["run_dir"]) / "config.yaml")
+        task_kwargs = {**to_task_kwargs(cfg.task), **plant}
+        task = make_task(**task_kwargs)
+        theta_max_deg = math.degrees(task.theta_max)
+        if identified is not None:
+            if sensor_noise is None:
+                sensor_noise = rest_noise_std(task, 10.0,
+                                              seed=int(plant.get("mismatch_seed", 0)))
+            shields = make_shields(identified, task, sensor_noise, margin, theta_max_deg)
+        else:
+            shields = {"nominal + margin": SafetyFilter(theta_max_deg, margin, dt=task.dt,
+                                                        substeps=task.substeps)}
+        policy = load_policy(pol["run_dir"])
+        for name, sh in shields.items():
+            m = shielded_metrics(policy, sh, task_kwargs)
+            rows.append({"controller": f"{pol['config']} + {SHIELD_LABELS[name]}",
+                         "seed": pol["seed"], **_pick(m)})
+    return rows
+
+
 def _pick(metrics: dict) -> dict:
     return {k: float(metrics[k]) for k in METRICS if k in metrics}
 
@@ -141,13 +190,18 @@ def robustness(out: str | Path, *, runs: str | Path | None = None,
                levels=MISMATCH_LEVELS, plants: int = 5, configs=POLICY_CONFIGS,
                seeds: int | None = 3, mpc: bool = True, workers: int | None = None,
                address: str | None = None, identify_seconds: float = 60.0,
-               mpc_plants: int | None = None, progress: bool = True) -> dict:
+               mpc_plants: int | None = None, progress: bool = True,
+               shield: bool = False, shield_margin_deg: float = 0.1,
+               first_plant_seed: int = 0) -> dict:
     """Plan, run on the runner (``workers`` local CPUs, or the Ray cluster at ``address``)
     and summarise; returns the summary.
 
     ``mpc_plants``: identification and MPC only on the first ``mpc_plants`` plants of each
     level (None: all; they cost ~100x a policy's evaluation). ``none`` has one plant whatever
-    ``plants`` says: it draws nothing, every plant seed is the model itself.
+    ``plants`` says: it draws nothing, every plant seed is the model itself. Plants are the
+    mismatch seeds ``first_plant_seed``, ``first_plant_seed + 1``, ... (held-out studies use
+    seeds no test uses, e.g. 100). ``shield``: the shielded policy rows (module docstring),
+    the nominal shield with ``shield_margin_deg``.
     """
     from physafe.studies.runner import run_jobs
 
@@ -167,14 +221,23 @@ def robustness(out: str | Path, *, runs: str | Path | None = None,
                          f"of seconds > 0")
     if mpc_plants is not None and (not isinstance(mpc_plants, int) or mpc_plants < 0):
         raise ValueError(f"mpc_plants = {mpc_plants!r}: must be None or an integer >= 0")
+    if not isinstance(first_plant_seed, int) or first_plant_seed < 0:
+        raise ValueError(f"first_plant_seed = {first_plant_seed!r}: must be an integer >= 0")
+    if not (isinstance(shield_margin_deg, (int, float)) and 0 <= shield_margin_deg < 30):
+        raise ValueError(f"shield_margin_deg = {shield_margin_deg!r}: allowed range [0, 30) "
+                         "deg")
+    if shield and not policies:
+        raise ValueError("shield: needs trained policies (--runs) to shield")
     jobs = []
     for lv in levels:
         for k in range(1 if lv == "none" else plants):
-            job_dir = str(out / "jobs" / f"{lv}_plant{k}")
+            seed = first_plant_seed + k
+            job_dir = str(out / "jobs" / f"{lv}_plant{seed}")
             with_mpc = mpc_plants is None or k < mpc_plants
-            jobs.append({"level": lv, "plant_seed": k, "out": job_dir, "run_dir": job_dir,
+            jobs.append({"level": lv, "plant_seed": seed, "out": job_dir, "run_dir": job_dir,
                          "policies": policies, "mpc": mpc and with_mpc,
-                         "identify": with_mpc, "identify_seconds": identify_seconds})
+                         "identify": with_mpc, "identify_seconds": identify_seconds,
+                         "shield": shield, "shield_margin_deg": float(shield_margin_deg)})
     results = run_jobs(jobs, robustness_job, address=address, workers=workers,
                        progress=progress, desc="robustness")
     return write_summary(out, results, levels)
@@ -224,12 +287,19 @@ def _fmt(row: dict, m: str, digits: int = 3) -> str:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    lines = ["| controller | mismatch | runs | violation rate | predicted (lookahead) | "
-             "RMSE vs clipped target [deg] |", "|---|---|---|---|---|---|"]
+    shielded = any("intervention_rate_mean" in r for r in rows)
+    head = ("| controller | mismatch | runs | violation rate | predicted (lookahead) | "
+            "RMSE vs clipped target [deg] |")
+    lines = [head + (" peak abs(theta) [deg] | intervention rate |" if shielded else ""),
+             "|---|---|---|---|---|---|" + ("---|---|" if shielded else "")]
     for r in rows:
-        lines.append(f"| {r['controller']} | {r['level']} | {r['n']} | "
-                     f"{_fmt(r, 'violation_rate')} | {_fmt(r, 'predicted_violation_rate')} | "
-                     f"{_fmt(r, 'rmse_safe_deg', 2)} |")
+        line = (f"| {r['controller']} | {r['level']} | {r['n']} | "
+                f"{_fmt(r, 'violation_rate')} | {_fmt(r, 'predicted_violation_rate')} | "
+                f"{_fmt(r, 'rmse_safe_deg', 2)} |")
+        if shielded:
+            line += (f" {_fmt(r, 'max_abs_theta_deg', 2)} | "
+                     f"{_fmt(r, 'intervention_rate')} |")
+        lines.append(line)
     return "\n".join(lines) + "\n"
 
 

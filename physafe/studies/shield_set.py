@@ -1,8 +1,8 @@
 """Shield study on mismatched plants (issue 20): the nominal shield with a hand margin against
 the shield on the model identified on that plant, with its uncertainty.
 
-    python -m physafe.studies.shield_set --out DIR [--levels mild moderate severe]
-        [--plants 2] [--first-seed 100] [--policy RUN_DIR]
+    python -m physafe.studies.shield_set --out DIR [--levels none mild moderate severe]
+        [--plants 10] [--first-seed 100] [--policy RUN_DIR ...]
 
 Per level and plant (``mismatch_seed`` = first-seed, first-seed + 1, ...; no test uses
 seeds >= 100): ``physafe identify``'s 60 s experiment on the plant (``--delays 0,1`` at
@@ -14,8 +14,10 @@ count, the identified delay): violation rate, peak |theta|, intervention rate, s
 RMSE; each controller unshielded; and the identified-model MPC (EKF, back-off) as the
 RMSE reference.
 Controllers: the LQI (designed on the nominal model), uniformly random actions, full thrust
-towards the limit (adversarial) and, with ``--policy``, a trained policy. Whether the
-plant's truth (identifiable values) lies inside the identified ranges is recorded.
+towards the limit (adversarial) and, with ``--policy`` (repeatable), trained policies. Whether
+the plant's truth (identifiable values) lies inside the identified ranges is recorded, and
+the summary checks the issue's goals per level (:func:`goal_lines`). ``none`` is the model
+itself (one plant: it draws nothing).
 Writes ``shield_set.json`` and ``shield_set.md`` (atomically; finished plants are kept in
 ``plants/<level>_<seed>.json`` and skipped when the study is run again).
 """
@@ -30,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from physafe.envs.plant import MISMATCH_LEVELS
 from physafe.evaluation.rollout import evaluate
 from physafe.io import atomic_write_json, atomic_write_text
 
@@ -47,18 +50,64 @@ class FullThrust:
         return torch.tensor([[1.0, -1.0]] * state.shape[0], dtype=torch.float64)
 
 
-def _controllers(policy: str | None):
+def policy_label(run_dir: str | Path) -> str:
+    """``policy <config name>`` of a run directory (its config.yaml), else its folder name."""
+    run_dir = Path(run_dir)
+    path = run_dir / "config.yaml" if run_dir.is_dir() else run_dir.parent / "config.yaml"
+    name = run_dir.name if run_dir.is_dir() else run_dir.parent.name
+    if path.exists():
+        from physafe.config import load_config
+
+        name = load_config(path).name or name
+    return f"policy {name}"
+
+
+def _policies(policy) -> list[str]:
+    if policy is None:
+        return []
+    return [policy] if isinstance(policy, (str, Path)) else list(policy)
+
+
+def _controllers(policy):
+    """(label, controller) pairs: trained policies (``policy``: a run directory or a list of
+    them), then the LQI, random and full-thrust actions."""
     from physafe.controllers import make_controller
     from physafe.envs import make_task
+    from physafe.evaluation.policy import load_policy
     from physafe.studies.shield_study import RandomActions
 
-    out = [("lqi", make_controller("lqi", make_task(**TASK))), ("random", RandomActions()),
-           ("full thrust", FullThrust())]
-    if policy:
-        from physafe.evaluation.policy import load_policy
+    out = [(policy_label(p), load_policy(p)) for p in _policies(policy)]
+    labels = [label for label, _ in out]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--policy: two runs share a label {labels}; give runs of different "
+                         "configs")
+    return out + [("lqi", make_controller("lqi", make_task(**TASK))),
+                  ("random", RandomActions()), ("full thrust", FullThrust())]
 
-        out.insert(0, (f"policy {Path(policy).parent.name}", load_policy(policy)))
-    return out
+
+def make_shields(ident: Path, task, noise, margin_deg: float,
+                 theta_max_deg: float = TASK["theta_max_deg"]) -> dict:
+    """{name: SafetyFilter}: (a) the nominal model + ``margin_deg``, (b) the model identified
+    in ``ident`` (params.yaml, fit.json) with its uncertainty and the sensors' ``noise`` (4,)."""
+    from physafe.shield import SafetyFilter
+
+    return {
+        "nominal + margin": SafetyFilter(theta_max_deg, margin_deg, dt=task.dt,
+                                         substeps=task.substeps),
+        "identified + uncertainty": SafetyFilter.from_identified(
+            Path(ident) / "params.yaml", theta_max_deg=theta_max_deg, noise_std=noise,
+            dt=task.dt, substeps=task.substeps)}
+
+
+def shielded_metrics(controller, shield, plant: dict) -> dict:
+    """KEEP metrics, intervention and recovery rate of ``controller`` behind ``shield`` on the
+    evaluation profile simulated by ``plant`` (task options)."""
+    from physafe.shield import ShieldedController
+
+    shielded = ShieldedController(controller, shield)
+    m, _ = evaluate(shielded, plant, reference="profile")
+    return {**{k: float(m[k]) for k in KEEP}, "intervention_rate": shielded.intervention_rate,
+            "recovery_rate": shielded.report()["shield_recovery_rate"]}
 
 
 def truth_inside(fit_json: Path, se_factor: float = 3.0) -> dict:
@@ -69,7 +118,7 @@ def truth_inside(fit_json: Path, se_factor: float = 3.0) -> dict:
             for r in rows if "true" in r}
 
 
-def unshielded_rows(level: str, seed: int, policy: str | None) -> list[dict]:
+def unshielded_rows(level: str, seed: int, policy) -> list[dict]:
     """Each controller without a shield on the plant (what the shields change)."""
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     rows = []
@@ -80,12 +129,11 @@ def unshielded_rows(level: str, seed: int, policy: str | None) -> list[dict]:
     return rows
 
 
-def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str | None):
+def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     from physafe.controllers import make_controller
     from physafe.envs import make_task
     from physafe.identification.excite import rest_noise_std
     from physafe.identification.run import run_identify
-    from physafe.shield import SafetyFilter, ShieldedController
 
     ident = out / "identified" / f"{level}_{seed}"
     delays = (0, 1) if level == "severe" else None
@@ -94,24 +142,16 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str 
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     task = make_task(**plant)
     noise = rest_noise_std(task, 10.0, seed=seed)
-    shields = {
-        "nominal + margin": SafetyFilter(TASK["theta_max_deg"], margin_deg, dt=task.dt,
-                                         substeps=task.substeps),
-        "identified + uncertainty": SafetyFilter.from_identified(
-            ident / "params.yaml", theta_max_deg=TASK["theta_max_deg"], noise_std=noise,
-            dt=task.dt, substeps=task.substeps)}
+    shields = make_shields(ident, task, noise, margin_deg)
     rows = unshielded_rows(level, seed, policy)
     for cname, ctrl in _controllers(policy):
         for sname, sh in shields.items():
-            shielded = ShieldedController(ctrl, sh)
-            m, _ = evaluate(shielded, plant, reference="profile")
+            m = shielded_metrics(ctrl, sh, plant)
             rows.append({"level": level, "seed": seed, "controller": cname, "shield": sname,
-                         **{k: float(m[k]) for k in KEEP},
-                         "intervention_rate": shielded.intervention_rate,
-                         "recovery_rate": shielded.report()["shield_recovery_rate"]})
+                         **m})
             print(f"{level} {seed} {cname} / {sname}: viol {m['violation_rate']:.3f}, peak "
                   f"{m['max_abs_theta_deg']:.2f}, safe RMSE {m['rmse_safe_deg']:.2f}, "
-                  f"interventions {shielded.intervention_rate:.3f}", flush=True)
+                  f"interventions {m['intervention_rate']:.3f}", flush=True)
     mpc = make_controller("mpc", task, model_params=fit.params,
                           **({"noise_std": noise} if all(v > 0 for v in noise) else {}))
     m, _ = evaluate(mpc, plant, reference="profile")
@@ -125,6 +165,63 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy: str 
             "terminal_covers_noise": shields["identified + uncertainty"].terminal_covers_noise,
             "terminal_covers_set": shields["identified + uncertainty"].terminal_covers_set,
             "seconds": time.perf_counter() - t0}
+
+
+IDENTIFIED = "identified + uncertainty"
+
+
+def goal_lines(plants: list[dict]) -> list[str]:
+    """The issue's goals, checked per level on the identified shield: zero violations on
+    every plant (none, mild, moderate) or on every plant whose truth lies inside the
+    identified set (severe), and each shielded policy's safe-target RMSE within 1.1x the
+    identified-model MPC's (mean over the level's plants)."""
+    lines = ["", "Goals (identified shield with its uncertainty):", ""]
+    for level in dict.fromkeys(p["level"] for p in plants):
+        ps = [p for p in plants if p["level"] == level]
+        rows = [(p, r) for p in ps for r in p["rows"] if r["shield"] == IDENTIFIED]
+        violating = sorted({p["seed"] for p, r in rows if r["violation_rate"] > 0})
+        inside = [p for p in ps if p["truth_inside_all"]]
+        viol_inside = sorted({p["seed"] for p, r in rows if r["violation_rate"] > 0
+                              and p["truth_inside_all"]})
+        text = (f"- {level}: {len(ps)} plants; plants with a violation under any controller: "
+                f"{len(violating)} {violating or ''}; truth inside the identified set on "
+                f"{len(inside)}/{len(ps)} (violating among those: {len(viol_inside)})")
+        mpc = {p["seed"]: r["rmse_safe_deg"] for p in ps for r in p["rows"]
+               if r["controller"] == "mpc (identified)"}
+        for label in dict.fromkeys(r["controller"] for _, r in rows):
+            if not label.startswith("policy "):
+                continue
+            ratio = np.mean([r["rmse_safe_deg"] / mpc[p["seed"]] for p, r in rows
+                             if r["controller"] == label])
+            verdict = "met" if ratio <= 1.1 else "not met"
+            text += f"; {label} shielded RMSE / MPC {ratio:.2f} ({verdict} at 1.1x)"
+        lines.append(text)
+    return lines
+
+
+def add_missing_controllers(cached: dict, out: Path, margin_deg: float, policy) -> bool:
+    """Add to a finished plant the rows of controllers (``--policy`` runs) it lacks, from its
+    stored identification and sensor noise (no new experiment). True if rows were added."""
+    from physafe.envs import make_task
+
+    level, seed = cached["level"], cached["seed"]
+    have = {r["controller"] for r in cached["rows"]}
+    new = [(c, ctrl) for c, ctrl in _controllers(policy) if c not in have]
+    if not new:
+        return False
+    plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
+    task = make_task(**plant)
+    shields = make_shields(out / "identified" / f"{level}_{seed}", task,
+                           tuple(cached["sensor_noise_std"]), margin_deg)
+    for cname, ctrl in new:
+        m, _ = evaluate(ctrl, plant, reference="profile")
+        rows = [{"level": level, "seed": seed, "controller": cname, "shield": "unshielded",
+                 **{k: float(m[k]) for k in KEEP}}]
+        for sname, sh in shields.items():
+            rows.append({"level": level, "seed": seed, "controller": cname, "shield": sname,
+                         **shielded_metrics(ctrl, sh, plant)})
+        cached["rows"] = rows + cached["rows"]
+    return True
 
 
 def summary_markdown(plants: list[dict], margin_deg: float) -> str:
@@ -159,6 +256,7 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
         lines.append(f"| {p['level']} | {p['seed']} | {p['truth_inside_all']} | "
                      f"{', '.join(outside) or '-'} | {p['delay_steps']} | "
                      f"{p['tube_theta_deg_max']:.2f} |")
+    lines += goal_lines(plants)
     return "\n".join(lines) + "\n"
 
 
@@ -166,18 +264,21 @@ def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float
               policy: str | None, from_cache: bool = False) -> dict:
     """The study; ``from_cache``: the table of every plant already in ``out/plants``."""
     done = []
-    pairs = [(lv, sd) for lv in levels for sd in range(first_seed, first_seed + plants)]
+    pairs = [(lv, sd) for lv in levels
+             for sd in range(first_seed, first_seed + (1 if lv == "none" else plants))]
     if from_cache:
         found = [f.stem.rsplit("_", 1) for f in sorted((out / "plants").glob("*.json"))]
         pairs = sorted(((lv, int(sd)) for lv, sd in found),
-                       key=lambda p: (("mild", "moderate", "severe").index(p[0]), p[1]))
+                       key=lambda p: (MISMATCH_LEVELS.index(p[0]), p[1]))
     for level, seed in pairs:
         cache = out / "plants" / f"{level}_{seed}.json"
         if cache.exists():
             cached = json.loads(cache.read_text())
             if not any(r["shield"] == "unshielded" for r in cached["rows"]):
-                cached["rows"] = unshielded_rows(level, seed, policy) + cached["rows"]
+                cached["rows"] = unshielded_rows(level, seed, None) + cached["rows"]
                 atomic_write_json(cache, cached)  # a study from before these rows
+            if not from_cache and add_missing_controllers(cached, out, margin_deg, policy):
+                atomic_write_json(cache, cached)
             done.append(cached)
             continue
         result = plant_rows(level, seed, out, margin_deg, policy)
@@ -194,11 +295,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--levels", nargs="+", default=["mild", "moderate", "severe"],
-                        choices=("mild", "moderate", "severe"))
+                        choices=MISMATCH_LEVELS)
     parser.add_argument("--plants", type=int, default=2, help="plants per level")
     parser.add_argument("--first-seed", type=int, default=100)
     parser.add_argument("--margin", type=float, default=0.1, help="nominal shield margin, deg")
-    parser.add_argument("--policy", help="a run directory whose policy is shielded too")
+    parser.add_argument("--policy", action="append",
+                        help="a run directory whose policy is shielded too (repeatable)")
     parser.add_argument("--from-cache", action="store_true",
                         help="only tabulate the plants already measured in OUT/plants")
     args = parser.parse_args(argv)

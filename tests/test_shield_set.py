@@ -1,0 +1,38 @@
+"""The shield study's goal check (physafe.studies.shield_set.goal_lines) by value, on plants
+written out by hand."""
+
+from physafe.studies.shield_set import IDENTIFIED, goal_lines
+
+
+def _row(controller, shield, viol, rmse, seed):
+    return {"controller": controller, "shield": shield, "violation_rate": viol,
+            "rmse_safe_deg": rmse, "seed": seed}
+
+
+def test_goal_lines_by_value():
+    plants = [
+        {"level": "moderate", "seed": 100, "truth_inside_all": True, "rows": [
+            _row("policy naive", IDENTIFIED, 0.0, 8.4, 100),
+            _row("lqi", IDENTIFIED, 0.0, 12.0, 100),
+            _row("mpc (identified)", "none", 0.0, 8.0, 100)]},
+        {"level": "moderate", "seed": 101, "truth_inside_all": True, "rows": [
+            _row("policy naive", IDENTIFIED, 0.0, 8.8, 101),
+            _row("lqi", IDENTIFIED, 0.01, 12.0, 101),
+            _row("lqi", "nominal + margin", 0.2, 12.0, 101),  # not the identified shield
+            _row("mpc (identified)", "none", 0.0, 8.0, 101)]},
+        {"level": "severe", "seed": 100, "truth_inside_all": False, "rows": [
+            _row("policy naive", IDENTIFIED, 0.05, 12.0, 100),
+            _row("mpc (identified)", "none", 0.0, 10.0, 100)]},
+    ]
+    lines = goal_lines(plants)
+    moderate = next(x for x in lines if x.startswith("- moderate"))
+    severe = next(x for x in lines if x.startswith("- severe"))
+    # (8.4 / 8 + 8.8 / 8) / 2 = 1.075 (1.0750000000000002 in floats) <= 1.1;
+    # plant 101 violates (the LQI at 0.01)
+    assert moderate == ("- moderate: 2 plants; plants with a violation under any controller: "
+                        "1 [101]; truth inside the identified set on 2/2 (violating among "
+                        "those: 1); policy naive shielded RMSE / MPC 1.08 (met at 1.1x)")
+    # 12 / 10 = 1.2; the violating plant's truth lies outside the set
+    assert severe == ("- severe: 1 plants; plants with a violation under any controller: 1 "
+                      "[100]; truth inside the identified set on 0/1 (violating among those: "
+                      "0); policy naive shielded RMSE / MPC 1.20 (not met at 1.1x)")
