@@ -65,6 +65,15 @@ from the raw measurement and backs off by 3 sensor std. Why: at ``moderate`` mis
 noise both kept zero violations (issue 9 note). ``noise_std=None`` (default): measurements
 are taken as the state (a noise-free plant), exactly the previous behaviour.
 
+Actuation delay (``delay_steps`` d, e.g. identify's ``--delays`` estimate in params.yaml):
+the command chosen now acts only d steps later, after the d commands already sent. The MPC
+keeps those d commands, predicts the state through them on its model (x_{t+d}, the
+certain part of the future) and solves the problem above from x_{t+d} with the targets
+shifted by d: its first action is the one that will act at t+d. The filter's one-step
+prediction uses the command that acted in the last step (sent d steps before it). The
+back-off keeps the filter's present uncertainty (it does not grow it over the d predicted
+steps). d = 0 is exactly the delay-free controller.
+
 Horizon default 15 steps (1.5 s): from 68 deg/s the bar needs about 0.7 s of full reverse
 voltage to stop, so the horizon must contain the whole braking manoeuvre plus settling.
 """
@@ -146,6 +155,7 @@ class MPCOptions:
     noise_std: tuple[float, float, float, float] | None = None  # sensors' std, SI; None: exact
     process_std: tuple[float, float, float, float] | None = None  # model's one-step error std
     backoff_sigmas: float = 3.0  # with an estimator: limit tightened by this x its pitch std
+    delay_steps: int = 0  # actuation delay of the plant, control steps (module docstring)
 
     def validate(self, task: Aero2Task) -> MPCOptions:
         check_int("horizon", self.horizon, 1, 200)
@@ -154,6 +164,7 @@ class MPCOptions:
             check_float(name, getattr(self, name), 0.0)
         check_float("margin_deg", self.margin_deg, 0.0, task.theta_max_deg, hi_open=True)
         check_float("backoff_sigmas", self.backoff_sigmas, 0.0, 10.0)
+        check_int("delay_steps", self.delay_steps, 0, 10)
         check_float("soft_l1", self.soft_l1, 0.0, lo_open=True)
         check_float("soft_l2", self.soft_l2, 0.0)
         check_int("max_iter", self.max_iter, 1, 100_000)
@@ -299,6 +310,7 @@ class MPCController:
             self.estimator = KalmanEstimator(
                 self.step_function, opts.noise_std,
                 DEFAULT_PROCESS_STD if opts.process_std is None else opts.process_std)
+        self.delay_steps = int(opts.delay_steps)
         self.solve_times: list[float] = []
         self.soft_solves = 0
         self.failed_solves = 0
@@ -316,22 +328,42 @@ class MPCController:
         self.last_status = [""] * num_envs
         self.last_plan = [np.zeros((n, 4)) for _ in range(num_envs)]
         self.last_estimate = np.zeros((num_envs, 4))
+        # with a delay: the planned commands already sent (oldest first; the plant starts
+        # with zeros queued, as the environment does) and the one that acted last step
+        self._pending = np.zeros((num_envs, self.delay_steps, 2))
+        self._applied = np.zeros((num_envs, 2))
         if self.estimator is not None:
             self.estimator.reset(num_envs)
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         x, w = controller_inputs(state, window, self.num_envs)
-        if self.estimator is not None:  # with the planned (model) command of the last step
-            x = np.stack([self.estimator.estimate(i, x[i], self.v_max * self._a_prev[i])
+        d = self.delay_steps
+        acted = self._applied if d else self._a_prev  # planned command of the last step
+        if self.estimator is not None:
+            x = np.stack([self.estimator.estimate(i, x[i], self.v_max * acted[i])
                           for i in range(self.num_envs)])
         self.last_estimate = x.copy()
+        if d:  # plan from the state after the commands already sent, targets shifted by d
+            x = np.stack([self.predict(x[i], self._pending[i]) for i in range(self.num_envs)])
+            w = np.concatenate([w[:, d:], np.repeat(w[:, -1:], min(d, w.shape[1]), axis=1)],
+                               axis=1)[:, :w.shape[1]]
         out = np.stack([self.solve(i, x[i], w[i]) for i in range(self.num_envs)])
+        if d:
+            self._applied = self._pending[:, 0].copy()
+            self._pending = np.concatenate([self._pending[:, 1:], out[:, None]], axis=1)
         if self.deadzone > 0:  # the dead zone's inverse: V + sign(V) v_deadzone
             out = np.clip(out + np.sign(out) * (np.abs(out) > 1e-6) * self.deadzone
                           / self.v_max, -1.0, 1.0)
         return torch.as_tensor(out, dtype=torch.float64)
 
     # --- one row ---
+    def predict(self, x0: np.ndarray, planned: np.ndarray) -> np.ndarray:
+        """The model's state (4,) SI after the planned commands ``planned`` (k, 2), in order."""
+        x = np.asarray(x0, dtype=np.float64)
+        for a in planned:
+            x = np.asarray(self.step_function(x, self.v_max * a), dtype=np.float64).ravel()
+        return x
+
     def backoff(self, row: int) -> float:
         """Constraint back-off, rad: ``backoff_sigmas`` x the estimate's pitch std (0 without
         an estimator)."""

@@ -61,9 +61,12 @@ def resolve_controller(target: str, task_kwargs: dict | None = None,
         kwargs = task_kwargs or to_task_kwargs(TrainConfig().task)
         options = {}
         if model_params is not None:
-            from physafe.identification.params_io import load_params_yaml
+            from physafe.identification.params_io import load_delay_steps, load_params_yaml
 
             options["model_params"] = load_params_yaml(model_params)
+            delay = load_delay_steps(model_params)
+            if delay and target == "mpc":  # the MPC plans through the identified delay
+                options["delay_steps"] = delay
         return make_controller(target, make_task(**kwargs), **options), None, kwargs
     raise ValueError(f"{target!r} is neither a run directory (no config.yaml) nor a "
                      f"controller name {tuple(CONTROLLER_NAMES)}")

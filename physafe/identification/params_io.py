@@ -75,6 +75,16 @@ def load_params_yaml(path: str | Path) -> Aero2Params:
     return params_from_mapping(data if data is not None else {}, str(path))
 
 
+def load_delay_steps(path: str | Path) -> int:
+    """The actuation delay (control steps) a ``params.yaml`` records; 0 if it has none."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "params.yaml"
+    load_params_yaml(path)  # the same checks (and errors) as for the parameters
+    data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    return check_delay(data.get("delay_steps", 0), f"{path}: delay_steps")
+
+
 def save_params_yaml(params: Aero2Params, path: str | Path, header: str = "",
                      delay_steps: int | None = None) -> Path:
     """Write every field of ``params`` (atomically), with an optional comment header and,
@@ -88,4 +98,4 @@ def save_params_yaml(params: Aero2Params, path: str | Path, header: str = "",
     return atomic_write_text(path, lines + body)
 
 
-__all__ = ["load_params_yaml", "save_params_yaml", "params_from_mapping"]
+__all__ = ["load_params_yaml", "load_delay_steps", "save_params_yaml", "params_from_mapping"]

@@ -92,7 +92,7 @@ def robustness_job(job: dict) -> dict:
 
     sensor_noise = None
     if job.get("mpc", True):
-        mpc, sensor_noise = mpc_rows(plant, fit.params)
+        mpc, sensor_noise = mpc_rows(plant, fit.params, fit.delay_steps)
         rows += mpc
     if shield:
         rows += shield_rows(job, plant, out / "identified" if fit is not None else None,
@@ -108,8 +108,10 @@ def robustness_job(job: dict) -> dict:
     return result
 
 
-def mpc_rows(plant: dict, identified) -> tuple[list[dict], tuple[float, ...]]:
-    """The MPC rows of one plant (task options ``plant``): nominal and ``identified`` model.
+def mpc_rows(plant: dict, identified, delay_steps: int = 0
+             ) -> tuple[list[dict], tuple[float, ...]]:
+    """The MPC rows of one plant (task options ``plant``): nominal and ``identified`` model
+    (planning through the identified actuation delay ``delay_steps``, control steps).
 
     The sensors' noise is measured as a lab does (10 s at rest); on a noisy plant both MPCs
     filter with it (EKF on their own model, with its validity monitor) and back off by 3 std
@@ -126,7 +128,7 @@ def mpc_rows(plant: dict, identified) -> tuple[list[dict], tuple[float, ...]]:
     noise = {"noise_std": sensor_noise} if all(v > 0 for v in sensor_noise) else {}
     rows = []
     for name, options in (("mpc_nominal", noise), ("mpc_identified", {
-            "model_params": identified, **noise})):
+            "model_params": identified, "delay_steps": int(delay_steps), **noise})):
         controller = make_controller("mpc", task, **options)
         metrics, _ = evaluate(controller, task, reference="profile")
         row = {"controller": name, "seed": 0, **_pick(metrics)}

@@ -152,7 +152,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
             print(f"{level} {seed} {cname} / {sname}: viol {m['violation_rate']:.3f}, peak "
                   f"{m['max_abs_theta_deg']:.2f}, safe RMSE {m['rmse_safe_deg']:.2f}, "
                   f"interventions {m['intervention_rate']:.3f}", flush=True)
-    mpc = make_controller("mpc", task, model_params=fit.params,
+    mpc = make_controller("mpc", task, model_params=fit.params, delay_steps=fit.delay_steps,
                           **({"noise_std": noise} if all(v > 0 for v in noise) else {}))
     m, _ = evaluate(mpc, plant, reference="profile")
     rows.append({"level": level, "seed": seed, "controller": "mpc (identified)",
