@@ -201,6 +201,10 @@ class ShieldConfig(_Section):
     horizon: int | None = _f(None, min=1)  # backup steps simulated; None: the default (30)
     candidates: int = _f(8, min=1)  # line-search resolution between proposal and backup
     model_params: dict[str, float] = _f(factory=dict, aero2_params=True)  # model overrides
+    # an identified model (physafe identify's params.yaml): the shield certifies the set its
+    # fit.json gives (3 standard errors, the estimated sensor noise) through its delay;
+    # None: the nominal model with ``model_params`` overrides (exact, with the margin)
+    model_file: str | None = _f(None, min_len=1)
     # which action PPO learns from: the proposal (the shield is part of the environment;
     # default, on-policy) or the executed one with its log-probability; see train.py
     stored_action: str = _f("proposed", choices=("proposed", "executed"))

@@ -161,6 +161,23 @@ def build_shield(cfg: TrainConfig, env):
                           f"environment (env = {cfg.env!r})")
     from physafe.shield import SafetyFilter
 
+    if sh.model_file is not None:
+        if sh.model_params:
+            raise ConfigError(f"shield.model_params = {dict(sh.model_params)!r}: give either "
+                              "overrides of the nominal model or shield.model_file, not both")
+        try:
+            shield = SafetyFilter.from_identified(
+                sh.model_file, theta_max_deg=cfg.task.theta_max_deg, margin_deg=sh.margin_deg,
+                horizon=sh.horizon, candidates=sh.candidates, dt=env.task.dt,
+                substeps=env.task.substeps)
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"shield.model_file = {sh.model_file!r}: {exc}") from None
+        if shield.delay_steps:  # the rollout does not hand the shield the queued commands
+            raise ConfigError(f"shield.model_file = {sh.model_file!r}: its model has an "
+                              f"actuation delay (delay_steps = {shield.delay_steps}); training "
+                              "rollouts support delay-free shield models only (deploy and "
+                              "evaluate --shield support the delay)")
+        return shield
     try:
         return SafetyFilter(cfg.task.theta_max_deg, sh.margin_deg, sh.horizon, sh.candidates,
                             dict(sh.model_params), env.task.dt, env.task.substeps)
