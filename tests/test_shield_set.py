@@ -36,3 +36,24 @@ def test_goal_lines_by_value():
     assert severe == ("- severe: 1 plants; plants with a violation under any controller: 1 "
                       "[100]; truth inside the identified set on 0/1 (violating among those: "
                       "0); policy naive shielded RMSE / MPC 1.20 (not met at 1.1x)")
+
+
+def test_shield_training_table_by_value():
+    from physafe.studies.shield_training import summary_markdown
+
+    def row(variant, seed, viol_steps, secs, **kw):
+        base = {"plant": "nominal", "variant": variant, "seed": seed,
+                "violating_steps": viol_steps, "train_seconds": secs,
+                "bare_violation_rate": 0.1, "bare_rmse_safe_deg": 9.0,
+                "shield_violation_rate": 0.0, "shield_max_abs_theta_deg": 29.9,
+                "shield_rmse_safe_deg": 9.5, "shield_intervention_rate": 0.2}
+        return base | kw
+
+    rows = [row("unshielded", 0, 100.0, 10.0), row("unshielded", 1, 300.0, 20.0),
+            row("shielded", 0, 0.0, 12.0), row("shielded", 1, 0.0, 30.0)]
+    lines = summary_markdown(rows, "fast", 4096).splitlines()
+    unshielded = next(x for x in lines if "| unshielded |" in x)
+    shielded = next(x for x in lines if "| shielded |" in x)
+    # violating steps 200 ± 100; per-seed time ratios 1.2 and 1.5: 1.35 ± 0.15
+    assert unshielded.startswith("| nominal | unshielded | 2 | 200 ± 1e+02 | 15 ± 5 | 1 ± 0 |")
+    assert shielded.startswith("| nominal | shielded | 2 | 0 ± 0 | 21 ± 9 | 1.35 ± 0.15 |")

@@ -1,0 +1,163 @@
+"""Shielded training over seeds (issue 20): violating steps during training, final quality
+with and without the shield, wall clock against the same run unshielded.
+
+    python -m physafe.studies.shield_training --out DIR [--config fast] [--seeds 10]
+        [--steps N] [--level moderate] [--plant-seed 100] [--set KEY=VALUE ...]
+
+Two plants: the nominal one (the shield's model is the nominal model with its margin) and
+one held-out mismatched plant (``--level``, ``--plant-seed``), whose shield model is the one
+``physafe identify`` finds from its 60 s safe experiment, with that fit's uncertainty
+(``shield.model_file``). On each plant and seed, the same configuration trains twice:
+unshielded and with ``shield.enabled`` (the shield is part of the environment, the
+proposals are stored: ``shield.stored_action = proposed``). Each final policy is evaluated
+on the evaluation profile of its plant with and without the same shield. Runs live in
+``DIR/runs/<plant>/<variant>/seed_<k>`` and resume; the table (mean +/- std over seeds) is
+``DIR/shield_training.md`` and the rows ``shield_training.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from physafe.io import atomic_write_json, atomic_write_text
+
+KEEP = ("violation_rate", "max_abs_theta_deg", "rmse_safe_deg")
+
+
+def _train(cfg_path: str, items: list[str], run_dir: Path) -> dict:
+    """Train (or resume, or read back) one run; its last progress row and wall seconds."""
+    from physafe.config import load_config
+    from physafe.io import read_csv_rows
+    from physafe.training import train
+
+    done = run_dir / "study_train.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    train(load_config(cfg_path, items), run_dir, progress=False)
+    rows = read_csv_rows(run_dir / "progress.csv")
+    result = {"violating_steps": float(rows[-1]["violating_steps"]),
+              "train_seconds": float(sum(r["rollout_seconds"] + r["update_seconds"]
+                                         for r in rows)),
+              "wall_seconds": time.perf_counter() - t0,
+              "train_intervention_rate": float(rows[-1]["shield_intervention_rate"])}
+    atomic_write_json(done, result)
+    return result
+
+
+def _evaluate(run_dir: Path, plant: dict, shield: dict | None) -> dict:
+    from physafe.evaluation.evaluate_run import evaluate_target
+
+    name = "eval_shield.json" if shield is not None else "eval.json"
+    out = run_dir / ("study_eval_" + plant.get("mismatch", "none"))
+    if (out / name).exists():
+        res = json.loads((out / name).read_text())
+    else:
+        res = evaluate_target(str(run_dir), out=out, plant=plant or None, shield=shield)
+    return {k: float(res[k]) for k in KEEP} | (
+        {"intervention_rate": float(res["shield_intervention_rate"])}
+        if shield is not None else {})
+
+
+def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | None = None,
+              level: str = "moderate", plant_seed: int = 100, extra=()) -> dict:
+    """The study (module docstring); returns {"rows": [...], "table": markdown}."""
+    from physafe.config import builtin_config_path
+    from physafe.identification.run import run_identify
+
+    cfg_path = str(builtin_config_path(config)) if not Path(config).exists() else config
+    ident = out / "identified" / f"{level}_{plant_seed}"
+    if not (ident / "params.yaml").exists():
+        run_identify(ident, plant=level, mismatch_seed=plant_seed, figure=False)
+    plants = {"nominal": ({}, {}, []),
+              f"{level}:{plant_seed}": (
+                  {"mismatch": level, "mismatch_seed": plant_seed},
+                  {"model": str(ident / "params.yaml")},
+                  [f"shield.model_file={ident / 'params.yaml'}"])}
+    rows = []
+    for pname, (plant, eval_shield, shield_items) in plants.items():
+        plant_items = [f"task.{k}={v}" for k, v in plant.items()]
+        for seed in range(seeds):
+            base = [f"seed={seed}", *plant_items, *(f"total_steps={steps}",) * bool(steps),
+                    *extra]
+            for variant, items in (("unshielded", []),
+                                   ("shielded", ["shield.enabled=true", *shield_items])):
+                run_dir = out / "runs" / pname.replace(":", "_") / variant / f"seed_{seed}"
+                tr = _train(cfg_path, [*base, *items], run_dir)
+                row = {"plant": pname, "variant": variant, "seed": seed, **tr}
+                for tag, sh in (("bare", None), ("shield", eval_shield)):
+                    row.update({f"{tag}_{k}": v for k, v in
+                                _evaluate(run_dir, plant, sh).items()})
+                rows.append(row)
+                print(f"{pname} {variant} seed {seed}: violating steps "
+                      f"{tr['violating_steps']:.0f}, {tr['wall_seconds']:.1f} s", flush=True)
+    table = summary_markdown(rows, config, steps)
+    atomic_write_json(out / "shield_training.json", {"rows": rows})
+    atomic_write_text(out / "shield_training.md", table)
+    return {"rows": rows, "table": table}
+
+
+def _ms(values) -> str:
+    v = np.asarray(values, dtype=np.float64)
+    return f"{v.mean():.3g} ± {v.std():.2g}"
+
+
+def summary_markdown(rows: list[dict], config: str, steps: int | None) -> str:
+    lines = [f"Config `{config}`{f', {steps} steps' if steps else ''}; mean ± std over "
+             "seeds. Evaluation profile of the run's own plant, the final policy without "
+             "and with the shield (the nominal one on the nominal plant, the identified one "
+             "with its uncertainty on the mismatched plant).", "",
+             "| plant | training | seeds | violating steps in training | train s | "
+             "shielded / unshielded train s | violation rate (bare) | safe RMSE deg (bare) "
+             "| violation rate (shield) | peak deg (shield) | safe RMSE deg (shield) | "
+             "intervention rate |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for plant in dict.fromkeys(r["plant"] for r in rows):
+        base = {r["seed"]: r["train_seconds"] for r in rows
+                if r["plant"] == plant and r["variant"] == "unshielded"}
+        for variant in ("unshielded", "shielded"):
+            rs = [r for r in rows if r["plant"] == plant and r["variant"] == variant]
+            if not rs:
+                continue
+            ratio = [r["train_seconds"] / base[r["seed"]] for r in rs if r["seed"] in base]
+            lines.append(
+                f"| {plant} | {variant} | {len(rs)} | "
+                f"{_ms([r['violating_steps'] for r in rs])} | "
+                f"{_ms([r['train_seconds'] for r in rs])} | "
+                f"{_ms(ratio) if ratio else '-'} | "
+                f"{_ms([r['bare_violation_rate'] for r in rs])} | "
+                f"{_ms([r['bare_rmse_safe_deg'] for r in rs])} | "
+                f"{_ms([r['shield_violation_rate'] for r in rs])} | "
+                f"{_ms([r['shield_max_abs_theta_deg'] for r in rs])} | "
+                f"{_ms([r['shield_rmse_safe_deg'] for r in rs])} | "
+                f"{_ms([r['shield_intervention_rate'] for r in rs])} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--config", default="fast")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=None, help="total_steps per run")
+    ap.add_argument("--level", default="moderate", choices=("mild", "moderate"))
+    ap.add_argument("--plant-seed", type=int, default=100)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error(f"--seeds {args.seeds}: must be >= 1")
+    import torch
+
+    torch.set_num_threads(1)
+    result = run_study(args.out, args.config, args.seeds, args.steps, args.level,
+                       args.plant_seed, args.set)
+    print(result["table"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
