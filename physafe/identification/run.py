@@ -95,6 +95,12 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     return result
 
 
+def fit_summary(result: FitResult, truth: Aero2Params | None = None) -> dict:
+    """fit.json's content for ``result`` (estimates, standard errors, absent effects, noise;
+    with ``truth``, the true identifiable values): what the shield's loader reads."""
+    return _summary(result, truth)
+
+
 def _summary(result: FitResult, truth: Aero2Params | None) -> dict:
     true = identifiable_values(truth, result.start.Jp, result.start.Dt) if truth else None
     rows = []

@@ -103,6 +103,28 @@ def build_reference(kind: str, task, steps: int, seed: int) -> np.ndarray:
     return np.concatenate([arr, np.full(max(0, length - arr.size), arr[-1])])[:length]
 
 
+def rig_shield(shield_model, task, margin_deg: float, v_max: float | None = None):
+    """The deployment's shield. An identified model (a params.yaml with identify's fit.json
+    beside it) certifies its uncertainty set and its delay
+    (:meth:`~physafe.shield.SafetyFilter.from_identified`: 3 standard errors, the fit's
+    sensor noise estimate plus an encoder count); any other model (None: nominal, a dict, a
+    params.yaml alone) is taken as exact, with ``margin_deg``. ``v_max``: the volts of a
+    normalised action when the policy's actions are rescaled to the rig."""
+    from physafe.shield import SafetyFilter, resolve_model
+
+    overrides = {} if v_max is None else {"v_max": float(v_max)}
+    if isinstance(shield_model, (str, Path)):
+        path = Path(shield_model)
+        fit = (path if path.is_dir() else path.parent) / "fit.json"
+        if fit.exists():
+            return SafetyFilter.from_identified(
+                path, theta_max_deg=task.theta_max_deg, margin_deg=margin_deg, dt=task.dt,
+                substeps=task.substeps, overrides=overrides)
+    model = resolve_model(shield_model)
+    return SafetyFilter(task.theta_max_deg, margin_deg=margin_deg,
+                        model=model.replace(**overrides), dt=task.dt, substeps=task.substeps)
+
+
 def resolve_target(target: str, model_params: str | None, theta_max_deg: float | None):
     """(controller, config or None, task) for a run dir or a controller name; refuses a
     policy trained for another limit than ``theta_max_deg``."""
@@ -211,13 +233,9 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
     ref = build_reference(reference, ref_task, steps, seed)
     filt = None
     if shield:
-        from physafe.shield import SafetyFilter, resolve_model
 
-        smodel = resolve_model(shield_model)
-        smodel = smodel.replace(v_max=v_scale) if rescaled else smodel
         margin = RIG_SHIELD_MARGIN_DEG if shield_margin_deg is None else shield_margin_deg
-        filt = SafetyFilter(task.theta_max_deg, margin_deg=margin, model=smodel, dt=task.dt,
-                            substeps=task.substeps)
+        filt = rig_shield(shield_model, task, margin, v_scale if rescaled else None)
     out.mkdir(parents=True, exist_ok=True)
     loop = RigLoop(rig_obj, out / "log.csv", model=model, theta_max=task.theta_max,
                    v_scale=v_scale, shield=filt, estimator=estimator,

@@ -81,6 +81,7 @@ import numpy as np
 from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, rk4_components
 from physafe.dynamics.model import SCALAR_OPS
 from physafe.identification.data import ANNOTATION_PREFIX, OPTIONAL, REQUIRED
+from physafe.identification.params_io import MAX_DELAY
 from physafe.rig.base import Rig, RigError, RigSample
 
 ENCODER_QUANTUM = 2 * math.pi / 2880  # rad: the pitch encoder's count (0.125 deg)
@@ -231,6 +232,9 @@ class RigLoop:
         self.prev: RigSample | None = None
         self.x: np.ndarray | None = None
         self.v_held = np.zeros(2)  # the command the rig holds now
+        # the last normalised commands written, oldest first: what a shield with a d-step
+        # delay model still expects to act (its ``pending``; the rig starts at 0 V)
+        self._sent: list[np.ndarray] = [np.zeros(2)] * MAX_DELAY
         self.last_read: float | None = None
         self.stopped: SafeStop | None = None
         self._shadow: np.ndarray | None = None  # frozen-encoder check (see _check)
@@ -421,12 +425,15 @@ class RigLoop:
             intervened = recovering = False
             executed = proposed
             if self.shield is not None:
-                safe, info = self.shield.filter(x, proposed)
+                d = getattr(self.shield, "delay_steps", 0)
+                pending = np.array(self._sent[len(self._sent) - d:]) if d else None
+                safe, info = self.shield.filter(x, proposed, pending)
                 executed = np.clip(np.asarray(safe, dtype=np.float64), -1.0, 1.0)
                 intervened, recovering = info["intervened"], info["recovering"]
             volts = executed * self.v_scale
             self.rig.write(volts)
             self.v_held = volts
+            self._sent = [*self._sent[1:], np.array(executed, dtype=np.float64)]
             compute = time.perf_counter() - t_read
             self.stats.compute.append(compute)
             miss = compute > self.deadline

@@ -78,8 +78,10 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     e.g. identified from a deployment log); default the run's lookahead model."""
     from physafe.config import config_to_dict, load_config, save_config, to_task_kwargs
     from physafe.evaluation.policy import load_policy
+    from physafe.identification.params_io import save_params_yaml
+    from physafe.identification.run import fit_summary
     from physafe.ppo import RolloutBuffer, ppo_update
-    from physafe.rig.deploy import RIG_SHIELD_MARGIN_DEG, action_scale, open_spec
+    from physafe.rig.deploy import RIG_SHIELD_MARGIN_DEG, action_scale, open_spec, rig_shield
     from physafe.safety import SafetyLookahead
     from physafe.shield import SafetyFilter
     from physafe.training.trainer import lookahead_model, ppo_hyperparameters, save_policy
@@ -136,16 +138,27 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     s = cfg.safety
     theta_max = task.theta_max if s.theta_max_deg is None else math.radians(s.theta_max_deg)
 
-    def build_models(params):
+    shield_margin = max(cfg.shield.margin_deg, RIG_SHIELD_MARGIN_DEG)
+
+    def build_models(params, identified: Path | None = None):
+        """Shield and lookahead for ``params``; with ``identified`` (a params.yaml with
+        identify's fit.json beside it) the shield certifies that fit's uncertainty set."""
         t0 = time.perf_counter()
-        shield = SafetyFilter(task.theta_max_deg, max(cfg.shield.margin_deg,
-                                                      RIG_SHIELD_MARGIN_DEG), model=params,
-                              dt=task.dt, substeps=task.substeps)
+        if identified is not None:
+            shield = rig_shield(identified, task, shield_margin, v_scale)
+        else:
+            shield = SafetyFilter(task.theta_max_deg, shield_margin, model=params,
+                                  dt=task.dt, substeps=task.substeps)
         look = SafetyLookahead(task, s.lam, s.horizon, theta_max, s.substeps, s.action_mode,
                                model_params=params, seed=seed + 7919, compile=False)
         return shield, look, time.perf_counter() - t0
 
-    shield, look, _ = build_models(model)
+    # the shield's starting model: the last re-identified one with its fit (on resume), else
+    # --model-params (with its fit.json beside it, its uncertainty; alone: exact)
+    start_file = Path(model_params) if model_params is not None else None
+    if resume and state["model_updates"]:
+        start_file = out / "models" / f"update_{state['model_updates']:04d}" / "params.yaml"
+    shield, look, _ = build_models(model, start_file)
     from physafe.controllers import make_controller
 
     hold = make_controller("lqi", task, model_params=model)
@@ -263,7 +276,15 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                                                identify_seconds)
                         job["identify_seconds"] = time.perf_counter() - t1
                         new = job["fit"].params.replace(v_max=v_scale)
-                        job["models"] = build_models(new)
+                        # the model and its fit on disk first: the shield reads both
+                        k = state["model_updates"] + 1
+                        mdir = out / "models" / f"update_{k:04d}"
+                        save_params_yaml(new, mdir / "params.yaml",
+                                         f"rig-finetune model update {k}")
+                        atomic_write_json(mdir / "fit.json", fit_summary(job["fit"]))
+                        save_params_yaml(new, out / "models" / f"model_{k:04d}.yaml",
+                                         f"rig-finetune model update {k}")
+                        job["models"] = build_models(new, mdir / "params.yaml")
                         job["model"] = new
                 except Exception as exc:  # noqa: BLE001 - reported in the main thread
                     job["error"] = exc
@@ -315,10 +336,6 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                     mrow[name] = res.estimate[name]
                     mrow[f"{name}_stderr"] = res.stderr[name]
                 append_csv_row(out / "models.csv", mrow)
-                from physafe.identification.params_io import save_params_yaml
-
-                save_params_yaml(model, out / "models" / f"model_{state['model_updates']:04d}"
-                                 ".yaml", f"rig-finetune model update {state['model_updates']}")
             if snapshot_every and state["episode"] % snapshot_every == 0:
                 snap = out / "snapshots" / f"ep_{state['episode']:04d}"
                 snap.mkdir(parents=True, exist_ok=True)

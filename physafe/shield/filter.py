@@ -234,14 +234,17 @@ class SafetyFilter:
                         quantisation_deg: float = 0.125, ranges: dict | None = None,
                         horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
                         dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
-                        delay_steps: int | None = None) -> SafetyFilter:
+                        delay_steps: int | None = None,
+                        overrides: dict | None = None) -> SafetyFilter:
         """The shield for an identified model (``physafe identify``'s params.yaml, its
         delay), certifying the set its ``fit.json`` gives: every fitted parameter within
         ``se_factor`` standard errors (``ranges`` {name: (lo, hi)} override or add), the
         true state within ``noise_factor`` noise std (``noise_std`` (4,) SI, else fit.json's
         estimate; an unmeasured pitch rate as the difference of two pitch samples) plus the
         encoder quantisation on theta. ``fit_json`` None: the fit.json beside params.yaml
-        if there is one, else only ``ranges`` and ``noise_std``."""
+        if there is one, else only ``ranges`` and ``noise_std``. ``overrides``: fields set
+        on the loaded model that the fit does not estimate (e.g. ``v_max`` for a rig whose
+        actions are rescaled)."""
         from physafe.shield.uncertainty import (
             load_fit_uncertainty,
             noise_std_from_fit,
@@ -249,6 +252,8 @@ class SafetyFilter:
         )
 
         params, file_delay = load_shield_model(params_yaml)
+        if overrides:
+            params = params.replace(**overrides)
         path = Path(params_yaml)
         if fit_json is None:
             beside = (path if path.is_dir() else path.parent) / "fit.json"
