@@ -81,7 +81,8 @@ import torch
 from physafe.controllers._checks import check_float, check_int, controller_inputs
 from physafe.controllers.estimator import DEFAULT_PROCESS_STD, KalmanEstimator
 from physafe.dynamics import Aero2Params, as_params
-from physafe.dynamics.model import Ops, rk4_components
+from physafe.dynamics.model import rk4_components
+from physafe.dynamics.symbolic import casadi_ops  # noqa: F401 - public here since issue 9
 from physafe.envs.task import Aero2Task, make_task
 
 try:  # CasADi is an optional dependency (extra "control")
@@ -94,21 +95,6 @@ def _require_casadi() -> None:
     if casadi is None:
         raise ImportError("the MPC controller needs CasADi: pip install 'physafe[control]' "
                           "(or pip install casadi)")
-
-
-def casadi_ops() -> Ops:
-    """The model's array namespace for CasADi SX/MX expressions."""
-    _require_casadi()
-    return Ops(
-        sin=casadi.sin,
-        clip=lambda x, lo, hi: casadi.fmin(casadi.fmax(x, lo), hi),
-        where=casadi.if_else,
-        abs_=casadi.fabs,
-        stack=lambda xs: casadi.vertcat(*xs),
-        logical_and=casadi.logic_and,
-        logical_or=casadi.logic_or,
-        tanh=casadi.tanh,
-    )
 
 
 def discrete_step_function(params: Aero2Params | dict | None = None, dt: float = 0.1,

@@ -64,6 +64,26 @@ def design_model(params: Aero2Params) -> Aero2Params:
                           v_deadzone=0.0, Dc=0.0)
 
 
+def backup_law(x, k, ops):
+    """``clip(-K x, -1, 1)``: the backup's two normalised actions for x = (theta, theta_dot,
+    omega0, omega1) SI, components of any kind of number ``ops`` handles (floats, arrays,
+    CasADi symbols); k: K as two 4-tuples of floats. Written once: the scalar, vectorised
+    and compiled certificates all evaluate these lines."""
+    th, q, w0, w1 = x
+    return tuple(ops.clip(-(r[0] * th + r[1] * q + r[2] * w0 + r[3] * w1), -1.0, 1.0)
+                 for r in k)
+
+
+def lyapunov(x, p):
+    """``V(x) = x^T P x`` (p: P as four 4-tuples of floats), summed row by row in one fixed
+    order (the same bits for floats, arrays and the compiled certificate)."""
+    v = 0.0
+    for i in range(4):
+        row = p[i]
+        v = v + x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
+    return v
+
+
 class BackupController:
     """``a_b(x) = clip(-K x, -1, 1)`` and its invariant terminal set (module docstring).
 
@@ -151,21 +171,11 @@ class BackupController:
 
     def action(self, x: tuple) -> tuple[float, float]:
         """Backup action for one state (4 floats), two floats in [-1, 1]."""
-        th, q, w0, w1 = x
-        out = []
-        for k in self._k:
-            a = -(k[0] * th + k[1] * q + k[2] * w0 + k[3] * w1)
-            out.append(-1.0 if a < -1.0 else (1.0 if a > 1.0 else a))
-        return out[0], out[1]
+        return backup_law(x, self._k, SCALAR_OPS)
 
     def in_terminal(self, x: tuple) -> bool:
         """Whether one state (4 floats) lies in the invariant terminal set C_T."""
-        p = self._p
-        v = 0.0
-        for i in range(4):
-            row = p[i]
-            v += x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
-        return v <= self.level
+        return lyapunov(x, self._p) <= self.level
 
     def step(self, x: tuple) -> tuple:
         """One closed-loop model step under the backup, for one state (4 floats)."""

@@ -81,8 +81,8 @@ import numpy as np
 import torch
 
 from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, as_params, rk4_components
-from physafe.dynamics.model import SCALAR_OPS
-from physafe.shield.backup import BackupController
+from physafe.dynamics.model import NUMPY_OPS, SCALAR_OPS
+from physafe.shield.backup import BackupController, backup_law, lyapunov
 from physafe.shield.uncertainty import (
     RowParams,
     ShieldUncertainty,
@@ -142,7 +142,8 @@ class SafetyFilter:
     def __init__(self, theta_max_deg: float = 30.0, margin_deg: float = DEFAULT_MARGIN_DEG,
                  horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
                  model=None, dt: float = CONTROL_DT, substeps: int = SUBSTEPS, *,
-                 uncertainty: ShieldUncertainty | None = None, delay_steps: int | None = None):
+                 uncertainty: ShieldUncertainty | None = None, delay_steps: int | None = None,
+                 kernel: str | None = None):
         file_delay = 0
         if isinstance(model, (str, Path)):
             self.params, file_delay = load_shield_model(model)
@@ -226,6 +227,39 @@ class SafetyFilter:
                 f"(it needs {self.min_horizon} steps from the fastest approach it admits); "
                 f"allowed range [{self.min_horizon}, {cap}] control steps")
         self.horizon = int(horizon)
+        self._kernel_request = kernel
+        self._build_kernel()
+
+    def _build_kernel(self) -> None:
+        """The compiled certificate (:mod:`physafe.shield.kernel`) of the runtime rollouts,
+        built after the tube (construction itself runs the float path)."""
+        from physafe.shield.kernel import Kernel
+
+        self._kernel = Kernel(self.params, self.backup, self.dt, self.substeps,
+                              self.delay_steps, self._lim, self._lev, self._kernel_request)
+        self._c = self._kernel if self._kernel.backend == "c" else None
+        self._vm = self._kernel if self._kernel.backend == "casadi" else None
+
+    @property
+    def kernel_backend(self) -> str:
+        """Which certificate runs the rollouts: ``"c"`` (compiled), ``"casadi"`` (CasADi's
+        virtual machine: no C compiler worked) or ``"python"`` (floats: no CasADi);
+        :attr:`kernel_reason` says why a slower one was chosen. Decisions are the same."""
+        return self._kernel.backend
+
+    @property
+    def kernel_reason(self) -> str:
+        return self._kernel.reason
+
+    def __getstate__(self):  # a ctypes library does not pickle: rebuilt (cached) on load
+        state = self.__dict__.copy()
+        for name in ("_kernel", "_c", "_vm"):
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._build_kernel()
 
     @classmethod
     def from_identified(cls, params_yaml, fit_json=None, *, theta_max_deg: float = 30.0,
@@ -234,7 +268,8 @@ class SafetyFilter:
                         quantisation_deg: float = 0.125, ranges: dict | None = None,
                         horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
                         dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
-                        delay_steps: int | None = None) -> SafetyFilter:
+                        delay_steps: int | None = None, kernel: str | None = None
+                        ) -> SafetyFilter:
         """The shield for an identified model (``physafe identify``'s params.yaml, its
         delay), certifying the set its ``fit.json`` gives: every fitted parameter within
         ``se_factor`` standard errors (``ranges`` {name: (lo, hi)} override or add), the
@@ -262,7 +297,7 @@ class SafetyFilter:
                                                         quantisation_deg), param_ranges)
         return cls(theta_max_deg, margin_deg, horizon, candidates, params, dt, substeps,
                    uncertainty=unc, delay_steps=file_delay if delay_steps is None
-                   else delay_steps)
+                   else delay_steps, kernel=kernel)
 
     # --- the tube of a set certificate ---
     def _starts(self):
@@ -329,35 +364,44 @@ class SafetyFilter:
         return x
 
     def _rollout(self, x: tuple, pending: tuple, a: tuple, steps: int,
-                 centre: bool = False) -> int | None:
+                 centre: bool = False, step=None, back=None) -> int | None:
         """Backup steps after (pending, a) until the tightened C_T, None if the tightened
-        limit is crossed first or not within ``steps`` (centre: without the tube)."""
+        limit is crossed first or not within ``steps`` (centre: without the tube).
+        ``step(x, a)``, ``back(x)``: the model step and the backup's closed-loop step
+        (default: on Python floats; the "casadi" kernel passes its VM's)."""
         lim = self._lim if not centre else [self.theta_limit] * (steps + len(pending) + 2)
         lev = self._lev if not centre else [self.backup.level] * (steps + len(pending) + 2)
         d = len(pending)
         if d + 1 + steps > self._max_steps and not centre:
             steps = self._max_steps - d - 1
-        backup, p = self.backup, self.backup._p
+        p = self.backup._p
+        step = self._step if step is None else step
+        back = self.backup.step if back is None else back
         for s, u in enumerate((*pending, a), start=1):
-            x = self._step(x, u)
+            x = step(x, u)
             if abs(x[0]) > lim[s]:
                 return None
         for k in range(steps + 1):
             s = d + 1 + k
             if k:
-                x = backup.step(x)
+                x = back(x)
                 if abs(x[0]) > lim[s]:
                     return None
-            v = 0.0
-            for i in range(4):
-                row = p[i]
-                v += x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
-            if v <= lev[s]:
+            if lyapunov(x, p) <= lev[s]:
                 return k
         return None
 
     def _certified(self, x: tuple, a: tuple, horizon: int | None = None,
                    pending: tuple = (), centre: bool = False) -> bool:
+        if horizon is None and not centre:  # the runtime certificate: the kernel's
+            steps = self.horizon
+            if self.robust and len(pending) + 1 + steps > self._max_steps:
+                steps = self._max_steps - len(pending) - 1
+            if self._c is not None:
+                return self._c.certify_one(x, pending, a, steps) >= 0
+            if self._vm is not None:
+                return self._rollout(x, pending, a, steps, step=self._vm.step,
+                                     back=self._vm.backup_step) is not None
         steps = self.horizon if horizon is None else horizon
         if not self.robust or (centre and not pending):
             nxt = self._step(x, a)
@@ -455,7 +499,10 @@ class SafetyFilter:
         returned candidate is always one that was certified."""
         if self._certified(x, a, horizon, pending, centre):
             return a, 0
-        b = self.backup.action(self._predict(x, pending) if pending else x)
+        if pending and self._c is not None and horizon is None and not centre:
+            b = tuple(self._c.backup_actions(np.array([x]), np.array([pending]))[0].tolist())
+        else:
+            b = self.backup.action(self._predict(x, pending) if pending else x)
         if not self._certified(x, b, horizon, pending, centre):
             return b, 2
         n = self.candidates
@@ -530,19 +577,11 @@ class SafetyFilter:
 
     def _backup_np(self, x: tuple) -> np.ndarray:
         """(n, 2) backup actions, the scalar path's operations in its order (same bits)."""
-        th, q, w0, w1 = x
-        out = []
-        for k in self.backup._k:
-            out.append(np.clip(-(k[0] * th + k[1] * q + k[2] * w0 + k[3] * w1), -1.0, 1.0))
-        return np.stack(out, axis=-1)
+        return np.stack(backup_law(x, self.backup._k, NUMPY_OPS), axis=-1)
 
     def _lyapunov_np(self, x: tuple) -> np.ndarray:
         """(n,) V(x) = x^T P x, summed as the scalar path sums it."""
-        v = 0.0
-        for i in range(4):
-            row = self.backup._p[i]
-            v = v + x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
-        return v
+        return lyapunov(x, self.backup._p)
 
     def _certified_numpy(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
                          steps: int) -> np.ndarray:
@@ -550,6 +589,8 @@ class SafetyFilter:
         n, d = x.shape[0], pending.shape[1]
         if self.robust and d + 1 + steps > self._max_steps:
             steps = self._max_steps - d - 1
+        if self._c is not None:
+            return self._c.certify_rows(x, pending, a, steps) >= 0
         lim = self._lim if self.robust else None
         lev = self._lev if self.robust else None
         result = np.zeros(n, dtype=bool)
@@ -586,10 +627,13 @@ class SafetyFilter:
         fail = np.flatnonzero(~ok)
         if fail.size == 0:
             return out, status
-        xp = tuple(x[fail, i].copy() for i in range(4))
-        for j in range(pending.shape[1]):
-            xp = self._step_np(xp, pending[fail, j])
-        b = self._backup_np(xp)
+        if self._c is not None:
+            b = self._c.backup_actions(x[fail], pending[fail])
+        else:
+            xp = tuple(x[fail, i].copy() for i in range(4))
+            for j in range(pending.shape[1]):
+                xp = self._step_np(xp, pending[fail, j])
+            b = self._backup_np(xp)
         b_ok = self._certified_numpy(x[fail], pending[fail], b, steps)
         out[fail] = b
         status[fail] = np.where(b_ok, 1, 2)

@@ -1,0 +1,389 @@
+"""The shield's certificate compiled: the model's RK4 traced through CasADi, emitted as C.
+
+:class:`~physafe.shield.filter.SafetyFilter` certifies a proposal by rolling the model
+forward: the pending commands (delay), the proposal, then up to ``horizon`` steps of the
+backup controller, checking each step's (tightened) pitch limit and, from the proposal on,
+whether the state has entered the (tightened) terminal set. On Python floats one such
+rollout costs about 1 ms; this module makes it a few microseconds without a second copy of
+the equations:
+
+* **One source of truth.** The control step is :func:`physafe.dynamics.rk4_components`
+  itself, called with CasADi symbols (:func:`physafe.dynamics.symbolic.casadi_ops`), as the
+  MPC does; the backup's law and the Lyapunov value are
+  :func:`~physafe.shield.backup.backup_law` and :func:`~physafe.shield.backup.lyapunov`,
+  traced the same way. The model's parameters, the backup gain K and P enter as constants
+  (printed with 17 digits: the same doubles), so the traced expressions are the float
+  path's operations in its order.
+* **C.** ``casadi.CodeGenerator`` writes the three step functions; a short driver
+  (:data:`DRIVER`, below) loops over rows and steps with the float path's early exits (a
+  step past the limit fails, the first step inside the terminal set succeeds) and returns
+  per row the number of backup steps taken (or -1). gcc (``$CC``, else ``cc``) builds it
+  with ``-O2 -ffp-contract=off`` (no fused multiply-add: the float path rounds every
+  product). The rollout's decisions therefore equal the float path's; the tests compare
+  them on random and adversarial states, an identified model with every plant effect and
+  uncertainty, and a delay, and the trajectories to 1e-12.
+* **Cache.** The shared library is kept in a per-user cache directory
+  (``$PHYSAFE_CACHE_DIR``, else ``$XDG_CACHE_HOME/physafe``, else ``~/.cache/physafe``;
+  subdirectory ``shield_kernels``) under the SHA-256 of its C source and the compiler
+  command, written to a temporary name and renamed into place (atomic: concurrent processes
+  compiling the same kernel each rename a complete file; a loaded library is never
+  overwritten in place). A new model is a new source, hence a new file (~1 s to compile);
+  the same model is loaded in milliseconds.
+* **Fallbacks** (:attr:`Kernel.backend`, also ``SafetyFilter.kernel_backend``): ``"c"``;
+  ``"casadi"`` when no C compiler works (the same traced functions evaluated by CasADi's
+  virtual machine, one call per step from the Python loop; same decisions, slower); and
+  ``"python"`` when CasADi is not installed (the float path). A failed compile warns once
+  with the compiler's message; ``PHYSAFE_SHIELD_KERNEL=python|casadi|c`` forces a backend.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from physafe.dynamics import rk4_components
+from physafe.dynamics.symbolic import casadi, casadi_ops
+from physafe.shield.backup import backup_law, lyapunov
+
+BACKENDS = ("c", "casadi", "python")
+CFLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
+KERNEL_VERSION = 1  # bump when the driver's interface changes
+_LOADED: dict = {}  # source hash -> ctypes library (one load per process)
+_WARNED: set = set()
+
+# The rollout of SafetyFilter._rollout / _backup_reaches_terminal, per row (n rows):
+#   s = 1..d: the pending commands, s = d + 1: the proposal, then backup steps k = 1..steps
+#   (s = d + 1 + k); after every step |theta_s| > lim[s] fails; from s = d + 1 on,
+#   V(x_s) <= lev[s] succeeds with k. out[i] = k, or -1 (not certified).
+DRIVER = r"""
+#include <string.h>
+#define PS_W %(sz_w)d
+#define PS_IW %(sz_iw)d
+
+static void ps_open(const double* x, const double* u, double* out) {
+  const casadi_real* arg[2]; casadi_real* res[1];
+  casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
+  arg[0] = x; arg[1] = u; res[0] = out;
+  physafe_open(arg, res, iw, w, 0);
+}
+
+static void ps_back(const double* x, double* out) {
+  const casadi_real* arg[1]; casadi_real* res[1];
+  casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
+  arg[0] = x; res[0] = out;
+  physafe_back(arg, res, iw, w, 0);
+}
+
+static double ps_lyap(const double* x) {
+  const casadi_real* arg[1]; casadi_real* res[1]; double v;
+  casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
+  arg[0] = x; res[0] = &v;
+  physafe_lyap(arg, res, iw, w, 0);
+  return v;
+}
+
+static void ps_law(const double* x, double* out) {
+  const casadi_real* arg[1]; casadi_real* res[1];
+  casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
+  arg[0] = x; res[0] = out;
+  physafe_law(arg, res, iw, w, 0);
+}
+
+CASADI_SYMBOL_EXPORT int physafe_kernel_version(void) { return %(version)d; }
+
+CASADI_SYMBOL_EXPORT void physafe_certify(long n, const double* x, const double* pend,
+    const double* a, long d, long steps, const double* lim, const double* lev, int* out) {
+  long i, s, k;
+  for (i = 0; i < n; ++i) {
+    double st[4], nx[4];
+    int bad = 0;
+    out[i] = -1;
+    memcpy(st, x + 4 * i, sizeof st);
+    for (s = 1; s <= d + 1; ++s) {
+      const double* u = (s <= d) ? pend + 2 * (i * d + s - 1) : a + 2 * i;
+      ps_open(st, u, nx);
+      memcpy(st, nx, sizeof st);
+      if (fabs(st[0]) > lim[s]) { bad = 1; break; }
+    }
+    if (bad) continue;
+    for (k = 0; k <= steps; ++k) {
+      s = d + 1 + k;
+      if (k) {
+        ps_back(st, nx);
+        memcpy(st, nx, sizeof st);
+        if (fabs(st[0]) > lim[s]) break;
+      }
+      if (ps_lyap(st) <= lev[s]) { out[i] = (int) k; break; }
+    }
+  }
+}
+
+/* The state after the pending commands and the backup's action there, (n, 2). */
+CASADI_SYMBOL_EXPORT void physafe_backup_action(long n, const double* x, const double* pend,
+    long d, double* out) {
+  long i, s;
+  for (i = 0; i < n; ++i) {
+    double st[4], nx[4];
+    memcpy(st, x + 4 * i, sizeof st);
+    for (s = 0; s < d; ++s) {
+      ps_open(st, pend + 2 * (i * d + s), nx);
+      memcpy(st, nx, sizeof st);
+    }
+    ps_law(st, out + 2 * i);
+  }
+}
+
+/* The whole rollout without exits, (d + 1 + steps, 4) states (tests). */
+CASADI_SYMBOL_EXPORT void physafe_trajectory(const double* x, const double* pend,
+    const double* a, long d, long steps, double* out) {
+  long s;
+  double st[4], nx[4];
+  memcpy(st, x, sizeof st);
+  for (s = 1; s <= d + 1 + steps; ++s) {
+    if (s <= d + 1) ps_open(st, (s <= d) ? pend + 2 * (s - 1) : a, nx);
+    else ps_back(st, nx);
+    memcpy(st, nx, sizeof st);
+    memcpy(out + 4 * (s - 1), st, sizeof st);
+  }
+}
+"""
+
+
+def cache_dir() -> Path:
+    """The per-user directory of compiled kernels (module docstring)."""
+    root = os.environ.get("PHYSAFE_CACHE_DIR")
+    if not root:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        root = os.path.join(xdg, "physafe") if xdg else os.path.join(
+            os.path.expanduser("~"), ".cache", "physafe")
+    return Path(root) / "shield_kernels"
+
+
+def _functions(params, k: tuple, p: tuple, dt: float, substeps: int) -> dict:
+    """The four CasADi SX functions, traced from the model, the backup law and V."""
+    ops = casadi_ops()
+    x = casadi.SX.sym("x", 4)
+    u = casadi.SX.sym("u", 2)
+    xs = (x[0], x[1], x[2], x[3])
+    v = params.v_max
+    nxt = rk4_components(xs, (v * u[0], v * u[1]), params, dt, substeps, ops)
+    a = backup_law(xs, k, ops)
+    back = rk4_components(xs, (v * a[0], v * a[1]), params, dt, substeps, ops)
+    return {
+        "physafe_open": casadi.Function("physafe_open", [x, u], [casadi.vertcat(*nxt)]),
+        "physafe_back": casadi.Function("physafe_back", [x], [casadi.vertcat(*back)]),
+        "physafe_lyap": casadi.Function("physafe_lyap", [x], [lyapunov(xs, p)]),
+        "physafe_law": casadi.Function("physafe_law", [x], [casadi.vertcat(*a)]),
+    }
+
+
+def c_source(functions: dict) -> str:
+    """The kernel's C source: CasADi's code for ``functions`` and the driver."""
+    gen = casadi.CodeGenerator("physafe_shield_kernel", {"with_header": False})
+    for fn in functions.values():
+        gen.add(fn)
+    sz_w = max(int(fn.sz_w()) for fn in functions.values())
+    sz_iw = max(int(fn.sz_iw()) for fn in functions.values())
+    return gen.dump() + DRIVER % {"sz_w": sz_w, "sz_iw": sz_iw, "version": KERNEL_VERSION}
+
+
+def compiler() -> str | None:
+    """The C compiler command (``$CC``, else ``cc``, else ``gcc``), None if none is found."""
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and shutil.which(name):
+            return name
+    return None
+
+
+def compile_library(source: str, cc: str, directory: Path | None = None) -> Path:
+    """The shared library of ``source``: from the cache, or compiled into it (atomically).
+
+    Raises RuntimeError with the compiler's message when it fails."""
+    directory = cache_dir() if directory is None else directory
+    key = hashlib.sha256("\0".join([source, cc, *CFLAGS, sys.platform]).encode()).hexdigest()
+    lib = directory / f"shield_{key[:24]}.so"
+    if lib.exists():
+        return lib
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp_c = tempfile.mkstemp(suffix=".c", prefix=".tmp_", dir=directory)
+    tmp_so = tmp_c[:-2] + ".so"
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(source)
+        cmd = [cc, *CFLAGS, "-o", tmp_so, tmp_c, "-lm"]
+        try:
+            run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise RuntimeError(f"{' '.join(cmd)}: {exc}") from None
+        if run.returncode != 0 or not os.path.exists(tmp_so):
+            raise RuntimeError(f"{' '.join(cmd)} failed ({run.returncode}): "
+                               f"{(run.stderr or run.stdout).strip()[:2000]}")
+        os.replace(tmp_so, lib)  # atomic: a reader sees no file or a complete one
+        os.replace(tmp_c, lib.with_suffix(".c"))  # kept beside it, for inspection
+    finally:
+        for path in (tmp_c, tmp_so):
+            if os.path.exists(path):
+                os.unlink(path)
+    return lib
+
+
+def _load(lib_path: Path) -> ctypes.CDLL:
+    key = str(lib_path)
+    if key not in _LOADED:
+        lib = ctypes.CDLL(key)
+        if lib.physafe_kernel_version() != KERNEL_VERSION:
+            raise RuntimeError(f"{lib_path}: kernel version {lib.physafe_kernel_version()}, "
+                               f"expected {KERNEL_VERSION}")
+        ptr, lng = ctypes.c_void_p, ctypes.c_long
+        lib.physafe_certify.argtypes = [lng, ptr, ptr, ptr, lng, lng, ptr, ptr, ptr]
+        lib.physafe_certify.restype = None
+        lib.physafe_backup_action.argtypes = [lng, ptr, ptr, lng, ptr]
+        lib.physafe_backup_action.restype = None
+        lib.physafe_trajectory.argtypes = [ptr, ptr, ptr, lng, lng, ptr]
+        lib.physafe_trajectory.restype = None
+        _LOADED[key] = lib
+    return _LOADED[key]
+
+
+def _warn_once(msg: str) -> None:
+    if msg not in _WARNED:
+        _WARNED.add(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=4)
+
+
+class Kernel:
+    """The compiled rollout of one filter's model and backup (module docstring).
+
+    params: the model (Aero2Params); backup: its BackupController; dt, substeps: the control
+    step; delay: pending commands per certification; lim, lev: the filter's per-step bounds
+    (sequences of floats, index s = 0..max). ``backend`` None: the best available
+    (``$PHYSAFE_SHIELD_KERNEL`` if set), else one of :data:`BACKENDS`.
+    """
+
+    def __init__(self, params, backup, dt: float, substeps: int, delay: int, lim, lev,
+                 backend: str | None = None):
+        want = backend or os.environ.get("PHYSAFE_SHIELD_KERNEL") or None
+        if want is not None and want not in BACKENDS:
+            raise ValueError(f"shield kernel backend = {want!r}: allowed {BACKENDS}")
+        self.delay = int(delay)
+        self.lim = np.ascontiguousarray(lim, dtype=np.float64)
+        self.lev = np.ascontiguousarray(lev, dtype=np.float64)
+        self.library: Path | None = None
+        self.reason = ""  # why a slower backend was chosen ("" when none was)
+        self._fns = None
+        self._lib = None
+        self.backend = "python"
+        if want == "python":
+            self.reason = "asked for (backend='python')"
+            return
+        if casadi is None:
+            self.reason = "CasADi is not installed (pip install 'physafe[control]')"
+            if want is not None:
+                raise ImportError(f"shield kernel backend {want!r}: {self.reason}")
+            _warn_once(f"shield: {self.reason}; the certificate runs on Python floats "
+                       "(same decisions, ~100x slower)")
+            return
+        self._fns = _functions(params, backup._k, backup._p, dt, substeps)
+        self.backend = "casadi"
+        if want == "casadi":
+            self.reason = "asked for (backend='casadi')"
+            return
+        cc = compiler()
+        try:
+            if cc is None:
+                raise RuntimeError("no C compiler found ($CC, cc, gcc)")
+            self.library = compile_library(c_source(self._fns), cc)
+            self._lib = _load(self.library)
+        except (RuntimeError, OSError) as exc:
+            self.reason = str(exc)
+            if want == "c":
+                raise RuntimeError(f"shield kernel backend 'c': {exc}") from None
+            _warn_once(f"shield: the compiled certificate is not available ({exc}); it runs "
+                       "on CasADi's virtual machine (same decisions, ~20x slower)")
+            return
+        self.backend = "c"
+        self._one_x = np.zeros(4)
+        self._one_a = np.zeros(2)
+        self._one_p = np.zeros(max(2 * self.delay, 2))
+        self._one_out = np.zeros(1, dtype=np.int32)
+        self._addr = (self._one_x.ctypes.data, self._one_p.ctypes.data,
+                      self._one_a.ctypes.data, self.lim.ctypes.data, self.lev.ctypes.data,
+                      self._one_out.ctypes.data)
+
+    # --- C entry points (backend "c") ---
+    def certify_one(self, x: tuple, pending: tuple, a: tuple, steps: int) -> int:
+        """Backup steps to the terminal set for one row, -1 if not certified."""
+        bx, bp, ba = self._one_x, self._one_p, self._one_a
+        bx[0], bx[1], bx[2], bx[3] = x
+        ba[0], ba[1] = a
+        for j, u in enumerate(pending):
+            bp[2 * j], bp[2 * j + 1] = u
+        ax, ap, aa, al, av, ao = self._addr
+        self._lib.physafe_certify(1, ax, ap, aa, self.delay, steps, al, av, ao)
+        return int(self._one_out[0])
+
+    def certify_rows(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
+                     steps: int) -> np.ndarray:
+        """(n,) int32: backup steps per row, -1 where not certified; x (n, 4), pending
+        (n, d, 2), a (n, 2), float64."""
+        n = x.shape[0]
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        pend = np.ascontiguousarray(pending, dtype=np.float64)
+        out = np.empty(n, dtype=np.int32)
+        self._lib.physafe_certify(n, x.ctypes.data, pend.ctypes.data, a.ctypes.data,
+                                  self.delay, steps, self.lim.ctypes.data,
+                                  self.lev.ctypes.data, out.ctypes.data)
+        return out
+
+    def backup_actions(self, x: np.ndarray, pending: np.ndarray) -> np.ndarray:
+        """(n, 2) backup actions at the states predicted through ``pending`` (n, d, 2)."""
+        n = x.shape[0]
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        pend = np.ascontiguousarray(pending, dtype=np.float64)
+        out = np.empty((n, 2))
+        self._lib.physafe_backup_action(n, x.ctypes.data, pend.ctypes.data, self.delay,
+                                        out.ctypes.data)
+        return out
+
+    def trajectory(self, x, pending, a, steps: int) -> np.ndarray:
+        """(d + 1 + steps, 4) states of the rollout without exits (backend "c" or
+        "casadi"), for tests."""
+        x = np.ascontiguousarray(x, dtype=np.float64).reshape(4)
+        a = np.ascontiguousarray(a, dtype=np.float64).reshape(2)
+        pend = np.ascontiguousarray(pending, dtype=np.float64).reshape(self.delay, 2)
+        total = self.delay + 1 + steps
+        if self.backend == "c":
+            out = np.empty((total, 4))
+            self._lib.physafe_trajectory(x.ctypes.data, pend.ctypes.data, a.ctypes.data,
+                                         self.delay, steps, out.ctypes.data)
+            return out
+        if self.backend != "casadi":
+            raise RuntimeError("trajectory: needs the 'c' or 'casadi' backend")
+        rows, st = [], tuple(x)
+        for s in range(1, total + 1):
+            st = self.step(st, tuple(pend[s - 1]) if s <= self.delay else tuple(a)) \
+                if s <= self.delay + 1 else self.backup_step(st)
+            rows.append(st)
+        return np.array(rows)
+
+    # --- CasADi VM step functions (backend "casadi") ---
+    def step(self, x: tuple, a: tuple) -> tuple:
+        """One model step, CasADi's VM (4 floats)."""
+        return tuple(self._fns["physafe_open"](x, a).nonzeros())
+
+    def backup_step(self, x: tuple) -> tuple:
+        """One closed-loop step under the backup, CasADi's VM (4 floats)."""
+        return tuple(self._fns["physafe_back"](x).nonzeros())
+
+
+__all__ = ["Kernel", "BACKENDS", "cache_dir", "c_source", "compile_library", "compiler"]
