@@ -137,6 +137,9 @@ class SafetyFilter:
     (the original filter, bit for bit); delay_steps: actuation delay in control steps (None:
     the model file's, else 0); with a delay, ``filter`` / ``certify`` need ``pending``.
     See :meth:`from_identified` for ``physafe identify``'s output.
+    kernel: the runtime certificate's backend (:mod:`physafe.shield.kernel`): None, the best
+    available (compiled C, else CasADi's VM, else Python floats; :attr:`kernel_backend`
+    says which), or ``"c"`` / ``"casadi"`` / ``"python"`` to insist on one.
     """
 
     def __init__(self, theta_max_deg: float = 30.0, margin_deg: float = DEFAULT_MARGIN_DEG,
@@ -144,6 +147,11 @@ class SafetyFilter:
                  model=None, dt: float = CONTROL_DT, substeps: int = SUBSTEPS, *,
                  uncertainty: ShieldUncertainty | None = None, delay_steps: int | None = None,
                  kernel: str | None = None):
+        from physafe.shield.kernel import BACKENDS
+
+        if kernel is not None and kernel not in BACKENDS:
+            raise ValueError(f"kernel = {kernel!r}: allowed None (the best available) or "
+                             f"one of {BACKENDS}")
         file_delay = 0
         if isinstance(model, (str, Path)):
             self.params, file_delay = load_shield_model(model)
@@ -159,6 +167,7 @@ class SafetyFilter:
             if uncertainty.empty:
                 uncertainty = None
         self.uncertainty = uncertainty
+        self._c = self._vm = None  # the kernel, built last: construction runs on floats
         stop_deg = math.degrees(self.params.theta_stop)
         theta_max_deg = _check_real("theta_max_deg", theta_max_deg, 0.0, stop_deg)
         if theta_max_deg == 0.0:
@@ -250,6 +259,16 @@ class SafetyFilter:
     @property
     def kernel_reason(self) -> str:
         return self._kernel.reason
+
+    def with_kernel(self, kernel: str | None) -> SafetyFilter:
+        """The same filter (model, backup, tube, horizon: shared, read-only) on another
+        certificate backend (``"c"``, ``"casadi"``, ``"python"``, None: the best); for
+        comparisons without rebuilding the tube."""
+        other = object.__new__(type(self))
+        other.__dict__.update(self.__getstate__())
+        other._kernel_request = kernel
+        other._build_kernel()
+        return other
 
     def __getstate__(self):  # a ctypes library does not pickle: rebuilt (cached) on load
         state = self.__dict__.copy()
