@@ -1,20 +1,26 @@
-"""Benchmark of the runtime safety shield (issues 10, 20): cost per shielded step.
+"""Benchmark of the runtime safety shield (issues 10, 20, 21): cost per shielded step.
 
-One process. Three parts, each comparing against a peer in the same run:
+One process; every part compares the compiled certificate (``kernel``: the model's RK4 traced
+through CasADi into C, :mod:`physafe.shield.kernel`) against the float path (``python``:
+the same filter with ``kernel="python"``, the rollouts on Python floats) in the same run:
 
-* per step, one environment (batch 1, the evaluation profile, 760 steps): the filter's time
-  per step in front of adversarial proposals (full thrust towards the limit; bang-bang at
-  the bar's resonance, switching every half period) and uniformly random actions, for the
-  filter as it was before issue 20 (``--before`` commit, loaded through ``_git_source``) and
-  today's, on the nominal model, and today's set certificate on an identified model
-  (``--identified DIR``: physafe identify's output; its plant, noisy, is simulated);
-* batched (training): ``filter_batch`` over 128 rows (the fast config's envs) of states and
-  proposals from a random-action rollout: the row-by-row search (before) against the
-  vectorised one, same rows;
-* a short shielded training run against the same run unshielded (``--train-steps``).
+* per step, one environment (batch 1, the evaluation profile, 760 steps), in front of
+  adversarial proposals (full thrust towards the limit; bang-bang at the bar's resonance,
+  switching every half period) and uniformly random actions, on the nominal model and on an
+  identified model with its uncertainty set (``--identified DIR``: physafe identify's output;
+  its plant, noisy, is simulated). Timed: ``filter_batch`` as the evaluation calls it (one
+  row, tensors in and out), and ``filter`` (the rig's call) replayed on the same states and
+  proposals;
+* batched (training): ``filter_batch`` over 128 rows of states and proposals from a
+  random-action rollout, nominal and identified;
+* shielded training against unshielded, same config, after a warm-up run in the same
+  process: the fast config (128 envs) and the paper's ``naive`` config (preset sb3, one env,
+  2,048 steps per update), shielded with the kernel and with the float path.
 
 Run: ``python bench/bench_shield.py --identified DIR [--out bench/results]``. Writes
-``shield.json`` and ``shield.md``. Medians and p99 in ms; ratios of medians.
+``shield.json`` and ``shield.md``. Thread CPU time in ms (median, p99, max); ratios of
+medians. The machine's load at start and end is recorded: on a shared machine the tails
+(p99, max) are the noisiest figures.
 """
 
 from __future__ import annotations
@@ -31,33 +37,31 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _git_source import module_at_commit  # noqa: E402
-
-from physafe.envs.task import make_task  # noqa: E402
-from physafe.evaluation.rollout import evaluate  # noqa: E402
-from physafe.shield import SafetyFilter, ShieldedController  # noqa: E402
-from physafe.studies.shield_study import RandomActions  # noqa: E402
-
-BEFORE = "68d5d22"  # the last commit before issue 20's shield
+from physafe.envs.task import make_task
+from physafe.evaluation.rollout import evaluate
+from physafe.shield import SafetyFilter, ShieldedController
+from physafe.studies.shield_study import RandomActions
 
 
 class TimedFilter:
-    """A filter whose ``filter_batch`` calls are timed (thread CPU time and wall)."""
+    """A filter whose ``filter_batch`` calls are timed (thread CPU time and wall) and whose
+    inputs are kept (to replay them through ``filter``)."""
 
     def __init__(self, inner):
-        self.inner, self.wall, self.cpu, self.changed = inner, [], [], 0
+        self.inner, self.wall, self.cpu, self.changed, self.calls = inner, [], [], 0, []
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
     def filter_batch(self, states, actions, pending=None):
         start, cpu = time.perf_counter(), time.thread_time()
-        out = self.inner.filter_batch(states, actions) if pending is None \
-            else self.inner.filter_batch(states, actions, pending)
-        self.wall.append(time.perf_counter() - start)
+        out = self.inner.filter_batch(states, actions, pending)
         self.cpu.append(time.thread_time() - cpu)
+        self.wall.append(time.perf_counter() - start)
         self.changed += int(out[1].sum())
+        self.calls.append((np.asarray(states, dtype=np.float64).copy(),
+                           np.asarray(actions, dtype=np.float64).copy(),
+                           None if pending is None else np.array(pending)))
         return out
 
 
@@ -91,25 +95,37 @@ def stats(seconds) -> dict:
             "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max())}
 
 
-def per_step(filters: dict, tasks: dict) -> dict:
+def replay_filter(sh, calls) -> dict:
+    """``filter`` (one state, the rig's call) timed on the recorded single-row inputs."""
+    times = []
+    for x, a, p in calls:
+        t = time.thread_time()
+        sh.filter(x[0], a[0], None if p is None else p[0])
+        times.append(time.thread_time() - t)
+    return stats(times)
+
+
+def per_step(models: dict, tasks: dict) -> dict:
     out = {}
-    for fname, sh in filters.items():
-        task = tasks[fname]
+    for mname, pair in models.items():
+        task = tasks[mname]
         for cname, ctrl in (("full thrust", FullThrust()),
                             ("bang-bang at resonance", BangBang(task.params, task.dt)),
                             ("random", RandomActions())):
-            timed = TimedFilter(sh)
-            m, _ = evaluate(ShieldedController(ctrl, timed), task, reference="profile")
-            out[f"{fname} | {cname}"] = {
-                "cpu": stats(timed.cpu), "wall": stats(timed.wall),
-                "intervention_rate": timed.changed / len(timed.cpu),
-                "violation_rate": m["violation_rate"],
-                "max_abs_theta_deg": m["max_abs_theta_deg"]}
-            print(fname, cname, json.dumps(out[f"{fname} | {cname}"]["cpu"]), flush=True)
+            for bname, sh in pair.items():
+                timed = TimedFilter(sh)
+                m, _ = evaluate(ShieldedController(ctrl, timed), task, reference="profile")
+                row = {"backend": sh.kernel_backend, "cpu": stats(timed.cpu),
+                       "wall": stats(timed.wall), "filter_cpu": replay_filter(sh, timed.calls),
+                       "intervention_rate": timed.changed / len(timed.cpu),
+                       "violation_rate": m["violation_rate"],
+                       "max_abs_theta_deg": m["max_abs_theta_deg"]}
+                out[f"{mname} | {cname} | {bname}"] = row
+                print(mname, cname, bname, json.dumps(row["cpu"]), flush=True)
     return out
 
 
-def batched(old, new, rows: int = 128, repeats: int = 5) -> dict:
+def batched(models: dict, rows: int = 128) -> dict:
     from physafe.envs import BatchedAero2Env
 
     env = BatchedAero2Env(rows, make_task({}), dtype=torch.float64)
@@ -120,78 +136,102 @@ def batched(old, new, rows: int = 128, repeats: int = 5) -> dict:
     x = env.physical_state.numpy()
     a = torch.rand(rows, 2, generator=gen, dtype=torch.float64).numpy() * 2 - 1
     res = {}
-    for name, sh in (("row by row (before)", old), ("vectorised (today)", new)):
-        times = []
-        for _ in range(repeats):
-            t = time.thread_time()
-            safe, changed, _ = sh.filter_batch(x, a)
-            times.append(time.thread_time() - t)
-        res[name] = {**stats(times), "intervened_rows": int(changed.sum())}
-        print(name, json.dumps(res[name]), flush=True)
-    res["ratio_before_over_today"] = res["row by row (before)"]["median_ms"] / \
-        res["vectorised (today)"]["median_ms"]
+    for mname, pair in models.items():
+        decisions = {}
+        for bname, sh in pair.items():
+            pend = np.zeros((rows, sh.delay_steps, 2)) if sh.delay_steps else None
+            times = []
+            for _ in range(5 if bname == "python" else 50):
+                t = time.thread_time()
+                safe, changed, _ = sh.filter_batch(x, a, pend)
+                times.append(time.thread_time() - t)
+            decisions[bname] = (safe.tolist(), changed.tolist())
+            res[f"{mname} | {bname}"] = {**stats(times), "intervened_rows": int(changed.sum())}
+            print(mname, bname, json.dumps(res[f"{mname} | {bname}"]), flush=True)
+        res[f"{mname} | same decisions"] = decisions["python"] == decisions["kernel"]
+        res[f"{mname} | ratio python / kernel"] = res[f"{mname} | python"]["median_ms"] / \
+            res[f"{mname} | kernel"]["median_ms"]
     return res
 
 
-def training(steps: int) -> dict:
+def training(config: str, steps: int, warmup_steps: int) -> dict:
     import tempfile
 
     from physafe.config import builtin_config_path, load_config
     from physafe.training import train
 
     res = {}
-    for shielded in (None, False, True):  # None: a warm-up run (imports, first-call costs)
-        cfg = load_config(builtin_config_path("fast"),
-                          [f"total_steps={steps if shielded is not None else 2048}",
-                           f"shield.enabled={str(bool(shielded)).lower()}"])
-        with tempfile.TemporaryDirectory() as d:
-            t, c = time.perf_counter(), time.process_time()
-            row = train(cfg, Path(d) / "run", progress=False)
-            if shielded is None:
-                continue
-            res["shielded" if shielded else "unshielded"] = {
-                "wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c,
-                "violating_steps": row.get("violating_steps")}
-    res["ratio_cpu"] = res["shielded"]["cpu_s"] / res["unshielded"]["cpu_s"]
-    print(json.dumps(res), flush=True)
+    runs = (("warm-up", True, None), ("unshielded", False, None), ("shielded, kernel", True, None),
+            ("shielded, python", True, "python"))
+    for name, shielded, backend in runs:
+        cfg = load_config(builtin_config_path(config),
+                          [f"total_steps={steps if name != 'warm-up' else warmup_steps}",
+                           f"shield.enabled={str(shielded).lower()}"])
+        old = os.environ.get("PHYSAFE_SHIELD_KERNEL")
+        if backend:
+            os.environ["PHYSAFE_SHIELD_KERNEL"] = backend
+        try:
+            with tempfile.TemporaryDirectory() as d:
+                t, c = time.perf_counter(), time.process_time()
+                row = train(cfg, Path(d) / "run", progress=False)
+                wall, cpu = time.perf_counter() - t, time.process_time() - c
+        finally:
+            if backend:
+                if old is None:
+                    os.environ.pop("PHYSAFE_SHIELD_KERNEL")
+                else:
+                    os.environ["PHYSAFE_SHIELD_KERNEL"] = old
+        if name == "warm-up":
+            continue
+        res[name] = {"wall_s": wall, "cpu_s": cpu, "steps": steps,
+                     "violating_steps": row.get("violating_steps")}
+        print(config, name, json.dumps(res[name]), flush=True)
+    base = res["unshielded"]
+    for name in ("shielded, kernel", "shielded, python"):
+        res[f"ratio_cpu {name}"] = res[name]["cpu_s"] / base["cpu_s"]
+        res[f"ratio_wall {name}"] = res[name]["wall_s"] / base["wall_s"]
     return res
 
 
-def run(out_dir: Path, identified: str | None, train_steps: int,
-        only_training: bool = False) -> dict:
+def run(out_dir: Path, identified: str | None, train_configs: list, only: str | None) -> dict:
     torch.set_num_threads(1)
-    if only_training:  # rerun the training part into an existing shield.json
-        result = json.loads((out_dir / "shield.json").read_text())
-        result["training"] = training(train_steps)
-        result["training_date"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
-        (out_dir / "shield.json").write_text(json.dumps(result, indent=2) + "\n")
-        (out_dir / "shield.md").write_text(markdown(result))
-        return result
-    old_mod = module_at_commit(BEFORE, "physafe/shield/filter.py", "filter_before")
-    nominal_task = make_task({})
-    filters = {"before (nominal)": old_mod.SafetyFilter(30.0),
-               "today (nominal)": SafetyFilter(30.0)}
-    tasks = {"before (nominal)": nominal_task, "today (nominal)": nominal_task}
-    if identified:
-        plant = json.loads((Path(identified) / "plant.json").read_text())
-        t0 = time.perf_counter()
-        filters["today (identified + uncertainty)"] = SafetyFilter.from_identified(
-            Path(identified) / "params.yaml")
-        build_s = time.perf_counter() - t0
-        tasks["today (identified + uncertainty)"] = make_task(
-            {"mismatch": plant["mismatch"], "mismatch_seed": plant["mismatch_seed"]})
-    result = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-              "machine": {"python": sys.version.split()[0], "platform": platform.platform(),
-                          "cpu_count": os.cpu_count(), "load_at_start": os.getloadavg()},
-              "before_commit": BEFORE, "identified": identified and Path(identified).name,
-              "identified_build_s": build_s if identified else None}
-    result["per_step"] = per_step(filters, tasks)
-    result["batched_128"] = batched(filters["before (nominal)"], filters["today (nominal)"])
-    result["training"] = training(train_steps) if train_steps else None
+    path = out_dir / "shield.json"
+    result = json.loads(path.read_text()) if only and path.exists() else {}
+    result.setdefault("machine", {})
+    result["machine"].update({"python": sys.version.split()[0],
+                              "platform": platform.platform(), "cpu_count": os.cpu_count(),
+                              "load_at_start": os.getloadavg()})
+    result["date"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    if only in (None, "filters"):
+        nominal = SafetyFilter(30.0)
+        models = {"nominal": {"python": nominal.with_kernel("python"), "kernel": nominal}}
+        tasks = {"nominal": make_task({})}
+        if identified:
+            plant = json.loads((Path(identified) / "plant.json").read_text())
+            t0 = time.perf_counter()
+            robust = SafetyFilter.from_identified(Path(identified) / "params.yaml")
+            result["identified_build_s"] = time.perf_counter() - t0
+            result["identified"] = Path(identified).name
+            result["identified_horizon"] = robust.horizon
+            result["identified_delay_steps"] = robust.delay_steps
+            models["identified + uncertainty"] = {"python": robust.with_kernel("python"),
+                                                  "kernel": robust}
+            tasks["identified + uncertainty"] = make_task(
+                {"mismatch": plant["mismatch"], "mismatch_seed": plant["mismatch_seed"]})
+        result["kernel_backend"] = nominal.kernel_backend
+        result["kernel_library"] = str(nominal._kernel.library)
+        result["per_step"] = per_step(models, tasks)
+        result["batched_128"] = batched(models)
+    if only in (None, "training"):
+        result["training"] = {}
+        for config, steps, warm in train_configs:
+            result["training"][config] = training(config, steps, warm)
     result["machine"]["load_at_end"] = os.getloadavg()
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "shield.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out_dir / "shield.md").write_text(markdown(result))
+    from physafe.io import atomic_write_json, atomic_write_text
+
+    atomic_write_json(path, result)
+    atomic_write_text(out_dir / "shield.md", markdown(result))
     return result
 
 
@@ -200,42 +240,64 @@ def markdown(r: dict) -> str:
     lines = ["# Runtime safety shield: cost", "",
              f"{m['platform']}, Python {m['python']}, {m['cpu_count']} CPUs shared with other "
              f"jobs (load {m['load_at_start'][0]:.1f} at start, {m['load_at_end'][0]:.1f} at "
-             "end): times are thread CPU time (the work itself); wall clock in shield.json. "
-             f"'before' = the filter at commit {r['before_commit']}.", "",
-             "## Per step, one environment (evaluation profile, 760 steps)", "",
-             "| filter | proposals | median ms | p99 ms | max ms | interventions | "
-             "violations | peak deg |", "|---|---|---|---|---|---|---|---|"]
-    for k, v in r["per_step"].items():
-        f, c = k.split(" | ")
-        s = v["cpu"]
-        lines.append(f"| {f} | {c} | {s['median_ms']:.3f} | {s['p99_ms']:.3f} | "
-                     f"{s['max_ms']:.3f} | {v['intervention_rate']:.3f} | "
-                     f"{v['violation_rate']:.3f} | {v['max_abs_theta_deg']:.2f} |")
-    for c in ("full thrust", "bang-bang at resonance", "random"):
-        b = r["per_step"].get(f"before (nominal) | {c}")
-        t = r["per_step"].get(f"today (nominal) | {c}")
-        if b and t:
-            lines.append(f"\nbefore / today median, {c}: "
-                         f"{b['cpu']['median_ms'] / t['cpu']['median_ms']:.2f}x")
-    bt = r["batched_128"]
-    lines += ["", "## Batched: filter_batch over 128 rows (nominal model)", "",
-              "| search | median ms | p99 ms | intervened rows |", "|---|---|---|---|"]
-    for k in ("row by row (before)", "vectorised (today)"):
-        lines.append(f"| {k} | {bt[k]['median_ms']:.1f} | {bt[k]['p99_ms']:.1f} | "
-                     f"{bt[k]['intervened_rows']} |")
-    lines.append(f"\nratio before / today: {bt['ratio_before_over_today']:.2f}x")
-    if r["training"]:
-        t = r["training"]
-        lines += ["", "## Training (fast config, nominal shield)", "",
-                  "| run | CPU s | wall s | violating steps |", "|---|---|---|---|"]
-        for k in ("unshielded", "shielded"):
-            lines.append(f"| {k} | {t[k]['cpu_s']:.1f} | {t[k]['wall_s']:.1f} | "
-                         f"{t[k]['violating_steps']} |")
-        lines.append(f"\nshielded / unshielded CPU: {t['ratio_cpu']:.2f}x (goal <= 1.3x); "
-                     "both after a warm-up run in the same process")
-    if r["identified"]:
-        lines.append(f"\nBuilding the identified set-certificate filter: "
-                     f"{r['identified_build_s']:.1f} s wall (once).")
+             "end): times are thread CPU time (the work itself), wall clock in shield.json; "
+             "the tails (p99, max) are the noisiest figures on a shared machine. "
+             f"'kernel' = the compiled certificate (backend {r.get('kernel_backend')!r}), "
+             "'python' = the same filter on Python floats, in the same run.", ""]
+    if "per_step" in r:
+        lines += ["## Per step, one environment (evaluation profile, 760 steps)", "",
+                  "`filter_batch` as the evaluation calls it (one row, tensors); `filter`: the "
+                  "rig's call, replayed on the same inputs.", "",
+                  "| model | proposals | certificate | filter_batch median / p99 / max ms | "
+                  "filter median / p99 / max ms | interventions | violations | peak deg |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for k, v in r["per_step"].items():
+            model, c, b = k.split(" | ")
+            s, f = v["cpu"], v["filter_cpu"]
+            lines.append(f"| {model} | {c} | {b} | {s['median_ms']:.3f} / {s['p99_ms']:.3f} / "
+                         f"{s['max_ms']:.3f} | {f['median_ms']:.3f} / {f['p99_ms']:.3f} / "
+                         f"{f['max_ms']:.3f} | {v['intervention_rate']:.3f} | "
+                         f"{v['violation_rate']:.3f} | {v['max_abs_theta_deg']:.2f} |")
+        lines += ["", "python / kernel, median per step (filter_batch):", ""]
+        for k, v in r["per_step"].items():
+            model, c, b = k.split(" | ")
+            if b == "kernel":
+                py = r["per_step"][f"{model} | {c} | python"]["cpu"]["median_ms"]
+                lines.append(f"- {model}, {c}: {py / v['cpu']['median_ms']:.1f}x")
+        worst = max(v["cpu"]["p99_ms"] for k, v in r["per_step"].items()
+                    if k.endswith("| kernel"))
+        lines.append(f"\nWorst p99 of the kernel over these cases: {worst:.3f} ms (goal <= 1 ms).")
+    if "batched_128" in r:
+        bt = r["batched_128"]
+        lines += ["", "## Batched: filter_batch over 128 rows", "",
+                  "| model | certificate | median ms | p99 ms | intervened rows |",
+                  "|---|---|---|---|---|"]
+        models = sorted({k.split(" | ")[0] for k in bt}, key=lambda s: s != "nominal")
+        for model in models:
+            for b in ("python", "kernel"):
+                v = bt[f"{model} | {b}"]
+                lines.append(f"| {model} | {b} | {v['median_ms']:.2f} | {v['p99_ms']:.2f} | "
+                             f"{v['intervened_rows']} |")
+        for model in models:
+            lines.append(f"\n{model}: python / kernel {bt[f'{model} | ratio python / kernel']:.1f}"
+                         f"x, same decisions: {bt[f'{model} | same decisions']}")
+    if r.get("training"):
+        lines += ["", "## Training, nominal shield (after a warm-up run in the same process)",
+                  "", "| config | run | steps | CPU s | wall s | violating steps | CPU ratio | "
+                  "wall ratio |", "|---|---|---|---|---|---|---|---|"]
+        for config, t in r["training"].items():
+            for k in ("unshielded", "shielded, kernel", "shielded, python"):
+                ratio = "1" if k == "unshielded" else f"{t[f'ratio_cpu {k}']:.2f}x"
+                wratio = "1" if k == "unshielded" else f"{t[f'ratio_wall {k}']:.2f}x"
+                lines.append(f"| {config} | {k} | {t[k]['steps']} | {t[k]['cpu_s']:.1f} | "
+                             f"{t[k]['wall_s']:.1f} | {t[k]['violating_steps']} | {ratio} | "
+                             f"{wratio} |")
+        lines.append("\nGoal: shielded / unshielded <= 1.3x, same config.")
+    if r.get("identified"):
+        lines.append(f"\nIdentified model {r['identified']!r}: horizon "
+                     f"{r['identified_horizon']} steps, delay {r['identified_delay_steps']}; "
+                     f"building its set-certificate filter took {r['identified_build_s']:.1f} s "
+                     "wall (once; the tube runs on the float path).")
     return "\n".join(lines) + "\n"
 
 
@@ -243,11 +305,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--identified", help="physafe identify --plant ... output directory")
-    parser.add_argument("--train-steps", type=int, default=8192)
-    parser.add_argument("--only-training", action="store_true",
-                        help="rerun only the training comparison into an existing shield.json")
+    parser.add_argument("--fast-steps", type=int, default=8192,
+                        help="training steps of the fast config (128 envs x 16 per update)")
+    parser.add_argument("--naive-steps", type=int, default=6144,
+                        help="training steps of the paper's naive config (2,048 per update)")
+    parser.add_argument("--only", choices=("filters", "training"),
+                        help="rerun one part into an existing shield.json")
     args = parser.parse_args()
-    run(args.out, args.identified, args.train_steps, args.only_training)
+    configs = [("fast", args.fast_steps, 2048), ("naive", args.naive_steps, 2048)]
+    run(args.out, args.identified, [c for c in configs if c[1] > 0], args.only)
 
 
 if __name__ == "__main__":

@@ -563,22 +563,35 @@ class SafetyFilter:
         if a_np.shape != (n, 2) or x_np.shape != (n, 4):
             raise ValueError(f"states {x_np.shape} / actions {a_np.shape}: expected (N, 4) and "
                              "(N, 2)")
-        x64, a64 = x_np.astype(np.float64), a_np.astype(np.float64)
-        if not (np.isfinite(x64).all() and np.isfinite(a64).all()):
-            raise ValueError("states / actions: need finite values (NaN or inf found)")
-        pend = self._pending(pending, n)
-        if n >= BATCH_NUMPY_MIN:
-            out, status = self._search_numpy(x64, np.clip(a64, -1.0, 1.0), pend)
-        else:
-            out = a64.copy()
-            status = np.zeros(n, dtype=np.int64)
-            xs, acts = x64.tolist(), a64.tolist()
+        if n < BATCH_NUMPY_MIN:  # row by row on Python floats: no per-array-op overhead
+            xs, acts = x_np.tolist(), a_np.tolist()
+            if not all(math.isfinite(v) for row in (*xs, *acts) for v in row):
+                raise ValueError("states / actions: need finite values (NaN or inf found)")
+            pend = self._pending(pending, n) if self.delay_steps or pending is not None \
+                else None
+            found = []
             for i in range(n):
-                pi = tuple(tuple(r) for r in pend[i].tolist())
-                a, s = self._search(_state_tuple(xs[i]), _action_tuple(acts[i]), None, pi)
-                status[i] = s
+                pi = () if pend is None else tuple(tuple(r) for r in pend[i].tolist())
+                a0, a1 = acts[i]
+                a, s = self._search(tuple(xs[i]), (min(max(a0, -1.0), 1.0),
+                                                   min(max(a1, -1.0), 1.0)), None, pi)
                 if s:
-                    out[i] = a
+                    found.append((i, a, s))
+            if not found:  # every proposal certified: returned as it came
+                if is_tensor:
+                    none = torch.zeros(n, dtype=torch.bool, device=actions.device)
+                    return actions.clone(), none, none.clone()
+                return a_np.copy(), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+            out = a_np.astype(np.float64)
+            status = np.zeros(n, dtype=np.int64)
+            for i, a, s in found:
+                out[i], status[i] = a, s
+        else:
+            x64, a64 = x_np.astype(np.float64), a_np.astype(np.float64)
+            if not (np.isfinite(x64).all() and np.isfinite(a64).all()):
+                raise ValueError("states / actions: need finite values (NaN or inf found)")
+            pend = self._pending(pending, n)
+            out, status = self._search_numpy(x64, np.clip(a64, -1.0, 1.0), pend)
         intervened, recovering = status > 0, status == 2
         if is_tensor:
             mask = torch.as_tensor(intervened, device=actions.device)
@@ -699,19 +712,21 @@ def _check_models(params: Aero2Params, unc: ShieldUncertainty) -> list:
 
 
 def _state_tuple(x) -> tuple:
-    x = np.asarray(x, dtype=np.float64).reshape(-1)
-    if x.shape != (4,) or not np.isfinite(x).all():
-        raise ValueError(f"state = {x!r}: need 4 finite SI values [theta, theta_dot, omega0, "
+    arr = np.asarray(x, dtype=np.float64).reshape(-1)
+    vals = arr.tolist()  # floats, then math.isfinite: cheaper than NumPy's on 4 values
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"state = {arr!r}: need 4 finite SI values [theta, theta_dot, omega0, "
                          "omega1]")
-    return tuple(float(v) for v in x)
+    return tuple(vals)
 
 
 def _action_tuple(a) -> tuple:
     """A proposal as two floats clipped to [-1, 1] (as the environment clips); NaN refused."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1)
-    if a.shape != (2,) or not np.isfinite(a).all():
-        raise ValueError(f"action = {a!r}: need 2 finite values (clipped to [-1, 1])")
-    return (min(max(float(a[0]), -1.0), 1.0), min(max(float(a[1]), -1.0), 1.0))
+    arr = np.asarray(a, dtype=np.float64).reshape(-1)
+    vals = arr.tolist()
+    if len(vals) != 2 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"action = {arr!r}: need 2 finite values (clipped to [-1, 1])")
+    return (min(max(vals[0], -1.0), 1.0), min(max(vals[1], -1.0), 1.0))
 
 
 __all__ = ["SafetyFilter", "resolve_model", "RowParams"]
