@@ -556,15 +556,16 @@ class SafetyFilter:
         returned bit for bit. From ``BATCH_NUMPY_MIN`` rows the rollouts of all rows run at
         once (NumPy, the same decisions as the row-by-row search)."""
         is_tensor = isinstance(actions, torch.Tensor)
-        a_np = actions.detach().cpu().numpy() if is_tensor else np.asarray(actions)
-        x_np = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) \
-            else np.asarray(states)
-        n = a_np.shape[0]
-        if a_np.shape != (n, 2) or x_np.shape != (n, 4):
-            raise ValueError(f"states {x_np.shape} / actions {a_np.shape}: expected (N, 4) and "
+        a_in = actions if is_tensor else np.asarray(actions)
+        x_in = states if isinstance(states, torch.Tensor) else np.asarray(states)
+        a_shape, x_shape = tuple(a_in.shape), tuple(x_in.shape)
+        n = a_shape[0] if a_shape else 0
+        if a_shape != (n, 2) or x_shape != (n, 4):
+            raise ValueError(f"states {x_shape} / actions {a_shape}: expected (N, 4) and "
                              "(N, 2)")
+        a_np = None if is_tensor else a_in
         if n < BATCH_NUMPY_MIN:  # row by row on Python floats: no per-array-op overhead
-            xs, acts = x_np.tolist(), a_np.tolist()
+            xs, acts = x_in.tolist(), a_in.tolist()
             if not all(math.isfinite(v) for row in (*xs, *acts) for v in row):
                 raise ValueError("states / actions: need finite values (NaN or inf found)")
             pend = self._pending(pending, n) if self.delay_steps or pending is not None \
@@ -582,11 +583,14 @@ class SafetyFilter:
                     none = torch.zeros(n, dtype=torch.bool, device=actions.device)
                     return actions.clone(), none, none.clone()
                 return a_np.copy(), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-            out = a_np.astype(np.float64)
+            out = np.array(acts, dtype=np.float64)
             status = np.zeros(n, dtype=np.int64)
             for i, a, s in found:
                 out[i], status[i] = a, s
         else:
+            if is_tensor:
+                a_np = actions.detach().cpu().numpy()
+            x_np = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else x_in
             x64, a64 = x_np.astype(np.float64), a_np.astype(np.float64)
             if not (np.isfinite(x64).all() and np.isfinite(a64).all()):
                 raise ValueError("states / actions: need finite values (NaN or inf found)")

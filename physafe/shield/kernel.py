@@ -41,10 +41,12 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 
@@ -73,21 +75,21 @@ static void ps_open(const double* x, const double* u, double* out) {
   const casadi_real* arg[2]; casadi_real* res[1];
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
   arg[0] = x; arg[1] = u; res[0] = out;
-  physafe_open(arg, res, iw, w, 0);
+  casadi_f0(arg, res, iw, w, 0);  /* physafe_open */
 }
 
 static void ps_back(const double* x, double* out) {
   const casadi_real* arg[1]; casadi_real* res[1];
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
   arg[0] = x; res[0] = out;
-  physafe_back(arg, res, iw, w, 0);
+  casadi_f1(arg, res, iw, w, 0);  /* physafe_back */
 }
 
 static double ps_lyap(const double* x) {
   const casadi_real* arg[1]; casadi_real* res[1]; double v;
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
   arg[0] = x; res[0] = &v;
-  physafe_lyap(arg, res, iw, w, 0);
+  casadi_f2(arg, res, iw, w, 0);  /* physafe_lyap */
   return v;
 }
 
@@ -95,7 +97,7 @@ static void ps_law(const double* x, double* out) {
   const casadi_real* arg[1]; casadi_real* res[1];
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
   arg[0] = x; res[0] = out;
-  physafe_law(arg, res, iw, w, 0);
+  casadi_f3(arg, res, iw, w, 0);  /* physafe_law */
 }
 
 CASADI_SYMBOL_EXPORT int physafe_kernel_version(void) { return %(version)d; }
@@ -191,9 +193,15 @@ def c_source(functions: dict) -> str:
     gen = casadi.CodeGenerator("physafe_shield_kernel", {"with_header": False})
     for fn in functions.values():
         gen.add(fn)
+    code = gen.dump()
+    # the driver calls CasADi's static bodies casadi_f0..f3 (in the order added), not the
+    # exported wrappers: a static call cannot bind to another loaded kernel's symbol
+    for i, name in enumerate(functions):
+        if not re.search(rf"/\* {name}:[^\n]*\*/\nstatic int casadi_f{i}\(", code):
+            raise RuntimeError(f"CasADi's code for {name} is not casadi_f{i}")
     sz_w = max(int(fn.sz_w()) for fn in functions.values())
     sz_iw = max(int(fn.sz_iw()) for fn in functions.values())
-    return gen.dump() + DRIVER % {"sz_w": sz_w, "sz_iw": sz_iw, "version": KERNEL_VERSION}
+    return code + DRIVER % {"sz_w": sz_w, "sz_iw": sz_iw, "version": KERNEL_VERSION}
 
 
 def compiler() -> str | None:
@@ -311,6 +319,7 @@ class Kernel:
                        "on CasADi's virtual machine (same decisions, ~20x slower)")
             return
         self.backend = "c"
+        self._lock = threading.Lock()
         self._one_x = np.zeros(4)
         self._one_a = np.zeros(2)
         self._one_p = np.zeros(max(2 * self.delay, 2))
@@ -323,13 +332,14 @@ class Kernel:
     def certify_one(self, x: tuple, pending: tuple, a: tuple, steps: int) -> int:
         """Backup steps to the terminal set for one row, -1 if not certified."""
         bx, bp, ba = self._one_x, self._one_p, self._one_a
-        bx[0], bx[1], bx[2], bx[3] = x
-        ba[0], ba[1] = a
-        for j, u in enumerate(pending):
-            bp[2 * j], bp[2 * j + 1] = u
-        ax, ap, aa, al, av, ao = self._addr
-        self._lib.physafe_certify(1, ax, ap, aa, self.delay, steps, al, av, ao)
-        return int(self._one_out[0])
+        with self._lock:  # the one-row buffers are shared: one call at a time
+            bx[0], bx[1], bx[2], bx[3] = x
+            ba[0], ba[1] = a
+            for j, u in enumerate(pending):
+                bp[2 * j], bp[2 * j + 1] = u
+            ax, ap, aa, al, av, ao = self._addr
+            self._lib.physafe_certify(1, ax, ap, aa, self.delay, steps, al, av, ao)
+            return int(self._one_out[0])
 
     def certify_rows(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
                      steps: int) -> np.ndarray:
