@@ -203,7 +203,12 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
                               "load_at_start": os.getloadavg()})
     result["date"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     if only in (None, "filters"):
-        nominal = SafetyFilter(30.0)
+        t0 = time.perf_counter()
+        nominal = SafetyFilter(30.0)  # the first in this process: traces (and compiles, cold)
+        result["nominal_build_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        SafetyFilter(30.0, kernel="python")
+        result["nominal_build_python_s"] = time.perf_counter() - t0
         models = {"nominal": {"python": nominal.with_kernel("python"), "kernel": nominal}}
         tasks = {"nominal": make_task({})}
         if identified:
@@ -293,6 +298,11 @@ def markdown(r: dict) -> str:
                              f"{t[k]['wall_s']:.1f} | {t[k]['violating_steps']} | {ratio} | "
                              f"{wratio} |")
         lines.append("\nGoal: shielded / unshielded <= 1.3x, same config.")
+    if "nominal_build_s" in r:
+        lines.append(f"\nBuilding the nominal filter: {r['nominal_build_s']:.2f} s wall with the "
+                     f"kernel (first in the process: trace, and compile if not cached), "
+                     f"{r['nominal_build_python_s']:.2f} s on the float path; later builds of "
+                     "the same model in a process reuse the trace and the library.")
     if r.get("identified"):
         lines.append(f"\nIdentified model {r['identified']!r}: horizon "
                      f"{r['identified_horizon']} steps, delay {r['identified_delay_steps']}; "

@@ -59,7 +59,9 @@ from physafe.shield.backup import backup_law, lyapunov
 BACKENDS = ("c", "casadi", "python")
 CFLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
 KERNEL_VERSION = 1  # bump when the driver's interface changes
-_LOADED: dict = {}  # source hash -> ctypes library (one load per process)
+_LOADED: dict = {}  # library path -> ctypes library (one load per process)
+_TRACED: dict = {}  # (params, K, P, dt, substeps) -> the traced CasADi functions
+_LIBRARIES: dict = {}  # (that key, compiler, cache directory) -> library path
 _WARNED: set = set()
 
 # The rollout of SafetyFilter._rollout / _backup_reaches_terminal, per row (n rows):
@@ -298,9 +300,12 @@ class Kernel:
             if want is not None:
                 raise ImportError(f"shield kernel backend {want!r}: {self.reason}")
             _warn_once(f"shield: {self.reason}; the certificate runs on Python floats "
-                       "(same decisions, ~100x slower)")
+                       "(same decisions, 10-50x slower per step)")
             return
-        self._fns = _functions(params, backup._k, backup._p, dt, substeps)
+        key = (params, backup._k, backup._p, float(dt), int(substeps))
+        if key not in _TRACED:  # tracing costs ~0.1 s: once per model and process
+            _TRACED[key] = _functions(params, backup._k, backup._p, dt, substeps)
+        self._fns = _TRACED[key]
         self.backend = "casadi"
         if want == "casadi":
             self.reason = "asked for (backend='casadi')"
@@ -309,14 +314,17 @@ class Kernel:
         try:
             if cc is None:
                 raise RuntimeError("no C compiler found ($CC, cc, gcc)")
-            self.library = compile_library(c_source(self._fns), cc)
+            where = (key, cc, str(cache_dir()))
+            if where not in _LIBRARIES:
+                _LIBRARIES[where] = compile_library(c_source(self._fns), cc)
+            self.library = _LIBRARIES[where]
             self._lib = _load(self.library)
         except (RuntimeError, OSError) as exc:
             self.reason = str(exc)
             if want == "c":
                 raise RuntimeError(f"shield kernel backend 'c': {exc}") from None
             _warn_once(f"shield: the compiled certificate is not available ({exc}); it runs "
-                       "on CasADi's virtual machine (same decisions, ~20x slower)")
+                       "on CasADi's virtual machine (same decisions, 10-30x slower per step)")
             return
         self.backend = "c"
         self._lock = threading.Lock()
