@@ -251,8 +251,10 @@ def markdown(r: dict) -> str:
              "'python' = the same filter on Python floats, in the same run.", ""]
     if "per_step" in r:
         lines += ["## Per step, one environment (evaluation profile, 760 steps)", "",
-                  "`filter_batch` as the evaluation calls it (one row, tensors); `filter`: the "
-                  "rig's call, replayed on the same inputs.", "",
+                  "`filter_batch` as the evaluation calls it (one row, tensors, between "
+                  "environment steps: the realistic figure); `filter`: the rig's call, "
+                  "replayed back to back on the same inputs (warm caches: a lower bound; "
+                  "between environment steps it measured ~40 us more).", "",
                   "| model | proposals | certificate | filter_batch median / p99 / max ms | "
                   "filter median / p99 / max ms | interventions | violations | peak deg |",
                   "|---|---|---|---|---|---|---|---|"]
