@@ -95,8 +95,9 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
         deploy("lqi", spec, base / "ident_log", reference="steps", seconds=60, shield=True,
                rig_options=rig_options, max_missed=None)
         t0 = time.perf_counter()
-        cli(["identify", "--data", str(base / "ident_log" / "log.csv"), "--out",
-             str(base / "id")])
+        # a lab does not know its rig's delay: scan 0 and 1 control steps (severe has one)
+        cli(["identify", "--data", str(base / "ident_log" / "log.csv"), "--delays", "0,1",
+             "--out", str(base / "id")])
         ident_s = time.perf_counter() - t0
         params = str(base / "id" / "params.yaml")
         for name, run in [*runs.items(), ("mpc", "mpc")]:

@@ -81,8 +81,8 @@ import numpy as np
 import torch
 
 from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, as_params, rk4_components
-from physafe.dynamics.model import SCALAR_OPS
-from physafe.shield.backup import BackupController
+from physafe.dynamics.model import NUMPY_OPS, SCALAR_OPS
+from physafe.shield.backup import BackupController, backup_law, lyapunov
 from physafe.shield.uncertainty import (
     RowParams,
     ShieldUncertainty,
@@ -137,12 +137,21 @@ class SafetyFilter:
     (the original filter, bit for bit); delay_steps: actuation delay in control steps (None:
     the model file's, else 0); with a delay, ``filter`` / ``certify`` need ``pending``.
     See :meth:`from_identified` for ``physafe identify``'s output.
+    kernel: the runtime certificate's backend (:mod:`physafe.shield.kernel`): None, the best
+    available (compiled C, else CasADi's VM, else Python floats; :attr:`kernel_backend`
+    says which), or ``"c"`` / ``"casadi"`` / ``"python"`` to insist on one.
     """
 
     def __init__(self, theta_max_deg: float = 30.0, margin_deg: float = DEFAULT_MARGIN_DEG,
                  horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
                  model=None, dt: float = CONTROL_DT, substeps: int = SUBSTEPS, *,
-                 uncertainty: ShieldUncertainty | None = None, delay_steps: int | None = None):
+                 uncertainty: ShieldUncertainty | None = None, delay_steps: int | None = None,
+                 kernel: str | None = None):
+        from physafe.shield.kernel import BACKENDS
+
+        if kernel is not None and kernel not in BACKENDS:
+            raise ValueError(f"kernel = {kernel!r}: allowed None (the best available) or "
+                             f"one of {BACKENDS}")
         file_delay = 0
         if isinstance(model, (str, Path)):
             self.params, file_delay = load_shield_model(model)
@@ -158,6 +167,7 @@ class SafetyFilter:
             if uncertainty.empty:
                 uncertainty = None
         self.uncertainty = uncertainty
+        self._c = self._vm = None  # the kernel, built last: construction runs on floats
         stop_deg = math.degrees(self.params.theta_stop)
         theta_max_deg = _check_real("theta_max_deg", theta_max_deg, 0.0, stop_deg)
         if theta_max_deg == 0.0:
@@ -226,6 +236,49 @@ class SafetyFilter:
                 f"(it needs {self.min_horizon} steps from the fastest approach it admits); "
                 f"allowed range [{self.min_horizon}, {cap}] control steps")
         self.horizon = int(horizon)
+        self._kernel_request = kernel
+        self._build_kernel()
+
+    def _build_kernel(self) -> None:
+        """The compiled certificate (:mod:`physafe.shield.kernel`) of the runtime rollouts,
+        built after the tube (construction itself runs the float path)."""
+        from physafe.shield.kernel import Kernel
+
+        self._kernel = Kernel(self.params, self.backup, self.dt, self.substeps,
+                              self.delay_steps, self._lim, self._lev, self._kernel_request)
+        self._c = self._kernel if self._kernel.backend == "c" else None
+        self._vm = self._kernel if self._kernel.backend == "casadi" else None
+
+    @property
+    def kernel_backend(self) -> str:
+        """Which certificate runs the rollouts: ``"c"`` (compiled), ``"casadi"`` (CasADi's
+        virtual machine: no C compiler worked) or ``"python"`` (floats: no CasADi);
+        :attr:`kernel_reason` says why a slower one was chosen. Decisions are the same."""
+        return self._kernel.backend
+
+    @property
+    def kernel_reason(self) -> str:
+        return self._kernel.reason
+
+    def with_kernel(self, kernel: str | None) -> SafetyFilter:
+        """The same filter (model, backup, tube, horizon: shared, read-only) on another
+        certificate backend (``"c"``, ``"casadi"``, ``"python"``, None: the best); for
+        comparisons without rebuilding the tube."""
+        other = object.__new__(type(self))
+        other.__dict__.update(self.__getstate__())
+        other._kernel_request = kernel
+        other._build_kernel()
+        return other
+
+    def __getstate__(self):  # a ctypes library does not pickle: rebuilt (cached) on load
+        state = self.__dict__.copy()
+        for name in ("_kernel", "_c", "_vm"):
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._build_kernel()
 
     @classmethod
     def from_identified(cls, params_yaml, fit_json=None, *, theta_max_deg: float = 30.0,
@@ -234,7 +287,7 @@ class SafetyFilter:
                         quantisation_deg: float = 0.125, ranges: dict | None = None,
                         horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
                         dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
-                        delay_steps: int | None = None,
+                        delay_steps: int | None = None, kernel: str | None = None,
                         overrides: dict | None = None) -> SafetyFilter:
         """The shield for an identified model (``physafe identify``'s params.yaml, its
         delay), certifying the set its ``fit.json`` gives: every fitted parameter within
@@ -267,7 +320,7 @@ class SafetyFilter:
                                                         quantisation_deg), param_ranges)
         return cls(theta_max_deg, margin_deg, horizon, candidates, params, dt, substeps,
                    uncertainty=unc, delay_steps=file_delay if delay_steps is None
-                   else delay_steps)
+                   else delay_steps, kernel=kernel)
 
     # --- the tube of a set certificate ---
     def _starts(self):
@@ -334,35 +387,44 @@ class SafetyFilter:
         return x
 
     def _rollout(self, x: tuple, pending: tuple, a: tuple, steps: int,
-                 centre: bool = False) -> int | None:
+                 centre: bool = False, step=None, back=None) -> int | None:
         """Backup steps after (pending, a) until the tightened C_T, None if the tightened
-        limit is crossed first or not within ``steps`` (centre: without the tube)."""
+        limit is crossed first or not within ``steps`` (centre: without the tube).
+        ``step(x, a)``, ``back(x)``: the model step and the backup's closed-loop step
+        (default: on Python floats; the "casadi" kernel passes its VM's)."""
         lim = self._lim if not centre else [self.theta_limit] * (steps + len(pending) + 2)
         lev = self._lev if not centre else [self.backup.level] * (steps + len(pending) + 2)
         d = len(pending)
         if d + 1 + steps > self._max_steps and not centre:
             steps = self._max_steps - d - 1
-        backup, p = self.backup, self.backup._p
+        p = self.backup._p
+        step = self._step if step is None else step
+        back = self.backup.step if back is None else back
         for s, u in enumerate((*pending, a), start=1):
-            x = self._step(x, u)
+            x = step(x, u)
             if abs(x[0]) > lim[s]:
                 return None
         for k in range(steps + 1):
             s = d + 1 + k
             if k:
-                x = backup.step(x)
+                x = back(x)
                 if abs(x[0]) > lim[s]:
                     return None
-            v = 0.0
-            for i in range(4):
-                row = p[i]
-                v += x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
-            if v <= lev[s]:
+            if lyapunov(x, p) <= lev[s]:
                 return k
         return None
 
     def _certified(self, x: tuple, a: tuple, horizon: int | None = None,
                    pending: tuple = (), centre: bool = False) -> bool:
+        if horizon is None and not centre:  # the runtime certificate: the kernel's
+            steps = self.horizon
+            if self.robust and len(pending) + 1 + steps > self._max_steps:
+                steps = self._max_steps - len(pending) - 1
+            if self._c is not None:
+                return self._c.certify_one(x, pending, a, steps) >= 0
+            if self._vm is not None:
+                return self._rollout(x, pending, a, steps, step=self._vm.step,
+                                     back=self._vm.backup_step) is not None
         steps = self.horizon if horizon is None else horizon
         if not self.robust or (centre and not pending):
             nxt = self._step(x, a)
@@ -460,7 +522,10 @@ class SafetyFilter:
         returned candidate is always one that was certified."""
         if self._certified(x, a, horizon, pending, centre):
             return a, 0
-        b = self.backup.action(self._predict(x, pending) if pending else x)
+        if pending and self._c is not None and horizon is None and not centre:
+            b = tuple(self._c.backup_actions(np.array([x]), np.array([pending]))[0].tolist())
+        else:
+            b = self.backup.action(self._predict(x, pending) if pending else x)
         if not self._certified(x, b, horizon, pending, centre):
             return b, 2
         n = self.candidates
@@ -495,29 +560,46 @@ class SafetyFilter:
         returned bit for bit. From ``BATCH_NUMPY_MIN`` rows the rollouts of all rows run at
         once (NumPy, the same decisions as the row-by-row search)."""
         is_tensor = isinstance(actions, torch.Tensor)
-        a_np = actions.detach().cpu().numpy() if is_tensor else np.asarray(actions)
-        x_np = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) \
-            else np.asarray(states)
-        n = a_np.shape[0]
-        if a_np.shape != (n, 2) or x_np.shape != (n, 4):
-            raise ValueError(f"states {x_np.shape} / actions {a_np.shape}: expected (N, 4) and "
+        a_in = actions if is_tensor else np.asarray(actions)
+        x_in = states if isinstance(states, torch.Tensor) else np.asarray(states)
+        a_shape, x_shape = tuple(a_in.shape), tuple(x_in.shape)
+        n = a_shape[0] if a_shape else 0
+        if a_shape != (n, 2) or x_shape != (n, 4):
+            raise ValueError(f"states {x_shape} / actions {a_shape}: expected (N, 4) and "
                              "(N, 2)")
-        x64, a64 = x_np.astype(np.float64), a_np.astype(np.float64)
-        if not (np.isfinite(x64).all() and np.isfinite(a64).all()):
-            raise ValueError("states / actions: need finite values (NaN or inf found)")
-        pend = self._pending(pending, n)
-        if n >= BATCH_NUMPY_MIN:
-            out, status = self._search_numpy(x64, np.clip(a64, -1.0, 1.0), pend)
-        else:
-            out = a64.copy()
-            status = np.zeros(n, dtype=np.int64)
-            xs, acts = x64.tolist(), a64.tolist()
+        a_np = None if is_tensor else a_in
+        if n < BATCH_NUMPY_MIN:  # row by row on Python floats: no per-array-op overhead
+            xs, acts = x_in.tolist(), a_in.tolist()
+            if not all(math.isfinite(v) for row in (*xs, *acts) for v in row):
+                raise ValueError("states / actions: need finite values (NaN or inf found)")
+            pend = self._pending(pending, n) if self.delay_steps or pending is not None \
+                else None
+            found = []
             for i in range(n):
-                pi = tuple(tuple(r) for r in pend[i].tolist())
-                a, s = self._search(_state_tuple(xs[i]), _action_tuple(acts[i]), None, pi)
-                status[i] = s
+                pi = () if pend is None else tuple(tuple(r) for r in pend[i].tolist())
+                a0, a1 = acts[i]
+                a, s = self._search(tuple(xs[i]), (min(max(a0, -1.0), 1.0),
+                                                   min(max(a1, -1.0), 1.0)), None, pi)
                 if s:
-                    out[i] = a
+                    found.append((i, a, s))
+            if not found:  # every proposal certified: returned as it came
+                if is_tensor:
+                    none = torch.zeros(n, dtype=torch.bool, device=actions.device)
+                    return actions.clone(), none, none.clone()
+                return a_np.copy(), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+            out = np.array(acts, dtype=np.float64)
+            status = np.zeros(n, dtype=np.int64)
+            for i, a, s in found:
+                out[i], status[i] = a, s
+        else:
+            if is_tensor:
+                a_np = actions.detach().cpu().numpy()
+            x_np = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else x_in
+            x64, a64 = x_np.astype(np.float64), a_np.astype(np.float64)
+            if not (np.isfinite(x64).all() and np.isfinite(a64).all()):
+                raise ValueError("states / actions: need finite values (NaN or inf found)")
+            pend = self._pending(pending, n)
+            out, status = self._search_numpy(x64, np.clip(a64, -1.0, 1.0), pend)
         intervened, recovering = status > 0, status == 2
         if is_tensor:
             mask = torch.as_tensor(intervened, device=actions.device)
@@ -535,19 +617,11 @@ class SafetyFilter:
 
     def _backup_np(self, x: tuple) -> np.ndarray:
         """(n, 2) backup actions, the scalar path's operations in its order (same bits)."""
-        th, q, w0, w1 = x
-        out = []
-        for k in self.backup._k:
-            out.append(np.clip(-(k[0] * th + k[1] * q + k[2] * w0 + k[3] * w1), -1.0, 1.0))
-        return np.stack(out, axis=-1)
+        return np.stack(backup_law(x, self.backup._k, NUMPY_OPS), axis=-1)
 
     def _lyapunov_np(self, x: tuple) -> np.ndarray:
         """(n,) V(x) = x^T P x, summed as the scalar path sums it."""
-        v = 0.0
-        for i in range(4):
-            row = self.backup._p[i]
-            v = v + x[i] * (row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3])
-        return v
+        return lyapunov(x, self.backup._p)
 
     def _certified_numpy(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
                          steps: int) -> np.ndarray:
@@ -555,6 +629,8 @@ class SafetyFilter:
         n, d = x.shape[0], pending.shape[1]
         if self.robust and d + 1 + steps > self._max_steps:
             steps = self._max_steps - d - 1
+        if self._c is not None:
+            return self._c.certify_rows(x, pending, a, steps) >= 0
         lim = self._lim if self.robust else None
         lev = self._lev if self.robust else None
         result = np.zeros(n, dtype=bool)
@@ -591,10 +667,13 @@ class SafetyFilter:
         fail = np.flatnonzero(~ok)
         if fail.size == 0:
             return out, status
-        xp = tuple(x[fail, i].copy() for i in range(4))
-        for j in range(pending.shape[1]):
-            xp = self._step_np(xp, pending[fail, j])
-        b = self._backup_np(xp)
+        if self._c is not None:
+            b = self._c.backup_actions(x[fail], pending[fail])
+        else:
+            xp = tuple(x[fail, i].copy() for i in range(4))
+            for j in range(pending.shape[1]):
+                xp = self._step_np(xp, pending[fail, j])
+            b = self._backup_np(xp)
         b_ok = self._certified_numpy(x[fail], pending[fail], b, steps)
         out[fail] = b
         status[fail] = np.where(b_ok, 1, 2)
@@ -641,19 +720,21 @@ def _check_models(params: Aero2Params, unc: ShieldUncertainty) -> list:
 
 
 def _state_tuple(x) -> tuple:
-    x = np.asarray(x, dtype=np.float64).reshape(-1)
-    if x.shape != (4,) or not np.isfinite(x).all():
-        raise ValueError(f"state = {x!r}: need 4 finite SI values [theta, theta_dot, omega0, "
+    arr = np.asarray(x, dtype=np.float64).reshape(-1)
+    vals = arr.tolist()  # floats, then math.isfinite: cheaper than NumPy's on 4 values
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"state = {arr!r}: need 4 finite SI values [theta, theta_dot, omega0, "
                          "omega1]")
-    return tuple(float(v) for v in x)
+    return tuple(vals)
 
 
 def _action_tuple(a) -> tuple:
     """A proposal as two floats clipped to [-1, 1] (as the environment clips); NaN refused."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1)
-    if a.shape != (2,) or not np.isfinite(a).all():
-        raise ValueError(f"action = {a!r}: need 2 finite values (clipped to [-1, 1])")
-    return (min(max(float(a[0]), -1.0), 1.0), min(max(float(a[1]), -1.0), 1.0))
+    arr = np.asarray(a, dtype=np.float64).reshape(-1)
+    vals = arr.tolist()
+    if len(vals) != 2 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"action = {arr!r}: need 2 finite values (clipped to [-1, 1])")
+    return (min(max(vals[0], -1.0), 1.0), min(max(vals[1], -1.0), 1.0))
 
 
 __all__ = ["SafetyFilter", "resolve_model", "RowParams"]
