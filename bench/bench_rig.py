@@ -11,7 +11,7 @@ Reported per loop: period jitter (|period - 100 ms|) p50/p99/max, compute per pe
 (read return -> write done; the peer has none) p50/p99/max, deadline misses; and the ratio
 of the p99 jitters. Writes bench/results/rig.{json,md}.
 
-    python bench/bench_rig.py --target RUN_DIR_OR_lqi --seconds 60
+    python bench/bench_rig.py --target RUN_DIR_OR_lqi --seconds 60 [--peer-seconds 60]
 """
 
 from __future__ import annotations
@@ -203,6 +203,8 @@ def main() -> None:
     ap.add_argument("--target", default="lqi")
     ap.add_argument("--rig", default="sim:moderate:101")
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--peer-seconds", type=float, default=None,
+                    help="length of the sleep-loop peer, s (default: --seconds)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args()
     import torch
@@ -237,7 +239,7 @@ def main() -> None:
                      seconds=args.seconds, shield=True, rig_options={**RIG},
                      max_missed=None, max_lag_periods=None)  # measure stalls, go on
         wall = time.perf_counter() - t0
-    peer = sleep_loop(args.seconds)
+    peer = sleep_loop(args.peer_seconds or args.seconds)
     loop = res["loop"]
     loop["jitter_p50_ms"] = loop.get("period_jitter_ms_p50")
     out = {"target": "run directory" if Path(args.target).exists() else args.target,
@@ -251,7 +253,8 @@ def main() -> None:
     atomic_write_json(path / "rig.json", out)
     d, s = loop, peer
     md = ["# Rig loop timing (SimulatedRig, real time, 10 Hz)", "",
-          f"{args.seconds:g} s per loop, {args.rig}, target {out['target']}, shield on. "
+          f"{args.seconds:g} s of the deploy loop, {peer['periods'] * 0.1:g} s of the sleep "
+          f"loop, {args.rig}, target {out['target']}, shield on. "
           f"Load average at the end: {out['load_average_at_end'][0]:.2f} (2 cores).", "",
           "| loop | periods | jitter p99 [ms] | jitter max [ms] | compute p50 [ms] | "
           "compute p99 [ms] | deadline misses |", "|---|---|---|---|---|---|---|",
