@@ -261,8 +261,10 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
 
 
 def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float,
-              policy: str | None, from_cache: bool = False) -> dict:
-    """The study; ``from_cache``: the table of every plant already in ``out/plants``."""
+              policy: str | None, from_cache: bool = False, reverse: bool = False) -> dict:
+    """The study; ``from_cache``: the table of every plant already in ``out/plants``;
+    ``reverse``: the plants in reverse order (a second process on the same ``out`` meets
+    the first in the middle: each finished plant is skipped)."""
     done = []
     pairs = [(lv, sd) for lv in levels
              for sd in range(first_seed, first_seed + (1 if lv == "none" else plants))]
@@ -270,7 +272,7 @@ def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float
         found = [f.stem.rsplit("_", 1) for f in sorted((out / "plants").glob("*.json"))]
         pairs = sorted(((lv, int(sd)) for lv, sd in found),
                        key=lambda p: (MISMATCH_LEVELS.index(p[0]), p[1]))
-    for level, seed in pairs:
+    for level, seed in (pairs[::-1] if reverse else pairs):
         cache = out / "plants" / f"{level}_{seed}.json"
         if cache.exists():
             cached = json.loads(cache.read_text())
@@ -301,6 +303,8 @@ def main(argv=None) -> int:
     parser.add_argument("--margin", type=float, default=0.1, help="nominal shield margin, deg")
     parser.add_argument("--policy", action="append",
                         help="a run directory whose policy is shielded too (repeatable)")
+    parser.add_argument("--reverse", action="store_true",
+                        help="plants in reverse order (a second process on the same --out)")
     parser.add_argument("--from-cache", action="store_true",
                         help="only tabulate the plants already measured in OUT/plants")
     args = parser.parse_args(argv)
@@ -308,7 +312,7 @@ def main(argv=None) -> int:
         parser.error(f"--plants {args.plants}: must be >= 1")
     torch.set_num_threads(1)
     result = run_study(args.out, args.levels, args.plants, args.first_seed, args.margin,
-                       args.policy, args.from_cache)
+                       args.policy, args.from_cache, args.reverse)
     print(summary_markdown(result["plants"], args.margin))
     return 0
 
