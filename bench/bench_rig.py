@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -188,6 +189,19 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
     return rows
 
 
+def study_markdown(name: str, rows: list[dict], command: str, load: float) -> str:
+    """The table of a --what study, headed by the command that made it."""
+    keys = list(rows[0])
+    md = [f"# {name} (bench/bench_rig.py)", "", f"Command: `{command}`. Load average at the "
+          f"end: {load:.2f} (2 cores). A `lockstep:` rig (speed-up 0) steps the plant per "
+          "command, so its numbers do not depend on the machine's load; `sim:` rigs run "
+          "against a clock.", "",
+          "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    md += ["| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
+                             for k in keys) + " |" for r in rows]
+    return "\n".join(md) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--what", default="timing",
@@ -224,14 +238,12 @@ def main() -> None:
             rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs),
                                 levels=tuple(args.levels), speedup=args.speedup)
         name = f"rig_{args.what}"
-        atomic_write_json(Path(args.out) / f"{name}.json", {"rows": rows,
-                          "note": "shared 2-core machine"})
-        keys = list(rows[0])
-        md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-        md += ["| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
-                                 for k in keys) + " |" for r in rows]
-        atomic_write_text(Path(args.out) / f"{name}.md", "\n".join(md) + "\n")
-        print("\n".join(md))
+        command = "python bench/bench_rig.py " + " ".join(sys.argv[1:])
+        atomic_write_json(Path(args.out) / f"{name}.json", {
+            "rows": rows, "command": command, "load_average_at_end": os.getloadavg()})
+        md = study_markdown(name, rows, command, os.getloadavg()[0])
+        atomic_write_text(Path(args.out) / f"{name}.md", md)
+        print(md)
         return
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
