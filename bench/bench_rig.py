@@ -105,8 +105,9 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
             for model in ("identified",):
                 if name == "mpc" and model == "nominal":
                     continue
-                kw = {"model_params": params} if name == "mpc" else {
-                    "shield_model": params if model == "identified" else None}
+                # every target behind the same shield: the identified model + uncertainty
+                kw = {"shield_model": params if model == "identified" else None,
+                      **({"model_params": params} if name == "mpc" else {})}
                 res = deploy(run, spec, base / f"{name}_{model}", reference="profile",
                              shield=True, rig_options=rig_options,
                              max_missed=None, **kw)

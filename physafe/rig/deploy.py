@@ -221,7 +221,12 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
     if controller is None:  # mpc / lqi on the (possibly identified) model
         from physafe.controllers import make_controller
 
-        controller = make_controller(target, task, model_params=model)
+        options = {}
+        if target == "mpc" and model_params is not None:  # plan through the identified delay
+            from physafe.identification.params_io import load_delay_steps
+
+            options["delay_steps"] = load_delay_steps(model_params)
+        controller = make_controller(target, task, model_params=model, **options)
     if seconds is None:
         seconds = DEFAULT_STEPS_SECONDS if reference == "steps" else (
             profile_seconds() if reference == "profile" else None)
