@@ -75,3 +75,23 @@ def test_loop_hands_a_delayed_shield_the_commands_already_sent(tmp_path):
     np.testing.assert_array_equal(spy.pending[0], np.zeros((2, 2)))
     np.testing.assert_array_equal(spy.pending[1], [[0.0, 0.0], commands[0]])
     np.testing.assert_array_equal(spy.pending[2], [commands[0], commands[1]])
+
+
+def test_loop_predicts_with_the_command_that_acts_under_a_delay(tmp_path):
+    # a 1-step delay plant, the loop told so: its one-step prediction (jump / frozen checks,
+    # estimator) uses the command written one period before the last
+    rig = LockstepRig("none", 0)
+    loop = RigLoop(rig, tmp_path / "log.csv", model=Aero2Params(),
+                   theta_max=math.radians(30), v_scale=24.0, delay_steps=1)
+    loop.open()
+    try:
+        loop.step(lambda x: np.array([0.5, -0.5]))
+        np.testing.assert_array_equal(loop.v_held, [12.0, -12.0])
+        np.testing.assert_array_equal(loop.v_acting, [0.0, 0.0])  # still the first zero
+        loop.step(lambda x: np.array([0.25, 0.0]))
+        np.testing.assert_array_equal(loop.v_acting, [12.0, -12.0])
+    finally:
+        loop.close()
+    with np.testing.assert_raises(ValueError):
+        RigLoop(LockstepRig("none", 0), tmp_path / "log2.csv", model=Aero2Params(),
+                theta_max=math.radians(30), v_scale=24.0, delay_steps=-1)

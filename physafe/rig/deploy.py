@@ -242,11 +242,16 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
         margin = RIG_SHIELD_MARGIN_DEG if shield_margin_deg is None else shield_margin_deg
         filt = rig_shield(shield_model, task, margin, v_scale if rescaled else None)
     out.mkdir(parents=True, exist_ok=True)
+    delay = filt.delay_steps if filt is not None else 0
+    if not delay and model_params is not None:
+        from physafe.identification.params_io import load_delay_steps
+
+        delay = load_delay_steps(model_params)
     loop = RigLoop(rig_obj, out / "log.csv", model=model, theta_max=task.theta_max,
                    v_scale=v_scale, shield=filt, estimator=estimator,
                    hard_margin_deg=hard_margin_deg, max_missed=max_missed,
                    deadline_s=deadline_s, progress=progress, substeps=task.substeps,
-                   max_lag_periods=max_lag_periods)
+                   max_lag_periods=max_lag_periods, delay_steps=delay)
     scale = task.obs_scale()
     controller.reset(1)
     window_len = task.preview + 1

@@ -81,7 +81,7 @@ import numpy as np
 from physafe.dynamics import CONTROL_DT, SUBSTEPS, Aero2Params, rk4_components
 from physafe.dynamics.model import SCALAR_OPS
 from physafe.identification.data import ANNOTATION_PREFIX, OPTIONAL, REQUIRED
-from physafe.identification.params_io import MAX_DELAY
+from physafe.identification.params_io import MAX_DELAY, check_delay
 from physafe.rig.base import Rig, RigError, RigSample
 
 ENCODER_QUANTUM = 2 * math.pi / 2880  # rad: the pitch encoder's count (0.125 deg)
@@ -200,11 +200,15 @@ class RigLoop:
                  max_missed: int | None = MAX_MISSED, settle_samples: int = SETTLE_SAMPLES,
                  max_lag_periods: float | None = 1.0,
                  speedup: float | None = None, experiment: str = "run0",
-                 append: bool = False, progress: bool = False, substeps: int = SUBSTEPS):
+                 append: bool = False, progress: bool = False, substeps: int = SUBSTEPS,
+                 delay_steps: int = 0):
         if not 0 < v_scale <= rig.max_voltage + 1e-12:
             raise ValueError(f"v_scale = {v_scale!r} V: allowed range (0, {rig.max_voltage}] "
                              "(the rig's limit)")
         self.rig, self.model, self.shield = rig, model, shield
+        # the plant's actuation delay as the model knows it (identify --delays): the voltage
+        # acting over a period is the command written delay_steps periods before
+        self.delay_steps = check_delay(delay_steps, "delay_steps")
         self.dt = float(rig.period)
         if abs(self.dt - CONTROL_DT) > 1e-9:
             raise ValueError(f"rig period = {self.dt!r} s: the models and policies run at "
@@ -234,7 +238,7 @@ class RigLoop:
         self.v_held = np.zeros(2)  # the command the rig holds now
         # the last normalised commands written, oldest first: what a shield with a d-step
         # delay model still expects to act (its ``pending``; the rig starts at 0 V)
-        self._sent: list[np.ndarray] = [np.zeros(2)] * MAX_DELAY
+        self._sent: list[np.ndarray] = [np.zeros(2)] * (MAX_DELAY + 1)
         self.last_read: float | None = None
         self.stopped: SafeStop | None = None
         self._shadow: np.ndarray | None = None  # frozen-encoder check (see _check)
@@ -246,6 +250,14 @@ class RigLoop:
         self.violations = self.interventions = self.recoveries = 0
         self.change_sum = 0.0  # sum of |executed - proposed| (shield statistics)
         self._status_at = 0.0
+
+    @property
+    def v_acting(self) -> np.ndarray:
+        """Volts (2,) acting on the plant over the current period: the command written
+        ``delay_steps`` periods ago (the last one without a delay)."""
+        if not self.delay_steps:
+            return self.v_held
+        return self._sent[-1 - self.delay_steps] * self.v_scale
 
     # --- lifecycle ---
     def open(self) -> np.ndarray:
@@ -373,7 +385,7 @@ class RigLoop:
             raise SafeStop("jump", f"rotor speed ({s.omega0:.1f}, {s.omega1:.1f}) rad/s "
                                    f"beyond {self.omega_limit:.0f} rad/s")
         if prev is not None and self.x is not None:
-            pred = predict(self.model, self.x, self.v_held, self.dt, self.substeps)
+            pred = predict(self.model, self.x, self.v_acting, self.dt, self.substeps)
             if abs(s.theta - pred[0]) > self.jump:
                 raise SafeStop("jump", f"theta = {math.degrees(s.theta):.2f} deg, the model "
                                        f"predicted {math.degrees(pred[0]):.2f} deg (limit "
@@ -390,7 +402,7 @@ class RigLoop:
                 if self._shadow is None:
                     self._shadow, self._shadow_n = pred, 1
                 else:
-                    self._shadow = predict(self.model, self._shadow, self.v_held, self.dt,
+                    self._shadow = predict(self.model, self._shadow, self.v_acting, self.dt,
                                            self.substeps)
                     self._shadow_n += 1
                 moved = self._shadow[0]
@@ -416,7 +428,7 @@ class RigLoop:
         try:
             s = self._read_checked()
             t_read = self.last_read
-            x = self.estimator.update(s, self.v_held)
+            x = self.estimator.update(s, self.v_acting)
             self.x = x
             raw = np.asarray(act(x), dtype=np.float64).reshape(-1)
             if raw.shape != (2,) or not np.all(np.isfinite(raw)):
