@@ -37,6 +37,7 @@ from physafe.evaluation.rollout import evaluate
 from physafe.io import atomic_write_json, atomic_write_text
 
 TASK = {"theta_max_deg": 30.0, "target_max_deg": 40.0}
+IDENTIFIED = "identified + uncertainty"
 KEEP = ("violation_rate", "max_abs_theta_deg", "rmse_safe_deg")
 
 
@@ -94,9 +95,23 @@ def make_shields(ident: Path, task, noise, margin_deg: float,
     return {
         "nominal + margin": SafetyFilter(theta_max_deg, margin_deg, dt=task.dt,
                                          substeps=task.substeps),
-        "identified + uncertainty": SafetyFilter.from_identified(
+        IDENTIFIED: SafetyFilter.from_identified(
             Path(ident) / "params.yaml", theta_max_deg=theta_max_deg, noise_std=noise,
             dt=task.dt, substeps=task.substeps)}
+
+
+def make_shields_or_refusal(ident: Path, task, noise, margin_deg: float) -> tuple[dict, str]:
+    """(shields, refusal): as :func:`make_shields`; where the identified model admits no
+    shield (no invariant terminal set even for its centre model: the backup cannot hold the
+    bar on that model), only the nominal one and the refusal's text."""
+    try:
+        return make_shields(ident, task, noise, margin_deg), ""
+    except RuntimeError as exc:
+        from physafe.shield import SafetyFilter
+
+        nominal = SafetyFilter(TASK["theta_max_deg"], margin_deg, dt=task.dt,
+                               substeps=task.substeps)
+        return {"nominal + margin": nominal}, str(exc)
 
 
 def shielded_metrics(controller, shield, plant: dict) -> dict:
@@ -142,7 +157,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     task = make_task(**plant)
     noise = rest_noise_std(task, 10.0, seed=seed)
-    shields = make_shields(ident, task, noise, margin_deg)
+    shields, refusal = make_shields_or_refusal(ident, task, noise, margin_deg)
     rows = unshielded_rows(level, seed, policy)
     for cname, ctrl in _controllers(policy):
         for sname, sh in shields.items():
@@ -161,13 +176,14 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     return {"level": level, "seed": seed, "rows": rows, "truth_inside": inside,
             "truth_inside_all": all(inside.values()), "delay_steps": fit.delay_steps,
             "sensor_noise_std": list(noise),
-            "tube_theta_deg_max": max(shields["identified + uncertainty"].tube_theta_deg),
-            "terminal_covers_noise": shields["identified + uncertainty"].terminal_covers_noise,
-            "terminal_covers_set": shields["identified + uncertainty"].terminal_covers_set,
+            "identified_shield_refused": refusal,
+            "tube_theta_deg_max": max(shields[IDENTIFIED].tube_theta_deg)
+            if IDENTIFIED in shields else float("nan"),
+            "terminal_covers_noise": shields[IDENTIFIED].terminal_covers_noise
+            if IDENTIFIED in shields else False,
+            "terminal_covers_set": shields[IDENTIFIED].terminal_covers_set
+            if IDENTIFIED in shields else False,
             "seconds": time.perf_counter() - t0}
-
-
-IDENTIFIED = "identified + uncertainty"
 
 
 def goal_lines(plants: list[dict]) -> list[str]:
@@ -183,9 +199,13 @@ def goal_lines(plants: list[dict]) -> list[str]:
         inside = [p for p in ps if p["truth_inside_all"]]
         viol_inside = sorted({p["seed"] for p, r in rows if r["violation_rate"] > 0
                               and p["truth_inside_all"]})
+        refused = sorted(p["seed"] for p in ps if p.get("identified_shield_refused"))
         text = (f"- {level}: {len(ps)} plants; plants with a violation under any controller: "
                 f"{len(violating)} {violating or ''}; truth inside the identified set on "
                 f"{len(inside)}/{len(ps)} (violating among those: {len(viol_inside)})")
+        if refused:
+            text += (f"; no identified shield (no invariant terminal set on the identified "
+                     f"model) on {len(refused)} {refused}")
         mpc = {p["seed"]: r["rmse_safe_deg"] for p in ps for r in p["rows"]
                if r["controller"] == "mpc (identified)"}
         for label in dict.fromkeys(r["controller"] for _, r in rows):
@@ -211,8 +231,8 @@ def add_missing_controllers(cached: dict, out: Path, margin_deg: float, policy) 
         return False
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     task = make_task(**plant)
-    shields = make_shields(out / "identified" / f"{level}_{seed}", task,
-                           tuple(cached["sensor_noise_std"]), margin_deg)
+    shields, _ = make_shields_or_refusal(out / "identified" / f"{level}_{seed}", task,
+                                         tuple(cached["sensor_noise_std"]), margin_deg)
     for cname, ctrl in new:
         m, _ = evaluate(ctrl, plant, reference="profile")
         rows = [{"level": level, "seed": seed, "controller": cname, "shield": "unshielded",
