@@ -77,10 +77,11 @@ def buffer_fields(buf: RolloutBuffer) -> dict:
 
 
 def make_case(num_envs=6, num_steps=40, normalize=True, cost_critic=False, window=7,
-              activation="tanh", seed=3):
+              activation="tanh", seed=3, **task_options):
     """Env with 0.5 s episodes (truncations inside the rollout), a policy with non-trivial
-    observation statistics and std, and a buffer; garbage in the buffer beforehand."""
-    task = make_task(episode_seconds=0.5, initial_state="random")
+    observation statistics and std, and a buffer; garbage in the buffer beforehand.
+    ``task_options``: further options of the task."""
+    task = make_task(episode_seconds=0.5, initial_state="random", **task_options)
     env = BatchedAero2Env(num_envs, task, seed=seed)
     torch.manual_seed(seed)
     policy = ActorCritic(task.obs_dim, 2, (16, 8), activation, init_log_std=0.3,

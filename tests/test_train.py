@@ -120,8 +120,10 @@ def test_training_improves_return_on_pendulum(tmp_path):
 
 
 # the defaults; the ``fast`` config's running observation normalisation (whose statistics
-# must be checkpointed too); and the paper configs' compiled RK4 (slow: compiles cold)
+# must be checkpointed too); one env (the scalar rollout, physafe.training.rollout); and
+# the paper configs' compiled RK4 (slow: compiles cold)
 RESUME_VARIANTS = [(), ("ppo.normalize_obs=true",),
+                   ("ppo.num_envs=1", "ppo.num_steps=512", "task.episode_seconds=20"),
                    pytest.param(("compile=true", "ppo.normalize_obs=true"),
                                 marks=[pytest.mark.slow, pytest.mark.compile], id="compile")]
 

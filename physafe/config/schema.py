@@ -251,6 +251,10 @@ class TrainConfig(_Section):
     # graph (physafe.ppo.fused; float32 rounding of the eager update); None: with compile
     # where supported (CPU, no braking terminal), false: the eager update
     compile_update: bool | None = _f(None)
+    # one Aero 2 env (no noise, delay or shield): step it in Python floats, the policy's
+    # values once per rollout (physafe.training.rollout; float64 physics, so float32
+    # rounding of the tensor env's numbers); None: where it applies; false: tensor env
+    scalar_rollout: bool | None = _f(None)
     init_from: str | None = _f(None, min_len=1)  # run dir whose policy.pt starts this run
     # named settings laid under the file (PRESET_DIR/<preset>.yaml); None: the defaults
     preset: str | None = _f(None, choices=PRESET_NAMES)

@@ -82,22 +82,32 @@ def _active(value, neutral: float) -> bool:
     return isinstance(value, (torch.Tensor, np.ndarray)) or value != neutral
 
 
-def _thrust(w, p: Aero2Params, ops: Ops):
+def _effects(p: Aero2Params) -> tuple[bool, bool, bool]:
+    """Which optional effects are on: reverse thrust, Coulomb friction, rotor-1 asymmetry
+    (decided once per integration: on floats these checks cost as much as the maths)."""
+    return (_active(p.reverse_thrust_ratio, 1.0), _active(p.Dc, 0.0),
+            _active(p.K1_scale, 1.0) or _active(p.tau1_scale, 1.0))
+
+
+def _thrust(w, p: Aero2Params, ops: Ops, reverse: bool | None = None):
     """Rotor thrust in N for rotor speed ``w`` in rad/s."""
     force = p.kf * w * ops.abs(w) if p.thrust_quadratic else p.Kpp * w
-    if _active(p.reverse_thrust_ratio, 1.0):
+    if _active(p.reverse_thrust_ratio, 1.0) if reverse is None else reverse:
         force = ops.where(w < 0, p.reverse_thrust_ratio * force, force)
     return force
 
 
-def _derivatives(theta, q, w0, w1, v0, v1, p: Aero2Params, ops: Ops):
-    """Time derivatives of the four state components; voltages already saturated."""
-    torque = p.Dt * (_thrust(w0, p, ops) - _thrust(w1, p, ops))
+def _derivatives(theta, q, w0, w1, v0, v1, p: Aero2Params, ops: Ops,
+                 effects: tuple[bool, bool, bool] | None = None):
+    """Time derivatives of the four state components; voltages already saturated.
+    ``effects``: :func:`_effects` of ``p`` (computed here when None)."""
+    reverse, coulomb, asymmetric = _effects(p) if effects is None else effects
+    torque = p.Dt * (_thrust(w0, p, ops, reverse) - _thrust(w1, p, ops, reverse))
     dq = (torque - p.Dp * q - p.Ksp * ops.sin(theta)) / p.Jp
-    if _active(p.Dc, 0.0):
+    if coulomb:
         dq = dq - p.Dc * ops.tanh(q / p.coulomb_rate) / p.Jp
     dw0 = (p.K * v0 - w0) / p.tau
-    if _active(p.K1_scale, 1.0) or _active(p.tau1_scale, 1.0):
+    if asymmetric:
         dw1 = (p.K * p.K1_scale * v1 - w1) / (p.tau * p.tau1_scale)
     else:
         dw1 = (p.K * v1 - w1) / p.tau
@@ -141,18 +151,19 @@ def rk4_components(
     h = dt / substeps
     half, sixth = 0.5 * h, h / 6.0
     th, q, w0, w1 = state
+    fx = _effects(p)
     for _ in range(substeps):
-        a = _derivatives(th, q, w0, w1, v0, v1, p, ops)
+        a = _derivatives(th, q, w0, w1, v0, v1, p, ops, fx)
         b = _derivatives(
             th + half * a[0], q + half * a[1], w0 + half * a[2], w1 + half * a[3],
-            v0, v1, p, ops,
+            v0, v1, p, ops, fx,
         )
         c = _derivatives(
             th + half * b[0], q + half * b[1], w0 + half * b[2], w1 + half * b[3],
-            v0, v1, p, ops,
+            v0, v1, p, ops, fx,
         )
         d = _derivatives(
-            th + h * c[0], q + h * c[1], w0 + h * c[2], w1 + h * c[3], v0, v1, p, ops
+            th + h * c[0], q + h * c[1], w0 + h * c[2], w1 + h * c[3], v0, v1, p, ops, fx
         )
         th = th + sixth * (a[0] + 2.0 * (b[0] + c[0]) + d[0])
         q = q + sixth * (a[1] + 2.0 * (b[1] + c[1]) + d[1])

@@ -54,6 +54,7 @@ from physafe.config import (
 )
 from physafe.envs import BatchedAero2Env, make_task
 from physafe.envs.device import check_device
+from physafe.envs.scalar import scalar_supported
 from physafe.io import (
     append_csv_row,
     atomic_torch_save,
@@ -72,6 +73,7 @@ from physafe.ppo.sampler import RolloutSampler
 from physafe.ppo.vec import GymVectorAdapter
 from physafe.safety import AdaptiveSafetyWeight, BrakingLookahead, SafetyLookahead
 from physafe.training.policy import build_policy
+from physafe.training.rollout import collect_rollout_scalar
 from physafe.training.run_dir import (
     PROGRESS_COLUMNS,
     check_run_dir,
@@ -186,6 +188,21 @@ def build_update(cfg: TrainConfig, safety, multiplier):
         return FusedUpdate(hp, safety, cost_critic=multiplier is not None)
     return lambda policy, optimizer, batch, generator, cm: ppo_update(
         policy, optimizer, batch, hp, generator, safety, cm)
+
+
+def use_scalar_rollout(cfg: TrainConfig, env, shield) -> bool:
+    """Whether the rollouts run :func:`~physafe.training.rollout.collect_rollout_scalar`
+    (``scalar_rollout``; None: wherever it applies: one Aero 2 env without observation
+    noise or delay, no shield, on the CPU)."""
+    applies = scalar_supported(env) and shield is None and training_device(cfg).type == "cpu"
+    if cfg.scalar_rollout is None:
+        return applies
+    if cfg.scalar_rollout and not applies:
+        raise ConfigError("scalar_rollout = true: needs physafe's Aero 2 env with "
+                          f"ppo.num_envs = 1 (got {cfg.ppo.num_envs}), a plant without "
+                          "observation noise or delay, no shield and device 'cpu'; "
+                          "allowed: false or null")
+    return cfg.scalar_rollout
 
 
 def _hyperparameters(cfg: TrainConfig) -> PPOHyperparameters:
@@ -326,6 +343,7 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
     shield = build_shield(cfg, env)
     counts = {"interventions": 0, "violating_steps": 0}
     update_fn = build_update(cfg, safety, multiplier)
+    scalar = use_scalar_rollout(cfg, env, shield)
     shuffle = torch.Generator().manual_seed(cfg.seed + 104729)
     p = cfg.ppo
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
@@ -397,10 +415,14 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
             t0 = time.perf_counter()
             counts["interventions"] = 0
             ended_costs: list[float] = []  # costs of the episodes that end in this rollout
-            obs, start = collect_rollout(
-                env, policy, buffer, obs, start, p.gamma,
-                None if safety is None else safety.window_length, returns, ended_costs,
-                shield, counts, cfg.shield.stored_action == "executed")
+            window_length = None if safety is None else safety.window_length
+            if scalar:
+                obs, start = collect_rollout_scalar(env, policy, buffer, obs, start, p.gamma,
+                                                    window_length, returns, ended_costs)
+            else:
+                obs, start = collect_rollout(
+                    env, policy, buffer, obs, start, p.gamma, window_length, returns,
+                    ended_costs, shield, counts, cfg.shield.stored_action == "executed")
             costs.extend(ended_costs)
             counts["violating_steps"] += int((buffer.costs > 0).sum())
             with torch.no_grad():
