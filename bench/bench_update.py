@@ -218,7 +218,8 @@ def protocol(rows: list, sb3_s_per_2048: float) -> dict:
     per_variant: dict = {}
     for r in rows:
         per_variant.setdefault(r["variant"], {})[r["config"]] = r["s_per_2048"]
-    per_variant["SB3 PPO (plain env, no lookahead)"] = {c: sb3_s_per_2048 for c in ("naive", "balanced")}
+    per_variant["SB3 PPO (plain env, no lookahead)"] = {
+        c: sb3_s_per_2048 for c in ("naive", "balanced")}
     out = {}
     for name, s in per_variant.items():
         if not {"naive", "balanced"} <= set(s):
