@@ -45,7 +45,7 @@ def collect_rollout_scalar(env, policy: ActorCritic, buffer: RolloutBuffer,
     states = np.empty((steps, 4)) if window_length is not None else None
     windows = np.empty((steps, window_length)) if window_length is not None else None
     ends, final_obs = [], []  # steps where an episode ended (truncation), its last obs
-    dones = torch.zeros(steps, 1)
+    dones = torch.zeros(steps, 1, device="cpu")  # CPU only (explicit: any default device)
     with torch.no_grad():
         for t in range(steps):
             observations.append(obs)
@@ -74,7 +74,7 @@ def collect_rollout_scalar(env, policy: ActorCritic, buffer: RolloutBuffer,
         z = sampler.normalize(obs_all[:, 0])
         reward = torch.from_numpy(rewards).to(buffer.rewards.dtype)[:, None]
         if ends:
-            idx = torch.tensor(ends)
+            idx = torch.tensor(ends, device="cpu")
             final_z = sampler.normalize(torch.cat(final_obs))
             reward[idx, 0] = reward[idx, 0] + gamma * sampler.value(final_z)
         buffer.obs.copy_(obs_all)
