@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 import pickle
+import platform
+import sys
 import threading
 
 import numpy as np
@@ -105,8 +107,16 @@ def test_hand_values_of_the_kernel(nominal):
     assert k.certify_one(out, (), sh.backup.action(out), sh.horizon) == -1
 
 
+EXACT = sys.platform == "linux" and platform.machine() in ("x86_64", "AMD64")
+
+
 def test_trajectories_agree_with_the_float_path(nominal, identified):
-    for sh, _ in (nominal, identified):
+    # the decisions compare |theta| and V with bounds: they can only differ where a value
+    # lies within the trajectories' difference of a bound. Stated tolerance: 1e-12
+    # (relative); on Linux x86-64 (glibc's sin and tanh on both sides, no FMA) the bits
+    # agree, which caught CasADi folding ratio * (Kpp * w) into (ratio * Kpp) * w
+    quadratic = SafetyFilter(LIMIT_DEG, model={"thrust_quadratic": True})
+    for sh in (nominal[0], identified[0], quadratic):
         x, a = _states(sh, 40, 1)
         pend = _pending(sh, 40, 2)
         for i in range(40):
@@ -115,6 +125,21 @@ def test_trajectories_agree_with_the_float_path(nominal, identified):
             py = _python_trajectory(sh, x[i], pend[i], a[i], steps)
             scale = np.maximum(np.abs(py), 1.0)
             assert np.all(np.abs(c - py) <= 1e-12 * scale), (i, np.abs(c - py).max())
+            if EXACT:
+                assert c.tolist() == py.tolist(), i
+
+
+def test_one_library_per_structure(nominal):
+    sh, _ = nominal
+    other = SafetyFilter(LIMIT_DEG, model={"Kpp": 2.3e-4, "Jp": 0.025})
+    assert other._kernel.library == sh._kernel.library  # the values are inputs
+    assert not np.array_equal(other._kernel.par, sh._kernel.par)
+    x, a = _states(other, 60, 13)
+    py = other.with_kernel("python")
+    assert [other.filter(x[i], a[i])[1] for i in range(60)] == \
+        [py.filter(x[i], a[i])[1] for i in range(60)]
+    effects = SafetyFilter(LIMIT_DEG, model={"v_deadzone": 0.2})
+    assert effects._kernel.library != sh._kernel.library  # another structure
 
 
 def test_rollout_steps_equal_the_float_path(nominal, identified):
@@ -234,8 +259,7 @@ def test_bad_backend_is_refused_by_name():
 
 def test_cache_is_keyed_by_source_and_written_atomically(nominal, monkeypatch, tmp_path):
     sh, _ = nominal
-    source = kernel_mod.c_source(kernel_mod._functions(sh.params, sh.backup._k,
-                                                       sh.backup._p, sh.dt, sh.substeps))
+    source = kernel_mod.c_source(kernel_mod._functions(sh.params, sh.dt, sh.substeps))
     cc = kernel_mod.compiler()
     paths, errors = [], []
 

@@ -78,8 +78,13 @@ def ops_for(x: Any) -> Ops:
 
 
 def _active(value, neutral: float) -> bool:
-    """Whether an effect is on: an array parameter (being fitted) always is."""
-    return isinstance(value, (torch.Tensor, np.ndarray)) or value != neutral
+    """Whether an effect is on: an array parameter (being fitted) always is, and so is a
+    symbolic one (a CasADi symbol: the shield's compiled certificate passes the parameters
+    of the effects that are on as inputs)."""
+    if isinstance(value, float):  # the light path first
+        return value != neutral
+    return isinstance(value, (torch.Tensor, np.ndarray)) or \
+        type(value).__module__.startswith("casadi") or value != neutral
 
 
 def _thrust(w, p: Aero2Params, ops: Ops):

@@ -11,9 +11,12 @@ the equations:
   itself, called with CasADi symbols (:func:`physafe.dynamics.symbolic.casadi_ops`), as the
   MPC does; the backup's law and the Lyapunov value are
   :func:`~physafe.shield.backup.backup_law` and :func:`~physafe.shield.backup.lyapunov`,
-  traced the same way. The model's parameters, the backup gain K and P enter as constants
-  (printed with 17 digits: the same doubles), so the traced expressions are the float
-  path's operations in its order.
+  traced the same way. The model's parameters, the backup gain K and P are inputs of the
+  traced functions (``par``, :func:`parameter_vector`), not constants: CasADi folds a
+  product of two constants, which rounds differently from the float path, and with inputs
+  one library serves every model of the same structure (the same effects switched on). An
+  effect at its neutral value is left out, as the float path leaves it out; so the traced
+  expressions are the float path's operations in its order.
 * **C.** ``casadi.CodeGenerator`` writes the three step functions; a short driver
   (:data:`DRIVER`, below) loops over rows and steps with the float path's early exits (a
   step past the limit fails, the first step inside the terminal set succeeds) and returns
@@ -21,14 +24,15 @@ the equations:
   with ``-O2 -ffp-contract=off`` (no fused multiply-add: the float path rounds every
   product). The rollout's decisions therefore equal the float path's; the tests compare
   them on random and adversarial states, an identified model with every plant effect and
-  uncertainty, and a delay, and the trajectories to 1e-12.
+  uncertainty, and a delay; the trajectories agree to the bit on Linux x86-64 (tested; the
+  stated tolerance elsewhere is 1e-12, relative).
 * **Cache.** The shared library is kept in a per-user cache directory
   (``$PHYSAFE_CACHE_DIR``, else ``$XDG_CACHE_HOME/physafe``, else ``~/.cache/physafe``;
   subdirectory ``shield_kernels``) under the SHA-256 of its C source and the compiler
   command, written to a temporary name and renamed into place (atomic: concurrent processes
   compiling the same kernel each rename a complete file; a loaded library is never
-  overwritten in place). A new model is a new source, hence a new file (~1 s to compile);
-  the same model is loaded in milliseconds.
+  overwritten in place). A new structure (another set of effects, dt or substeps) is a new
+  source, hence a new file (~1 s to compile); anything seen before loads in milliseconds.
 * **Fallbacks** (:attr:`Kernel.backend`, also ``SafetyFilter.kernel_backend``): ``"c"``;
   ``"casadi"`` when no C compiler works (the same traced functions evaluated by CasADi's
   virtual machine, one call per step from the Python loop; same decisions, slower); and
@@ -39,6 +43,7 @@ the equations:
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import hashlib
 import os
 import re
@@ -55,12 +60,18 @@ import numpy as np
 from physafe.dynamics import rk4_components
 from physafe.dynamics.symbolic import casadi, casadi_ops
 from physafe.shield.backup import backup_law, lyapunov
+from physafe.shield.uncertainty import RowParams
 
 BACKENDS = ("c", "casadi", "python")
+# the model's effects and their neutral values (physafe.dynamics.model skips an effect at its
+# neutral value; the trace does the same). An effect missing here is traced always: the
+# same numbers (its neutral value is an identity), only slower.
+EFFECT_NEUTRAL = {"reverse_thrust_ratio": 1.0, "v_deadzone": 0.0, "Dc": 0.0,
+                  "K1_scale": 1.0, "tau1_scale": 1.0}
 CFLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
-KERNEL_VERSION = 1  # bump when the driver's interface changes
+KERNEL_VERSION = 2  # bump when the driver's interface changes
 _LOADED: dict = {}  # library path -> ctypes library (one load per process)
-_TRACED: dict = {}  # (params, K, P, dt, substeps) -> the traced CasADi functions
+_TRACED: dict = {}  # _structure(params, dt, substeps) -> the traced CasADi functions
 _LIBRARIES: dict = {}  # (that key, compiler, cache directory) -> library path
 _WARNED: set = set()
 
@@ -73,39 +84,40 @@ DRIVER = r"""
 #define PS_W %(sz_w)d
 #define PS_IW %(sz_iw)d
 
-static void ps_open(const double* x, const double* u, double* out) {
-  const casadi_real* arg[2]; casadi_real* res[1];
+static void ps_open(const double* x, const double* u, const double* par, double* out) {
+  const casadi_real* arg[3]; casadi_real* res[1];
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
-  arg[0] = x; arg[1] = u; res[0] = out;
+  arg[0] = x; arg[1] = u; arg[2] = par; res[0] = out;
   casadi_f0(arg, res, iw, w, 0);  /* physafe_open */
 }
 
-static void ps_back(const double* x, double* out) {
-  const casadi_real* arg[1]; casadi_real* res[1];
+static void ps_back(const double* x, const double* par, double* out) {
+  const casadi_real* arg[2]; casadi_real* res[1];
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
-  arg[0] = x; res[0] = out;
+  arg[0] = x; arg[1] = par; res[0] = out;
   casadi_f1(arg, res, iw, w, 0);  /* physafe_back */
 }
 
-static double ps_lyap(const double* x) {
-  const casadi_real* arg[1]; casadi_real* res[1]; double v;
+static double ps_lyap(const double* x, const double* par) {
+  const casadi_real* arg[2]; casadi_real* res[1]; double v;
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
-  arg[0] = x; res[0] = &v;
+  arg[0] = x; arg[1] = par; res[0] = &v;
   casadi_f2(arg, res, iw, w, 0);  /* physafe_lyap */
   return v;
 }
 
-static void ps_law(const double* x, double* out) {
-  const casadi_real* arg[1]; casadi_real* res[1];
+static void ps_law(const double* x, const double* par, double* out) {
+  const casadi_real* arg[2]; casadi_real* res[1];
   casadi_int iw[PS_IW + 1]; casadi_real w[PS_W + 1];
-  arg[0] = x; res[0] = out;
+  arg[0] = x; arg[1] = par; res[0] = out;
   casadi_f3(arg, res, iw, w, 0);  /* physafe_law */
 }
 
 CASADI_SYMBOL_EXPORT int physafe_kernel_version(void) { return %(version)d; }
 
 CASADI_SYMBOL_EXPORT void physafe_certify(long n, const double* x, const double* pend,
-    const double* a, long d, long steps, const double* lim, const double* lev, int* out) {
+    const double* a, long d, long steps, const double* lim, const double* lev,
+    const double* par, int* out) {
   long i, s, k;
   for (i = 0; i < n; ++i) {
     double st[4], nx[4];
@@ -114,7 +126,7 @@ CASADI_SYMBOL_EXPORT void physafe_certify(long n, const double* x, const double*
     memcpy(st, x + 4 * i, sizeof st);
     for (s = 1; s <= d + 1; ++s) {
       const double* u = (s <= d) ? pend + 2 * (i * d + s - 1) : a + 2 * i;
-      ps_open(st, u, nx);
+      ps_open(st, u, par, nx);
       memcpy(st, nx, sizeof st);
       if (fabs(st[0]) > lim[s]) { bad = 1; break; }
     }
@@ -122,39 +134,39 @@ CASADI_SYMBOL_EXPORT void physafe_certify(long n, const double* x, const double*
     for (k = 0; k <= steps; ++k) {
       s = d + 1 + k;
       if (k) {
-        ps_back(st, nx);
+        ps_back(st, par, nx);
         memcpy(st, nx, sizeof st);
         if (fabs(st[0]) > lim[s]) break;
       }
-      if (ps_lyap(st) <= lev[s]) { out[i] = (int) k; break; }
+      if (ps_lyap(st, par) <= lev[s]) { out[i] = (int) k; break; }
     }
   }
 }
 
 /* The state after the pending commands and the backup's action there, (n, 2). */
 CASADI_SYMBOL_EXPORT void physafe_backup_action(long n, const double* x, const double* pend,
-    long d, double* out) {
+    long d, const double* par, double* out) {
   long i, s;
   for (i = 0; i < n; ++i) {
     double st[4], nx[4];
     memcpy(st, x + 4 * i, sizeof st);
     for (s = 0; s < d; ++s) {
-      ps_open(st, pend + 2 * (i * d + s), nx);
+      ps_open(st, pend + 2 * (i * d + s), par, nx);
       memcpy(st, nx, sizeof st);
     }
-    ps_law(st, out + 2 * i);
+    ps_law(st, par, out + 2 * i);
   }
 }
 
 /* The whole rollout without exits, (d + 1 + steps, 4) states (tests). */
 CASADI_SYMBOL_EXPORT void physafe_trajectory(const double* x, const double* pend,
-    const double* a, long d, long steps, double* out) {
+    const double* a, long d, long steps, const double* par, double* out) {
   long s;
   double st[4], nx[4];
   memcpy(st, x, sizeof st);
   for (s = 1; s <= d + 1 + steps; ++s) {
-    if (s <= d + 1) ps_open(st, (s <= d) ? pend + 2 * (s - 1) : a, nx);
-    else ps_back(st, nx);
+    if (s <= d + 1) ps_open(st, (s <= d) ? pend + 2 * (s - 1) : a, par, nx);
+    else ps_back(st, par, nx);
     memcpy(st, nx, sizeof st);
     memcpy(out + 4 * (s - 1), st, sizeof st);
   }
@@ -172,21 +184,61 @@ def cache_dir() -> Path:
     return Path(root) / "shield_kernels"
 
 
-def _functions(params, k: tuple, p: tuple, dt: float, substeps: int) -> dict:
-    """The four CasADi SX functions, traced from the model, the backup law and V."""
+def layout(params) -> tuple[str, ...]:
+    """The model parameters the kernel takes as inputs: every real field of ``params``
+    except an effect at its neutral value (left out of the trace, as the float path skips
+    it). The values are inputs, not constants: CasADi folds a product of two constants
+    (``ratio * (Kpp * w)`` into ``(ratio * Kpp) * w``), which would round differently from
+    the float path; and one library then serves every model of the same structure."""
+    names = []
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        if f.name in EFFECT_NEUTRAL and value == EFFECT_NEUTRAL[f.name]:
+            continue
+        names.append(f.name)
+    return tuple(names)
+
+
+def parameter_vector(params, backup) -> np.ndarray:
+    """The kernel's input ``par``: the :func:`layout` parameters, then K (2, 4) and P (4, 4)
+    row by row (float64)."""
+    values = [float(getattr(params, n)) for n in layout(params)]
+    values += [v for row in backup._k for v in row] + [v for row in backup._p for v in row]
+    return np.ascontiguousarray(values, dtype=np.float64)
+
+
+def _structure(params, dt: float, substeps: int) -> tuple:
+    """What the traced code depends on besides ``par``: the layout and the other fields."""
+    names = layout(params)
+    rest = tuple((f.name, getattr(params, f.name)) for f in dataclasses.fields(params)
+                 if f.name not in names)
+    return names, rest, float(dt), int(substeps)
+
+
+def _functions(params, dt: float, substeps: int) -> dict:
+    """The four CasADi SX functions of (x, [u,] par), traced from the model
+    (:func:`rk4_components`), the backup law and V; ``par`` as :func:`parameter_vector`."""
     ops = casadi_ops()
+    names = layout(params)
+    m = len(names)
+    par = casadi.SX.sym("par", m + 8 + 16)
+    model = RowParams(params, {n: par[i] for i, n in enumerate(names)})
+    k = tuple(tuple(par[m + 4 * r + c] for c in range(4)) for r in range(2))
+    p = tuple(tuple(par[m + 8 + 4 * r + c] for c in range(4)) for r in range(4))
     x = casadi.SX.sym("x", 4)
     u = casadi.SX.sym("u", 2)
     xs = (x[0], x[1], x[2], x[3])
-    v = params.v_max
-    nxt = rk4_components(xs, (v * u[0], v * u[1]), params, dt, substeps, ops)
+    v = model.v_max
+    nxt = rk4_components(xs, (v * u[0], v * u[1]), model, dt, substeps, ops)
     a = backup_law(xs, k, ops)
-    back = rk4_components(xs, (v * a[0], v * a[1]), params, dt, substeps, ops)
+    back = rk4_components(xs, (v * a[0], v * a[1]), model, dt, substeps, ops)
     return {
-        "physafe_open": casadi.Function("physafe_open", [x, u], [casadi.vertcat(*nxt)]),
-        "physafe_back": casadi.Function("physafe_back", [x], [casadi.vertcat(*back)]),
-        "physafe_lyap": casadi.Function("physafe_lyap", [x], [lyapunov(xs, p)]),
-        "physafe_law": casadi.Function("physafe_law", [x], [casadi.vertcat(*a)]),
+        "physafe_open": casadi.Function("physafe_open", [x, u, par], [casadi.vertcat(*nxt)]),
+        "physafe_back": casadi.Function("physafe_back", [x, par], [casadi.vertcat(*back)]),
+        "physafe_lyap": casadi.Function("physafe_lyap", [x, par], [lyapunov(xs, p)]),
+        "physafe_law": casadi.Function("physafe_law", [x, par], [casadi.vertcat(*a)]),
     }
 
 
@@ -254,11 +306,11 @@ def _load(lib_path: Path) -> ctypes.CDLL:
             raise RuntimeError(f"{lib_path}: kernel version {lib.physafe_kernel_version()}, "
                                f"expected {KERNEL_VERSION}")
         ptr, lng = ctypes.c_void_p, ctypes.c_long
-        lib.physafe_certify.argtypes = [lng, ptr, ptr, ptr, lng, lng, ptr, ptr, ptr]
+        lib.physafe_certify.argtypes = [lng, ptr, ptr, ptr, lng, lng, ptr, ptr, ptr, ptr]
         lib.physafe_certify.restype = None
-        lib.physafe_backup_action.argtypes = [lng, ptr, ptr, lng, ptr]
+        lib.physafe_backup_action.argtypes = [lng, ptr, ptr, lng, ptr, ptr]
         lib.physafe_backup_action.restype = None
-        lib.physafe_trajectory.argtypes = [ptr, ptr, ptr, lng, lng, ptr]
+        lib.physafe_trajectory.argtypes = [ptr, ptr, ptr, lng, lng, ptr, ptr]
         lib.physafe_trajectory.restype = None
         _LOADED[key] = lib
     return _LOADED[key]
@@ -302,9 +354,10 @@ class Kernel:
             _warn_once(f"shield: {self.reason}; the certificate runs on Python floats "
                        "(same decisions, 10-50x slower per step)")
             return
-        key = (params, backup._k, backup._p, float(dt), int(substeps))
-        if key not in _TRACED:  # tracing costs ~0.1 s: once per model and process
-            _TRACED[key] = _functions(params, backup._k, backup._p, dt, substeps)
+        self.par = parameter_vector(params, backup)
+        key = _structure(params, dt, substeps)
+        if key not in _TRACED:  # tracing costs ~0.1 s: once per structure and process
+            _TRACED[key] = _functions(params, dt, substeps)
         self._fns = _TRACED[key]
         self.backend = "casadi"
         if want == "casadi":
@@ -334,7 +387,7 @@ class Kernel:
         self._one_out = np.zeros(1, dtype=np.int32)
         self._addr = (self._one_x.ctypes.data, self._one_p.ctypes.data,
                       self._one_a.ctypes.data, self.lim.ctypes.data, self.lev.ctypes.data,
-                      self._one_out.ctypes.data)
+                      self.par.ctypes.data, self._one_out.ctypes.data)
 
     # --- C entry points (backend "c") ---
     def certify_one(self, x: tuple, pending: tuple, a: tuple, steps: int) -> int:
@@ -345,8 +398,8 @@ class Kernel:
             ba[0], ba[1] = a
             for j, u in enumerate(pending):
                 bp[2 * j], bp[2 * j + 1] = u
-            ax, ap, aa, al, av, ao = self._addr
-            self._lib.physafe_certify(1, ax, ap, aa, self.delay, steps, al, av, ao)
+            ax, ap, aa, al, av, ar, ao = self._addr
+            self._lib.physafe_certify(1, ax, ap, aa, self.delay, steps, al, av, ar, ao)
             return int(self._one_out[0])
 
     def certify_rows(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
@@ -360,7 +413,8 @@ class Kernel:
         out = np.empty(n, dtype=np.int32)
         self._lib.physafe_certify(n, x.ctypes.data, pend.ctypes.data, a.ctypes.data,
                                   self.delay, steps, self.lim.ctypes.data,
-                                  self.lev.ctypes.data, out.ctypes.data)
+                                  self.lev.ctypes.data, self.par.ctypes.data,
+                                  out.ctypes.data)
         return out
 
     def backup_actions(self, x: np.ndarray, pending: np.ndarray) -> np.ndarray:
@@ -370,7 +424,7 @@ class Kernel:
         pend = np.ascontiguousarray(pending, dtype=np.float64)
         out = np.empty((n, 2))
         self._lib.physafe_backup_action(n, x.ctypes.data, pend.ctypes.data, self.delay,
-                                        out.ctypes.data)
+                                        self.par.ctypes.data, out.ctypes.data)
         return out
 
     def trajectory(self, x, pending, a, steps: int) -> np.ndarray:
@@ -383,7 +437,8 @@ class Kernel:
         if self.backend == "c":
             out = np.empty((total, 4))
             self._lib.physafe_trajectory(x.ctypes.data, pend.ctypes.data, a.ctypes.data,
-                                         self.delay, steps, out.ctypes.data)
+                                         self.delay, steps, self.par.ctypes.data,
+                                         out.ctypes.data)
             return out
         if self.backend != "casadi":
             raise RuntimeError("trajectory: needs the 'c' or 'casadi' backend")
@@ -397,11 +452,12 @@ class Kernel:
     # --- CasADi VM step functions (backend "casadi") ---
     def step(self, x: tuple, a: tuple) -> tuple:
         """One model step, CasADi's VM (4 floats)."""
-        return tuple(self._fns["physafe_open"](x, a).nonzeros())
+        return tuple(self._fns["physafe_open"](x, a, self.par).nonzeros())
 
     def backup_step(self, x: tuple) -> tuple:
         """One closed-loop step under the backup, CasADi's VM (4 floats)."""
-        return tuple(self._fns["physafe_back"](x).nonzeros())
+        return tuple(self._fns["physafe_back"](x, self.par).nonzeros())
 
 
-__all__ = ["Kernel", "BACKENDS", "cache_dir", "c_source", "compile_library", "compiler"]
+__all__ = ["Kernel", "BACKENDS", "EFFECT_NEUTRAL", "cache_dir", "c_source", "compile_library",
+           "compiler", "layout", "parameter_vector"]
