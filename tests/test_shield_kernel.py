@@ -288,3 +288,13 @@ def test_cache_is_keyed_by_source_and_written_atomically(nominal, monkeypatch, t
                            "physafe_kernel_version(void) {  return")
     with pytest.raises(AssertionError, match="compiled again"):  # another source: a miss
         kernel_mod.compile_library(other, cc, tmp_path)
+
+
+def test_unwritable_cache_compiles_into_a_temporary_directory(nominal, monkeypatch, tmp_path):
+    sh, _ = nominal
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("PHYSAFE_CACHE_DIR", str(blocker / "cache"))
+    other = sh.with_kernel("c")
+    assert other.kernel_backend == "c"
+    assert not str(other._kernel.library).startswith(str(blocker))

@@ -369,7 +369,13 @@ class Kernel:
                 raise RuntimeError("no C compiler found ($CC, cc, gcc)")
             where = (key, cc, str(cache_dir()))
             if where not in _LIBRARIES:
-                _LIBRARIES[where] = compile_library(c_source(self._fns), cc)
+                source = c_source(self._fns)
+                try:
+                    _LIBRARIES[where] = compile_library(source, cc)
+                except OSError:  # an unwritable cache (read-only home): a temporary one
+                    tmp = Path(tempfile.gettempdir()) / f"physafe-{os.getuid()}" \
+                        if hasattr(os, "getuid") else Path(tempfile.gettempdir()) / "physafe"
+                    _LIBRARIES[where] = compile_library(source, cc, tmp / "shield_kernels")
             self.library = _LIBRARIES[where]
             self._lib = _load(self.library)
         except (RuntimeError, OSError) as exc:
