@@ -4,8 +4,8 @@
 forward: the pending commands (delay), the proposal, then up to ``horizon`` steps of the
 backup controller, checking each step's (tightened) pitch limit and, from the proposal on,
 whether the state has entered the (tightened) terminal set. On Python floats one such
-rollout costs about 1 ms; this module makes it a few microseconds without a second copy of
-the equations:
+rollout of 30 steps costs about 3 ms (~0.1 ms per step); compiled, about 0.4 us per step,
+without a second copy of the equations:
 
 * **One source of truth.** The control step is :func:`physafe.dynamics.rk4_components`
   itself, called with CasADi symbols (:func:`physafe.dynamics.symbolic.casadi_ops`), as the
