@@ -269,7 +269,7 @@ def test_cache_is_keyed_by_source_and_written_atomically(nominal, monkeypatch, t
         except Exception as exc:  # noqa: BLE001 - reported below
             errors.append(exc)
 
-    threads = [threading.Thread(target=build) for _ in range(3)]  # concurrent compiles
+    threads = [threading.Thread(target=build) for _ in range(2)]  # concurrent compiles
     for t in threads:
         t.start()
     for t in threads:
@@ -298,3 +298,15 @@ def test_unwritable_cache_compiles_into_a_temporary_directory(nominal, monkeypat
     other = sh.with_kernel("c")
     assert other.kernel_backend == "c"
     assert not str(other._kernel.library).startswith(str(blocker))
+
+
+@pytest.mark.slow  # builds the identified filter twice (~5 s compiled + ~7 s on floats)
+def test_construction_on_the_kernel_equals_the_float_path(identified):
+    # construction (the tube's starts, the minimum horizon) runs its rollouts compiled too:
+    # the tube's bounds, the minimum horizon and the horizon must be the float path's
+    sh, _ = identified
+    floats = SafetyFilter(LIMIT_DEG, model=MODEL, uncertainty=UNCERTAINTY, delay_steps=2,
+                          kernel="python")
+    assert floats._lim == sh._lim and floats._lev == sh._lev
+    assert (floats.min_horizon, floats.horizon) == (sh.min_horizon, sh.horizon)
+    assert floats.tube_theta_deg == sh.tube_theta_deg

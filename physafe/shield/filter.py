@@ -167,7 +167,10 @@ class SafetyFilter:
             if uncertainty.empty:
                 uncertainty = None
         self.uncertainty = uncertainty
-        self._c = self._vm = None  # the kernel, built last: construction runs on floats
+        # the compiled certificate: the centre one (constant bounds) once the backup exists,
+        # the runtime one (the tube's bounds) once the tube does; floats until then
+        self._c = self._vm = self._c_centre = None
+        self._kernel_request = kernel
         stop_deg = math.degrees(self.params.theta_stop)
         theta_max_deg = _check_real("theta_max_deg", theta_max_deg, 0.0, stop_deg)
         if theta_max_deg == 0.0:
@@ -216,6 +219,7 @@ class SafetyFilter:
                               stacklevel=2)
                 self.terminal_covers_set = False
                 self.backup = BackupController(self.params, self.theta_limit, dt, substeps)
+        self._build_kernel(centre=True)
         # per-step bounds of the centre rollout, index s = 1, 2, ... after the measurement
         self.robust = uncertainty is not None or self.delay_steps > 0
         self._max_steps = MAX_HORIZON + 1 + self.delay_steps
@@ -224,6 +228,7 @@ class SafetyFilter:
         self.tube_theta_deg = None
         if uncertainty is not None:
             self._build_tube()
+        self._build_kernel()
         self.min_horizon = self.minimum_horizon()
         if horizon is None:
             horizon = max(DEFAULT_HORIZON, self.min_horizon) if self.robust \
@@ -236,14 +241,20 @@ class SafetyFilter:
                 f"(it needs {self.min_horizon} steps from the fastest approach it admits); "
                 f"allowed range [{self.min_horizon}, {cap}] control steps")
         self.horizon = int(horizon)
-        self._kernel_request = kernel
-        self._build_kernel()
+        self._c_centre = None  # construction is over
 
-    def _build_kernel(self) -> None:
-        """The compiled certificate (:mod:`physafe.shield.kernel`) of the runtime rollouts,
-        built after the tube (construction itself runs the float path)."""
+    def _build_kernel(self, centre: bool = False) -> None:
+        """The compiled certificate (:mod:`physafe.shield.kernel`): of the runtime rollouts
+        (the tube's bounds), or, ``centre``, of construction's centre rollouts (constant
+        bounds). The trace and the library are shared (the bounds are arguments)."""
         from physafe.shield.kernel import Kernel
 
+        if centre:
+            n = MAX_HORIZON + self.delay_steps + 3
+            k = Kernel(self.params, self.backup, self.dt, self.substeps, self.delay_steps,
+                       [self.theta_limit] * n, [self.backup.level] * n, self._kernel_request)
+            self._c_centre = k if k.backend == "c" else None
+            return
         self._kernel = Kernel(self.params, self.backup, self.dt, self.substeps,
                               self.delay_steps, self._lim, self._lev, self._kernel_request)
         self._c = self._kernel if self._kernel.backend == "c" else None
@@ -266,18 +277,19 @@ class SafetyFilter:
         comparisons without rebuilding the tube."""
         other = object.__new__(type(self))
         other.__dict__.update(self.__getstate__())
-        other._kernel_request = kernel
+        other._kernel_request, other._c_centre = kernel, None
         other._build_kernel()
         return other
 
     def __getstate__(self):  # a ctypes library does not pickle: rebuilt (cached) on load
         state = self.__dict__.copy()
-        for name in ("_kernel", "_c", "_vm"):
+        for name in ("_kernel", "_c", "_vm", "_c_centre"):
             state.pop(name, None)
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
+        self._c_centre = None
         self._build_kernel()
 
     @classmethod
@@ -387,7 +399,12 @@ class SafetyFilter:
         """Backup steps after (pending, a) until the tightened C_T, None if the tightened
         limit is crossed first or not within ``steps`` (centre: without the tube).
         ``step(x, a)``, ``back(x)``: the model step and the backup's closed-loop step
-        (default: on Python floats; the "casadi" kernel passes its VM's)."""
+        (default: the compiled kernel where built, else Python floats; the "casadi" kernel
+        passes its VM's)."""
+        if step is None:
+            k = self._kernel_rollout(x, pending, a, steps, centre)
+            if k is not NotImplemented:
+                return k
         lim = self._lim if not centre else [self.theta_limit] * (steps + len(pending) + 2)
         lev = self._lev if not centre else [self.backup.level] * (steps + len(pending) + 2)
         d = len(pending)
@@ -410,18 +427,35 @@ class SafetyFilter:
                 return k
         return None
 
+    def _kernel_rollout(self, x: tuple, pending: tuple, a: tuple, steps: int, centre: bool):
+        """:meth:`_rollout` (robust) or the backup from F(x, a) (otherwise) on the compiled
+        kernel: backup steps, None (not certified), or NotImplemented where no compiled
+        kernel applies (then the float path runs). ``centre``: constant bounds."""
+        if centre and self.robust:
+            kern = self._c_centre
+        else:  # a plain filter's bounds are constant: the centre kernel is the same
+            kern = self._c if self._c is not None or self.robust else self._c_centre
+        if kern is None:
+            return NotImplemented
+        d = len(pending)
+        if self.robust and not centre and d + 1 + steps > self._max_steps:
+            steps = self._max_steps - d - 1  # as _rollout clamps
+        if d + 1 + steps >= kern.lim.size:
+            return NotImplemented
+        k = kern.certify_one(x, pending, a, steps)
+        return None if k < 0 else k
+
     def _certified(self, x: tuple, a: tuple, horizon: int | None = None,
                    pending: tuple = (), centre: bool = False) -> bool:
-        if horizon is None and not centre:  # the runtime certificate: the kernel's
-            steps = self.horizon
+        steps = self.horizon if horizon is None else horizon
+        k = self._kernel_rollout(x, pending, a, steps, centre)
+        if k is not NotImplemented:
+            return k is not None
+        if horizon is None and not centre and self._vm is not None:
             if self.robust and len(pending) + 1 + steps > self._max_steps:
                 steps = self._max_steps - len(pending) - 1
-            if self._c is not None:
-                return self._c.certify_one(x, pending, a, steps) >= 0
-            if self._vm is not None:
-                return self._rollout(x, pending, a, steps, step=self._vm.step,
-                                     back=self._vm.backup_step) is not None
-        steps = self.horizon if horizon is None else horizon
+            return self._rollout(x, pending, a, steps, step=self._vm.step,
+                                 back=self._vm.backup_step) is not None
         if not self.robust or (centre and not pending):
             nxt = self._step(x, a)
             return self._backup_reaches_terminal(nxt, steps) is not None

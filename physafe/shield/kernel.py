@@ -397,7 +397,9 @@ class Kernel:
 
     # --- C entry points (backend "c") ---
     def certify_one(self, x: tuple, pending: tuple, a: tuple, steps: int) -> int:
-        """Backup steps to the terminal set for one row, -1 if not certified."""
+        """Backup steps to the terminal set for one row, -1 if not certified; ``pending``:
+        up to ``delay`` commands (tuples of 2 floats), ``lim``/``lev`` indices up to
+        len(pending) + 1 + steps must exist."""
         bx, bp, ba = self._one_x, self._one_p, self._one_a
         with self._lock:  # the one-row buffers are shared: one call at a time
             bx[0], bx[1], bx[2], bx[3] = x
@@ -405,7 +407,7 @@ class Kernel:
             for j, u in enumerate(pending):
                 bp[2 * j], bp[2 * j + 1] = u
             ax, ap, aa, al, av, ar, ao = self._addr
-            self._lib.physafe_certify(1, ax, ap, aa, self.delay, steps, al, av, ar, ao)
+            self._lib.physafe_certify(1, ax, ap, aa, len(pending), steps, al, av, ar, ao)
             return int(self._one_out[0])
 
     def certify_rows(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
