@@ -309,7 +309,7 @@ def markdown(r: dict) -> str:
         lines.append(f"\nIdentified model {r['identified']!r}: horizon "
                      f"{r['identified_horizon']} steps, delay {r['identified_delay_steps']}; "
                      f"building its set-certificate filter took {r['identified_build_s']:.1f} s "
-                     "wall (once; the tube runs on the float path).")
+                     "wall (once).")
     return "\n".join(lines) + "\n"
 
 
