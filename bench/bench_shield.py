@@ -154,46 +154,77 @@ def batched(models: dict, rows: int = 128) -> dict:
     return res
 
 
-def training(config: str, steps: int, warmup_steps: int) -> dict:
+def _train_once(config: str, steps: int, shielded: bool, backend: str | None) -> dict:
     import tempfile
 
     from physafe.config import builtin_config_path, load_config
     from physafe.training import train
 
-    res = {}
-    runs = (("warm-up", True, None), ("unshielded", False, None), ("shielded, kernel", True, None),
-            ("shielded, python", True, "python"))
-    for name, shielded, backend in runs:
-        cfg = load_config(builtin_config_path(config),
-                          [f"total_steps={steps if name != 'warm-up' else warmup_steps}",
-                           f"shield.enabled={str(shielded).lower()}"])
-        old = os.environ.get("PHYSAFE_SHIELD_KERNEL")
-        if backend:
-            os.environ["PHYSAFE_SHIELD_KERNEL"] = backend
+    cfg = load_config(builtin_config_path(config),
+                      [f"total_steps={steps}", f"shield.enabled={str(shielded).lower()}"])
+    old = os.environ.get("PHYSAFE_SHIELD_KERNEL")
+    if backend:
+        os.environ["PHYSAFE_SHIELD_KERNEL"] = backend
+    inner, spent = SafetyFilter.filter_batch, [0.0]
+
+    def timed(self, *args, **kwargs):  # the shield's own CPU time inside the run
+        t0 = time.thread_time()
         try:
-            with tempfile.TemporaryDirectory() as d:
-                t, c = time.perf_counter(), time.process_time()
-                row = train(cfg, Path(d) / "run", progress=False)
-                wall, cpu = time.perf_counter() - t, time.process_time() - c
+            return inner(self, *args, **kwargs)
         finally:
-            if backend:
-                if old is None:
-                    os.environ.pop("PHYSAFE_SHIELD_KERNEL")
-                else:
-                    os.environ["PHYSAFE_SHIELD_KERNEL"] = old
-        if name == "warm-up":
-            continue
-        res[name] = {"wall_s": wall, "cpu_s": cpu, "steps": steps,
-                     "violating_steps": row.get("violating_steps")}
-        print(config, name, json.dumps(res[name]), flush=True)
+            spent[0] += time.thread_time() - t0
+
+    SafetyFilter.filter_batch = timed
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            t, c = time.perf_counter(), time.process_time()
+            row = train(cfg, Path(d) / "run", progress=False)
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+    finally:
+        SafetyFilter.filter_batch = inner
+        if backend:
+            if old is None:
+                os.environ.pop("PHYSAFE_SHIELD_KERNEL")
+            else:
+                os.environ["PHYSAFE_SHIELD_KERNEL"] = old
+    return {"wall_s": wall, "cpu_s": cpu, "filter_cpu_s": spent[0],
+            "violating_steps": row.get("violating_steps")}
+
+
+RUNS = (("unshielded", False, None), ("shielded, kernel", True, None),
+        ("shielded, python", True, "python"))
+
+
+def training(config: str, steps: int, warmup_steps: int, repeats: int) -> dict:
+    """Each run ``repeats`` times, interleaved (unshielded, kernel, python, unshielded, ...)
+    after a warm-up run; per repeat the ratio to that repeat's unshielded run, then the
+    median over repeats (a load burst on the shared machine hits one repeat, not all)."""
+    _train_once(config, warmup_steps, True, None)  # imports, compiles, first-call costs
+    res = {name: {"wall_s": [], "cpu_s": [], "filter_cpu_s": [], "steps": steps}
+           for name, _, _ in RUNS}
+    for _ in range(repeats):
+        for name, shielded, backend in RUNS:
+            one = _train_once(config, steps, shielded, backend)
+            for key in ("wall_s", "cpu_s", "filter_cpu_s"):
+                res[name][key].append(one[key])
+            res[name]["violating_steps"] = one["violating_steps"]
+            print(config, name, json.dumps(one), flush=True)
     base = res["unshielded"]
     for name in ("shielded, kernel", "shielded, python"):
-        res[f"ratio_cpu {name}"] = res[name]["cpu_s"] / base["cpu_s"]
-        res[f"ratio_wall {name}"] = res[name]["wall_s"] / base["wall_s"]
+        for kind in ("cpu", "wall"):
+            ratios = [x / y for x, y in zip(res[name][f"{kind}_s"], base[f"{kind}_s"])]
+            res[f"ratio_{kind} {name}"] = float(np.median(ratios))
+            res[f"ratios_{kind} {name}"] = ratios
+        # the load-robust figure: the shield's own CPU time (filter_batch, timed inside the
+        # shielded run) over the same repeat's unshielded run
+        own = [1.0 + f / u for f, u in zip(res[name]["filter_cpu_s"], base["cpu_s"])]
+        res[f"ratio_own {name}"] = float(np.median(own))
+        res[f"ratios_own {name}"] = own
     return res
 
 
-def run(out_dir: Path, identified: str | None, train_configs: list, only: str | None) -> dict:
+def run(out_dir: Path, identified: str | None, train_configs: list, only: str | None,
+        repeats: int = 3) -> dict:
     torch.set_num_threads(1)
     path = out_dir / "shield.json"
     result = json.loads(path.read_text()) if only and path.exists() else {}
@@ -230,7 +261,7 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
     if only in (None, "training"):
         result["training"] = {}
         for config, steps, warm in train_configs:
-            result["training"][config] = training(config, steps, warm)
+            result["training"][config] = training(config, steps, warm, repeats)
     result["machine"]["load_at_end"] = os.getloadavg()
     out_dir.mkdir(parents=True, exist_ok=True)
     from physafe.io import atomic_write_json, atomic_write_text
@@ -289,16 +320,30 @@ def markdown(r: dict) -> str:
             lines.append(f"\n{model}: python / kernel {bt[f'{model} | ratio python / kernel']:.1f}"
                          f"x, same decisions: {bt[f'{model} | same decisions']}")
     if r.get("training"):
-        lines += ["", "## Training, nominal shield (after a warm-up run in the same process)",
-                  "", "| config | run | steps | CPU s | wall s | violating steps | CPU ratio | "
-                  "wall ratio |", "|---|---|---|---|---|---|---|---|"]
+        lines += ["", "## Training, nominal shield", "",
+                  "After a warm-up run in the same process; each run repeated, interleaved "
+                  "with the others; CPU and wall s are medians, ratios the median of the "
+                  "per-repeat ratios (each repeat's own unshielded run), with their range.", "",
+                  "The last column is the load-robust figure: 1 + the shield's own CPU time "
+                  "(`filter_batch`, timed inside the shielded run) / the unshielded run's CPU "
+                  "time; whole-run ratios also carry the other jobs' load.", "",
+                  "| config | run | steps | repeats | CPU s | wall s | violating steps | "
+                  "CPU ratio (range) | wall ratio (range) | 1 + shield CPU / unshielded CPU |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for config, t in r["training"].items():
             for k in ("unshielded", "shielded, kernel", "shielded, python"):
-                ratio = "1" if k == "unshielded" else f"{t[f'ratio_cpu {k}']:.2f}x"
-                wratio = "1" if k == "unshielded" else f"{t[f'ratio_wall {k}']:.2f}x"
-                lines.append(f"| {config} | {k} | {t[k]['steps']} | {t[k]['cpu_s']:.1f} | "
-                             f"{t[k]['wall_s']:.1f} | {t[k]['violating_steps']} | {ratio} | "
-                             f"{wratio} |")
+                v = t[k]
+                if k == "unshielded":
+                    ratio = wratio = own = "1"
+                else:
+                    rc, rw = t[f"ratios_cpu {k}"], t[f"ratios_wall {k}"]
+                    ro = t.get(f"ratios_own {k}", [float("nan")])
+                    ratio = f"{t[f'ratio_cpu {k}']:.2f}x ({min(rc):.2f}-{max(rc):.2f})"
+                    wratio = f"{t[f'ratio_wall {k}']:.2f}x ({min(rw):.2f}-{max(rw):.2f})"
+                    own = f"{np.median(ro):.2f}x ({min(ro):.2f}-{max(ro):.2f})"
+                lines.append(f"| {config} | {k} | {v['steps']} | {len(v['cpu_s'])} | "
+                             f"{np.median(v['cpu_s']):.2f} | {np.median(v['wall_s']):.2f} | "
+                             f"{v['violating_steps']} | {ratio} | {wratio} | {own} |")
         lines.append("\nGoal: shielded / unshielded <= 1.3x, same config.")
     if "nominal_build_s" in r:
         lines.append(f"\nBuilding the nominal filter: {r['nominal_build_s']:.2f} s wall with the "
@@ -321,11 +366,14 @@ def main() -> None:
                         help="training steps of the fast config (128 envs x 16 per update)")
     parser.add_argument("--naive-steps", type=int, default=6144,
                         help="training steps of the paper's naive config (2,048 per update)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="repeats of each training run (interleaved; median ratio)")
     parser.add_argument("--only", choices=("filters", "training"),
                         help="rerun one part into an existing shield.json")
     args = parser.parse_args()
     configs = [("fast", args.fast_steps, 2048), ("naive", args.naive_steps, 2048)]
-    run(args.out, args.identified, [c for c in configs if c[1] > 0], args.only)
+    run(args.out, args.identified, [c for c in configs if c[1] > 0], args.only,
+        args.repeats)
 
 
 if __name__ == "__main__":
