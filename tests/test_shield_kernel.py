@@ -223,9 +223,12 @@ def test_no_compiler_falls_back_visibly(nominal, monkeypatch, tmp_path):
     monkeypatch.setenv("PHYSAFE_CACHE_DIR", str(tmp_path))  # nothing cached there
     monkeypatch.setattr(kernel_mod, "compiler", lambda: None)
     monkeypatch.setattr(kernel_mod, "_WARNED", set())
-    with pytest.warns(RuntimeWarning, match="no C compiler found"):
-        vm = sh.with_kernel(None)
-    assert vm.kernel_backend == "casadi" and "no C compiler" in vm.kernel_reason
+    with pytest.warns(RuntimeWarning, match="no C compiler found.*Python floats"):
+        py = sh.with_kernel(None)
+    # the float path, not CasADi's VM: the VM measured slower than floats (module docstring)
+    assert py.kernel_backend == "python" and "no C compiler" in py.kernel_reason
+    assert py.filter(np.zeros(4), np.array([1.0, -1.0]))[1] == \
+        sh.filter(np.zeros(4), np.array([1.0, -1.0]))[1]
     with pytest.raises(RuntimeError, match="backend 'c'.*no C compiler"):
         sh.with_kernel("c")
 
@@ -236,8 +239,8 @@ def test_failing_compiler_falls_back_with_its_message(nominal, monkeypatch, tmp_
     monkeypatch.setenv("CC", "false")  # a compiler that always fails
     monkeypatch.setattr(kernel_mod, "_WARNED", set())
     with pytest.warns(RuntimeWarning, match="false .* failed"):
-        vm = sh.with_kernel(None)
-    assert vm.kernel_backend == "casadi"
+        py = sh.with_kernel(None)
+    assert py.kernel_backend == "python" and "failed" in py.kernel_reason
     assert list(tmp_path.rglob("*.so")) == []  # no half-written library left behind
 
 

@@ -137,9 +137,9 @@ class SafetyFilter:
     (the original filter, bit for bit); delay_steps: actuation delay in control steps (None:
     the model file's, else 0); with a delay, ``filter`` / ``certify`` need ``pending``.
     See :meth:`from_identified` for ``physafe identify``'s output.
-    kernel: the runtime certificate's backend (:mod:`physafe.shield.kernel`): None, the best
-    available (compiled C, else CasADi's VM, else Python floats; :attr:`kernel_backend`
-    says which), or ``"c"`` / ``"casadi"`` / ``"python"`` to insist on one.
+    kernel: the certificate's backend (:mod:`physafe.shield.kernel`): None, the best
+    available (compiled C, else Python floats; :attr:`kernel_backend` says which), or
+    ``"c"`` / ``"casadi"`` (CasADi's VM) / ``"python"`` to insist on one.
     """
 
     def __init__(self, theta_max_deg: float = 30.0, margin_deg: float = DEFAULT_MARGIN_DEG,
@@ -262,9 +262,9 @@ class SafetyFilter:
 
     @property
     def kernel_backend(self) -> str:
-        """Which certificate runs the rollouts: ``"c"`` (compiled), ``"casadi"`` (CasADi's
-        virtual machine: no C compiler worked) or ``"python"`` (floats: no CasADi);
-        :attr:`kernel_reason` says why a slower one was chosen. Decisions are the same."""
+        """Which certificate runs the rollouts: ``"c"`` (compiled), ``"python"`` (floats: no
+        C compiler worked, or no CasADi) or ``"casadi"`` (CasADi's virtual machine, only when
+        asked for); :attr:`kernel_reason` says why a slower one runs. Same decisions."""
         return self._kernel.backend
 
     @property

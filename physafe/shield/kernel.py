@@ -34,10 +34,12 @@ without a second copy of the equations:
   overwritten in place). A new structure (another set of effects, dt or substeps) is a new
   source, hence a new file (~1 s to compile); anything seen before loads in milliseconds.
 * **Fallbacks** (:attr:`Kernel.backend`, also ``SafetyFilter.kernel_backend``): ``"c"``;
-  ``"casadi"`` when no C compiler works (the same traced functions evaluated by CasADi's
-  virtual machine, one call per step from the Python loop; same decisions, slower); and
-  ``"python"`` when CasADi is not installed (the float path). A failed compile warns once
-  with the compiler's message; ``PHYSAFE_SHIELD_KERNEL=python|casadi|c`` forces a backend.
+  ``"python"`` (the float path) when no C compiler works or CasADi is not installed, with a
+  warning that says why (a failed compile: with the compiler's message). ``"casadi"``, the
+  same traced functions on CasADi's virtual machine (one call per step from the Python
+  loop), only when asked for: it measured 2x slower than the float path (1.75 against
+  0.85 ms per filter, random states and full-thrust proposals), whose RK4 step costs about
+  90 us. ``PHYSAFE_SHIELD_KERNEL=python|casadi|c`` forces a backend.
 """
 
 from __future__ import annotations
@@ -382,8 +384,12 @@ class Kernel:
             self.reason = str(exc)
             if want == "c":
                 raise RuntimeError(f"shield kernel backend 'c': {exc}") from None
-            _warn_once(f"shield: the compiled certificate is not available ({exc}); it runs "
-                       "on CasADi's virtual machine (same decisions, 10-30x slower per step)")
+            # CasADi's VM (one call per step) measured 2x slower than the float path
+            # (1.75 against 0.85 ms per filter), so without a compiler the floats run
+            self.backend, self._fns = "python", None
+            _warn_once(f"shield: the compiled certificate is not available ({exc}); the "
+                       "certificate runs on Python floats (same decisions, 10-50x slower "
+                       "per step)")
             return
         self.backend = "c"
         self._lock = threading.Lock()
