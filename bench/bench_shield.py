@@ -255,7 +255,7 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
             tasks["identified + uncertainty"] = make_task(
                 {"mismatch": plant["mismatch"], "mismatch_seed": plant["mismatch_seed"]})
         result["kernel_backend"] = nominal.kernel_backend
-        result["kernel_library"] = str(nominal._kernel.library)
+        result["kernel_library"] = nominal._kernel.library and nominal._kernel.library.name
         result["per_step"] = per_step(models, tasks)
         result["batched_128"] = batched(models)
     if only in (None, "training"):
