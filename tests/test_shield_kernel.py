@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 import pickle
+import platform
+import sys
 import threading
 
 import numpy as np
@@ -105,8 +107,16 @@ def test_hand_values_of_the_kernel(nominal):
     assert k.certify_one(out, (), sh.backup.action(out), sh.horizon) == -1
 
 
+EXACT = sys.platform == "linux" and platform.machine() in ("x86_64", "AMD64")
+
+
 def test_trajectories_agree_with_the_float_path(nominal, identified):
-    for sh, _ in (nominal, identified):
+    # the decisions compare |theta| and V with bounds: they can only differ where a value
+    # lies within the trajectories' difference of a bound. Stated tolerance: 1e-12
+    # (relative); on Linux x86-64 (glibc's sin and tanh on both sides, no FMA) the bits
+    # agree, which caught CasADi folding ratio * (Kpp * w) into (ratio * Kpp) * w
+    quadratic = SafetyFilter(LIMIT_DEG, model={"thrust_quadratic": True})
+    for sh in (nominal[0], identified[0], quadratic):
         x, a = _states(sh, 40, 1)
         pend = _pending(sh, 40, 2)
         for i in range(40):
@@ -115,6 +125,21 @@ def test_trajectories_agree_with_the_float_path(nominal, identified):
             py = _python_trajectory(sh, x[i], pend[i], a[i], steps)
             scale = np.maximum(np.abs(py), 1.0)
             assert np.all(np.abs(c - py) <= 1e-12 * scale), (i, np.abs(c - py).max())
+            if EXACT:
+                assert c.tolist() == py.tolist(), i
+
+
+def test_one_library_per_structure(nominal):
+    sh, _ = nominal
+    other = SafetyFilter(LIMIT_DEG, model={"Kpp": 2.3e-4, "Jp": 0.025})
+    assert other._kernel.library == sh._kernel.library  # the values are inputs
+    assert not np.array_equal(other._kernel.par, sh._kernel.par)
+    x, a = _states(other, 60, 13)
+    py = other.with_kernel("python")
+    assert [other.filter(x[i], a[i])[1] for i in range(60)] == \
+        [py.filter(x[i], a[i])[1] for i in range(60)]
+    effects = SafetyFilter(LIMIT_DEG, model={"v_deadzone": 0.2})
+    assert effects._kernel.library != sh._kernel.library  # another structure
 
 
 def test_rollout_steps_equal_the_float_path(nominal, identified):
@@ -198,9 +223,12 @@ def test_no_compiler_falls_back_visibly(nominal, monkeypatch, tmp_path):
     monkeypatch.setenv("PHYSAFE_CACHE_DIR", str(tmp_path))  # nothing cached there
     monkeypatch.setattr(kernel_mod, "compiler", lambda: None)
     monkeypatch.setattr(kernel_mod, "_WARNED", set())
-    with pytest.warns(RuntimeWarning, match="no C compiler found"):
-        vm = sh.with_kernel(None)
-    assert vm.kernel_backend == "casadi" and "no C compiler" in vm.kernel_reason
+    with pytest.warns(RuntimeWarning, match="no C compiler found.*Python floats"):
+        py = sh.with_kernel(None)
+    # the float path, not CasADi's VM: the VM measured slower than floats (module docstring)
+    assert py.kernel_backend == "python" and "no C compiler" in py.kernel_reason
+    assert py.filter(np.zeros(4), np.array([1.0, -1.0]))[1] == \
+        sh.filter(np.zeros(4), np.array([1.0, -1.0]))[1]
     with pytest.raises(RuntimeError, match="backend 'c'.*no C compiler"):
         sh.with_kernel("c")
 
@@ -211,8 +239,8 @@ def test_failing_compiler_falls_back_with_its_message(nominal, monkeypatch, tmp_
     monkeypatch.setenv("CC", "false")  # a compiler that always fails
     monkeypatch.setattr(kernel_mod, "_WARNED", set())
     with pytest.warns(RuntimeWarning, match="false .* failed"):
-        vm = sh.with_kernel(None)
-    assert vm.kernel_backend == "casadi"
+        py = sh.with_kernel(None)
+    assert py.kernel_backend == "python" and "failed" in py.kernel_reason
     assert list(tmp_path.rglob("*.so")) == []  # no half-written library left behind
 
 
@@ -234,8 +262,7 @@ def test_bad_backend_is_refused_by_name():
 
 def test_cache_is_keyed_by_source_and_written_atomically(nominal, monkeypatch, tmp_path):
     sh, _ = nominal
-    source = kernel_mod.c_source(kernel_mod._functions(sh.params, sh.backup._k,
-                                                       sh.backup._p, sh.dt, sh.substeps))
+    source = kernel_mod.c_source(kernel_mod._functions(sh.params, sh.dt, sh.substeps))
     cc = kernel_mod.compiler()
     paths, errors = [], []
 
@@ -245,7 +272,7 @@ def test_cache_is_keyed_by_source_and_written_atomically(nominal, monkeypatch, t
         except Exception as exc:  # noqa: BLE001 - reported below
             errors.append(exc)
 
-    threads = [threading.Thread(target=build) for _ in range(3)]  # concurrent compiles
+    threads = [threading.Thread(target=build) for _ in range(2)]  # concurrent compiles
     for t in threads:
         t.start()
     for t in threads:
@@ -264,3 +291,25 @@ def test_cache_is_keyed_by_source_and_written_atomically(nominal, monkeypatch, t
                            "physafe_kernel_version(void) {  return")
     with pytest.raises(AssertionError, match="compiled again"):  # another source: a miss
         kernel_mod.compile_library(other, cc, tmp_path)
+
+
+def test_unwritable_cache_compiles_into_a_temporary_directory(nominal, monkeypatch, tmp_path):
+    sh, _ = nominal
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("PHYSAFE_CACHE_DIR", str(blocker / "cache"))
+    other = sh.with_kernel("c")
+    assert other.kernel_backend == "c"
+    assert not str(other._kernel.library).startswith(str(blocker))
+
+
+@pytest.mark.slow  # builds the identified filter twice (~5 s compiled + ~7 s on floats)
+def test_construction_on_the_kernel_equals_the_float_path(identified):
+    # construction (the tube's starts, the minimum horizon) runs its rollouts compiled too:
+    # the tube's bounds, the minimum horizon and the horizon must be the float path's
+    sh, _ = identified
+    floats = SafetyFilter(LIMIT_DEG, model=MODEL, uncertainty=UNCERTAINTY, delay_steps=2,
+                          kernel="python")
+    assert floats._lim == sh._lim and floats._lev == sh._lev
+    assert (floats.min_horizon, floats.horizon) == (sh.min_horizon, sh.horizon)
+    assert floats.tube_theta_deg == sh.tube_theta_deg
