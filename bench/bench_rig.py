@@ -190,6 +190,16 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
     return rows
 
 
+def _portable(arg: str) -> str:
+    """A command-line argument without this machine's directories: an absolute path
+    (alone or after ``NAME=``) becomes ``DIR/<its last part>``."""
+    head, sep, tail = arg.rpartition("=")
+    value = tail if sep else arg
+    if os.path.isabs(value):
+        value = f"DIR/{Path(value).name}"
+    return f"{head}{sep}{value}"
+
+
 def study_markdown(name: str, rows: list[dict], command: str, load: float) -> str:
     """The table of a --what study, headed by the command that made it."""
     keys = list(rows[0])
@@ -239,7 +249,7 @@ def main() -> None:
             rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs),
                                 levels=tuple(args.levels), speedup=args.speedup)
         name = f"rig_{args.what}"
-        command = "python bench/bench_rig.py " + " ".join(sys.argv[1:])
+        command = "python bench/bench_rig.py " + " ".join(_portable(a) for a in sys.argv[1:])
         atomic_write_json(Path(args.out) / f"{name}.json", {
             "rows": rows, "command": command, "load_average_at_end": os.getloadavg()})
         md = study_markdown(name, rows, command, os.getloadavg()[0])
