@@ -129,35 +129,54 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
     the MPC on the final identified model; the model's error against the true plant."""
     import csv
 
+    from physafe.controllers import make_controller
     from physafe.envs.task import make_task
     from physafe.evaluation.evaluate_run import evaluate_target
+    from physafe.evaluation.rollout import evaluate
+    from physafe.identification.excite import rest_noise_std
     from physafe.identification.fit import identifiable_values
+    from physafe.identification.params_io import load_delay_steps, load_params_yaml
     from physafe.rig.online import rig_finetune
 
     ft = out / "finetune"
-    t0 = time.perf_counter()
     spec = f"sim:{level}:{seed}:{speedup:g}" if speedup else f"lockstep:{level}:{seed}"
-    summ = rig_finetune(run, spec, ft, minutes=minutes,
-                        rig_options=RIG if speedup else {}, episode_seconds=20.0,
-                        reidentify_every=2, model_params=model_params)
-    wall = time.perf_counter() - t0
+    timing = ft / "study_wall.json"
+    if timing.exists() and (ft / "summary.json").exists():  # evaluate a finished run again
+        summ = json.loads((ft / "summary.json").read_text())
+        wall = json.loads(timing.read_text())["wall_s"]
+    else:
+        t0 = time.perf_counter()
+        summ = rig_finetune(run, spec, ft, minutes=minutes,
+                            rig_options=RIG if speedup else {}, episode_seconds=20.0,
+                            reidentify_every=2, model_params=model_params)
+        wall = time.perf_counter() - t0
+        timing.write_text(json.dumps({"wall_s": wall}))
     plant = {"mismatch": level, "mismatch_seed": seed}
-    models = sorted((ft / "models").glob("model_*.yaml"))
-    final_model = str(models[-1]) if models else None
-    mpc = evaluate_target("mpc", out=out / "mpc", model_params=final_model, plant=plant)
+    updates = sorted((ft / "models").glob("update_*/params.yaml"))
+    final_model = str(updates[-1]) if updates else model_params
+    # the reference: the MPC on the final identified model with its EKF and back-off (the
+    # sensors' noise measured as a lab does: 10 s at rest), through the identified delay
+    task = make_task(**plant)
+    noise = rest_noise_std(task, 10.0, seed=seed)
+    options = {"noise_std": noise} if all(v > 0 for v in noise) else {}
+    if final_model is not None:
+        options.update(model_params=load_params_yaml(final_model),
+                       delay_steps=load_delay_steps(final_model))
+    mpc, _ = evaluate(make_controller("mpc", task, **options), plant, reference="profile")
     progress = list(csv.DictReader((ft / "progress.csv").open()))
     rows = []
     truth = make_task(**plant).plant.params
-    mrows = list(csv.DictReader((ft / "models.csv").open())) if models else []
+    mrows = list(csv.DictReader((ft / "models.csv").open())) if updates else []
     for prog in progress:
         ep = int(prog["episode"])
         if ep % every and ep != len(progress):
             continue
         snap = ft / "snapshots" / f"ep_{ep:04d}"
-        shield_model = None
+        shield_model = model_params  # the shield the run had then: the model with its fit
         done = [m for m in mrows if int(m["episode"]) <= ep]
         if done:
-            shield_model = str(ft / "models" / f"model_{int(done[-1]['update']):04d}.yaml")
+            shield_model = str(ft / "models" / f"update_{int(done[-1]['update']):04d}"
+                               / "params.yaml")
         res = evaluate_target(str(snap), out=out / f"eval_{ep:04d}", plant=plant,
                               shield={} if shield_model is None else {"model": shield_model})
         row = {"episode": ep, "rig_minutes": float(prog["rig_seconds"]) / 60,
@@ -175,7 +194,7 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
             row["identify_s"] = float(m["identify_seconds"])
             row["model_update_s"] = float(m["model_update_seconds"])
         rows.append(row)
-    rows.append({"episode": "mpc (final identified model)", "rig_minutes": float("nan"),
+    rows.append({"episode": "mpc (final identified model, EKF)", "rig_minutes": float("nan"),
                  "rmse_safe_deg": mpc["rmse_safe_deg"], "ratio_to_mpc": 1.0,
                  "violation_rate_eval": mpc["violation_rate"],
                  "episode_violation_rate": float("nan"), "update_s": float("nan")})
