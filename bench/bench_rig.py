@@ -247,6 +247,9 @@ def main() -> None:
     ap.add_argument("--target", default="lqi")
     ap.add_argument("--rig", default="sim:moderate:101")
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--shield-model", default=None,
+                    help="timing: the shield's model (an identified params.yaml; default "
+                         "nominal)")
     ap.add_argument("--peer-seconds", type=float, default=None,
                     help="length of the sleep-loop peer, s (default: --seconds)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
@@ -278,7 +281,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         res = deploy(args.target, args.rig, Path(tmp) / "d", reference="steps",
-                     seconds=args.seconds, shield=True, rig_options={**RIG},
+                     seconds=args.seconds, shield=True, shield_model=args.shield_model,
+                     model_params=args.model_params if args.target in ("mpc", "lqi")
+                     else None, rig_options={**RIG},
                      max_missed=None, max_lag_periods=None)  # measure stalls, go on
         wall = time.perf_counter() - t0
     peer = sleep_loop(args.peer_seconds or args.seconds)
@@ -296,7 +301,9 @@ def main() -> None:
     d, s = loop, peer
     md = ["# Rig loop timing (SimulatedRig, real time, 10 Hz)", "",
           f"{args.seconds:g} s of the deploy loop, {peer['periods'] * 0.1:g} s of the sleep "
-          f"loop, {args.rig}, target {out['target']}, shield on. "
+          f"loop, {args.rig}, target {out['target']}, shield on "
+          f"({'identified model' if args.shield_model else 'nominal model'}), stop: "
+          f"{out['stop']}. "
           f"Load average at the end: {out['load_average_at_end'][0]:.2f} (2 cores).", "",
           "| loop | periods | jitter p99 [ms] | jitter max [ms] | compute p50 [ms] | "
           "compute p99 [ms] | deadline misses |", "|---|---|---|---|---|---|---|",
