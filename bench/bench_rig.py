@@ -306,12 +306,14 @@ def main() -> None:
           f"{out['stop']}. "
           f"Load average at the end: {out['load_average_at_end'][0]:.2f} (2 cores).", "",
           "| loop | periods | jitter p99 [ms] | jitter max [ms] | compute p50 [ms] | "
-          "compute p99 [ms] | deadline misses |", "|---|---|---|---|---|---|---|",
+          "compute p99 [ms] | of which control p50 / p99 [ms] | deadline misses |",
+          "|---|---|---|---|---|---|---|---|",
           f"| deploy | {d['periods']} | {d['period_jitter_ms_p99']:.3f} | "
           f"{d['period_jitter_ms_max']:.3f} | {d['compute_ms_p50']:.3f} | "
-          f"{d['compute_ms_p99']:.3f} | {d['deadline_misses']} |",
+          f"{d['compute_ms_p99']:.3f} | {d['control_ms_p50']:.3f} / "
+          f"{d['control_ms_p99']:.3f} | {d['deadline_misses']} |",
           f"| sleep (peer) | {s['periods']} | {s['period_jitter_ms_p99']:.3f} | "
-          f"{s['period_jitter_ms_max']:.3f} | - | - | - |", "",
+          f"{s['period_jitter_ms_max']:.3f} | - | - | - | - |", "",
           f"jitter p99 ratio deploy / sleep: {out['jitter_p99_ratio_deploy_over_sleep']:.2f}",
           ""]
     atomic_write_text(path / "rig.md", "\n".join(md))

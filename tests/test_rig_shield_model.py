@@ -71,6 +71,11 @@ def test_loop_hands_a_delayed_shield_the_commands_already_sent(tmp_path):
             loop.step(lambda x, a=a: a)
     finally:
         loop.close()
+    # the computing alone (control) is timed apart from the write, within the compute time
+    assert len(loop.stats.control) == len(loop.stats.compute) == 3
+    assert all(0 <= u <= c for u, c in zip(loop.stats.control, loop.stats.compute))
+    summary = loop.stats.summary(0.1)
+    assert summary["control_ms_p99"] <= summary["compute_ms_p99"]
     # oldest first; the rig started at 0 V
     np.testing.assert_array_equal(spy.pending[0], np.zeros((2, 2)))
     np.testing.assert_array_equal(spy.pending[1], [[0.0, 0.0], commands[0]])

@@ -118,12 +118,16 @@ class LoopStats:
     """Timing of the periods so far (seconds of wall time)."""
 
     compute: list = field(default_factory=list)  # read return -> write done, per period
+    # read return -> command ready (estimator, controller, shield: the computing alone,
+    # without the write to the rig), per period
+    control: list = field(default_factory=list)
     period: list = field(default_factory=list)  # read return to read return
     misses: int = 0
     consecutive: int = 0
 
     def summary(self, nominal_period: float) -> dict:
         c = np.asarray(self.compute) * 1e3
+        u = np.asarray(self.control) * 1e3
         p = np.asarray(self.period) * 1e3
         jitter = np.abs(p - nominal_period * 1e3)
 
@@ -133,6 +137,7 @@ class LoopStats:
         return {"periods": int(c.size), "deadline_misses": int(self.misses),
                 "compute_ms_p50": q(c, 50), "compute_ms_p99": q(c, 99),
                 "compute_ms_max": float(c.max()) if c.size else float("nan"),
+                "control_ms_p50": q(u, 50), "control_ms_p99": q(u, 99),
                 "period_ms_p50": q(p, 50), "period_jitter_ms_p99": q(jitter, 99),
                 "period_jitter_ms_max": float(jitter.max()) if jitter.size else float("nan")}
 
@@ -443,6 +448,7 @@ class RigLoop:
                 executed = np.clip(np.asarray(safe, dtype=np.float64), -1.0, 1.0)
                 intervened, recovering = info["intervened"], info["recovering"]
             volts = executed * self.v_scale
+            self.stats.control.append(time.perf_counter() - t_read)
             self.rig.write(volts)
             self.v_held = volts
             self._sent = [*self._sent[1:], np.array(executed, dtype=np.float64)]
