@@ -34,13 +34,11 @@ lookahead's model), and TorchDynamo guards them by value.
 
 from __future__ import annotations
 
-import types
-
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from physafe.ppo.policy import ActorCritic, RunningNorm
+from physafe.ppo.policy import ActorCritic, normalize_obs
 from physafe.ppo.ppo import (
     STAT_KEYS,
     NonFiniteLossError,
@@ -98,8 +96,10 @@ class FunctionalPolicy:
         if norm is None:
             self.obs_norm = lambda x: x
         else:
-            holder = types.SimpleNamespace(clip=layout["clip"])
-            self.obs_norm = lambda x: RunningNorm.normalize_with(holder, x, *norm)
+            # a plain function of tensors and a float: torch.func's vmap traces it inside
+            # torch.compile (a SimpleNamespace holder broke that graph)
+            clip = layout["clip"]
+            self.obs_norm = lambda x: normalize_obs(x, *norm, clip)
 
     def parameters(self):
         return iter(self._params)

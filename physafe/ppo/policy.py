@@ -10,6 +10,12 @@ from torch import nn
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
 
+def normalize_obs(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+                  clip: float) -> torch.Tensor:
+    """(x - mean) / std clipped to +/- clip; x (..., dim), mean and std (dim,)."""
+    return ((x - mean) / std).clamp(-clip, clip)
+
+
 class RunningNorm(nn.Module):
     """Running mean/variance of observations (Chan et al. parallel update); a buffer, so it
     is saved with the policy. Disabled instances are the identity."""
@@ -41,7 +47,7 @@ class RunningNorm(nn.Module):
     def normalize_with(self, x: torch.Tensor, mean: torch.Tensor,
                        std: torch.Tensor) -> torch.Tensor:
         """(x - mean) / std clipped to +/- clip, with :meth:`operands`; x (B, dim)."""
-        return ((x - mean) / std).clamp(-self.clip, self.clip)
+        return normalize_obs(x, mean, std, self.clip)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:

@@ -57,29 +57,32 @@ def ppo_losses(policy, mb: dict, hp: PPOHyperparameters,
     ``cost_value_loss`` with ``cost_multiplier`` and ``dist``, the action distribution.
     """
     dist = policy.distribution(mb["obs"])
+    # every reduction runs over the sample dimension (the last): (M,) tensors give 0-d
+    # terms (the same reductions as .mean() over all), a seed group's (S, M) tensors give
+    # one term per seed (S,) (physafe.training.group)
     logprob = dist.log_prob(mb["actions"]).sum(-1)
-    entropy = dist.entropy().sum(-1).mean()
+    entropy = dist.entropy().sum(-1).mean(-1)
     log_ratio = logprob - mb["logprobs"]
     ratio = log_ratio.exp()
     with torch.no_grad():
-        approx_kl = ((ratio - 1) - log_ratio).mean()
-        clip_frac = ((ratio - 1.0).abs() > hp.clip_coef).float().mean()
+        approx_kl = ((ratio - 1) - log_ratio).mean(-1)
+        clip_frac = ((ratio - 1.0).abs() > hp.clip_coef).float().mean(-1)
     adv = mb["advantages"]
     if cost_multiplier is not None:
         adv = combined_advantage(adv, mb["cost_advantages"], cost_multiplier,
                                  hp.norm_adv)
-    elif hp.norm_adv and adv.numel() > 1:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    elif hp.norm_adv and adv.shape[-1] > 1:
+        adv = (adv - adv.mean(-1, keepdim=True)) / (adv.std(-1, keepdim=True) + 1e-8)
     pg_loss = torch.max(-adv * ratio,
-                        -adv * ratio.clamp(1 - hp.clip_coef, 1 + hp.clip_coef)).mean()
+                        -adv * ratio.clamp(1 - hp.clip_coef, 1 + hp.clip_coef)).mean(-1)
     value = policy.value(mb["obs"])
     if hp.clip_vloss:
         clipped = mb["values"] + (value - mb["values"]).clamp(-hp.clip_coef,
                                                                hp.clip_coef)
         v_loss = 0.5 * torch.max((value - mb["returns"]).square(),
-                                 (clipped - mb["returns"]).square()).mean()
+                                 (clipped - mb["returns"]).square()).mean(-1)
     else:
-        v_loss = 0.5 * (value - mb["returns"]).square().mean()
+        v_loss = 0.5 * (value - mb["returns"]).square().mean(-1)
     loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
     out = {"dist": dist, "policy_gradient_loss": pg_loss, "value_loss": v_loss,
            "entropy": entropy, "approx_kl": approx_kl, "clip_fraction": clip_frac}

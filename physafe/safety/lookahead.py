@@ -33,7 +33,11 @@ from physafe.safety.screen import make_screen
 
 class _ClipStraightThrough(torch.autograd.Function):
     # forward and setup_context apart (not forward(ctx, a)): the form torch.func
-    # transforms accept (the fused update differentiates the lookahead with torch.func.grad)
+    # transforms accept (the fused update differentiates the lookahead with torch.func.grad;
+    # the seed-batched trainer vmaps that step: forward and backward are plain torch ops, so
+    # torch.func can derive the batching rule)
+    generate_vmap_rule = True
+
     @staticmethod
     def forward(a):
         return a.clamp(-1.0, 1.0)
@@ -395,6 +399,33 @@ class SafetyLookahead:
             safety_loss = excess.mean()
             stats = {"safety_loss": safety_loss,
                      "predicted_violation_rate": (excess > 0).float().mean()}
+            return lam * safety_loss, stats
+
+        return loss
+
+    def fused_group_loss_function(self):
+        """:meth:`fused_loss_function` for a seed group (:mod:`physafe.training.group`):
+        ``loss(policy, minibatch, inputs) -> (lam * L_Safety (S,), stats of (S,))`` with
+        the minibatch's tensors (S, M, ...), ``policy`` seen on flat seed-major rows
+        (S * M, ...) and ``inputs``: ``noise`` (S * M, H, 2) or None, ``reuse`` (PPO's
+        h = 0 mean), ``scale``. Every row is unrolled (no screen: static shapes); the
+        mean of each seed is over its own M * H terms."""
+        steps, rk4, lam, theta_max = self._steps, self._plain_rk4, self.lam, self.theta_max
+
+        def loss(policy, minibatch, inputs):
+            x0, window = minibatch["physical_state"], minibatch["reference_window"]
+            seeds, rows = x0.shape[:2]
+            mean0 = std0 = None
+            if inputs["reuse"]:
+                mean0 = minibatch["actor_mean"].reshape(seeds * rows, -1)
+                std0 = minibatch["actor_std"].reshape(seeds * rows, -1)
+            states, _ = steps(rk4, policy, x0.reshape(seeds * rows, -1),
+                              window.reshape(seeds * rows, -1), inputs["noise"], mean0, std0,
+                              inputs["scale"])
+            excess = exceedance_penalty(states[..., 0], theta_max).reshape(seeds, -1)
+            safety_loss = excess.mean(-1)
+            stats = {"safety_loss": safety_loss,
+                     "predicted_violation_rate": (excess > 0).float().mean(-1)}
             return lam * safety_loss, stats
 
         return loss

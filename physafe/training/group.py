@@ -1,0 +1,648 @@
+"""Several seeds of one configuration trained in one process: a seed group.
+
+At the paper's settings (one environment, minibatches of 64) a run spends its time on the
+fixed cost of small tensor operations, not on arithmetic: one seed's minibatch step costs
+about what ten seeds' cost when their tensors are stacked. :func:`train_group` trains S
+seeds of one configuration in lockstep:
+
+* the policies' parameters and Adam moments are stacked, (S, P); each minibatch step is one
+  compiled function of them (:class:`GroupUpdate`), the per-seed loss terms of
+  :func:`~physafe.ppo.ppo.ppo_losses` (its reductions run over the sample dimension) plus
+  the lookahead's ``lambda * L_Safety`` of each seed
+  (:meth:`~physafe.safety.SafetyLookahead.fused_group_loss_function`), summed over the
+  seeds (their parameters are disjoint, so each seed's gradient is its own loss's), then
+  gradient clipping per seed and Adam (elementwise, so the stacked moments are the
+  per-seed ones);
+* one :class:`~physafe.envs.BatchedAero2Env` of S environments, environment s is seed s's
+  one environment; the policies act with their own parameters through batched matrix
+  products (:class:`StackedPolicy`).
+
+What stays each seed's own: its initial network (``torch.manual_seed(seed)``, as a single
+run builds it), its observation normalisation, its episodes, progress, TensorBoard events
+and final ``policy.pt`` in its own run directory (the run-directory contract of
+:mod:`physafe.training.run_dir`, so evaluation and reports read it like any run).
+What the group shares: the random streams (action noise, environment resets, minibatch
+order, lookahead noise), seeded from the group's seeds. A seed trained in a group is
+therefore not the same run as that seed trained alone (the draws differ, and a batched
+product rounds differently); it is reproducible given the same configuration and the same
+list of seeds, which ``group.json`` in every run directory records. Statistically the
+seeds are as independent as separate runs: no seed reads another's data or parameters.
+
+The group checkpoints as one file (``checkpoint.pt`` in the group directory, written
+atomically), so an interrupted group resumes together, bit for bit, and a progress row is
+never ahead of the checkpoint it resumes from.
+
+Supported: physafe's Aero 2 env with ``ppo.num_envs = 1`` on the CPU, plain PPO with or
+without the lookahead (``safety.terminal: none``, every sample unrolled), fixed lambda.
+Refused by name (:func:`group_unsupported`): shields, PPO-Lagrangian, the adaptive
+weight, the braking terminal, lookahead subsampling, ``target_kl``, ``init_from``,
+Gymnasium ids, SB3.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physafe.config import ConfigError, TrainConfig, to_task_kwargs
+from physafe.envs import BatchedAero2Env, make_task
+from physafe.io import append_csv_row, atomic_torch_save, atomic_write_json
+from physafe.ppo import RolloutBuffer
+from physafe.ppo.fused import FunctionalPolicy, FusedUpdate
+from physafe.ppo.policy import ActorCritic, normalize_obs
+from physafe.ppo.ppo import STAT_KEYS, NonFiniteLossError, ppo_losses
+from physafe.training.policy import build_policy
+from physafe.training.run_dir import (
+    PROGRESS_COLUMNS,
+    check_run_dir,
+    truncate_progress,
+    write_plant_record,
+)
+
+GROUP_FILE = "group.json"  # in every run directory of a group: its seeds and directory
+EPISODE_WINDOW = 100  # as physafe.training.trainer
+
+
+def group_unsupported(cfg: TrainConfig) -> str | None:
+    """Why ``cfg`` cannot train in a seed group (a sentence naming the field), or None."""
+    checks = (
+        (cfg.trainer != "physafe", f"trainer = {cfg.trainer!r} (allowed: 'physafe')"),
+        (cfg.env is not None, f"env = {cfg.env!r} (allowed: null, physafe's Aero 2)"),
+        (cfg.device != "cpu", f"device = {cfg.device!r} (allowed: 'cpu')"),
+        (cfg.ppo.num_envs != 1, f"ppo.num_envs = {cfg.ppo.num_envs} (allowed: 1)"),
+        (cfg.ppo.target_kl is not None,
+         f"ppo.target_kl = {cfg.ppo.target_kl} (allowed: null; early stopping would end "
+         "the seeds' updates at different steps)"),
+        (cfg.shield.enabled, "shield.enabled = true (allowed: false)"),
+        (cfg.lagrangian.enabled, "lagrangian.enabled = true (allowed: false)"),
+        (cfg.adaptive.enabled, "adaptive.enabled = true (allowed: false)"),
+        (cfg.safety.terminal != "none",
+         f"safety.terminal = {cfg.safety.terminal!r} (allowed: 'none')"),
+        (cfg.safety.batch_size is not None,
+         f"safety.batch_size = {cfg.safety.batch_size} (allowed: null)"),
+        (cfg.init_from is not None, f"init_from = {cfg.init_from!r} (allowed: null)"),
+        (cfg.compile_update is False, "compile_update = false (allowed: null or true)"),
+    )
+    for bad, why in checks:
+        if bad:
+            return f"a seed group cannot train {why}"
+    return None
+
+
+def _check_seeds(seeds: Sequence[int]) -> list[int]:
+    seeds = list(seeds)
+    if not seeds or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seeds):
+        raise ConfigError(f"seeds = {seeds!r}: a seed group needs one or more integers >= 0")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds = {seeds!r}: each seed at most once")
+    return seeds
+
+
+# ----------------------------------------------------------------------------- policies
+
+def _run_stacked(layout: tuple, params: list, x: torch.Tensor) -> torch.Tensor:
+    """:func:`physafe.ppo.fused._run_mlp` for S stacked MLPs: x (S, M, in) -> (S, M, out);
+    weight (S, out, in), bias (S, out)."""
+    for layer in layout:
+        if layer[0] == "linear":
+            x = torch.baddbmm(params[layer[2]].unsqueeze(1), x,
+                              params[layer[1]].transpose(1, 2))
+        else:
+            x = torch.tanh(x) if layer[1] == "Tanh" else torch.relu(x)
+    return x
+
+
+class StackedPolicy(FunctionalPolicy):
+    """:class:`~physafe.ppo.policy.ActorCritic`'s methods on S seeds' parameters stacked
+    along a leading dimension: obs (S, M, obs_dim) -> mean (S, M, act_dim), std
+    (S, 1, act_dim), values (S, M). ``params``: (S, *shape) per parameter of the layout
+    (:meth:`FusedUpdate.layout`); ``norm``: ``(mean, std)`` (S, obs_dim) or None."""
+
+    def __init__(self, layout: dict, params: list, norm: tuple | None):
+        self._params = params
+        self.log_std = params[layout["log_std"]].unsqueeze(1)  # (S, 1, act_dim)
+        self.actor = lambda x: _run_stacked(layout["actor"], params, x)
+        self.critic = lambda x: _run_stacked(layout["critic"], params, x)
+        self.cost_critic = None
+        if norm is None:
+            self.obs_norm = lambda x: x
+        else:
+            mean, std, clip = norm[0].unsqueeze(1), norm[1].unsqueeze(1), layout["clip"]
+            self.obs_norm = lambda x: normalize_obs(x, mean, std, clip)
+
+
+class _FlatRows:
+    """A :class:`StackedPolicy` seen on flat rows (S * M, obs_dim), seed-major, as the
+    lookahead's unroll calls it: ``actor_params`` -> mean and std (S * M, act_dim)."""
+
+    def __init__(self, policy: StackedPolicy, num_seeds: int):
+        self.policy, self.num_seeds = policy, num_seeds
+
+    def actor_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = obs.reshape(self.num_seeds, -1, obs.shape[-1])
+        mean, std = self.policy.actor_params(x)
+        return mean.reshape(-1, mean.shape[-1]), std.expand_as(mean).reshape(
+            -1, mean.shape[-1])
+
+    def parameters(self):
+        return self.policy.parameters()
+
+
+# ------------------------------------------------------------------------------ update
+
+class GroupUpdate:
+    """One PPO update of S seeds on their stacked rollouts, each minibatch step one
+    compiled function (``compile``; False: the same function eagerly).
+
+    Call: ``update(w, avg, sq, step_count, batch, generator, norm, lr, layout)`` with w,
+    avg, sq (S, P) float32 (parameters, Adam moments), the Adam step count, ``batch`` of
+    (S, T, ...) tensors, the minibatch-order generator, ``norm`` ((S, d), (S, d)) or None,
+    the learning rate, the layout; returns ``(w, avg, sq, steps_taken, stats)`` with stats
+    a dict of (S,) float64 means over the minibatch steps.
+    """
+
+    def __init__(self, hp, safety, num_seeds: int, *, compile: bool = True,
+                 betas=(0.9, 0.999), eps: float = 1e-5):
+        self.hp, self.safety, self.num_seeds = hp, safety, num_seeds
+        self.betas, self.eps = betas, eps
+        with_aux = safety is not None and safety.lam > 0
+        self._aux_loss = safety.fused_group_loss_function() if safety is not None else None
+        self._aux_names = tuple(safety.fused_stat_names) if with_aux else ()
+        self.names = list(STAT_KEYS) + [*self._aux_names] + (["aux_actor_loss"]
+                                                              if with_aux else [])
+        step = self._make_step(with_aux)
+        if compile:
+            from physafe.dynamics.model import compile_with_fallback
+
+            step = compile_with_fallback(step, options=FusedUpdate._OPTIONS)
+        self._step = step
+
+    @staticmethod
+    def split(layout: dict, flat: torch.Tensor) -> list:
+        """Views (S, *shape) of the stacked flat parameters (S, P)."""
+        o, s = layout["offsets"], flat.shape[0]
+        return [flat[:, o[i]:o[i + 1]].reshape(s, *shape)
+                for i, shape in enumerate(layout["shapes"])]
+
+    def _make_step(self, with_aux: bool):
+        hp, aux_loss, split = self.hp, self._aux_loss, self.split
+        aux_names, num_seeds = self._aux_names, self.num_seeds
+        max_norm = float(hp.max_grad_norm)
+
+        def step(layout, w, avg, sq, batch, idx, norm, aux_inputs, adam):
+            scalars, (beta1, beta2, eps) = adam
+            mb = {k: v[:, idx] for k, v in batch.items()}
+
+            def loss_fn(params):
+                policy = StackedPolicy(layout, params, norm)
+                terms = ppo_losses(policy, mb, hp)
+                loss = terms["loss"]  # (S,)
+                stats = [terms[k] for k in STAT_KEYS]
+                if with_aux:
+                    dist = terms["dist"]
+                    aux, aux_stats = aux_loss(
+                        _FlatRows(policy, num_seeds),
+                        {**mb, "actor_mean": dist.loc, "actor_std": dist.scale}, aux_inputs)
+                    loss = loss + aux
+                    stats += [aux_stats[k] for k in aux_names] + [aux]
+                # the seeds' parameters are disjoint: d(sum)/d(params_s) = d(loss_s)/d(params_s)
+                return loss.sum(), (loss.detach(),
+                                    torch.stack([s.detach() for s in stats], dim=1))
+
+            params = [p.clone() for p in split(layout, w)]
+            grads, (loss, stats) = torch.func.grad(loss_fn, has_aux=True)(params)
+            grad = torch.cat([g.reshape(num_seeds, -1) for g in grads], dim=1)
+            # clip_grad_norm_ per seed: each parameter's norm, their norm, the factor
+            o = layout["offsets"]
+            norms = torch.stack([torch.linalg.vector_norm(grad[:, o[i]:o[i + 1]], 2.0, dim=1)
+                                 for i in range(len(o) - 1)], dim=1)
+            total = torch.linalg.vector_norm(norms, 2.0, dim=1)
+            coef = torch.clamp(max_norm / (total + 1e-6), max=1.0)
+            grad = grad * coef.unsqueeze(1)
+            # torch.optim.Adam, elementwise (FusedUpdate's arithmetic)
+            avg = torch.lerp(avg, grad, 1 - beta1)
+            sq = torch.addcmul(sq * beta2, grad, grad, value=1 - beta2)
+            denom = sq.sqrt() / scalars[1].to(sq.dtype) + eps
+            w = w + (scalars[0].to(sq.dtype) * avg) / denom
+            flags = torch.stack((torch.isfinite(loss), torch.isfinite(total)), dim=1)
+            return w, avg, sq, stats, flags
+
+        return step
+
+    def aux_inputs(self, batch: dict, idx: torch.Tensor) -> dict | None:
+        """The lookahead's eager draws for minibatch ``idx`` (M,): its action noise
+        (S * M, H, 2) from the lookahead's generator (one draw per minibatch) and whether
+        PPO's h = 0 mean may be reused (every row's observation is the lookahead's)."""
+        safety = self.safety
+        if safety is None or safety.lam == 0:
+            return None
+        m = int(idx.shape[0])
+        noise = None
+        if safety.action_mode == "sample":
+            noise = torch.randn((self.num_seeds * m, safety.horizon, 2),
+                                generator=safety.generator, device="cpu")
+        reuse = bool(batch["first_obs_matches"][:, idx].all())
+        return {"noise": noise, "reuse": reuse, "scale": safety._scale}
+
+    def measure(self, layout, w, norm, batch, idx) -> dict[str, torch.Tensor]:
+        """lam = 0: the lookahead's predicted violations of minibatch ``idx`` without a
+        graph (for the progress log), (S,) each."""
+        safety = self.safety
+        mb = {k: v[:, idx] for k, v in batch.items()}
+        with torch.no_grad():
+            policy = StackedPolicy(layout, self.split(layout, w), norm)
+            dist = policy.distribution(mb["obs"])
+            noise = None
+            if safety.action_mode == "sample":
+                noise = torch.randn((self.num_seeds * int(idx.shape[0]), safety.horizon, 2),
+                                    generator=safety.generator, device="cpu")
+            inputs = {"noise": noise, "reuse": bool(batch["first_obs_matches"][:, idx].all()),
+                      "scale": safety._scale}
+            _, stats = self._aux_loss(_FlatRows(policy, self.num_seeds),
+                                      {**mb, "actor_mean": dist.loc, "actor_std": dist.scale},
+                                      inputs)
+        return stats
+
+    def __call__(self, w, avg, sq, step_count: int, batch: dict, generator, norm, lr: float,
+                 layout: dict):
+        hp = self.hp
+        beta1, beta2 = self.betas
+        size = batch["obs"].shape[1]
+        mb_size = max(1, size // hp.num_minibatches)
+        records, measured = [], None
+        count = 0
+        for _ in range(hp.update_epochs):
+            order = torch.randperm(size, generator=generator, device="cpu")
+            for start in range(0, size - mb_size + 1, mb_size):
+                idx = order[start:start + mb_size]
+                if measured is None and self.safety is not None and self.safety.lam == 0:
+                    measured = self.measure(layout, w, norm, batch, idx)
+                t = step_count + count + 1
+                scalars = torch.tensor([(lr / (1 - beta1 ** t)) * -1,
+                                        (1 - beta2 ** t) ** 0.5], dtype=torch.float64)
+                new_w, new_avg, new_sq, stats, flags = self._step(
+                    layout, w, avg, sq, batch, idx, norm, self.aux_inputs(batch, idx),
+                    (scalars, (beta1, beta2, self.eps)))
+                if not bool(flags.all()):
+                    bad = (~flags.all(dim=1)).nonzero()[:, 0].tolist()
+                    what = "loss" if not bool(flags[:, 0].all()) else "gradient norm"
+                    raise NonFiniteLossError(
+                        f"non-finite {what} in the seed group (seed positions {bad}): "
+                        "stopping; the last good checkpoint is kept")
+                w, avg, sq = new_w, new_avg, new_sq
+                count += 1
+                records.append(stats)
+        means = torch.stack(records).to(torch.float64).mean(0)  # (S, K)
+        out = {name: means[:, k] for k, name in enumerate(self.names)}
+        if measured is not None:
+            out.update({k: measured[k].to(torch.float64) for k in
+                        ("safety_loss", "predicted_violation_rate")})
+            out["aux_actor_loss"] = torch.zeros(self.num_seeds, dtype=torch.float64)
+        return w, avg, sq, count, out
+
+
+# ----------------------------------------------------------------------------- rollout
+
+def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm,
+                          buffer: RolloutBuffer, obs: torch.Tensor, start: torch.Tensor,
+                          gamma: float, window_length: int | None,
+                          returns: list, costs: list):
+    """Fill ``buffer`` (T, S, ...) with one rollout of the S seeds' env (S envs), each acting
+    with its own stacked parameters (sampled: mean + std * standard normal from torch's
+    global generator); values, log-probabilities and buffer writes once per rollout.
+    obs (S, obs_dim), start (S,); ``returns``/``costs``: per seed lists, finished episodes
+    appended. Returns the observations and start flags to continue from."""
+    policy = StackedPolicy(layout, params, norm)
+    std = policy.log_std.exp()[:, 0]  # (S, act_dim)
+    fields = collections.defaultdict(list)
+    dones = []
+    state = None
+    with torch.no_grad():
+        for _ in range(buffer.num_steps):
+            fields["obs"].append(obs)
+            if window_length is not None:
+                state = env.physical_state if state is None else state
+                fields["physical_state"].append(state)
+                fields["reference_window"].append(env.reference_windows(window_length))
+            mean = policy.actor(policy.obs_norm(obs.unsqueeze(1)))[:, 0]  # (S, act_dim)
+            action = mean + std * torch.randn(mean.shape, device="cpu")
+            fields["means"].append(mean)
+            fields["actions"].append(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            done = terminated | truncated
+            state = info.get("physical_state")
+            if bool(done.any()):
+                state = None
+                bootstrap = truncated & ~terminated
+                if bool(bootstrap.any()):  # a time limit: bootstrap from the final obs
+                    final = policy.value(info["final_obs"].unsqueeze(1))[:, 0]
+                    reward = reward + gamma * final * bootstrap.to(reward.dtype)
+                for s in done.nonzero()[:, 0].tolist():
+                    returns[s].append(float(info["episode_return"][s]))
+                    costs[s].append(float(info["episode_cost"][s]))
+            fields["rewards"].append(reward)
+            fields["costs"].append(info["cost"])
+            dones.append(done)
+        for name in ("obs", "actions", "rewards", "costs", "physical_state",
+                     "reference_window"):
+            if name in fields:
+                target = buffer.extras[name] if name in buffer.extras else getattr(buffer,
+                                                                                   name)
+                target.copy_(torch.stack(fields[name]))
+        obs_all = buffer.obs.transpose(0, 1)  # (S, T, obs_dim)
+        buffer.values.copy_(policy.value(obs_all).transpose(0, 1))
+        actions = buffer.actions.transpose(0, 1)
+        means = torch.stack(fields["means"]).transpose(0, 1)
+        dist = torch.distributions.Normal(means, std.unsqueeze(1).expand_as(means),
+                                          validate_args=False)
+        buffer.logprobs.copy_(dist.log_prob(actions).sum(-1).transpose(0, 1))
+        dones = torch.stack(dones).to(torch.float32)
+        buffer.starts[0] = start
+        buffer.starts[1:] = dones[:-1]
+    return obs, dones[-1].clone()
+
+
+# ------------------------------------------------------------------------------- train
+
+GroupCallback = Callable[[dict, ActorCritic], "bool | None"]
+
+
+def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str | Path],
+                group_dir: str | Path, *, progress: bool = True,
+                max_updates: int | None = None,
+                callbacks: Sequence[GroupCallback | None] | None = None) -> list[dict]:
+    """Train (or resume) ``cfg`` for every seed of ``seeds`` into ``run_dirs`` (one each),
+    the group's checkpoint in ``group_dir``; returns each seed's last progress row.
+
+    ``cfg.seed`` is ignored (each run directory's config holds its own seed). The group's
+    random streams are seeded from ``seeds`` (module docstring). ``callbacks[s](row,
+    policy)``: after every update, per seed (as :func:`~physafe.training.train`'s
+    ``callback``; its time excluded, the global RNG restored; returning True stops the
+    group after a checkpoint). ``max_updates``: stop after that many updates in this call.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from physafe.training.trainer import (
+        _hyperparameters,
+        build_safety,
+        lookahead_model,
+        save_policy,
+    )
+
+    why = group_unsupported(cfg)
+    if why:
+        raise ConfigError(why)
+    seeds = _check_seeds(seeds)
+    run_dirs = [Path(d) for d in run_dirs]
+    if len(run_dirs) != len(seeds):
+        raise ConfigError(f"run_dirs: {len(run_dirs)} given for {len(seeds)} seeds")
+    callbacks = list(callbacks) if callbacks is not None else [None] * len(seeds)
+    if len(callbacks) != len(seeds):
+        raise ConfigError(f"callbacks: {len(callbacks)} given for {len(seeds)} seeds")
+    num = len(seeds)
+    group_dir = Path(group_dir)
+    group_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = group_dir / "checkpoint.pt"
+    ck = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
+    if ck is not None and ck["seeds"] != seeds:  # refused before anything is written
+        raise ConfigError(f"{group_dir} holds the seed group {ck['seeds']}, not "
+                          f"{seeds}; resume with the same seeds or another directory")
+    cfgs = [_with_seed(cfg, s) for s in seeds]
+    record = {"seeds": seeds, "group_dir": str(group_dir), "trainer": "physafe seed group"}
+    for c, d in zip(cfgs, run_dirs):
+        d.mkdir(parents=True, exist_ok=True)
+        check_run_dir(c, d)
+        _check_group_record(d, record)
+    torch.set_num_threads(cfg.torch_threads)
+    group_seed = _group_seed(seeds)
+    torch.manual_seed(group_seed)
+    task = make_task(**to_task_kwargs(cfg.task))
+    env = BatchedAero2Env(num, task, seed=group_seed, compile=cfg.compile, device="cpu")
+    for d in run_dirs:
+        write_plant_record(d, env.plant, lookahead_model(cfg))
+    policies = []
+    rng = torch.get_rng_state()
+    for c in cfgs:  # each seed's network as its single run initialises it
+        torch.manual_seed(c.seed)
+        policies.append(build_policy(c, env.obs_dim, 2))
+    torch.set_rng_state(rng)
+    layout = FusedUpdate.layout(policies[0])
+    w = torch.stack([torch.cat([p.detach().reshape(-1) for p in pol.parameters()])
+                     for pol in policies])
+    avg, sq = torch.zeros_like(w), torch.zeros_like(w)
+    adam_steps = 0
+    safety = build_safety(_with_seed(cfg, group_seed), env)
+    hp = _hyperparameters(cfg)
+    update_fn = GroupUpdate(hp, safety, num, compile=cfg.compile)
+    shuffle = torch.Generator().manual_seed(group_seed + 104729)
+    p = cfg.ppo
+    batch_size, num_updates = cfg.batch_size, cfg.num_updates
+    window_length = None if safety is None else safety.window_length
+    extras = {} if safety is None else {"physical_state": (4,),
+                                        "reference_window": (window_length,)}
+    buffer = RolloutBuffer(p.num_steps, num, env.obs_dim, 2, extras)
+    update, global_step = 0, 0
+    returns = [collections.deque(maxlen=EPISODE_WINDOW) for _ in seeds]
+    costs = [collections.deque(maxlen=EPISODE_WINDOW) for _ in seeds]
+    violating = [0] * num
+    obs = env.reset(seed=group_seed)
+    start = torch.ones(num)
+    if ck is not None:
+        w, avg, sq, adam_steps = ck["w"], ck["avg"], ck["sq"], ck["adam_steps"]
+        for pol, norm_state in zip(policies, ck["obs_norm"]):
+            pol.obs_norm.load_state_dict(norm_state)
+        torch.set_rng_state(ck["torch_rng"])
+        shuffle.set_state(ck["shuffle_rng"])
+        if safety is not None:
+            safety.generator.set_state(ck["safety_rng"])
+        env.load_state_dict(ck["env"])
+        obs, start = ck["obs"], ck["start"]
+        update, global_step = ck["update"], ck["global_step"]
+        for dq, saved in zip(returns, ck["returns"]):
+            dq.extend(saved)
+        for dq, saved in zip(costs, ck["costs"]):
+            dq.extend(saved)
+        violating = list(ck["violating_steps"])
+    for d in run_dirs:  # rows beyond the checkpoint (a run killed after them) are redone
+        truncate_progress(d / "progress.csv", update)
+
+    def save_checkpoint() -> None:
+        atomic_torch_save({
+            "seeds": seeds, "w": w, "avg": avg, "sq": sq, "adam_steps": adam_steps,
+            "obs_norm": [pol.obs_norm.state_dict() for pol in policies],
+            "torch_rng": torch.get_rng_state(), "shuffle_rng": shuffle.get_state(),
+            "safety_rng": None if safety is None else safety.generator.get_state(),
+            "env": env.state_dict(), "obs": obs, "start": start, "update": update,
+            "global_step": global_step, "returns": [list(r) for r in returns],
+            "costs": [list(c) for c in costs], "violating_steps": violating,
+        }, ckpt_path)
+
+    def write_back() -> None:  # the stacked parameters into each seed's module
+        with torch.no_grad():
+            for s, pol in enumerate(policies):
+                for param, new in zip(pol.parameters(), GroupUpdate.split(layout, w[s:s + 1])):
+                    param.copy_(new[0])
+
+    writers = [SummaryWriter(str(d / "tb"), purge_step=global_step) for d in run_dirs]
+    bar = tqdm(total=num_updates * batch_size, initial=global_step, unit="step",
+               disable=not progress, dynamic_ncols=True, smoothing=0.1,
+               desc=f"{cfg.name} x{num} seeds")
+    rows: list[dict] = [{} for _ in seeds]
+    calls = 0
+    try:
+        while update < num_updates and (max_updates is None or calls < max_updates):
+            lr = p.learning_rate * (1.0 - update / num_updates if p.anneal_lr else 1.0)
+            t0 = time.perf_counter()
+            norm = _stacked_norm(policies)
+            params = GroupUpdate.split(layout, w)
+            ended = ([[] for _ in seeds], [[] for _ in seeds])
+            obs, start = collect_group_rollout(env, layout, params, norm, buffer, obs, start,
+                                               p.gamma, window_length, *ended)
+            for s in range(num):
+                returns[s].extend(ended[0][s])
+                costs[s].extend(ended[1][s])
+                violating[s] += int((buffer.costs[:, s] > 0).sum())
+            with torch.no_grad():
+                last_value = StackedPolicy(layout, params, norm).value(obs.unsqueeze(1))[:, 0]
+            advantages, value_targets = buffer.compute_advantages(
+                last_value, start, p.gamma, p.gae_lambda)
+            t1 = time.perf_counter()
+            batch = _seed_major(buffer, advantages, value_targets)
+            if safety is not None:
+                batch["first_obs_matches"] = _first_obs_matches(safety, batch)
+            try:
+                w, avg, sq, taken, stats = update_fn(w, avg, sq, adam_steps, batch, shuffle,
+                                                     norm, lr, layout)
+            except NonFiniteLossError as err:
+                from physafe.training.trainer import TrainingDiverged
+
+                raise TrainingDiverged(f"update {update + 1}: {err}") from err
+            adam_steps += taken
+            if not bool(torch.isfinite(w).all()):
+                from physafe.training.trainer import TrainingDiverged
+
+                raise TrainingDiverged(f"update {update + 1}: non-finite policy parameters: "
+                                       "stopping; the last good checkpoint is kept")
+            write_back()
+            for s, pol in enumerate(policies):
+                pol.obs_norm.update(buffer.obs[:, s])
+            t2 = time.perf_counter()
+            update += 1
+            calls += 1
+            global_step += batch_size
+            stop = False
+            for s in range(num):
+                row = {
+                    "update": update, "global_step": global_step,
+                    "episode_return_mean": float(np.mean(returns[s])) if returns[s]
+                    else float("nan"),
+                    "episode_cost_mean": float(np.mean(costs[s])) if costs[s]
+                    else float("nan"),
+                    "cost_rate": buffer.costs[:, s].mean().item(),
+                    "safety_loss": float(stats.get("safety_loss", [math.nan] * num)[s]),
+                    "predicted_violation_rate": float(
+                        stats.get("predicted_violation_rate", [math.nan] * num)[s]),
+                    "explained_variance": _explained_variance(batch["values"][s],
+                                                              batch["returns"][s]),
+                    "learning_rate": lr, "rollout_seconds": (t1 - t0) / num,
+                    "update_seconds": (t2 - t1) / num, "sps": batch_size * num / (t2 - t0),
+                    "lagrange_multiplier": float("nan"), "cost_value_loss": float("nan"),
+                    "violating_steps": violating[s], "shield_intervention_rate": float("nan"),
+                    "safety_lambda": float("nan") if safety is None else safety.lam,
+                }
+                for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
+                            "clip_fraction"):
+                    row[key] = float(stats[key][s])
+                row = {k: row[k] for k in PROGRESS_COLUMNS}
+                rows[s] = row
+                append_csv_row(run_dirs[s] / "progress.csv", row, extend_header=True)
+                for key, value in row.items():
+                    if key not in ("update", "global_step"):
+                        writers[s].add_scalar(key, value, global_step)
+                if callbacks[s] is not None:
+                    state = torch.get_rng_state()
+                    stop = bool(callbacks[s](dict(row), policies[s])) or stop
+                    torch.set_rng_state(state)
+            if update % cfg.checkpoint_every == 0 or update == num_updates or stop:
+                save_checkpoint()
+            bar.update(batch_size)
+            bar.set_postfix(ret=f"{np.nanmean([r['episode_return_mean'] for r in rows]):.1f}",
+                            refresh=False)
+            if stop:
+                break
+    finally:
+        bar.close()
+        for writer in writers:
+            writer.close()
+    if update >= num_updates:
+        for c, pol, d in zip(cfgs, policies, run_dirs):
+            save_policy(pol, c, env.obs_dim, d / "policy.pt")
+    return rows
+
+
+def _with_seed(cfg: TrainConfig, seed: int) -> TrainConfig:
+    import dataclasses
+
+    return dataclasses.replace(cfg, seed=int(seed))
+
+
+def _group_seed(seeds: Sequence[int]) -> int:
+    """One seed for the group's shared streams, from its list of seeds (order counts)."""
+    seq = np.random.SeedSequence(list(seeds))
+    return int(seq.generate_state(1)[0] % (2 ** 31))
+
+
+def _check_group_record(run_dir: Path, record: dict) -> None:
+    """Write ``group.json``, or refuse a directory trained in another group (or alone)."""
+    path = run_dir / GROUP_FILE
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("seeds") != record["seeds"]:
+            raise ConfigError(f"{run_dir} was trained in the seed group {old.get('seeds')}, "
+                              f"not {record['seeds']}")
+        return
+    if (run_dir / "checkpoint.pt").exists() or (run_dir / "policy.pt").exists():
+        raise ConfigError(f"{run_dir} holds a run trained alone; a seed group needs fresh "
+                          "run directories")
+    atomic_write_json(path, record)
+
+
+def _stacked_norm(policies: list[ActorCritic]):
+    if not policies[0].obs_norm.enabled:
+        return None
+    ops = [pol.obs_norm.operands(torch.float32) for pol in policies]
+    return torch.stack([o[0] for o in ops]), torch.stack([o[1] for o in ops])
+
+
+def _seed_major(buffer: RolloutBuffer, advantages, value_targets) -> dict:
+    """The rollout as (S, T, ...) tensors, each seed's own samples in time order."""
+    def per_seed(x):
+        return x.transpose(0, 1).contiguous()
+
+    batch = {"obs": per_seed(buffer.obs), "actions": per_seed(buffer.actions),
+             "logprobs": per_seed(buffer.logprobs), "values": per_seed(buffer.values),
+             "advantages": per_seed(advantages), "returns": per_seed(value_targets)}
+    batch.update({k: per_seed(v) for k, v in buffer.extras.items()})
+    return batch
+
+
+def _first_obs_matches(safety, batch: dict) -> torch.Tensor:
+    """(S, T) bool: the sample's observation is exactly the lookahead's h = 0 one."""
+    s, t = batch["obs"].shape[:2]
+    flat = {k: batch[k].reshape(s * t, *batch[k].shape[2:])
+            for k in ("obs", "physical_state", "reference_window")}
+    return safety.rollout_keys(flat)["first_obs_matches"].reshape(s, t)
+
+
+def _explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    from physafe.ppo.ppo import explained_variance
+
+    return explained_variance(values, returns)

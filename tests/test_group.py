@@ -1,0 +1,274 @@
+"""The seed group (physafe.training.group): S seeds of one config trained in one process.
+
+The reference is the single-seed update: :class:`~physafe.ppo.fused.FusedUpdate`'s step
+(itself checked bit for bit against the eager ``ppo_update`` in test_fused_update.py). One
+stacked minibatch step must give every seed the parameters and Adam moments its own
+single-seed step gives it on the same data and draws (float32 rounding: the batched matrix
+products round otherwise than one seed's), and no seed's data may reach another's update.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from physafe.config import ConfigError, load_config
+from physafe.envs import BatchedAero2Env, make_task
+from physafe.ppo import ActorCritic, NonFiniteLossError, PPOHyperparameters, RolloutBuffer
+from physafe.ppo.fused import FusedUpdate
+from physafe.ppo.ppo import ppo_losses
+from physafe.safety import SafetyLookahead
+from physafe.training import collect_rollout
+from physafe.training.group import (
+    GROUP_FILE,
+    GroupUpdate,
+    StackedPolicy,
+    collect_group_rollout,
+    group_unsupported,
+    train_group,
+)
+
+TASK = make_task(episode_seconds=2.0)
+STEPS = 64
+HP = PPOHyperparameters(num_minibatches=2, update_epochs=1, max_grad_norm=0.5)
+RTOL, ATOL = 1e-5, 1e-6  # float32 rounding of batched vs single products, over one step
+
+
+def make_policy(seed: int, normalize_obs: bool = True) -> ActorCritic:
+    torch.manual_seed(seed)
+    policy = ActorCritic(TASK.obs_dim, 2, (16, 16), "tanh", 0.0, normalize_obs)
+    with torch.no_grad():  # a non-trivial observation normalisation
+        policy.obs_norm.update(torch.randn(50, TASK.obs_dim) * 0.3 + 0.1)
+    return policy
+
+
+def seed_batch(policy: ActorCritic, lam: float, seed: int) -> dict:
+    """One env's rollout under ``policy`` as a (T, ...) batch with the lookahead's keys."""
+    env = BatchedAero2Env(1, TASK, seed=seed)
+    window = 3 + TASK.preview + 1
+    buffer = RolloutBuffer(STEPS, 1, TASK.obs_dim, 2,
+                           {"physical_state": (4,), "reference_window": (window,)})
+    torch.manual_seed(seed + 100)
+    obs, start = collect_rollout(env, policy, buffer, env.reset(seed=seed), torch.ones(1),
+                                 0.99, window)
+    with torch.no_grad():
+        last = policy.value(obs)
+    adv, ret = buffer.compute_advantages(last, start, 0.99, 0.95)
+    batch = buffer.flatten(adv, ret)
+    batch.update(SafetyLookahead(TASK, lam, 3, screen=False).rollout_keys(batch))
+    return batch
+
+
+def stack(policies):
+    layout = FusedUpdate.layout(policies[0])
+    w = torch.stack([torch.cat([p.detach().reshape(-1) for p in pol.parameters()])
+                     for pol in policies])
+    ops = [pol.obs_norm.operands(torch.float32) for pol in policies]
+    norm = (torch.stack([o[0] for o in ops]), torch.stack([o[1] for o in ops]))
+    return layout, w, norm
+
+
+def adam_args(t: int = 1, lr: float = 3e-4):
+    scalars = torch.tensor([(lr / (1 - 0.9 ** t)) * -1, (1 - 0.999 ** t) ** 0.5],
+                           dtype=torch.float64)
+    return scalars, (0.9, 0.999, 1e-5)
+
+
+def test_ppo_losses_per_seed_rows_equal_each_seed_alone():
+    policies = [make_policy(0), make_policy(1)]
+    batches = [seed_batch(p, 0.0, s) for s, p in enumerate(policies)]
+    layout, w, norm = stack(policies)
+    stacked = StackedPolicy(layout, GroupUpdate.split(layout, w), norm)
+    mb = {k: torch.stack([b[k] for b in batches]) for k in ("obs", "actions", "logprobs",
+                                                             "values", "advantages",
+                                                             "returns")}
+    terms = ppo_losses(stacked, mb, HP)
+    for s, (pol, b) in enumerate(zip(policies, batches)):
+        alone = ppo_losses(pol, {k: b[k] for k in mb}, HP)
+        for key in ("loss", "policy_gradient_loss", "value_loss", "entropy", "approx_kl"):
+            torch.testing.assert_close(terms[key][s], alone[key], rtol=RTOL, atol=ATOL)
+
+
+def test_stacked_policy_is_each_seeds_actor_critic():
+    policies = [make_policy(0), make_policy(3), make_policy(7)]
+    layout, w, norm = stack(policies)
+    stacked = StackedPolicy(layout, GroupUpdate.split(layout, w), norm)
+    obs = torch.randn(3, 5, TASK.obs_dim)
+    mean, std = stacked.actor_params(obs)
+    values = stacked.value(obs)
+    for s, pol in enumerate(policies):
+        m, sd = pol.actor_params(obs[s])
+        torch.testing.assert_close(mean[s], m, rtol=RTOL, atol=ATOL)
+        torch.testing.assert_close(std[s, 0], sd)
+        torch.testing.assert_close(values[s], pol.value(obs[s]), rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.parametrize("lam", [0.0, 150.0])
+def test_group_step_equals_each_seeds_fused_step(lam):
+    """One minibatch step of the stack = the single-seed fused step, per seed; seed 1's
+    advantages are scaled down so that its gradient is below the clip norm while seed 0's
+    is above it (gradient clipping must be per seed)."""
+    policies = [make_policy(0), make_policy(1)]
+    batches = [seed_batch(p, lam, s) for s, p in enumerate(policies)]
+    batches[1]["advantages"] = batches[1]["advantages"] * 1e-4
+    batches[1]["returns"] = batches[1]["values"] + 1e-4 * (batches[1]["returns"]
+                                                          - batches[1]["values"])
+    safety = SafetyLookahead(TASK, lam, 3, seed=5, screen=False)
+    layout, w, norm = stack(policies)
+    group = GroupUpdate(HP, safety, 2, compile=False)
+    keys = ("obs", "actions", "logprobs", "values", "advantages", "returns",
+            "physical_state", "reference_window", "first_obs_matches")
+    batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
+    idx = torch.randperm(STEPS, generator=torch.Generator().manual_seed(2))[:STEPS // 2]
+    inputs = group.aux_inputs(batch, idx)
+    avg = torch.zeros_like(w)
+    out_w, out_avg, out_sq, stats, flags = group._step(layout, w, avg, avg.clone(), batch,
+                                                       idx, norm, inputs, adam_args())
+    assert bool(flags.all())
+    single = FusedUpdate(HP, safety if lam > 0 else None, compile=False)._make_step()
+    coefs = []
+    for s in range(2):
+        aux = None
+        if lam > 0:
+            m = idx.shape[0]
+            aux = {"keep": None, "rows": None, "empty": False, "reuse": inputs["reuse"],
+                   "noise": inputs["noise"][s * m:(s + 1) * m], "scale": inputs["scale"]}
+        mb_batch = {k: batches[s][k] for k in keys if k != "first_obs_matches"}
+        ref_w, ref_avg, ref_sq, ref_stats, _ = single(
+            layout, w[s].clone(), torch.zeros_like(w[s]), torch.zeros_like(w[s]), mb_batch,
+            idx, (norm[0][s], norm[1][s]), aux, None, adam_args())
+        torch.testing.assert_close(out_w[s], ref_w, rtol=RTOL, atol=ATOL)
+        torch.testing.assert_close(out_avg[s], ref_avg, rtol=1e-4, atol=1e-7)
+        torch.testing.assert_close(out_sq[s], ref_sq, rtol=1e-4, atol=1e-10)
+        torch.testing.assert_close(stats[s, :ref_stats.shape[0]], ref_stats, rtol=1e-4,
+                                   atol=1e-6)
+        coefs.append(float(torch.linalg.vector_norm(ref_avg) / 0.1))  # |grad| after clip
+    assert coefs[0] == pytest.approx(0.5, rel=1e-3)  # seed 0 clipped to max_grad_norm
+    assert coefs[1] < 0.5  # seed 1 below it, unclipped
+
+
+def test_one_seeds_data_never_reaches_another_seed():
+    policies = [make_policy(0), make_policy(1)]
+    batches = [seed_batch(p, 150.0, s) for s, p in enumerate(policies)]
+    safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
+    layout, w, norm = stack(policies)
+    group = GroupUpdate(HP, safety, 2, compile=False)
+    keys = ("obs", "actions", "logprobs", "values", "advantages", "returns",
+            "physical_state", "reference_window", "first_obs_matches")
+    batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
+    idx = torch.arange(STEPS // 2)
+    inputs = group.aux_inputs(batch, idx)
+    first = group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w), batch, idx,
+                        norm, inputs, adam_args())[0]
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["advantages"][1] = changed["advantages"][1] * -3.0
+    changed["physical_state"][1, :, 0] += 0.2
+    second = group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w), changed, idx,
+                         norm, inputs, adam_args())[0]
+    assert torch.equal(first[0], second[0])
+    assert not torch.equal(first[1], second[1])
+
+
+def test_group_rollout_logprobs_and_values_are_each_seeds():
+    policies = [make_policy(0), make_policy(1)]
+    layout, w, norm = stack(policies)
+    env = BatchedAero2Env(2, TASK, seed=0)
+    window = 3 + TASK.preview + 1
+    buffer = RolloutBuffer(40, 2, TASK.obs_dim, 2,
+                           {"physical_state": (4,), "reference_window": (window,)})
+    returns, costs = [[], []], [[], []]
+    collect_group_rollout(env, layout, GroupUpdate.split(layout, w), norm, buffer,
+                          env.reset(seed=0), torch.ones(2), 0.99, window, returns, costs)
+    for s, pol in enumerate(policies):
+        with torch.no_grad():
+            dist = pol.distribution(buffer.obs[:, s])
+            torch.testing.assert_close(buffer.logprobs[:, s],
+                                       dist.log_prob(buffer.actions[:, s]).sum(-1),
+                                       rtol=RTOL, atol=1e-5)
+            # no episode ends within 40 steps of 2 s episodes at 10 Hz but at step 20
+            values = pol.value(buffer.obs[:, s])
+        torch.testing.assert_close(buffer.values[:, s], values, rtol=RTOL, atol=ATOL)
+    assert len(returns[0]) == len(returns[1]) == 2  # 2 s episodes: 20 steps each
+
+
+def test_non_finite_loss_names_the_seed():
+    policies = [make_policy(0), make_policy(1)]
+    batches = [seed_batch(p, 0.0, s) for s, p in enumerate(policies)]
+    batches[1]["advantages"][3] = float("nan")
+    layout, w, norm = stack(policies)
+    group = GroupUpdate(HP, None, 2, compile=False)
+    keys = ("obs", "actions", "logprobs", "values", "advantages", "returns")
+    batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
+    with pytest.raises(NonFiniteLossError, match=r"seed positions \[1\]"):
+        group(w, torch.zeros_like(w), torch.zeros_like(w), 0, batch,
+              torch.Generator().manual_seed(0), norm, 3e-4, layout)
+
+
+def small_config(name="balanced", extra=()):
+    return load_config(None if name is None else f"physafe/configs/{name}.yaml", [
+        "total_steps=192", "ppo.num_steps=64", "ppo.num_minibatches=2",
+        "ppo.update_epochs=2", "compile=false", "task.episode_seconds=3.0",
+        "checkpoint_every=1", *extra])
+
+
+def read(path):
+    return path.read_text()
+
+
+def test_train_group_run_dirs_resume_and_reproducibility(tmp_path):
+    from physafe.evaluation.policy import load_policy
+
+    cfg = small_config()
+    seeds = [3, 5]
+    dirs = [tmp_path / "a" / f"seed_{s}" for s in seeds]
+    rows = train_group(cfg, seeds, dirs, tmp_path / "a" / "group", progress=False)
+    assert [r["update"] for r in rows] == [3, 3]
+    for d, s in zip(dirs, seeds):
+        assert json.loads((d / GROUP_FILE).read_text())["seeds"] == seeds
+        assert load_config(d / "config.yaml").seed == s
+        assert len(read(d / "progress.csv").splitlines()) == 4
+        policy = load_policy(d)
+        assert policy(torch.zeros(TASK.obs_dim).numpy()).shape == (2,)
+    assert read(dirs[0] / "progress.csv") != read(dirs[1] / "progress.csv")
+    # interrupted after one update, then resumed: the same numbers as without the stop
+    dirs_b = [tmp_path / "b" / f"seed_{s}" for s in seeds]
+    train_group(cfg, seeds, dirs_b, tmp_path / "b" / "group", progress=False, max_updates=1)
+    train_group(cfg, seeds, dirs_b, tmp_path / "b" / "group", progress=False)
+    for da, db in zip(dirs, dirs_b):
+        strip = [",".join(f for i, f in enumerate(line.split(",")) if i not in (14, 15, 16))
+                 for line in read(da / "progress.csv").splitlines()]
+        strip_b = [",".join(f for i, f in enumerate(line.split(",")) if i not in (14, 15, 16))
+                   for line in read(db / "progress.csv").splitlines()]
+        assert strip == strip_b  # every column but the timings
+        pa = torch.load(da / "policy.pt", weights_only=False)["state_dict"]
+        pb = torch.load(db / "policy.pt", weights_only=False)["state_dict"]
+        assert all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+def test_train_group_refusals(tmp_path):
+    cfg = small_config()
+    with pytest.raises(ConfigError, match="each seed at most once"):
+        train_group(cfg, [1, 1], [tmp_path / "x", tmp_path / "y"], tmp_path / "g")
+    with pytest.raises(ConfigError, match="run_dirs: 1 given for 2 seeds"):
+        train_group(cfg, [1, 2], [tmp_path / "x"], tmp_path / "g")
+    for override, field in (("lagrangian.enabled=true", "lagrangian.enabled"),
+                            ("shield.enabled=true", "shield.enabled"),
+                            ("ppo.num_envs=2", "ppo.num_envs"),
+                            ("safety.terminal=braking", "safety.terminal"),
+                            ("ppo.target_kl=0.02", "ppo.target_kl")):
+        assert field in group_unsupported(small_config(extra=[override]))
+    assert group_unsupported(cfg) is None
+    # a directory holding a run trained alone is not silently taken over
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "policy.pt").write_bytes(b"x")
+    with pytest.raises(ConfigError, match="trained alone"):
+        train_group(cfg, [1], [alone], tmp_path / "g2", progress=False)
+    # a group directory of other seeds is refused on resume
+    train_group(cfg, [1], [tmp_path / "one"], tmp_path / "g3", progress=False,
+                max_updates=1)
+    with pytest.raises(ConfigError, match=r"holds the seed group \[1\], not \[2\]"):
+        train_group(cfg, [2], [tmp_path / "two"], tmp_path / "g3", progress=False)
+    assert not (tmp_path / "two").exists()
