@@ -118,7 +118,7 @@ def _reproduce(args: argparse.Namespace) -> int:
                         workers=args.workers,
                         controllers=tuple(c for c in args.controllers if c != "none"),
                         progress=not args.no_progress, address=args.address,
-                        eval_every=args.eval_every)
+                        eval_every=args.eval_every, group_size=args.group_size)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     for claim in summary["claims"]:
@@ -136,7 +136,7 @@ def _sweep(args: argparse.Namespace) -> int:
                     eval_every=args.eval_every,
                     controllers=tuple(c for c in args.controllers if c != "none"),
                     address=args.address, workers=args.workers,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, group_size=args.group_size)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     print(f"  Pareto front (safe RMSE vs violation rate): "
@@ -270,6 +270,10 @@ def _add_runner_options(p: argparse.ArgumentParser) -> None:
                                      "(default: start a local Ray on this machine)")
     p.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all; 1: run "
                                                "in this process, without Ray)")
+    p.add_argument("--group-size", type=int, default=10, metavar="N",
+                   help="train up to N seeds of a configuration in one process, their "
+                        "minibatch steps stacked (physafe.training.group; default 10; 1: "
+                        "each run alone, the numbers of `physafe train`)")
     p.add_argument("--eval-every", type=int, metavar="UPDATES",
                    help="evaluate the profile every this many updates during training "
                         "(safety over training, time to a safe policy)")

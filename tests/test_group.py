@@ -10,6 +10,7 @@ products round otherwise than one seed's), and no seed's data may reach another'
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -272,3 +273,45 @@ def test_train_group_refusals(tmp_path):
     with pytest.raises(ConfigError, match=r"holds the seed group \[1\], not \[2\]"):
         train_group(cfg, [2], [tmp_path / "two"], tmp_path / "g3", progress=False)
     assert not (tmp_path / "two").exists()
+
+
+GROUP_TINY = ["compile=false", "ppo.num_steps=64", "ppo.num_minibatches=2",
+              "ppo.update_epochs=1", "task.episode_seconds=3.0", "total_steps=128"]
+
+
+def test_sweep_trains_seed_groups_and_keeps_earlier_single_runs(tmp_path):
+    from physafe.studies.sweep import group_jobs, plan_jobs, sweep
+    from physafe.training import train
+
+    out = tmp_path / "out"
+    jobs = plan_jobs(out, ["balanced", "ppo_lagrangian"], 3, GROUP_TINY, eval_episodes=1)
+    planned = group_jobs(out, jobs, 2)
+    groups = [j for j in planned if "members" in j]
+    # balanced: seeds 0-1 and 2 in two groups; PPO-Lagrangian (not supported) alone
+    assert [[m["seed"] for m in g["members"]] for g in groups] == [[0, 1], [2]]
+    assert sum("members" not in j for j in planned) == 3
+    assert group_jobs(out, jobs, 1) == jobs
+    with pytest.raises(ValueError, match="group_size = 0"):
+        group_jobs(out, jobs, 0)
+    # a run finished alone before stays alone; the rest of its chunk forms the group
+    cfg = load_config(jobs[0]["config_path"], [*GROUP_TINY, "seed=0"])
+    run0 = Path(jobs[0]["run_dir"])
+    train(cfg, run0, progress=False)
+    (run0 / "result.json").write_text("{}")
+    planned = group_jobs(out, jobs[:3], 2)
+    assert [("members" in j, j.get("seed")) for j in planned] == [(False, 0), (True, None),
+                                                                  (True, None)]
+    assert [m["seed"] for m in planned[1]["members"]] == [1]
+    (run0 / "result.json").unlink()
+    import shutil
+
+    shutil.rmtree(run0)
+    summary = sweep(out, configs=["balanced"], seeds=2, overrides=GROUP_TINY,
+                    eval_episodes=1, controllers=(), workers=1, progress=False, group_size=2)
+    assert len(summary["rows"]) >= 1
+    for seed in (0, 1):
+        result = json.loads((out / "runs" / "balanced" / f"seed_{seed}" /
+                             "result.json").read_text())
+        assert result["seed"] == seed and result["seed_group"] == [0, 1]
+    assert (out / "groups" / "balanced_seeds_0-1" / "result.json").exists()
+    assert json.loads((out / "meta.json").read_text())["group_size"] == 2

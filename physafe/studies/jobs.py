@@ -65,8 +65,6 @@ def run_one(job: dict) -> dict:
     (the swept values, recorded in the result). The result is also written atomically to
     ``result.json``; its presence marks the run complete.
     """
-    from physafe.evaluation.evaluate_run import predicted_violation_rate
-    from physafe.evaluation.policy import load_policy
     from physafe.training import train
 
     run_dir = Path(job["run_dir"])
@@ -78,23 +76,62 @@ def run_one(job: dict) -> dict:
     callback = profile_callback(cfg, run_dir, int(every)) if every else None
     t0 = time.perf_counter()
     train(cfg, run_dir, progress=False, callback=callback)
-    train_seconds = time.perf_counter() - t0
+    return evaluate_trained(job, cfg, time.perf_counter() - t0)
+
+
+def evaluate_trained(job: dict, cfg, train_seconds: float) -> dict:
+    """The result of a trained run (``job["run_dir"]`` holds its policy): its metrics on
+    every reference, written atomically to ``result.json``."""
+    from physafe.evaluation.evaluate_run import predicted_violation_rate
+    from physafe.evaluation.gym_eval import evaluate_gym, is_gym_run
+    from physafe.evaluation.policy import load_policy
+
+    run_dir = Path(job["run_dir"])
     policy = load_policy(run_dir)
     task_kwargs = to_task_kwargs(cfg.task)
     result = {"config": job["config"], "name": cfg.name, "lam": cfg.safety.lam,
               "seed": job["seed"], "train_seconds": train_seconds}
     if job.get("grid"):
         result["grid"] = dict(job["grid"])
-    from physafe.evaluation.gym_eval import evaluate_gym, is_gym_run
-
+    if job.get("seed_group"):
+        result["seed_group"] = list(job["seed_group"])
     if is_gym_run(cfg):  # another Gymnasium env: its return, not the Aero 2's metrics
         result["gym"] = evaluate_gym(policy, cfg.env, job["eval_episodes"])
-        atomic_write_json(result_path, result)
-        return result
-    result.update(_evaluate_all(policy, task_kwargs, job["eval_episodes"],
-                                lambda traj: predicted_violation_rate(policy, cfg, traj)))
-    atomic_write_json(result_path, result)
+    else:
+        result.update(_evaluate_all(policy, task_kwargs, job["eval_episodes"],
+                                    lambda traj: predicted_violation_rate(policy, cfg, traj)))
+    atomic_write_json(run_dir / "result.json", result)
     return result
+
+
+def run_group(job: dict) -> dict:
+    """Train (or resume) a seed group (:mod:`physafe.training.group`) and evaluate each of
+    its runs; returns ``{"members": [each run's result]}``.
+
+    Job keys: ``members`` (run_one jobs of one configuration and ``--set`` items, differing
+    in seed and run_dir) and ``run_dir`` (the group's directory: its checkpoint and this
+    result). A member whose ``result.json`` exists is not evaluated again.
+    """
+    from physafe.training.group import train_group
+
+    members = job["members"]
+    first = members[0]
+    cfg = load_config(first["config_path"], [*first["overrides"], f"seed={first['seed']}"])
+    seeds = [m["seed"] for m in members]
+    run_dirs = [Path(m["run_dir"]) for m in members]
+    every = first.get("eval_every")
+    callbacks = [profile_callback(cfg, d, int(every)) if every else None for d in run_dirs]
+    t0 = time.perf_counter()
+    train_group(cfg, seeds, run_dirs, job["run_dir"], progress=False, callbacks=callbacks)
+    train_seconds = (time.perf_counter() - t0) / len(members)  # the group's time, per run
+    results = []
+    for member in members:
+        path = Path(member["run_dir"]) / "result.json"
+        if path.exists():
+            results.append(json.loads(path.read_text()))
+            continue
+        results.append(evaluate_trained({**member, "seed_group": seeds}, cfg, train_seconds))
+    return {"members": results}
 
 
 def _evaluate_all(controller, task_kwargs: dict, episodes: int, predicted) -> dict:
@@ -137,9 +174,12 @@ def run_controller(job: dict) -> dict:
 
 
 def run_job(job: dict) -> dict:
-    """The runner's function for reproductions and sweeps: a controller or a training run."""
-    return run_controller(job) if "controller" in job else run_one(job)
+    """The runner's function for reproductions and sweeps: a controller, a seed group or a
+    training run."""
+    if "controller" in job:
+        return run_controller(job)
+    return run_group(job) if "members" in job else run_one(job)
 
 
-__all__ = ["run_one", "run_controller", "run_job", "resolve_config_path", "config_key",
-           "profile_callback"]
+__all__ = ["run_one", "run_controller", "run_group", "run_job", "evaluate_trained",
+           "resolve_config_path", "config_key", "profile_callback"]

@@ -39,12 +39,14 @@ def quick_overrides(configs, overrides, quick: bool) -> dict[str, list[str]]:
 def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = None,
               quick: bool = False, overrides=(), workers: int | None = None,
               controllers=REFERENCE_CONTROLLERS, progress: bool = True,
-              address: str | None = None, eval_every: int | None = None) -> dict:
+              address: str | None = None, eval_every: int | None = None,
+              group_size: int | None = None) -> dict:
     """Run the whole protocol into ``out``; returns the summary of every run there.
 
     ``controllers`` (default MPC and LQI) are evaluated on the same episodes and appear as
     reference rows in the tables and the trade-off figure. ``workers``/``address``: where
-    the runs go (:func:`physafe.studies.runner.run_jobs`).
+    the runs go (:func:`physafe.studies.runner.run_jobs`); ``group_size``: seeds of a
+    configuration trained in one process (:func:`physafe.studies.sweep.group_jobs`).
     """
     seeds = seeds if seeds is not None else (QUICK["seeds"] if quick else PAPER_SEEDS)
     if not isinstance(seeds, int) or seeds < 1:
@@ -56,7 +58,8 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
                  overrides=[*(QUICK["overrides"] if quick else []), *overrides],
                  config_overrides=per_config, eval_episodes=episodes, eval_every=eval_every,
                  controllers=controllers, address=address, workers=workers,
-                 progress=progress, meta={"quick": quick, "quick_full_length": full_length})
+                 progress=progress, meta={"quick": quick, "quick_full_length": full_length},
+                 group_size=group_size)
 
 
 __all__ = ["reproduce", "quick_overrides", "run_one", "run_controller", "summarise",

@@ -143,6 +143,46 @@ def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int =
     return jobs
 
 
+def group_jobs(out: Path, jobs: list[dict], group_size: int | None) -> list[dict]:
+    """``jobs`` with the seeds of each configuration (and grid setting) trained in seed
+    groups of up to ``group_size`` (:mod:`physafe.training.group`; in seed order, so the
+    same plan gives the same groups); None or 1: every run alone. Configurations a group
+    cannot train (:func:`~physafe.training.group.group_unsupported`) and groups whose runs
+    are all finished stay single jobs."""
+    from physafe.training.group import GROUP_FILE, group_unsupported
+
+    if group_size is not None and (not isinstance(group_size, int)
+                                   or isinstance(group_size, bool) or group_size < 1):
+        raise ValueError(f"group_size = {group_size!r}: must be an integer >= 1 or None")
+    if not group_size or group_size == 1:
+        return jobs
+    by_label: dict[str, list[dict]] = {}
+    for job in jobs:
+        by_label.setdefault(job["config"], []).append(job)
+    planned = []
+    for label, members in by_label.items():
+        cfg = load_config(members[0]["config_path"], members[0]["overrides"])
+        if group_unsupported(cfg) is not None:
+            planned.extend(members)
+            continue
+        for i in range(0, len(members), group_size):
+            chunk = members[i:i + group_size]
+            # a run finished alone (an earlier plan) stays alone; a group's finished runs
+            # stay in it, so that an interrupted group resumes with the same seeds
+            alone = [m for m in chunk if is_finished(m)
+                     and not (Path(m["run_dir"]) / GROUP_FILE).exists()]
+            planned.extend(alone)
+            chunk = [m for m in chunk if m not in alone]
+            if not chunk or all(is_finished(m) for m in chunk):
+                planned.extend(chunk)
+                continue
+            seeds = [m["seed"] for m in chunk]
+            name = f"{label}_seeds_{seeds[0]}-{seeds[-1]}"
+            planned.append({"config": label, "members": chunk,
+                            "run_dir": str(out / "groups" / name)})
+    return planned
+
+
 def controller_jobs(out: Path, controllers, task_kwargs: dict, eval_episodes: int) -> list:
     unknown = sorted(set(controllers) - set(REFERENCE_CONTROLLERS))
     if unknown:
@@ -155,13 +195,16 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
           config_overrides: dict[str, list[str]] | None = None,
           eval_episodes: int = 10, eval_every: int | None = None,
           controllers=REFERENCE_CONTROLLERS, address: str | None = None,
-          workers: int | None = None, progress: bool = True, meta: dict | None = None) -> dict:
+          workers: int | None = None, progress: bool = True, meta: dict | None = None,
+          group_size: int | None = None) -> dict:
     """Plan, run (skipping finished runs) and summarise into ``out``; returns the summary.
 
     ``grid``: {key: [values as text]} or ``--grid`` items; ``config_overrides``: see
     :func:`plan_jobs` (``overrides`` is what meta.json records); ``controllers`` are evaluated on
     the task of the first configuration; ``address``/``workers``: see
     :func:`physafe.studies.runner.run_jobs`. ``meta`` entries are added to meta.json.
+    ``group_size``: train up to that many seeds of a configuration in one process
+    (:func:`group_jobs`); None: each run alone.
     """
     from physafe.reporting.report import write_outputs
 
@@ -172,7 +215,8 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
                      config_overrides)
     task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"],
                                              jobs[0]["overrides"]).task)
-    jobs_all = jobs + controller_jobs(out, controllers, task_kwargs, eval_episodes)
+    jobs_all = group_jobs(out, jobs, group_size) + controller_jobs(
+        out, controllers, task_kwargs, eval_episodes)
     out.mkdir(parents=True, exist_ok=True)
     todo = sum(not is_finished(j) for j in jobs_all)
     t0 = time.perf_counter()
@@ -183,6 +227,7 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
             "controllers": list(controllers), "grid": grid, "seeds": seeds,
             "overrides": overrides, "eval_episodes": eval_episodes, "eval_every": eval_every,
             "address": address, "workers": workers, "wall_seconds_this_call": wall,
+            "group_size": group_size,
             "runs_trained_this_call": todo, **(meta or {})}
     previous = out / "meta.json"
     if previous.exists() and not todo:  # nothing ran: keep the wall-clock of the real run
@@ -194,5 +239,5 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
     return write_outputs(out, info)
 
 
-__all__ = ["sweep", "plan_jobs", "parse_grid", "grid_settings", "setting_label",
+__all__ = ["sweep", "plan_jobs", "group_jobs", "parse_grid", "grid_settings", "setting_label",
            "REFERENCE_CONTROLLERS"]
