@@ -37,27 +37,34 @@ HP = PPOHyperparameters(num_minibatches=2, update_epochs=1, max_grad_norm=0.5)
 RTOL, ATOL = 1e-5, 1e-6  # float32 rounding of batched vs single products, over one step
 
 
-def make_policy(seed: int, normalize_obs: bool = True) -> ActorCritic:
+def make_policy(seed: int, normalize_obs: bool = True, cost: bool = False) -> ActorCritic:
     torch.manual_seed(seed)
-    policy = ActorCritic(TASK.obs_dim, 2, (16, 16), "tanh", 0.0, normalize_obs)
+    policy = ActorCritic(TASK.obs_dim, 2, (16, 16), "tanh", 0.0, normalize_obs,
+                         cost_critic=cost)
     with torch.no_grad():  # a non-trivial observation normalisation
         policy.obs_norm.update(torch.randn(50, TASK.obs_dim) * 0.3 + 0.1)
     return policy
 
 
-def seed_batch(policy: ActorCritic, lam: float, seed: int) -> dict:
-    """One env's rollout under ``policy`` as a (T, ...) batch with the lookahead's keys."""
+def seed_batch(policy: ActorCritic, lam: float, seed: int, cost: bool = False) -> dict:
+    """One env's rollout under ``policy`` as a (T, ...) batch with the lookahead's keys
+    (and the cost fields of PPO-Lagrangian with ``cost``)."""
     env = BatchedAero2Env(1, TASK, seed=seed)
     window = 3 + TASK.preview + 1
     buffer = RolloutBuffer(STEPS, 1, TASK.obs_dim, 2,
-                           {"physical_state": (4,), "reference_window": (window,)})
+                           {"physical_state": (4,), "reference_window": (window,)},
+                           cost_critic=cost)
     torch.manual_seed(seed + 100)
     obs, start = collect_rollout(env, policy, buffer, env.reset(seed=seed), torch.ones(1),
                                  0.99, window)
     with torch.no_grad():
         last = policy.value(obs)
     adv, ret = buffer.compute_advantages(last, start, 0.99, 0.95)
-    batch = buffer.flatten(adv, ret)
+    extra = ()
+    if cost:
+        with torch.no_grad():
+            extra = buffer.compute_cost_advantages(policy.cost_value(obs), start, 0.99, 0.95)
+    batch = buffer.flatten(adv, ret, *extra)
     batch.update(SafetyLookahead(TASK, lam, 3, screen=False).rollout_keys(batch))
     return batch
 
@@ -106,40 +113,55 @@ def test_stacked_policy_is_each_seeds_actor_critic():
         torch.testing.assert_close(values[s], pol.value(obs[s]), rtol=RTOL, atol=ATOL)
 
 
-@pytest.mark.parametrize("lam", [0.0, 150.0])
-def test_group_step_equals_each_seeds_fused_step(lam):
+@pytest.mark.parametrize("case", ["naive", "balanced", "adaptive", "lagrangian"])
+def test_group_step_equals_each_seeds_fused_step(case):
     """One minibatch step of the stack = the single-seed fused step, per seed; seed 1's
     advantages are scaled down so that its gradient is below the clip norm while seed 0's
-    is above it (gradient clipping must be per seed)."""
-    policies = [make_policy(0), make_policy(1)]
-    batches = [seed_batch(p, lam, s) for s, p in enumerate(policies)]
+    is above it (gradient clipping must be per seed). ``adaptive``: each seed its own
+    lambda (150 and 40); ``lagrangian``: each seed its own cost critic and multiplier
+    (0.3 and 2.0)."""
+    cost = case == "lagrangian"
+    lams = {"naive": (0.0, 0.0), "balanced": (150.0, 150.0), "adaptive": (150.0, 40.0),
+            "lagrangian": (0.0, 0.0)}[case]
+    multipliers = (0.3, 2.0) if cost else None
+    policies = [make_policy(0, cost=cost), make_policy(1, cost=cost)]
+    batches = [seed_batch(p, lams[s], s, cost) for s, p in enumerate(policies)]
     batches[1]["advantages"] = batches[1]["advantages"] * 1e-4
     batches[1]["returns"] = batches[1]["values"] + 1e-4 * (batches[1]["returns"]
                                                           - batches[1]["values"])
-    safety = SafetyLookahead(TASK, lam, 3, seed=5, screen=False)
+    if cost:
+        batches[1]["cost_advantages"] = batches[1]["cost_advantages"] * 1e-4
+    safety = SafetyLookahead(TASK, lams[0], 3, seed=5, screen=False)
     layout, w, norm = stack(policies)
-    group = GroupUpdate(HP, safety, 2, compile=False)
-    keys = ("obs", "actions", "logprobs", "values", "advantages", "returns",
-            "physical_state", "reference_window", "first_obs_matches")
+    group = GroupUpdate(HP, safety, 2, compile=False, adaptive=case == "adaptive",
+                        cost_critic=cost)
+    keys = ["obs", "actions", "logprobs", "values", "advantages", "returns",
+            "physical_state", "reference_window", "first_obs_matches"]
+    if cost:
+        keys += ["cost_values", "cost_advantages", "cost_returns"]
     batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
     idx = torch.randperm(STEPS, generator=torch.Generator().manual_seed(2))[:STEPS // 2]
-    inputs = group.aux_inputs(batch, idx)
+    inputs = group.aux_inputs(batch, idx, torch.tensor(lams))
+    cm = None if not cost else torch.tensor([[m] for m in multipliers])
     avg = torch.zeros_like(w)
     out_w, out_avg, out_sq, stats, flags = group._step(layout, w, avg, avg.clone(), batch,
-                                                       idx, norm, inputs, adam_args())
+                                                       idx, norm, inputs, cm, adam_args())
     assert bool(flags.all())
-    single = FusedUpdate(HP, safety if lam > 0 else None, compile=False)._make_step()
     coefs = []
     for s in range(2):
         aux = None
-        if lam > 0:
+        alone = SafetyLookahead(TASK, lams[s], 3, seed=5, screen=False)
+        if lams[s] > 0:
             m = idx.shape[0]
             aux = {"keep": None, "rows": None, "empty": False, "reuse": inputs["reuse"],
                    "noise": inputs["noise"][s * m:(s + 1) * m], "scale": inputs["scale"]}
+        single = FusedUpdate(HP, alone if lams[s] > 0 else None, cost_critic=cost,
+                             compile=False)._make_step()
         mb_batch = {k: batches[s][k] for k in keys if k != "first_obs_matches"}
+        ref_cm = None if not cost else torch.tensor(multipliers[s], dtype=torch.float64)
         ref_w, ref_avg, ref_sq, ref_stats, _ = single(
             layout, w[s].clone(), torch.zeros_like(w[s]), torch.zeros_like(w[s]), mb_batch,
-            idx, (norm[0][s], norm[1][s]), aux, None, adam_args())
+            idx, (norm[0][s], norm[1][s]), aux, ref_cm, adam_args())
         torch.testing.assert_close(out_w[s], ref_w, rtol=RTOL, atol=ATOL)
         torch.testing.assert_close(out_avg[s], ref_avg, rtol=1e-4, atol=1e-7)
         torch.testing.assert_close(out_sq[s], ref_sq, rtol=1e-4, atol=1e-10)
@@ -160,14 +182,14 @@ def test_one_seeds_data_never_reaches_another_seed():
             "physical_state", "reference_window", "first_obs_matches")
     batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
     idx = torch.arange(STEPS // 2)
-    inputs = group.aux_inputs(batch, idx)
+    inputs = group.aux_inputs(batch, idx, torch.tensor([150.0, 150.0]))
     first = group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w), batch, idx,
-                        norm, inputs, adam_args())[0]
+                        norm, inputs, None, adam_args())[0]
     changed = {k: v.clone() for k, v in batch.items()}
     changed["advantages"][1] = changed["advantages"][1] * -3.0
     changed["physical_state"][1, :, 0] += 0.2
     second = group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w), changed, idx,
-                         norm, inputs, adam_args())[0]
+                         norm, inputs, None, adam_args())[0]
     assert torch.equal(first[0], second[0])
     assert not torch.equal(first[1], second[1])
 
@@ -218,10 +240,11 @@ def read(path):
     return path.read_text()
 
 
-def test_train_group_run_dirs_resume_and_reproducibility(tmp_path):
+@pytest.mark.parametrize("name", ["balanced", "ppo_lagrangian", "adaptive"])
+def test_train_group_run_dirs_resume_and_reproducibility(tmp_path, name):
     from physafe.evaluation.policy import load_policy
 
-    cfg = small_config()
+    cfg = small_config(name)
     seeds = [3, 5]
     dirs = [tmp_path / "a" / f"seed_{s}" for s in seeds]
     rows = train_group(cfg, seeds, dirs, tmp_path / "a" / "group", progress=False)
@@ -254,8 +277,7 @@ def test_train_group_refusals(tmp_path):
         train_group(cfg, [1, 1], [tmp_path / "x", tmp_path / "y"], tmp_path / "g")
     with pytest.raises(ConfigError, match="run_dirs: 1 given for 2 seeds"):
         train_group(cfg, [1, 2], [tmp_path / "x"], tmp_path / "g")
-    for override, field in (("lagrangian.enabled=true", "lagrangian.enabled"),
-                            ("shield.enabled=true", "shield.enabled"),
+    for override, field in (("shield.enabled=true", "shield.enabled"),
                             ("ppo.num_envs=2", "ppo.num_envs"),
                             ("safety.terminal=braking", "safety.terminal"),
                             ("ppo.target_kl=0.02", "ppo.target_kl")):
@@ -284,10 +306,10 @@ def test_sweep_trains_seed_groups_and_keeps_earlier_single_runs(tmp_path):
     from physafe.training import train
 
     out = tmp_path / "out"
-    jobs = plan_jobs(out, ["balanced", "ppo_lagrangian"], 3, GROUP_TINY, eval_episodes=1)
+    jobs = plan_jobs(out, ["balanced", "balanced_braking"], 3, GROUP_TINY, eval_episodes=1)
     planned = group_jobs(out, jobs, 2)
     groups = [j for j in planned if "members" in j]
-    # balanced: seeds 0-1 and 2 in two groups; PPO-Lagrangian (not supported) alone
+    # balanced: seeds 0-1 and 2 in two groups; the braking terminal (not supported) alone
     assert [[m["seed"] for m in g["members"]] for g in groups] == [[0, 1], [2]]
     assert sum("members" not in j for j in planned) == 3
     assert group_jobs(out, jobs, 1) == jobs

@@ -74,14 +74,18 @@ class LagrangeMultiplier:
 
 def combined_advantage(reward_adv: torch.Tensor, cost_adv: torch.Tensor, multiplier: float,
                        normalize: bool = True) -> torch.Tensor:
-    """(A_r - lambda A_c) / (1 + lambda), per sample; (B,) each.
+    """(A_r - lambda A_c) / (1 + lambda), per sample; (B,) each (or (S, B) with lambda
+    (S, 1)).
 
     With ``normalize``, A_r is standardised over the minibatch (as plain PPO does) and A_c
     only centred: its scale carries how costly an action is, which lambda weighs.
     """
-    if normalize and reward_adv.numel() > 1:
-        reward_adv = (reward_adv - reward_adv.mean()) / (reward_adv.std() + 1e-8)
-        cost_adv = cost_adv - cost_adv.mean()
+    # reductions over the last (sample) dimension: a seed group's (S, M) rows with a
+    # multiplier per seed (S, 1) give each seed its own (physafe.training.group)
+    if normalize and reward_adv.shape[-1] > 1:
+        reward_adv = ((reward_adv - reward_adv.mean(-1, keepdim=True))
+                      / (reward_adv.std(-1, keepdim=True) + 1e-8))
+        cost_adv = cost_adv - cost_adv.mean(-1, keepdim=True)
     return (reward_adv - multiplier * cost_adv) / (1.0 + multiplier)
 
 

@@ -87,7 +87,7 @@ def ppo_losses(policy, mb: dict, hp: PPOHyperparameters,
     out = {"dist": dist, "policy_gradient_loss": pg_loss, "value_loss": v_loss,
            "entropy": entropy, "approx_kl": approx_kl, "clip_fraction": clip_frac}
     if cost_multiplier is not None:
-        c_loss = 0.5 * (policy.cost_value(mb["obs"]) - mb["cost_returns"]).square().mean()
+        c_loss = 0.5 * (policy.cost_value(mb["obs"]) - mb["cost_returns"]).square().mean(-1)
         loss = loss + hp.vf_coef * c_loss
         out["cost_value_loss"] = c_loss
     out["loss"] = loss

@@ -408,9 +408,9 @@ class SafetyLookahead:
         ``loss(policy, minibatch, inputs) -> (lam * L_Safety (S,), stats of (S,))`` with
         the minibatch's tensors (S, M, ...), ``policy`` seen on flat seed-major rows
         (S * M, ...) and ``inputs``: ``noise`` (S * M, H, 2) or None, ``reuse`` (PPO's
-        h = 0 mean), ``scale``. Every row is unrolled (no screen: static shapes); the
-        mean of each seed is over its own M * H terms."""
-        steps, rk4, lam, theta_max = self._steps, self._plain_rk4, self.lam, self.theta_max
+        h = 0 mean), ``scale``, ``lam`` (S,) each seed's lambda. Every row is unrolled
+        (no screen: static shapes); the mean of each seed is over its own M * H terms."""
+        steps, rk4, theta_max = self._steps, self._plain_rk4, self.theta_max
 
         def loss(policy, minibatch, inputs):
             x0, window = minibatch["physical_state"], minibatch["reference_window"]
@@ -426,7 +426,7 @@ class SafetyLookahead:
             safety_loss = excess.mean(-1)
             stats = {"safety_loss": safety_loss,
                      "predicted_violation_rate": (excess > 0).float().mean(-1)}
-            return lam * safety_loss, stats
+            return inputs["lam"].to(safety_loss.dtype) * safety_loss, stats
 
         return loss
 

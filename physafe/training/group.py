@@ -32,11 +32,12 @@ The group checkpoints as one file (``checkpoint.pt`` in the group directory, wri
 atomically), so an interrupted group resumes together, bit for bit, and a progress row is
 never ahead of the checkpoint it resumes from.
 
-Supported: physafe's Aero 2 env with ``ppo.num_envs = 1`` on the CPU, plain PPO with or
-without the lookahead (``safety.terminal: none``, every sample unrolled), fixed lambda.
-Refused by name (:func:`group_unsupported`): shields, PPO-Lagrangian, the adaptive
-weight, the braking terminal, lookahead subsampling, ``target_kl``, ``init_from``,
-Gymnasium ids, SB3.
+Supported: physafe's Aero 2 env with ``ppo.num_envs = 1`` on the CPU; plain PPO with or
+without the lookahead (``safety.terminal: none``, every sample unrolled), a fixed or an
+adaptive lambda (one :class:`~physafe.safety.AdaptiveSafetyWeight` per seed, lambda a
+(S,) input of the step), PPO-Lagrangian (one multiplier and cost critic per seed).
+Refused by name (:func:`group_unsupported`): shields, the braking terminal, lookahead
+subsampling, ``target_kl``, ``init_from``, Gymnasium ids, SB3.
 """
 
 from __future__ import annotations
@@ -81,8 +82,6 @@ def group_unsupported(cfg: TrainConfig) -> str | None:
          f"ppo.target_kl = {cfg.ppo.target_kl} (allowed: null; early stopping would end "
          "the seeds' updates at different steps)"),
         (cfg.shield.enabled, "shield.enabled = true (allowed: false)"),
-        (cfg.lagrangian.enabled, "lagrangian.enabled = true (allowed: false)"),
-        (cfg.adaptive.enabled, "adaptive.enabled = true (allowed: false)"),
         (cfg.safety.terminal != "none",
          f"safety.terminal = {cfg.safety.terminal!r} (allowed: 'none')"),
         (cfg.safety.batch_size is not None,
@@ -130,7 +129,8 @@ class StackedPolicy(FunctionalPolicy):
         self.log_std = params[layout["log_std"]].unsqueeze(1)  # (S, 1, act_dim)
         self.actor = lambda x: _run_stacked(layout["actor"], params, x)
         self.critic = lambda x: _run_stacked(layout["critic"], params, x)
-        self.cost_critic = None
+        self.cost_critic = None if layout["cost_critic"] is None else (
+            lambda x: _run_stacked(layout["cost_critic"], params, x))
         if norm is None:
             self.obs_norm = lambda x: x
         else:
@@ -169,14 +169,17 @@ class GroupUpdate:
     """
 
     def __init__(self, hp, safety, num_seeds: int, *, compile: bool = True,
-                 betas=(0.9, 0.999), eps: float = 1e-5):
+                 betas=(0.9, 0.999), eps: float = 1e-5, adaptive: bool = False,
+                 cost_critic: bool = False):
         self.hp, self.safety, self.num_seeds = hp, safety, num_seeds
-        self.betas, self.eps = betas, eps
-        with_aux = safety is not None and safety.lam > 0
+        self.betas, self.eps, self.cost_critic = betas, eps, cost_critic
+        # the lookahead is in the graph with a positive or an adaptive lambda (a seed whose
+        # adaptive lambda reaches 0 gets a zero gradient from it, as plain PPO)
+        self.with_aux = with_aux = safety is not None and (safety.lam > 0 or adaptive)
         self._aux_loss = safety.fused_group_loss_function() if safety is not None else None
         self._aux_names = tuple(safety.fused_stat_names) if with_aux else ()
-        self.names = list(STAT_KEYS) + [*self._aux_names] + (["aux_actor_loss"]
-                                                              if with_aux else [])
+        self.names = (list(STAT_KEYS) + (["cost_value_loss"] if cost_critic else [])
+                      + [*self._aux_names] + (["aux_actor_loss"] if with_aux else []))
         step = self._make_step(with_aux)
         if compile:
             from physafe.dynamics.model import compile_with_fallback
@@ -196,15 +199,17 @@ class GroupUpdate:
         aux_names, num_seeds = self._aux_names, self.num_seeds
         max_norm = float(hp.max_grad_norm)
 
-        def step(layout, w, avg, sq, batch, idx, norm, aux_inputs, adam):
+        def step(layout, w, avg, sq, batch, idx, norm, aux_inputs, cost_multiplier, adam):
             scalars, (beta1, beta2, eps) = adam
             mb = {k: v[:, idx] for k, v in batch.items()}
 
             def loss_fn(params):
                 policy = StackedPolicy(layout, params, norm)
-                terms = ppo_losses(policy, mb, hp)
+                terms = ppo_losses(policy, mb, hp, cost_multiplier)
                 loss = terms["loss"]  # (S,)
                 stats = [terms[k] for k in STAT_KEYS]
+                if cost_multiplier is not None:
+                    stats.append(terms["cost_value_loss"])
                 if with_aux:
                     dist = terms["dist"]
                     aux, aux_stats = aux_loss(
@@ -236,12 +241,13 @@ class GroupUpdate:
 
         return step
 
-    def aux_inputs(self, batch: dict, idx: torch.Tensor) -> dict | None:
+    def aux_inputs(self, batch: dict, idx: torch.Tensor, lam: torch.Tensor) -> dict | None:
         """The lookahead's eager draws for minibatch ``idx`` (M,): its action noise
-        (S * M, H, 2) from the lookahead's generator (one draw per minibatch) and whether
-        PPO's h = 0 mean may be reused (every row's observation is the lookahead's)."""
+        (S * M, H, 2) from the lookahead's generator (one draw per minibatch), whether
+        PPO's h = 0 mean may be reused (every row's observation is the lookahead's), and
+        each seed's lambda ``lam`` (S,)."""
         safety = self.safety
-        if safety is None or safety.lam == 0:
+        if not self.with_aux:
             return None
         m = int(idx.shape[0])
         noise = None
@@ -249,7 +255,7 @@ class GroupUpdate:
             noise = torch.randn((self.num_seeds * m, safety.horizon, 2),
                                 generator=safety.generator, device="cpu")
         reuse = bool(batch["first_obs_matches"][:, idx].all())
-        return {"noise": noise, "reuse": reuse, "scale": safety._scale}
+        return {"noise": noise, "reuse": reuse, "scale": safety._scale, "lam": lam}
 
     def measure(self, layout, w, norm, batch, idx) -> dict[str, torch.Tensor]:
         """lam = 0: the lookahead's predicted violations of minibatch ``idx`` without a
@@ -264,14 +270,15 @@ class GroupUpdate:
                 noise = torch.randn((self.num_seeds * int(idx.shape[0]), safety.horizon, 2),
                                     generator=safety.generator, device="cpu")
             inputs = {"noise": noise, "reuse": bool(batch["first_obs_matches"][:, idx].all()),
-                      "scale": safety._scale}
+                      "scale": safety._scale, "lam": torch.zeros(self.num_seeds)}
             _, stats = self._aux_loss(_FlatRows(policy, self.num_seeds),
                                       {**mb, "actor_mean": dist.loc, "actor_std": dist.scale},
                                       inputs)
         return stats
 
     def __call__(self, w, avg, sq, step_count: int, batch: dict, generator, norm, lr: float,
-                 layout: dict):
+                 layout: dict, lam: torch.Tensor | None = None,
+                 cost_multiplier: torch.Tensor | None = None):
         hp = self.hp
         beta1, beta2 = self.betas
         size = batch["obs"].shape[1]
@@ -282,14 +289,14 @@ class GroupUpdate:
             order = torch.randperm(size, generator=generator, device="cpu")
             for start in range(0, size - mb_size + 1, mb_size):
                 idx = order[start:start + mb_size]
-                if measured is None and self.safety is not None and self.safety.lam == 0:
+                if measured is None and self.safety is not None and not self.with_aux:
                     measured = self.measure(layout, w, norm, batch, idx)
                 t = step_count + count + 1
                 scalars = torch.tensor([(lr / (1 - beta1 ** t)) * -1,
                                         (1 - beta2 ** t) ** 0.5], dtype=torch.float64)
                 new_w, new_avg, new_sq, stats, flags = self._step(
-                    layout, w, avg, sq, batch, idx, norm, self.aux_inputs(batch, idx),
-                    (scalars, (beta1, beta2, self.eps)))
+                    layout, w, avg, sq, batch, idx, norm, self.aux_inputs(batch, idx, lam),
+                    cost_multiplier, (scalars, (beta1, beta2, self.eps)))
                 if not bool(flags.all()):
                     bad = (~flags.all(dim=1)).nonzero()[:, 0].tolist()
                     what = "loss" if not bool(flags[:, 0].all()) else "gradient norm"
@@ -321,11 +328,14 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
     appended. Returns the observations and start flags to continue from."""
     policy = StackedPolicy(layout, params, norm)
     std = policy.log_std.exp()[:, 0]  # (S, act_dim)
+    with_costs = buffer.cost_values is not None  # PPO-Lagrangian
+    if with_costs:
+        buffer.cost_bootstrap.zero_()  # nonzero only at truncations (set below)
     fields = collections.defaultdict(list)
     dones = []
     state = None
     with torch.no_grad():
-        for _ in range(buffer.num_steps):
+        for t in range(buffer.num_steps):
             fields["obs"].append(obs)
             if window_length is not None:
                 state = env.physical_state if state is None else state
@@ -342,7 +352,11 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                 state = None
                 bootstrap = truncated & ~terminated
                 if bool(bootstrap.any()):  # a time limit: bootstrap from the final obs
-                    final = policy.value(info["final_obs"].unsqueeze(1))[:, 0]
+                    final_obs = info["final_obs"].unsqueeze(1)
+                    final = policy.value(final_obs)[:, 0]
+                    if with_costs:
+                        buffer.cost_bootstrap[t] = (gamma * policy.cost_value(final_obs)[:, 0]
+                                                    * bootstrap.to(reward.dtype))
                     reward = reward + gamma * final * bootstrap.to(reward.dtype)
                 for s in done.nonzero()[:, 0].tolist():
                     returns[s].append(float(info["episode_return"][s]))
@@ -358,6 +372,8 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                 target.copy_(torch.stack(fields[name]))
         obs_all = buffer.obs.transpose(0, 1)  # (S, T, obs_dim)
         buffer.values.copy_(policy.value(obs_all).transpose(0, 1))
+        if with_costs:
+            buffer.cost_values.copy_(policy.cost_value(obs_all).transpose(0, 1))
         actions = buffer.actions.transpose(0, 1)
         means = torch.stack(fields["means"]).transpose(0, 1)
         dist = torch.distributions.Normal(means, std.unsqueeze(1).expand_as(means),
@@ -392,6 +408,8 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
 
     from physafe.training.trainer import (
         _hyperparameters,
+        build_adaptive,
+        build_multiplier,
         build_safety,
         lookahead_model,
         save_policy,
@@ -441,14 +459,19 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
     adam_steps = 0
     safety = build_safety(_with_seed(cfg, group_seed), env)
     hp = _hyperparameters(cfg)
-    update_fn = GroupUpdate(hp, safety, num, compile=cfg.compile)
+    multipliers = [build_multiplier(c) for c in cfgs]  # PPO-Lagrangian: one per seed
+    lagrangian = multipliers[0] is not None
+    adaptives = [build_adaptive(c) if safety is not None else None for c in cfgs]
+    adaptive = adaptives[0] is not None
+    update_fn = GroupUpdate(hp, safety, num, compile=cfg.compile, adaptive=adaptive,
+                            cost_critic=lagrangian)
     shuffle = torch.Generator().manual_seed(group_seed + 104729)
     p = cfg.ppo
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
     window_length = None if safety is None else safety.window_length
     extras = {} if safety is None else {"physical_state": (4,),
                                         "reference_window": (window_length,)}
-    buffer = RolloutBuffer(p.num_steps, num, env.obs_dim, 2, extras)
+    buffer = RolloutBuffer(p.num_steps, num, env.obs_dim, 2, extras, cost_critic=lagrangian)
     update, global_step = 0, 0
     returns = [collections.deque(maxlen=EPISODE_WINDOW) for _ in seeds]
     costs = [collections.deque(maxlen=EPISODE_WINDOW) for _ in seeds]
@@ -471,6 +494,12 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
         for dq, saved in zip(costs, ck["costs"]):
             dq.extend(saved)
         violating = list(ck["violating_steps"])
+        for m, state in zip(multipliers, ck["multipliers"]):
+            if m is not None:
+                m.load_state_dict(state)
+        for a, state in zip(adaptives, ck["adaptive"]):
+            if a is not None:
+                a.load_state_dict(state)
     for d in run_dirs:  # rows beyond the checkpoint (a run killed after them) are redone
         truncate_progress(d / "progress.csv", update)
 
@@ -483,6 +512,8 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
             "env": env.state_dict(), "obs": obs, "start": start, "update": update,
             "global_step": global_step, "returns": [list(r) for r in returns],
             "costs": [list(c) for c in costs], "violating_steps": violating,
+            "multipliers": [None if m is None else m.state_dict() for m in multipliers],
+            "adaptive": [None if a is None else a.state_dict() for a in adaptives],
         }, ckpt_path)
 
     def write_back() -> None:  # the stacked parameters into each seed's module
@@ -510,17 +541,34 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                 returns[s].extend(ended[0][s])
                 costs[s].extend(ended[1][s])
                 violating[s] += int((buffer.costs[:, s] > 0).sum())
+            stacked = StackedPolicy(layout, params, norm)
             with torch.no_grad():
-                last_value = StackedPolicy(layout, params, norm).value(obs.unsqueeze(1))[:, 0]
+                last_value = stacked.value(obs.unsqueeze(1))[:, 0]
             advantages, value_targets = buffer.compute_advantages(
                 last_value, start, p.gamma, p.gae_lambda)
+            cost_fields, cost_multiplier = (), None
+            if lagrangian:
+                for s, m in enumerate(multipliers):
+                    if ended[1][s]:  # the dual step needs measured episodes
+                        m.update(float(np.mean(ended[1][s])))
+                with torch.no_grad():
+                    last_cost = stacked.cost_value(obs.unsqueeze(1))[:, 0]
+                cost_fields = buffer.compute_cost_advantages(last_cost, start, p.gamma,
+                                                             p.gae_lambda)
+                # float32 (S, 1): as the single run's 0-d multiplier, the arithmetic stays
+                # in the advantages' float32 (a float64 (S, 1) would promote it)
+                cost_multiplier = torch.tensor([[m.value] for m in multipliers],
+                                               dtype=torch.float32)
+            lams = [safety.lam if a is None else a.value for a in adaptives] \
+                if safety is not None else [float("nan")] * num
             t1 = time.perf_counter()
-            batch = _seed_major(buffer, advantages, value_targets)
+            batch = _seed_major(buffer, advantages, value_targets, *cost_fields)
             if safety is not None:
                 batch["first_obs_matches"] = _first_obs_matches(safety, batch)
             try:
-                w, avg, sq, taken, stats = update_fn(w, avg, sq, adam_steps, batch, shuffle,
-                                                     norm, lr, layout)
+                w, avg, sq, taken, stats = update_fn(
+                    w, avg, sq, adam_steps, batch, shuffle, norm, lr, layout,
+                    torch.tensor(lams, dtype=torch.float32), cost_multiplier)
             except NonFiniteLossError as err:
                 from physafe.training.trainer import TrainingDiverged
 
@@ -532,6 +580,9 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                 raise TrainingDiverged(f"update {update + 1}: non-finite policy parameters: "
                                        "stopping; the last good checkpoint is kept")
             write_back()
+            for s, a in enumerate(adaptives):  # the next update's weight, from this one's
+                if a is not None:
+                    a.update(float(stats["predicted_violation_rate"][s]))
             for s, pol in enumerate(policies):
                 pol.obs_norm.update(buffer.obs[:, s])
             t2 = time.perf_counter()
@@ -554,9 +605,12 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                                                               batch["returns"][s]),
                     "learning_rate": lr, "rollout_seconds": (t1 - t0) / num,
                     "update_seconds": (t2 - t1) / num, "sps": batch_size * num / (t2 - t0),
-                    "lagrange_multiplier": float("nan"), "cost_value_loss": float("nan"),
+                    "lagrange_multiplier": multipliers[s].value if lagrangian
+                    else float("nan"),
+                    "cost_value_loss": float(stats["cost_value_loss"][s]) if lagrangian
+                    else float("nan"),
                     "violating_steps": violating[s], "shield_intervention_rate": float("nan"),
-                    "safety_lambda": float("nan") if safety is None else safety.lam,
+                    "safety_lambda": lams[s],
                 }
                 for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
                             "clip_fraction"):
@@ -622,7 +676,8 @@ def _stacked_norm(policies: list[ActorCritic]):
     return torch.stack([o[0] for o in ops]), torch.stack([o[1] for o in ops])
 
 
-def _seed_major(buffer: RolloutBuffer, advantages, value_targets) -> dict:
+def _seed_major(buffer: RolloutBuffer, advantages, value_targets, cost_advantages=None,
+                cost_returns=None) -> dict:
     """The rollout as (S, T, ...) tensors, each seed's own samples in time order."""
     def per_seed(x):
         return x.transpose(0, 1).contiguous()
@@ -631,6 +686,10 @@ def _seed_major(buffer: RolloutBuffer, advantages, value_targets) -> dict:
              "logprobs": per_seed(buffer.logprobs), "values": per_seed(buffer.values),
              "advantages": per_seed(advantages), "returns": per_seed(value_targets)}
     batch.update({k: per_seed(v) for k, v in buffer.extras.items()})
+    if cost_advantages is not None:
+        batch.update({"cost_values": per_seed(buffer.cost_values),
+                      "cost_advantages": per_seed(cost_advantages),
+                      "cost_returns": per_seed(cost_returns)})
     return batch
 
 

@@ -1,0 +1,147 @@
+"""Seed groups (physafe.training.group) at the paper's settings, against one run alone and
+against SB3's PPO, in one benchmark run.
+
+Per config (``naive``, ``balanced``; overpenalised costs what balanced costs: the same
+graphs, another lambda), each in its own process, one after the other:
+
+* ``alone``: ``physafe train`` as the reproduction ran it before seed groups (the fused
+  compiled step and the float rollout, ``bench_update.worker_physafe``), ``--updates``
+  updates; the median seconds per 2,048 steps after the first update.
+* ``group``: ``train_group`` with ``--seeds`` seeds for ``--updates`` updates; the median
+  group seconds per update after the first, divided by the seeds: the cost per run.
+* ``sb3``: SB3's ``PPO("MlpPolicy")`` defaults on the plain env (no lookahead),
+  ``learn(--sb3-steps)`` after a 2,048-step warm-up (``bench_update.worker_sb3``).
+
+Extrapolated: minutes per 1M-step run and the 30-run protocol (10 seeds x naive,
+balanced, overpenalised) on 2 workers, training only (no evaluation, no process start, no
+compile warm-up). With groups the protocol is 3 jobs on 2 workers: its length is that of the
+longer worker, (naive + overpenalised group) vs the balanced group.
+
+Run: ``python bench/bench_group.py [--seeds 10] [--updates 4] [--sb3-steps 4096]``.
+Writes ``bench/results/group.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BENCH = Path(__file__).resolve()
+sys.path.insert(0, str(BENCH.parent))
+
+from bench_update import run as run_worker_of  # noqa: E402  (the same worker runner)
+
+
+def worker_group(job: dict) -> dict:
+    import csv
+
+    import torch
+
+    torch.set_num_threads(1)
+    from physafe.config import builtin_config_path, load_config
+    from physafe.training.group import train_group
+
+    cfg = load_config(builtin_config_path(job["config"]))
+    seeds = list(range(job["seeds"]))
+    out = Path(tempfile.mkdtemp(prefix="bench_group_"))
+    dirs = [out / f"seed_{s}" for s in seeds]
+    c = time.process_time()
+    train_group(cfg, seeds, dirs, out / "group", progress=False, max_updates=job["updates"])
+    c = time.process_time() - c
+    with open(dirs[0] / "progress.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))[1:]
+    # progress rows carry the group's seconds divided by the seeds: the cost per run
+    upd = statistics.median(float(r["update_seconds"]) for r in rows)
+    roll = statistics.median(float(r["rollout_seconds"]) for r in rows)
+    return {**job, "update_s": upd, "rollout_s": roll, "s_per_2048": upd + roll,
+            "process_cpu_s": c, "min_per_1M": (upd + roll) * 1e6 / 2048 / 60}
+
+
+def run(kind: str, job: dict) -> dict:
+    if kind == "group":
+        import subprocess
+
+        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+        proc = subprocess.run([sys.executable, str(BENCH), "_worker", json.dumps(job)],
+                              capture_output=True, text=True, check=False, env=env)
+        if proc.returncode != 0:
+            raise RuntimeError(f"group {job}: {proc.stderr[-2000:]}")
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_worker_of(kind, job)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", nargs="+", default=["naive", "balanced"])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--updates", type=int, default=4)
+    ap.add_argument("--sb3-steps", type=int, default=4096)
+    ap.add_argument("--out", default=str(BENCH.parent / "results"))
+    args = ap.parse_args()
+    started, load0 = time.strftime("%Y-%m-%dT%H:%M:%S%z"), os.getloadavg()
+    res: dict = {"command": "python bench/bench_group.py " + " ".join(sys.argv[1:]),
+                 "started": started, "load_start": load0, "rows": []}
+    res["sb3"] = run("sb3", {"steps": args.sb3_steps})
+    print(json.dumps(res["sb3"]), flush=True)
+    for config in args.configs:
+        alone = run("physafe", {"config": config, "variant": "alone", "compile_update": "true",
+                                "scalar_rollout": "true", "updates": args.updates})
+        print(json.dumps(alone), flush=True)
+        group = run("group", {"config": config, "seeds": args.seeds, "updates": args.updates})
+        print(json.dumps(group), flush=True)
+        res["rows"].append({"config": config, "alone": alone, "group": group})
+    res["load_end"] = os.getloadavg()
+    sb3 = res["sb3"]["s_per_2048_wall"]
+    per = {r["config"]: r for r in res["rows"]}
+    protocol = {}
+    if {"naive", "balanced"} <= set(per):
+        for kind in ("alone", "group"):
+            naive = per["naive"][kind]["s_per_2048"] * 1e6 / 2048 / 60  # min per run
+            pen = per["balanced"][kind]["s_per_2048"] * 1e6 / 2048 / 60
+            if kind == "alone":  # 30 single runs spread over 2 workers
+                protocol[kind] = 10 * (naive + 2 * pen) / 2
+            else:  # 3 groups of 10 on 2 workers: the longer worker
+                protocol[kind] = max(10 * (naive + pen), 10 * pen)
+        protocol["sb3"] = 30 * sb3 * 1e6 / 2048 / 60 / 2
+    res["protocol_min"] = protocol
+    from physafe.io import atomic_write_text
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "group.json", json.dumps(res, indent=2) + "\n")
+    lines = ["# Seed groups at the paper's settings (bench/bench_group.py)", "",
+             f"{started}; load average at start / end "
+             f"{', '.join(f'{x:.1f}' for x in load0)} / "
+             f"{', '.join(f'{x:.1f}' for x in res['load_end'])} (2 cores: compare rows of "
+             "this run only).", "", f"Command: `{res['command']}`", "",
+             f"Wall seconds per 2,048 steps of one run (medians; a group's time divided by its "
+             f"{args.seeds} seeds), minutes per 1M-step run, and the ratios:", "",
+             "| config | alone s | group s | alone / group | min per 1M, group | "
+             "SB3 / group |", "|---|---:|---:|---:|---:|---:|"]
+    for r in res["rows"]:
+        a, g = r["alone"]["s_per_2048"], r["group"]["s_per_2048"]
+        lines.append(f"| {r['config']} | {a:.3f} | {g:.3f} | {a / g:.2f}x | "
+                     f"{r['group']['min_per_1M']:.2f} | {sb3 / g:.1f}x |")
+    lines += ["", f"SB3 PPO defaults (plain env, no lookahead): {sb3:.2f} s per 2,048 steps, "
+              f"{sb3 * 1e6 / 2048 / 60:.1f} min per 1M-step run.", ""]
+    if protocol:
+        lines += ["The 30-run protocol, training only, on 2 workers (extrapolated from the "
+                  "rows above):", "", "| how | min |", "|---|---:|",
+                  f"| each run alone | {protocol['alone']:.0f} |",
+                  f"| seed groups of {args.seeds} | {protocol['group']:.0f} |",
+                  f"| SB3 | {protocol['sb3']:.0f} |"]
+    atomic_write_text(out / "group.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 3 and sys.argv[1] == "_worker":
+        print(json.dumps(worker_group(json.loads(sys.argv[2]))), flush=True)
+    else:
+        main()
