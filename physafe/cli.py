@@ -30,6 +30,8 @@ def _train(args: argparse.Namespace) -> int:
         overrides.append(f"init_from={args.init_from}")
     overrides += _preset_overrides(args)
     cfg = load_config(path, overrides)
+    if args.seeds is not None:
+        return _train_group(cfg, args)
     try:
         row = train(cfg, args.out, progress=not args.no_progress)
     except TrainingDiverged as err:
@@ -37,6 +39,43 @@ def _train(args: argparse.Namespace) -> int:
         return 3
     print(f"finished {args.out}: update {row.get('update')}, "
           f"return {row.get('episode_return_mean', float('nan')):.2f}")
+    return 0
+
+
+def parse_seed_range(text: str) -> list[int]:
+    """``"0-9"`` -> [0, ..., 9]; ``"3,5,8"`` -> [3, 5, 8] (non-negative integers)."""
+    try:
+        if "-" in text:
+            first, last = (int(x) for x in text.split("-", 1))
+            seeds = list(range(first, last + 1))
+        else:
+            seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 0:
+        raise SystemExit(f"physafe train: --seeds {text!r}: expected A-B (A <= B) or a comma "
+                         "list of integers >= 0, e.g. 0-9")
+    return seeds
+
+
+def _train_group(cfg, args: argparse.Namespace) -> int:
+    """``physafe train --seeds A-B``: a seed group into OUT/seed_K (physafe.training.group)."""
+    from pathlib import Path
+
+    from physafe.training import TrainingDiverged
+    from physafe.training.group import train_group
+
+    seeds = parse_seed_range(args.seeds)
+    out = Path(args.out)
+    try:
+        rows = train_group(cfg, seeds, [out / f"seed_{s}" for s in seeds], out / "group",
+                           progress=not args.no_progress)
+    except TrainingDiverged as err:
+        print(f"physafe train: {err}", file=sys.stderr)
+        return 3
+    for seed, row in zip(seeds, rows):
+        print(f"finished {out / f'seed_{seed}'}: update {row.get('update')}, "
+              f"return {row.get('episode_return_mean', float('nan')):.2f}")
     return 0
 
 
@@ -301,7 +340,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--preset", metavar="NAME", help="named PPO settings laid under "
                      "each config (sb3: SB3's PPO defaults, the paper configs' own; "
                      "large_batch: physafe's earlier 64 x 64-step settings)")
-    tr.add_argument("--out", required=True, help="run directory")
+    tr.add_argument("--out", required=True, help="run directory (with --seeds: the "
+                                                 "directory of OUT/seed_K)")
+    tr.add_argument("--seeds", metavar="A-B", help="train these seeds as one seed group in "
+                    "this process (0-9 or 1,4,7): run directories OUT/seed_K, the group's "
+                    "checkpoint in OUT/group (physafe.training.group)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 

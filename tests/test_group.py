@@ -337,3 +337,19 @@ def test_sweep_trains_seed_groups_and_keeps_earlier_single_runs(tmp_path):
         assert result["seed"] == seed and result["seed_group"] == [0, 1]
     assert (out / "groups" / "balanced_seeds_0-1" / "result.json").exists()
     assert json.loads((out / "meta.json").read_text())["group_size"] == 2
+
+
+def test_cli_train_seeds_range(tmp_path):
+    from physafe.cli import main, parse_seed_range
+
+    assert parse_seed_range("0-3") == [0, 1, 2, 3]
+    assert parse_seed_range("4,1") == [4, 1]
+    with pytest.raises(SystemExit, match="--seeds '3-1'"):
+        parse_seed_range("3-1")
+    with pytest.raises(SystemExit, match="--seeds 'a'"):
+        parse_seed_range("a")
+    code = main(["train", "--config", "naive", "--seeds", "0-1", "--out", str(tmp_path),
+                 "--no-progress", *[f"--set={item}" for item in GROUP_TINY]])
+    assert code == 0
+    assert json.loads((tmp_path / "seed_1" / GROUP_FILE).read_text())["seeds"] == [0, 1]
+    assert (tmp_path / "group" / "checkpoint.pt").exists()
