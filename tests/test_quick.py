@@ -1,5 +1,6 @@
-"""--quick's per-configuration budget: lam = 0 configurations shortened, the ones with the
-safety term at their full budget (they first destabilise, then recover), user --set last."""
+"""--quick's per-configuration budget: at the paper's settings every configuration
+shortened; under large_batch the lam = 0 configurations shortened, the ones with the safety
+term at their full budget (they first destabilise, then recover); user --set last."""
 
 from __future__ import annotations
 
@@ -19,10 +20,20 @@ def test_quick_keeps_the_full_budget_where_the_safety_term_is_on(tmp_path, monke
         return {}
 
     monkeypatch.setattr(rep, "sweep", record)  # reproduce is a sweep: record its plan
+    # at the paper's settings (the configs' own preset sb3) every configuration is shortened
     rep.reproduce(tmp_path, quick=True, overrides=["ppo.learning_rate=1e-3"], progress=False)
-    assert planned["naive"] == (2, ["total_steps=409600", "ppo.learning_rate=1e-3"], 3)
+    for name in ("naive", "balanced", "overpenalised"):
+        assert planned[name] == (2, ["total_steps=204800", "ppo.learning_rate=1e-3"], 3)
+    assert planned["meta"]["quick_full_length"] == []
+    assert planned["meta"]["quick_steps"] == {c: 204_800 for c in rep.PAPER_CONFIGS}
+    planned.clear()
+    # under the large-batch settings the lam = 0 configurations only
+    rep.reproduce(tmp_path, quick=True, overrides=["ppo.learning_rate=1e-3",
+                                                   "preset=large_batch"], progress=False)
+    assert planned["naive"] == (2, ["total_steps=409600", "ppo.learning_rate=1e-3",
+                                    "preset=large_batch"], 3)
     for name in ("balanced", "overpenalised"):
-        assert planned[name] == (2, ["ppo.learning_rate=1e-3"], 3)
+        assert planned[name] == (2, ["ppo.learning_rate=1e-3", "preset=large_batch"], 3)
         cfg = load_config(rep.resolve_config_path(name), planned[name][1])
         assert cfg.total_steps == 1_000_000  # the paper configuration's own budget
     assert planned["meta"]["quick_full_length"] == ["balanced", "overpenalised"]

@@ -232,14 +232,17 @@ def _quick_note(meta: dict) -> list[str]:
     if not meta.get("quick"):
         return []
     full = meta.get("quick_full_length", [])
+    steps = meta.get("quick_steps") or {}
+    budget = "; ".join(f"{name} {value:,} steps" for name, value in steps.items())
+    why = ("" if not full else " (under the large_batch preset the safety term first "
+           "destabilises PPO, which needs ~300-400k steps to recover)")
     return [f"- QUICK mode: the first {meta['seeds']} seeds only; "
-            f"{', '.join(full) or 'no configuration'} kept the full training budget "
-            "(under the large_batch preset the safety term first destabilises PPO, which "
-            "needs ~300-400k steps to recover), the others ran the shortened budget of the "
-            "overrides. It cannot "
+            f"{', '.join(full) or 'no configuration'} kept the full training budget{why}, "
+            "the others ran a shortened budget"
+            + (f" ({budget})" if budget else " (the overrides')") + ". It cannot "
             "show: the spread over 10 seeds (a std of 2 runs is no error bar), the "
             f"random-step rates to better than ~1/{meta['eval_episodes']} of the episodes' "
-            "variation, the lambda = 0 runs' final tracking after 1M steps, or the "
+            "variation, the final tracking after 1M steps, or the "
             "balanced_h6 extension unless asked for. Run without --quick for the paper's "
             "protocol."]
 

@@ -20,19 +20,32 @@ from physafe.studies.sweep import REFERENCE_CONTROLLERS, sweep
 
 PAPER_SEEDS = 10
 EVAL_EPISODES = 10
-# --quick: 2 seeds; configurations without the safety term (lam = 0) shortened to 400k
-# steps, those with it keep their full budget: the penalty first destabilises the policy and
-# PPO needs ~300-400k steps to recover, so a shortened run shows the wrong picture
+# --quick: 2 seeds, 3 evaluation episodes. At the paper's settings (preset sb3) every
+# configuration is shortened to QUICK_PAPER_STEPS: there the penalty does not destabilise
+# PPO, and the violation ordering shows within ~100k steps (training cost rate over 10
+# seeds at update 20-40, 40-80k steps: naive 0.19-0.21, balanced 0.010-0.013). Under other
+# settings (large_batch) the lam = 0 configurations are shortened to 400k steps and those
+# with the safety term keep their full budget: there the penalty first destabilises the
+# policy and PPO needs ~300-400k steps to recover, so a shortened run shows the wrong picture
 QUICK = {"seeds": 2, "eval_episodes": 3, "overrides": ["total_steps=409600"]}
+QUICK_PAPER_STEPS = 204_800
 
 
 def quick_overrides(configs, overrides, quick: bool) -> dict[str, list[str]]:
-    """The ``--set`` items of each configuration: the user's, and with ``quick`` QUICK's
-    shorter budget first for the configurations whose safety term is off (lam = 0)."""
+    """The ``--set`` items of each configuration: the user's, and with ``quick`` the
+    shortened budget first (all configurations at the paper's settings; elsewhere those
+    whose safety term is off, lam = 0)."""
     out = {}
     for name in configs:
-        full = not quick or load_config(resolve_config_path(name), overrides).safety.lam > 0
-        out[name] = list(overrides) if full else [*QUICK["overrides"], *overrides]
+        cfg = load_config(resolve_config_path(name), overrides)
+        if not quick:
+            out[name] = list(overrides)
+        elif cfg.preset == "sb3":
+            out[name] = [f"total_steps={QUICK_PAPER_STEPS}", *overrides]
+        elif cfg.safety.lam > 0:
+            out[name] = list(overrides)
+        else:
+            out[name] = [*QUICK["overrides"], *overrides]
     return out
 
 
@@ -53,12 +66,15 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
         raise ValueError(f"seeds = {seeds!r}: must be >= 1")
     per_config = quick_overrides(configs, overrides, quick)
     full_length = [config_key(c) for c in configs if quick and per_config[c] == list(overrides)]
+    quick_steps = {config_key(c): load_config(resolve_config_path(c), per_config[c]).total_steps
+                   for c in configs} if quick else {}
     episodes = QUICK["eval_episodes"] if quick else EVAL_EPISODES
     return sweep(out, configs=configs, seeds=seeds,
                  overrides=[*(QUICK["overrides"] if quick else []), *overrides],
                  config_overrides=per_config, eval_episodes=episodes, eval_every=eval_every,
                  controllers=controllers, address=address, workers=workers,
-                 progress=progress, meta={"quick": quick, "quick_full_length": full_length},
+                 progress=progress, meta={"quick": quick, "quick_full_length": full_length,
+                                          "quick_steps": quick_steps},
                  group_size=group_size)
 
 
