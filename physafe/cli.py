@@ -75,7 +75,8 @@ def _identify(args: argparse.Namespace) -> int:
     fit = tuple(n.strip() for n in args.fit.split(",") if n.strip()) if args.fit else None
     result = run_identify(args.out, args.data, plant=args.plant,
                           mismatch_seed=args.mismatch_seed, fit=fit, seconds=args.seconds,
-                          window_seconds=args.window_seconds, delays=_int_list(args.delays))
+                          window_seconds=args.window_seconds, delays=_int_list(args.delays),
+                          thrust=args.thrust)
     if args.delays:
         print(f"  actuation delay: {result.delay_steps} control step(s)")
     for name in result.fitted:
@@ -344,6 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
     ide.add_argument("--delays", metavar="K,K,...",
                      help="candidate actuation delays in control steps, e.g. 0,1,2: fit each, "
                           "keep the best on the held-out data (default: no delay)")
+    ide.add_argument("--thrust", choices=("linear", "quadratic", "auto"),
+                     help="thrust law: F = Kpp w, F = kf w|w|, or auto (fit both, keep the "
+                          "smaller pitch residual); default auto with --plant, linear with "
+                          "--data")
     ide.add_argument("--out", required=True, help="directory for params.yaml, report.md")
     ide.set_defaults(func=_identify)
 

@@ -32,20 +32,25 @@ OMEGA_NOISE = 1.0  # rad/s, std of the rotor speed measurement (assumption)
 def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.0,
                       seed: int = 0, *, noise: bool = True, prbs_volts: float = 4.0,
                       target_deg: float = 15.0, guard_deg: float = 20.0,
+                      common_volts: float = 0.0,
                       name: str = "excitation") -> tuple[Experiment, np.ndarray]:
     """Run the experiment on ``task.plant`` at 10 Hz; returns (record, true states (T, 4)).
 
     The record's voltage k is the command sent at t_k (held until t_k+1).
+    ``common_volts`` > 0: both rotors also get a common-mode bias of that size whose sign
+    alternates with each setpoint (:func:`common_mode_phase` says why).
     """
     from physafe.controllers import make_controller
 
     task = make_task(task)
     rng = np.random.default_rng(seed)
     steps = max(2, round(seconds / task.dt))
-    targets, t = [], 0
+    targets, t, bias = [], 0, []
     while t < steps + task.preview + 1:
         hold = int(rng.integers(20, 51))
         targets += [math.radians(float(rng.uniform(-target_deg, target_deg)))] * hold
+        bias += [common_volts * (1.0 if len(targets) == hold or bias[-1] < 0 else -1.0)] \
+            * hold  # the sign alternates per setpoint (no draw: the record is unchanged)
         t += hold
     task = make_task(task, reference=np.array(targets[:steps + task.preview + 1]),
                      episode_seconds=steps * task.dt)
@@ -70,6 +75,8 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
         prbs = np.where(flip, -prbs, prbs)
         if abs(m[0]) < math.radians(guard_deg):
             a = a + prbs * prbs_volts / v_max
+        if common_volts:  # the LQI holds the pitch through it (it adds no torque at rest)
+            a = a + bias[len(volts)] / v_max
         a = np.clip(a, -1.0, 1.0)
         true.append(x)
         meas.append(m)

@@ -18,6 +18,7 @@ import numpy as np
 
 from physafe.dynamics import Aero2Params
 from physafe.identification.data import read_experiments, write_csv
+from physafe.identification.delay import identify_with_delay, shifted
 from physafe.identification.fit import (
     ABSENT,
     DEFAULT_FIT,
@@ -32,23 +33,45 @@ from physafe.identification.params_io import save_params_yaml
 from physafe.io import atomic_write_json, atomic_write_text
 
 PLANT_FIT = DEFAULT_FIT + ("v_deadzone", "Dc", "reverse_thrust_ratio")
+# the second, common-mode experiment on a plant found to have quadratic thrust: with
+# F = kf w|w| a differential command's torque is kf (1 + r) w^2 whichever way it turns the
+# bar, so the first record determines only kf (1 + r); with both rotors biased the same way
+# the torque is 4 kf w_c w_d for a forward bias and 4 r kf |w_c| w_d for a reverse one, and
+# r separates from kf (severe plant 108: r 0.82 +/- 0.02, truth 0.79, instead of "absent")
+COMMON_SECONDS = 30.0
+COMMON_VOLTS = 10.0  # V, the bias on both rotors, its sign alternating per setpoint
+COMMON_SEED_OFFSET = 1000  # the second record's seed: mismatch_seed + this
 
 
 def run_identify(out: str | Path, data=None, *, plant: str | None = None,
                  mismatch_seed: int = 0, fit: tuple[str, ...] | None = None,
                  seconds: float = 60.0, noise: bool = True, window_seconds: float = 3.0,
-                 figure: bool = True, delays: tuple[int, ...] | None = None) -> FitResult:
+                 figure: bool = True, delays: tuple[int, ...] | None = None,
+                 thrust: str | None = None,
+                 common_seconds: float = COMMON_SECONDS) -> FitResult:
     """Identify from ``data`` (CSV paths) or from an experiment on the preset ``plant``.
 
     ``delays``: candidate actuation delays (control steps); the one whose fit predicts the
     held-out data best is chosen (:mod:`physafe.identification.delay`) and reported
     (``result.delay_steps``, fit.json ``delay_steps`` and ``delay_scan``). None: no delay.
+    ``thrust``: the thrust law, ``linear``, ``quadratic`` or ``auto`` (both fitted, the one
+    leaving the smaller pitch residual kept: :mod:`physafe.identification.thrust`; fit.json
+    ``thrust`` and ``thrust_scan``). None: ``auto`` for ``plant`` (the ``severe`` presets'
+    thrust is quadratic), ``linear`` for ``data`` (as before the choice existed).
+    ``common_seconds``: with ``plant``, when the quadratic law wins, the length of a second
+    experiment with a common-mode bias (:data:`COMMON_VOLTS`) after which the quadratic law
+    is fitted to both records (0: none). A linear-law plant gets no second record.
     """
+    from physafe.identification.thrust import THRUSTS, identify_thrust, thrust_fit
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     truth = None
     if (data is None) == (plant is None):
         raise ValueError("give either --data FILE.csv [...] or --plant LEVEL")
+    thrust = thrust or ("auto" if plant is not None else "linear")
+    if thrust not in THRUSTS:
+        raise ValueError(f"--thrust {thrust!r}: allowed {', '.join(THRUSTS)}")
     if plant is not None:
         from physafe.envs.task import make_task
         from physafe.identification.excite import record_excitation
@@ -66,19 +89,39 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     else:
         experiments = read_experiments([Path(p) for p in data])
         fit = fit or DEFAULT_FIT
-    scan = None
+    scan, thrust_rows, law, common = None, None, "linear", 0.0
+    fit = thrust_fit(tuple(fit), quadratic=False)  # the delay is scanned on the linear law
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)  # they go into the report
-        if delays is None:
-            result = identify(experiments, tuple(fit), window_seconds=window_seconds)
-            result.delay_steps = 0
-        else:
-            from physafe.identification.delay import identify_with_delay, shifted
-
-            best, result, scan = identify_with_delay(experiments, tuple(fit), tuple(delays),
+        result = None
+        if delays is not None:
+            best, result, scan = identify_with_delay(experiments, fit, tuple(delays),
                                                      window_seconds=window_seconds)
-            result.delay_steps = best
             experiments = [shifted(e, best) for e in experiments]
+        elif thrust != "quadratic":
+            result = identify(experiments, fit, window_seconds=window_seconds)
+        if thrust != "linear":
+            # the delay's score (the rotor speeds) does not depend on the thrust law, which
+            # acts on the pitch only: the law is chosen at the chosen delay
+            law, result, thrust_rows = identify_thrust(
+                experiments, fit, thrust, linear=result, window_seconds=window_seconds)
+        result.delay_steps = 0 if scan is None else best
+        if plant is not None and law == "quadratic" and common_seconds > 0:
+            second, second_true = record_excitation(
+                task, common_seconds, seed=mismatch_seed + COMMON_SEED_OFFSET, noise=noise,
+                common_volts=COMMON_VOLTS, name="common_mode")
+            peak = max(peak, math.degrees(float(np.abs(second_true[:, 0]).max())))
+            write_csv(out / "experiment.csv", [record, second])
+            write_json(out / "plant.json", {**task.plant.to_dict(),
+                                            "experiment_peak_deg": peak})
+            delay = result.delay_steps
+            experiments = read_experiments([out / "experiment.csv"])
+            if delay:
+                experiments = [shifted(e, delay) for e in experiments]
+            _, result, _ = identify_thrust(experiments, fit, "quadratic",
+                                           window_seconds=window_seconds)
+            result.delay_steps = delay
+            common = common_seconds
     for note in result.warnings:
         warnings.warn(note, IdentificationWarning, stacklevel=2)
     header = (f"physafe identify: {', '.join(result.fitted)} fitted to "
@@ -88,6 +131,10 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     summary = _summary(result, truth)
     if scan is not None:
         summary["delay_steps"], summary["delay_scan"] = result.delay_steps, scan
+    summary["thrust"] = law
+    summary["common_mode_seconds"] = common
+    if thrust_rows is not None:
+        summary["thrust_scan"] = thrust_rows
     atomic_write_json(out / "fit.json", summary)
     atomic_write_text(out / "report.md", _report(result, summary, truth, experiments))
     if figure:
@@ -172,6 +219,18 @@ def _report(result: FitResult, summary: dict, truth, experiments) -> str:
                   "pitch RMSE [deg] |", "|---|---|---|"]
         lines += [f"| {r['delay_steps']} | {r['omega_rmse_rad_s']:.3g} | "
                   f"{r['theta_rmse_deg']:.3f} |" for r in summary["delay_scan"]] + [""]
+    if "thrust_scan" in summary:
+        lines += [f"Thrust law: **{summary['thrust']}**, the law whose fit leaves the smaller "
+                  "pitch residual (score: its std, rad; the rotor speeds do not depend on "
+                  "the law)" + (f"; then a second, {summary['common_mode_seconds']:g} s "
+                               "record with both rotors biased (the reverse-thrust ratio is "
+                               "seen only in common mode), and the estimates above are the "
+                               "quadratic law's on both records"
+                               if summary.get("common_mode_seconds") else "") + ".", "",
+                  "| thrust | pitch residual std [deg] | held-out pitch "
+                  "RMSE [deg] |", "|---|---|---|"]
+        lines += [f"| {r['thrust']} | {math.degrees(r['score']):.3f} | "
+                  f"{r['theta_rmse_deg']:.3f} |" for r in summary["thrust_scan"]] + [""]
     lines += ["## Warnings", ""] + ([f"- {w}" for w in result.warnings] or ["none"]) + [""]
     return "\n".join(lines)
 

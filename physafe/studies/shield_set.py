@@ -126,11 +126,21 @@ def shielded_metrics(controller, shield, plant: dict) -> dict:
 
 
 def truth_inside(fit_json: Path, se_factor: float = 3.0) -> dict:
-    """Per fitted parameter: whether the plant's (identifiable) value lies within
-    ``se_factor`` standard errors of the estimate (fit.json's ``true``)."""
+    """Per fitted parameter: whether the plant's (identifiable) value lies in the range the
+    shield certifies: within ``se_factor`` standard errors of the estimate, or, for an
+    effect the fit found absent (``at_bound``), in its ``absent_range`` (fit.json's
+    ``true``; :func:`physafe.shield.uncertainty.load_fit_uncertainty` reads the same)."""
     rows = json.loads(fit_json.read_text())["parameters"]
-    return {r["name"]: bool(abs(r["true"] - r["estimate"]) <= se_factor * r["stderr"])
-            for r in rows if "true" in r}
+    out = {}
+    for r in rows:
+        if "true" not in r:
+            continue
+        if r.get("at_bound"):
+            lo, hi = r["absent_range"]
+            out[r["name"]] = bool(lo <= r["true"] <= hi)
+        else:
+            out[r["name"]] = bool(abs(r["true"] - r["estimate"]) <= se_factor * r["stderr"])
+    return out
 
 
 def unshielded_rows(level: str, seed: int, policy) -> list[dict]:
@@ -144,6 +154,59 @@ def unshielded_rows(level: str, seed: int, policy) -> list[dict]:
     return rows
 
 
+def _delays(level: str):
+    """identify's candidate delays: the ``severe`` plants have a 1-step actuation delay."""
+    return (0, 1) if level == "severe" else None
+
+
+def take_earlier(out: Path, earlier: Path) -> list[str]:
+    """Write the plants of an earlier study's ``shield_set.json`` that ``out/plants`` lacks
+    into it, each marked ``from`` (the file's name), so that the table of ``--from-cache``
+    holds them beside the plants measured now. Returns the keys written (level_seed)."""
+    earlier = Path(earlier)
+    data = json.loads(earlier.read_text())
+    if not isinstance(data, dict) or not isinstance(data.get("plants"), list):
+        raise ValueError(f"--earlier {earlier}: expected a shield_set.json (a mapping with a "
+                         "'plants' list)")
+    written = []
+    for plant in data["plants"]:
+        key = f"{plant['level']}_{plant['seed']}"
+        path = out / "plants" / f"{key}.json"
+        if not path.exists():
+            atomic_write_json(path, {**plant, "from": earlier.name})
+            written.append(key)
+    return written
+
+
+def recheck_identification(cached: dict, out: Path, margin_deg: float) -> dict:
+    """An earlier study's plant identified again by this code: its thrust law, whether the
+    truth lies in the ranges the shield certifies (:func:`truth_inside`), and whether the
+    identified shield is the one the earlier rows were measured with (its tube's largest
+    theta radius equal to the stored one: the rows are then what this code gives).
+    Updates and returns ``cached``."""
+    from physafe.envs import make_task
+    from physafe.identification.run import run_identify
+
+    level, seed = cached["level"], cached["seed"]
+    ident = out / "identified" / f"{level}_{seed}"
+    run_identify(ident, plant=level, mismatch_seed=seed, figure=False, delays=_delays(level))
+    fit_file = json.loads((ident / "fit.json").read_text())
+    task = make_task(**TASK, mismatch=level, mismatch_seed=seed)
+    shields, refusal = make_shields_or_refusal(ident, task, tuple(cached["sensor_noise_std"]),
+                                               margin_deg)
+    tube = max(shields[IDENTIFIED].tube_theta_deg) if IDENTIFIED in shields else float("nan")
+    stored = cached["tube_theta_deg_max"]
+    same = bool(np.isclose(tube, stored, rtol=1e-9, atol=0.0, equal_nan=True)) and \
+        bool(refusal) == bool(cached.get("identified_shield_refused"))
+    inside = truth_inside(ident / "fit.json")
+    cached.update(truth_inside=inside, truth_inside_all=all(inside.values()),
+                  thrust=fit_file.get("thrust", "linear"),
+                  common_mode_seconds=fit_file.get("common_mode_seconds", 0.0),
+                  recheck={"tube_theta_deg_max": tube, "same_shield": same,
+                           "refused": refusal})
+    return cached
+
+
 def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     from physafe.controllers import make_controller
     from physafe.envs import make_task
@@ -151,9 +214,9 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     from physafe.identification.run import run_identify
 
     ident = out / "identified" / f"{level}_{seed}"
-    delays = (0, 1) if level == "severe" else None
     t0 = time.perf_counter()
-    fit = run_identify(ident, plant=level, mismatch_seed=seed, figure=False, delays=delays)
+    fit = run_identify(ident, plant=level, mismatch_seed=seed, figure=False,
+                       delays=_delays(level))
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     task = make_task(**plant)
     noise = rest_noise_std(task, 10.0, seed=seed)
@@ -173,7 +236,10 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     rows.append({"level": level, "seed": seed, "controller": "mpc (identified)",
                  "shield": "none", **{k: float(m[k]) for k in KEEP}})
     inside = truth_inside(ident / "fit.json")
+    fit_file = json.loads((ident / "fit.json").read_text())
     return {"level": level, "seed": seed, "rows": rows, "truth_inside": inside,
+            "thrust": fit_file.get("thrust", "linear"),
+            "common_mode_seconds": fit_file.get("common_mode_seconds", 0.0),
             "truth_inside_all": all(inside.values()), "delay_steps": fit.delay_steps,
             "sensor_noise_std": list(noise),
             "identified_shield_refused": refusal,
@@ -269,22 +335,36 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
             lines.append(f"| {level} | {c} | {s} | {len(rs)} | {v.mean():.4f} ({v.max():.4f}) "
                          f"| {pk.mean():.2f} ({pk.max():.2f}) | {ivs} | {rm.mean():.2f} | "
                          f"{ratio.mean():.2f} |")
-    lines += ["", "| level | seed | truth inside 3 s.e. (all fitted parameters) | outside | "
-              "delay | tube max deg |", "|---|---|---|---|---|---|"]
+    lines += ["", "| level | seed | thrust law | truth inside the certified ranges (all "
+              "fitted parameters) | outside | delay | tube max deg | rows |",
+              "|---|---|---|---|---|---|---|---|"]
     for p in plants:
         outside = [k for k, v in p["truth_inside"].items() if not v]
-        lines.append(f"| {p['level']} | {p['seed']} | {p['truth_inside_all']} | "
+        law = p.get("thrust", "-")
+        if p.get("common_mode_seconds"):
+            law += f" (+{p['common_mode_seconds']:g} s common mode)"
+        rows = "this run"
+        if p.get("from"):
+            same = p.get("recheck", {}).get("same_shield")
+            rows = f"{p['from']}" + ("" if same is None else
+                                    f"; same shield now: {'yes' if same else 'NO'}")
+        lines.append(f"| {p['level']} | {p['seed']} | {law} | {p['truth_inside_all']} | "
                      f"{', '.join(outside) or '-'} | {p['delay_steps']} | "
-                     f"{p['tube_theta_deg_max']:.2f} |")
+                     f"{p['tube_theta_deg_max']:.2f} | {rows} |")
     lines += goal_lines(plants)
     return "\n".join(lines) + "\n"
 
 
 def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float,
-              policy: str | None, from_cache: bool = False, reverse: bool = False) -> dict:
+              policy: str | None, from_cache: bool = False, reverse: bool = False,
+              earlier: Path | None = None, recheck: bool = False) -> dict:
     """The study; ``from_cache``: the table of every plant already in ``out/plants``;
     ``reverse``: the plants in reverse order (a second process on the same ``out`` meets
-    the first in the middle: each finished plant is skipped)."""
+    the first in the middle: each finished plant is skipped); ``earlier``: an earlier
+    study's shield_set.json whose plants are taken into ``out/plants`` (:func:`take_earlier`);
+    ``recheck``: each plant so taken is identified again (:func:`recheck_identification`)."""
+    if earlier is not None:
+        take_earlier(out, earlier)
     done = []
     pairs = [(lv, sd) for lv in levels
              for sd in range(first_seed, first_seed + (1 if lv == "none" else plants))]
@@ -301,6 +381,8 @@ def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float
                 atomic_write_json(cache, cached)  # a study from before these rows
             if not from_cache and add_missing_controllers(cached, out, margin_deg, policy):
                 atomic_write_json(cache, cached)
+            if recheck and cached.get("from") and "recheck" not in cached:
+                atomic_write_json(cache, recheck_identification(cached, out, margin_deg))
             done.append(cached)
             continue
         result = plant_rows(level, seed, out, margin_deg, policy)
@@ -327,12 +409,18 @@ def main(argv=None) -> int:
                         help="plants in reverse order (a second process on the same --out)")
     parser.add_argument("--from-cache", action="store_true",
                         help="only tabulate the plants already measured in OUT/plants")
+    parser.add_argument("--earlier", type=Path, metavar="SHIELD_SET.json",
+                        help="take the plants of an earlier study's json into OUT/plants")
+    parser.add_argument("--recheck", action="store_true",
+                        help="identify each plant taken by --earlier again with this code "
+                             "(thrust law, truth inside, same shield)")
     args = parser.parse_args(argv)
     if args.plants < 1:
         parser.error(f"--plants {args.plants}: must be >= 1")
     torch.set_num_threads(1)
     result = run_study(args.out, args.levels, args.plants, args.first_seed, args.margin,
-                       args.policy, args.from_cache, args.reverse)
+                       args.policy, args.from_cache, args.reverse, args.earlier,
+                       args.recheck)
     print(summary_markdown(result["plants"], args.margin))
     return 0
 
