@@ -1,6 +1,8 @@
 """The shield study's goal check (physafe.studies.shield_set.goal_lines) by value, on plants
 written out by hand."""
 
+import pytest
+
 from physafe.studies.shield_set import IDENTIFIED, goal_lines
 
 
@@ -57,3 +59,52 @@ def test_shield_training_table_by_value():
     # violating steps 200 ± 100; per-seed time ratios 1.2 and 1.5: 1.35 ± 0.15
     assert unshielded.startswith("| nominal | unshielded | 2 | 200 ± 1e+02 | 15 ± 5 | 1 ± 0 |")
     assert shielded.startswith("| nominal | shielded | 2 | 0 ± 0 | 21 ± 9 | 1.35 ± 0.15 |")
+
+
+def test_truth_inside_uses_the_certified_ranges(tmp_path):
+    import json
+
+    from physafe.studies.shield_set import truth_inside
+
+    rows = [
+        # |0.0110 - 0.0100| = 1e-3 <= 3 * 4e-4 = 1.2e-3: inside
+        {"name": "Ksp", "estimate": 0.0110, "stderr": 4e-4, "true": 0.0100},
+        # |2.0e-4 - 3.5e-4| = 1.5e-4 > 3 * 4e-5 = 1.2e-4: outside
+        {"name": "Kpp", "estimate": 2.0e-4, "stderr": 4e-5, "true": 3.5e-4},
+        # found absent: no standard error; the truth (0) lies in [0, 1e-3]
+        {"name": "v_deadzone", "estimate": 0.0, "stderr": float("nan"), "true": 0.0,
+         "at_bound": True, "absent_range": [0.0, 1e-3]},
+        # found absent, but the truth (0.98) lies outside [0.999, 1]
+        {"name": "reverse_thrust_ratio", "estimate": 1.0, "stderr": float("nan"),
+         "true": 0.98, "at_bound": True, "absent_range": [0.999, 1.0]},
+        {"name": "K", "estimate": 20.0, "stderr": 0.1},  # no truth (recorded data): left out
+    ]
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps({"parameters": rows}))
+    assert truth_inside(path) == {"Ksp": True, "Kpp": False, "v_deadzone": True,
+                                  "reverse_thrust_ratio": False}
+
+
+def test_take_earlier_writes_only_the_missing_plants(tmp_path):
+    import json
+
+    from physafe.studies.shield_set import take_earlier
+
+    out = tmp_path / "set"
+    (out / "plants").mkdir(parents=True)
+    mine = {"level": "severe", "seed": 108, "rows": ["measured now"]}
+    (out / "plants" / "severe_108.json").write_text(json.dumps(mine))
+    earlier = tmp_path / "shield_set.json"
+    plants = [{"level": "mild", "seed": 100, "rows": ["a"]},
+              {"level": "severe", "seed": 108, "rows": ["refused"]}]
+    earlier.write_text(json.dumps({"margin_deg": 0.1, "plants": plants}))
+    assert take_earlier(out, earlier) == ["mild_100"]
+    assert json.loads((out / "plants" / "mild_100.json").read_text()) == \
+        {"level": "mild", "seed": 100, "rows": ["a"], "from": "shield_set.json"}
+    # the plant measured now is kept
+    assert json.loads((out / "plants" / "severe_108.json").read_text()) == mine
+    assert take_earlier(out, earlier) == []  # a second call adds nothing
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="--earlier .*bad.json: expected a shield_set.json"):
+        take_earlier(out, bad)
