@@ -94,3 +94,23 @@ def test_common_mode_record_determines_the_reverse_ratio():
     # has both signs, of about the bias' size
     common = second.voltage.mean(axis=1)
     assert common.max() > 5.0 and common.min() < -5.0
+
+
+@pytest.mark.slow
+def test_identify_on_a_severe_plant_chooses_quadratic_and_records_common_mode(tmp_path):
+    import json
+
+    from physafe.identification.data import read_experiments
+    from physafe.identification.run import run_identify
+
+    result = run_identify(tmp_path, plant="severe", mismatch_seed=3, seconds=30.0,
+                          delays=(1,), figure=False, common_seconds=20.0)
+    fit = json.loads((tmp_path / "fit.json").read_text())
+    assert fit["thrust"] == "quadratic" and fit["common_mode_seconds"] == 20.0
+    assert [r["thrust"] for r in fit["thrust_scan"]] == ["linear", "quadratic"]
+    assert result.params.thrust_quadratic and result.delay_steps == 1
+    assert "kf" in result.fitted and "Kpp" not in result.fitted
+    records = read_experiments([tmp_path / "experiment.csv"])
+    assert [e.samples for e in records] == [300, 200]
+    assert json.loads((tmp_path / "plant.json").read_text())["experiment_peak_deg"] < 30.0
+    assert "Thrust law: **quadratic**" in (tmp_path / "report.md").read_text()
