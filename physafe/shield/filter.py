@@ -414,7 +414,7 @@ class SafetyFilter:
         d = len(pending)
         if d + 1 + steps > self._max_steps and not centre:
             steps = self._max_steps - d - 1
-        p = self.backup._p
+        p, c = self.backup._p, self.backup._c
         step = self._step if step is None else step
         back = self.backup.step if back is None else back
         for s, u in enumerate((*pending, a), start=1):
@@ -427,7 +427,7 @@ class SafetyFilter:
                 x = back(x)
                 if abs(x[0]) > lim[s]:
                     return None
-            if lyapunov(x, p) <= lev[s]:
+            if lyapunov(x, p, c) <= lev[s]:
                 return k
         return None
 
@@ -651,11 +651,11 @@ class SafetyFilter:
 
     def _backup_np(self, x: tuple) -> np.ndarray:
         """(n, 2) backup actions, the scalar path's operations in its order (same bits)."""
-        return np.stack(backup_law(x, self.backup._k, NUMPY_OPS), axis=-1)
+        return np.stack(backup_law(x, self.backup._k, NUMPY_OPS, self.backup._k0), axis=-1)
 
     def _lyapunov_np(self, x: tuple) -> np.ndarray:
         """(n,) V(x) = x^T P x, summed as the scalar path sums it."""
-        return lyapunov(x, self.backup._p)
+        return lyapunov(x, self.backup._p, self.backup._c)
 
     def _certified_numpy(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray,
                          steps: int) -> np.ndarray:

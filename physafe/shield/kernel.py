@@ -208,38 +208,43 @@ def parameter_vector(params, backup) -> np.ndarray:
     row by row (float64)."""
     values = [float(getattr(params, n)) for n in layout(params)]
     values += [v for row in backup._k for v in row] + [v for row in backup._p for v in row]
+    if backup._k0 is not None:  # a backup about a spinning point: k0 (2,), x_eq (4,)
+        values += [*backup._k0, *backup._c]
     return np.ascontiguousarray(values, dtype=np.float64)
 
 
-def _structure(params, dt: float, substeps: int) -> tuple:
-    """What the traced code depends on besides ``par``: the layout and the other fields."""
+def _structure(params, dt: float, substeps: int, spinning: bool = False) -> tuple:
+    """What the traced code depends on besides ``par``: the layout and the other fields
+    (and whether the backup is about a spinning point)."""
     names = layout(params)
     rest = tuple((f.name, getattr(params, f.name)) for f in dataclasses.fields(params)
                  if f.name not in names)
-    return names, rest, float(dt), int(substeps)
+    return (names, rest, float(dt), int(substeps)) + (("spinning",) if spinning else ())
 
 
-def _functions(params, dt: float, substeps: int) -> dict:
+def _functions(params, dt: float, substeps: int, spinning: bool = False) -> dict:
     """The four CasADi SX functions of (x, [u,] par), traced from the model
     (:func:`rk4_components`), the backup law and V; ``par`` as :func:`parameter_vector`."""
     ops = casadi_ops()
     names = layout(params)
     m = len(names)
-    par = casadi.SX.sym("par", m + 8 + 16)
+    par = casadi.SX.sym("par", m + 8 + 16 + (6 if spinning else 0))
     model = RowParams(params, {n: par[i] for i, n in enumerate(names)})
     k = tuple(tuple(par[m + 4 * r + c] for c in range(4)) for r in range(2))
     p = tuple(tuple(par[m + 8 + 4 * r + c] for c in range(4)) for r in range(4))
+    k0 = (par[m + 24], par[m + 25]) if spinning else None
+    centre = tuple(par[m + 26 + i] for i in range(4)) if spinning else None
     x = casadi.SX.sym("x", 4)
     u = casadi.SX.sym("u", 2)
     xs = (x[0], x[1], x[2], x[3])
     v = model.v_max
     nxt = rk4_components(xs, (v * u[0], v * u[1]), model, dt, substeps, ops)
-    a = backup_law(xs, k, ops)
+    a = backup_law(xs, k, ops, k0)
     back = rk4_components(xs, (v * a[0], v * a[1]), model, dt, substeps, ops)
     return {
         "physafe_open": casadi.Function("physafe_open", [x, u, par], [casadi.vertcat(*nxt)]),
         "physafe_back": casadi.Function("physafe_back", [x, par], [casadi.vertcat(*back)]),
-        "physafe_lyap": casadi.Function("physafe_lyap", [x, par], [lyapunov(xs, p)]),
+        "physafe_lyap": casadi.Function("physafe_lyap", [x, par], [lyapunov(xs, p, centre)]),
         "physafe_law": casadi.Function("physafe_law", [x, par], [casadi.vertcat(*a)]),
     }
 
@@ -357,9 +362,10 @@ class Kernel:
                        "(same decisions, 10-50x slower per step)")
             return
         self.par = parameter_vector(params, backup)
-        key = _structure(params, dt, substeps)
+        spinning = backup._k0 is not None
+        key = _structure(params, dt, substeps, spinning)
         if key not in _TRACED:  # tracing costs ~0.1 s: once per structure and process
-            _TRACED[key] = _functions(params, dt, substeps)
+            _TRACED[key] = _functions(params, dt, substeps, spinning)
         self._fns = _TRACED[key]
         self.backend = "casadi"
         if want == "casadi":

@@ -297,7 +297,7 @@ def tube(params: Aero2Params, unc: ShieldUncertainty, backup, starts: np.ndarray
         if s < m:
             a = np.repeat(commands[:, s, :], n_p, axis=0)
         else:
-            a = np.clip(-np.stack(state, axis=-1) @ backup.K.T, -1.0, 1.0)
+            a = np.clip(backup.k0 - np.stack(state, axis=-1) @ backup.K.T, -1.0, 1.0)
         state = rk4_components(state, (v_max * a[:, 0], v_max * a[:, 1]), rows, dt, substeps)
         xs = np.stack(state, axis=-1).reshape(n_s, n_p, 4)
         d = np.abs(xs[:, 1:, :] - xs[:, :1, :])  # (S, P - 1, 4): the axis points' deviation
