@@ -54,6 +54,23 @@ def identified():
     return sh, sh.with_kernel("python")
 
 
+# quadratic thrust and a large dead zone (a 'severe' plant's identified model): no terminal
+# set at rest; the backup and C_T are about a spinning operating point (shield/backup.py)
+SPIN_MODEL = Aero2Params(thrust_quadratic=True, kf=5.9e-7, Dp=1.3e-3, Ksp=0.011, K=25.3,
+                         tau=0.176, K1_scale=1.11, tau1_scale=1.17, v_deadzone=0.69,
+                         Dc=9.6e-5, reverse_thrust_ratio=0.58)
+
+
+@pytest.fixture(scope="module")
+def spinning():
+    sh = SafetyFilter(LIMIT_DEG, model=SPIN_MODEL, uncertainty=ShieldUncertainty(
+        param_ranges={"kf": (5.8e-7, 6.0e-7)}), delay_steps=1)
+    assert sh.backup.spinning
+    if sh.kernel_backend != "c":
+        pytest.skip(f"no compiled kernel here: {sh.kernel_reason}")
+    return sh, sh.with_kernel("python")
+
+
 def _states(sh, n, seed):
     """Random states over (and beyond) the certified region, and adversarial proposals."""
     rng = np.random.default_rng(seed)
@@ -161,7 +178,7 @@ def test_rollout_steps_equal_the_float_path(nominal, identified):
         assert 0 < (c >= 0).mean() < 1  # both outcomes occur
 
 
-@pytest.mark.parametrize("which", ["nominal", "identified"])
+@pytest.mark.parametrize("which", ["nominal", "identified", "spinning"])
 def test_filter_decisions_equal_the_float_path(which, request):
     sh, py = request.getfixturevalue(which)
     x, a = _states(sh, 300, 5)
@@ -177,7 +194,7 @@ def test_filter_decisions_equal_the_float_path(which, request):
     assert statuses == {0, 1, 2}  # passed, corrected and recovering all occur
 
 
-@pytest.mark.parametrize("which", ["nominal", "identified"])
+@pytest.mark.parametrize("which", ["nominal", "identified", "spinning"])
 def test_filter_batch_equals_the_float_path(which, request):
     sh, py = request.getfixturevalue(which)
     x, a = _states(sh, 96, 7)

@@ -37,6 +37,20 @@ then runs on the model itself *with* its effects, and, given ``check_models`` an
 off by any corner of the noise box: the level is the largest (shrinking by 0.7) at which
 ``V(next) <= 0.999 level`` on every sample (invariance of C_T, not decrease: with a dead
 zone or friction the bar need not converge to exactly 0).
+
+Spinning operating point (issue 20, ``severe`` plants). With quadratic thrust
+``F = kf w|w|`` a rotor at rest has no thrust gain (dF/dw = 2 kf |w| = 0), and a dead zone
+swallows the small commands the linear law gives near 0: about the origin the backup has no
+authority, and no level passes (iii) (shrinking the set makes it worse: the effects do not
+shrink with it). Where the at-rest construction fails on such a model, K, P and C_T are
+built about ``x_eq = (0, 0, w, w)``, both rotors spinning forward at one speed (no torque),
+rotor 0's command half-way from ``a_lo = (dead zone + 0.5 V) / v_max`` to full voltage
+(:func:`spinning_point`): the linearisation of the model itself (Coulomb friction removed,
+as above) at that point, the law ``a_b(x) = clip(a_eq - K (x - x_eq), -1, 1)`` and
+``C_T = {(x - x_eq)^T P (x - x_eq) <= c}``, level (i) keeping each command within
+[a_lo, 1] (rotors forward, clear of the dead zone and of the weak reverse thrust), then
+(ii) and (iii) as above. The bar is held at 0 by differential thrust on two spinning
+rotors, as a multirotor hovers. A model that admits a set at rest keeps it (bit for bit).
 """
 
 from __future__ import annotations
