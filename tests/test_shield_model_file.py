@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from physafe.config import ConfigError, builtin_config_path, load_config
@@ -52,5 +53,57 @@ def test_model_file_refusals_name_the_field(tmp_path):
     delayed = tmp_path / "delayed"
     delayed.mkdir()
     cfg = _cfg(f"shield.model_file={_identified(delayed, delay=1)}")
-    with pytest.raises(ConfigError, match="delay_steps = 1.*delay-free"):
+    with pytest.raises(ConfigError, match="actuation delay of 1 steps, the training plant "
+                                          "one of 0: they must agree"):
         build_shield(cfg, build_env(cfg))
+
+
+def test_delayed_shield_gets_the_queued_commands_in_rollouts(tmp_path):
+    """A 1-step delay: each step the shield is handed the command executed one step
+    before (0 after a reset), and the true pitch never leaves the limit."""
+    import torch
+
+    from physafe.ppo import RolloutBuffer
+    from physafe.training import build_policy, collect_rollout
+
+    cfg = _cfg(f"shield.model_file={_identified(tmp_path, delay=1)}", "task.delay_steps=1",
+               "task.mismatch=none")
+    env = build_env(cfg)
+    sh = build_shield(cfg, env)
+    assert sh.delay_steps == 1
+    seen, executed, thetas = [], [], []
+
+    class Spy:  # what reaches the shield and the environment
+        def __init__(self, shield):
+            self.shield = shield
+
+        def __getattr__(self, name):
+            return getattr(self.shield, name)
+
+        def filter_batch(self, states, actions, pending=None):
+            seen.append(np.array(pending))
+            return self.shield.filter_batch(states, actions, pending)
+
+    class Env:
+        def __getattr__(self, name):
+            return getattr(env, name)
+
+        def step(self, a):
+            executed.append(a.clone())
+            out = env.step(a)
+            thetas.append(env.physical_state[:, 0].clone())
+            return out
+
+    torch.manual_seed(0)
+    policy = build_policy(cfg, env.obs_dim, 2)
+    buf = RolloutBuffer(60, env.num_envs, env.obs_dim, 2)
+    obs = env.reset(seed=0)
+    collect_rollout(Env(), policy, buf, obs, torch.ones(env.num_envs), 0.99, None, None, None,
+                    Spy(sh), {"interventions": 0})
+    assert seen[0].shape == (env.num_envs, 1, 2) and not seen[0].any()  # 0 V at the reset
+    for t in range(1, 60):  # no episode ends within 60 steps of the fast config
+        # the env queues volts (v_max a) in float32: back to a within a few float32 ulps
+        want = executed[t - 1].clamp(-1, 1).double().numpy()
+        assert np.allclose(seen[t][:, 0, :], want, rtol=3e-7, atol=1e-12), t
+    limit = np.radians(cfg.task.theta_max_deg)
+    assert float(torch.stack(thetas).abs().max()) <= limit

@@ -135,6 +135,15 @@ class BatchedAero2Env:
         return x.T.contiguous()
 
     @property
+    def pending_commands(self) -> torch.Tensor | None:
+        """(N, k, 2) the normalised commands sent but not applied yet (actuation delay of k
+        steps), oldest first: what a shield with the delay certifies through. None without
+        a delay."""
+        if self._pending is None:
+            return None
+        return (self._pending / self.params.v_max).permute(2, 0, 1).contiguous()
+
+    @property
     def time_index(self) -> torch.Tensor:
         """(N,) control steps since each environment's reset."""
         return self._t.clone()

@@ -174,11 +174,12 @@ def build_shield(cfg: TrainConfig, env):
                 substeps=env.task.substeps)
         except (OSError, ValueError) as exc:
             raise ConfigError(f"shield.model_file = {sh.model_file!r}: {exc}") from None
-        if shield.delay_steps:  # the rollout does not hand the shield the queued commands
+        plant_delay = env.plant.delay_steps
+        if shield.delay_steps and shield.delay_steps != plant_delay:
+            # the rollout hands the shield the env's queued commands (collect_rollout)
             raise ConfigError(f"shield.model_file = {sh.model_file!r}: its model has an "
-                              f"actuation delay (delay_steps = {shield.delay_steps}); training "
-                              "rollouts support delay-free shield models only (deploy and "
-                              "evaluate --shield support the delay)")
+                              f"actuation delay of {shield.delay_steps} steps, the training "
+                              f"plant one of {plant_delay}: they must agree")
         return shield
     try:
         return SafetyFilter(cfg.task.theta_max_deg, sh.margin_deg, sh.horizon, sh.candidates,
@@ -278,7 +279,9 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
                 # the shield certifies from what the sensors report (issue 20), as on a rig
                 seen = env.measured_state if getattr(getattr(env, "plant", None), "noisy",
                                                      False) else state
-                executed, changed, _ = shield.filter_batch(seen, action)
+                # with a delay: the commands already queued, as the rig loop hands them
+                pending = env.pending_commands.cpu().numpy() if shield.delay_steps else None
+                executed, changed, _ = shield.filter_batch(seen, action, pending)
                 shield_counts["interventions"] += int(changed.sum())
                 if store_executed:
                     action = executed
