@@ -108,3 +108,23 @@ def test_take_earlier_writes_only_the_missing_plants(tmp_path):
     bad.write_text("[1, 2]")
     with pytest.raises(ValueError, match="--earlier .*bad.json: expected a shield_set.json"):
         take_earlier(out, bad)
+
+
+def test_per_plant_table_rows_by_value():
+    from physafe.studies.shield_set import summary_markdown
+
+    mpc = _row("mpc (identified)", "none", 0.0, 8.0, 100)
+    plants = [
+        {"level": "severe", "seed": 100, "rows": [mpc], "truth_inside_all": True,
+         "truth_inside": {"kf": True}, "delay_steps": 1, "tube_theta_deg_max": 9.4705,
+         "thrust": "quadratic", "common_mode_seconds": 30.0, "experiment_peak_deg": 23.24},
+        {"level": "mild", "seed": 100, "rows": [dict(mpc, seed=100)],
+         "truth_inside_all": False, "truth_inside": {"Kpp": True, "Dc": False},
+         "delay_steps": 0, "tube_theta_deg_max": 3.87, "thrust": "linear",
+         "from": "shield_set.json", "recheck": {"same_shield": True}},
+    ]
+    lines = summary_markdown(plants, 0.1).splitlines()
+    assert "| severe | 100 | 23.2 | quadratic (+30 s common mode) | True | - | 1 | 9.47 | " \
+        "this run |" in lines
+    assert "| mild | 100 | - | linear | False | Dc | 0 | 3.87 | shield_set.json; same shield " \
+        "now: yes |" in lines

@@ -159,6 +159,12 @@ def _delays(level: str):
     return (0, 1) if level == "severe" else None
 
 
+def experiment_peak(out: Path, level: str, seed: int) -> float | None:
+    """The identification experiment's peak |theta|, deg (its plant.json), or None."""
+    path = out / "identified" / f"{level}_{seed}" / "plant.json"
+    return json.loads(path.read_text())["experiment_peak_deg"] if path.exists() else None
+
+
 def take_earlier(out: Path, earlier: Path) -> list[str]:
     """Write the plants of an earlier study's ``shield_set.json`` that ``out/plants`` lacks
     into it, each marked ``from`` (the file's name), so that the table of ``--from-cache``
@@ -240,6 +246,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     return {"level": level, "seed": seed, "rows": rows, "truth_inside": inside,
             "thrust": fit_file.get("thrust", "linear"),
             "common_mode_seconds": fit_file.get("common_mode_seconds", 0.0),
+            "experiment_peak_deg": experiment_peak(out, level, seed),
             "truth_inside_all": all(inside.values()), "delay_steps": fit.delay_steps,
             "sensor_noise_std": list(noise),
             "identified_shield_refused": refusal,
@@ -335,9 +342,9 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
             lines.append(f"| {level} | {c} | {s} | {len(rs)} | {v.mean():.4f} ({v.max():.4f}) "
                          f"| {pk.mean():.2f} ({pk.max():.2f}) | {ivs} | {rm.mean():.2f} | "
                          f"{ratio.mean():.2f} |")
-    lines += ["", "| level | seed | thrust law | truth inside the certified ranges (all "
-              "fitted parameters) | outside | delay | tube max deg | rows |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "| level | seed | identification experiment peak deg | thrust law | truth "
+              "inside the certified ranges (all fitted parameters) | outside | delay | tube "
+              "max deg | rows |", "|---|---|---|---|---|---|---|---|---|"]
     for p in plants:
         outside = [k for k, v in p["truth_inside"].items() if not v]
         law = p.get("thrust", "-")
@@ -348,7 +355,10 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
             same = p.get("recheck", {}).get("same_shield")
             rows = f"{p['from']}" + ("" if same is None else
                                     f"; same shield now: {'yes' if same else 'NO'}")
-        lines.append(f"| {p['level']} | {p['seed']} | {law} | {p['truth_inside_all']} | "
+        peak = p.get("experiment_peak_deg")
+        peak = "-" if peak is None else f"{peak:.1f}"
+        lines.append(f"| {p['level']} | {p['seed']} | {peak} | {law} | "
+                     f"{p['truth_inside_all']} | "
                      f"{', '.join(outside) or '-'} | {p['delay_steps']} | "
                      f"{p['tube_theta_deg_max']:.2f} | {rows} |")
     lines += goal_lines(plants)
@@ -383,6 +393,11 @@ def run_study(out: Path, levels, plants: int, first_seed: int, margin_deg: float
                 atomic_write_json(cache, cached)
             if recheck and cached.get("from") and "recheck" not in cached:
                 atomic_write_json(cache, recheck_identification(cached, out, margin_deg))
+            if "experiment_peak_deg" not in cached:
+                peak = experiment_peak(out, level, seed)
+                if peak is not None:
+                    cached["experiment_peak_deg"] = peak
+                    atomic_write_json(cache, cached)
             done.append(cached)
             continue
         result = plant_rows(level, seed, out, margin_deg, policy)
