@@ -113,7 +113,7 @@ def test_take_earlier_writes_only_the_missing_plants(tmp_path):
 def test_per_plant_table_rows_by_value():
     from physafe.studies.shield_set import summary_markdown
 
-    mpc = _row("mpc (identified)", "none", 0.0, 8.0, 100)
+    mpc = dict(_row("mpc (identified)", "none", 0.0, 8.0, 100), max_abs_theta_deg=29.0)
     plants = [
         {"level": "severe", "seed": 100, "rows": [mpc], "truth_inside_all": True,
          "truth_inside": {"kf": True}, "delay_steps": 1, "tube_theta_deg_max": 9.4705,
