@@ -60,7 +60,8 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     thrust is quadratic), ``linear`` for ``data`` (as before the choice existed).
     ``common_seconds``: with ``plant``, when the quadratic law wins, the length of a second
     experiment with a common-mode bias (:data:`COMMON_VOLTS`) after which the quadratic law
-    is fitted to both records (0: none). A linear-law plant gets no second record.
+    is fitted to both records, starting from (and its weak prior centred on) the first
+    record's quadratic fit (0: none). A linear-law plant gets no second record.
     """
     from physafe.identification.thrust import THRUSTS, identify_thrust, thrust_fit
 
@@ -118,7 +119,9 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
             experiments = read_experiments([out / "experiment.csv"])
             if delay:
                 experiments = [shifted(e, delay) for e in experiments]
-            _, result, _ = identify_thrust(experiments, fit, "quadratic",
+            # started from the first record's quadratic fit: from the nominal start the
+            # ratio could run to 0 with kf doubled (severe plant 104: a singular covariance)
+            _, result, _ = identify_thrust(experiments, fit, "quadratic", start=result.params,
                                            window_seconds=window_seconds)
             result.delay_steps = delay
             common = common_seconds

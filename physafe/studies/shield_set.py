@@ -103,10 +103,11 @@ def make_shields(ident: Path, task, noise, margin_deg: float,
 def make_shields_or_refusal(ident: Path, task, noise, margin_deg: float) -> tuple[dict, str]:
     """(shields, refusal): as :func:`make_shields`; where the identified model admits no
     shield (no invariant terminal set even for its centre model: the backup cannot hold the
-    bar on that model), only the nominal one and the refusal's text."""
+    bar on that model; or a fit.json the shield refuses, e.g. a parameter the data left
+    undetermined), only the nominal one and the refusal's text."""
     try:
         return make_shields(ident, task, noise, margin_deg), ""
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:  # ValueError: e.g. an infinite standard error
         from physafe.shield import SafetyFilter
 
         nominal = SafetyFilter(TASK["theta_max_deg"], margin_deg, dt=task.dt,
