@@ -128,3 +128,20 @@ def test_per_plant_table_rows_by_value():
         "this run |" in lines
     assert "| mild | 100 | - | linear | False | Dc | 0 | 3.87 | shield_set.json; same shield " \
         "now: yes |" in lines
+
+
+def test_an_undetermined_parameter_is_a_recorded_refusal(tmp_path):
+    import json
+
+    from physafe.dynamics import Aero2Params
+    from physafe.envs import make_task
+    from physafe.identification.params_io import save_params_yaml
+    from physafe.studies.shield_set import TASK, make_shields_or_refusal
+
+    model = Aero2Params(Kpp=2.4e-4)
+    save_params_yaml(model, tmp_path / "params.yaml", "test", 0)
+    rows = [{"name": "Kpp", "estimate": model.Kpp, "stderr": float("inf")}]
+    (tmp_path / "fit.json").write_text(json.dumps({"parameters": rows, "noise": {}}))
+    shields, refusal = make_shields_or_refusal(tmp_path, make_task(**TASK), (0.0,) * 4, 0.1)
+    assert list(shields) == ["nominal + margin"]
+    assert "Kpp.stderr = inf" in refusal
