@@ -353,3 +353,26 @@ def test_cli_train_seeds_range(tmp_path):
     assert code == 0
     assert json.loads((tmp_path / "seed_1" / GROUP_FILE).read_text())["seeds"] == [0, 1]
     assert (tmp_path / "group" / "checkpoint.pt").exists()
+
+
+@pytest.mark.compile
+def test_compiled_group_step_within_float_rounding_of_the_eager_one():
+    """The compiled stack step (Inductor fuses and reorders) against the same function
+    eagerly, with the lookahead in the graph: parameters within 1e-5 relative."""
+    policies = [make_policy(0), make_policy(1)]
+    batches = [seed_batch(p, 150.0, s) for s, p in enumerate(policies)]
+    safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
+    layout, w, norm = stack(policies)
+    keys = ("obs", "actions", "logprobs", "values", "advantages", "returns",
+            "physical_state", "reference_window", "first_obs_matches")
+    batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
+    idx = torch.arange(STEPS // 2)
+    results = []
+    inputs = GroupUpdate(HP, safety, 2, compile=False).aux_inputs(
+        batch, idx, torch.tensor([150.0, 150.0]))  # the same draws for both
+    for compiled in (False, True):
+        group = GroupUpdate(HP, safety, 2, compile=compiled)
+        results.append(group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w),
+                                   batch, idx, norm, inputs, None, adam_args()))
+    for eager, fused in zip(results[0][:3], results[1][:3]):
+        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)
