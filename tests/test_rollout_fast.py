@@ -162,8 +162,39 @@ def test_trainer_uses_the_scalar_rollout_where_it_applies():
     shielded = cfg(ppo={"num_envs": 1, "num_steps": 64, "num_minibatches": 4},
                    shield={"enabled": True})
     env = build_env(shielded)
-    assert not use_scalar_rollout(shielded, env, build_shield(shielded, env))
+    assert use_scalar_rollout(shielded, env, build_shield(shielded, env))  # no delay
     forced = cfg(ppo={"num_envs": 2, "num_steps": 64, "num_minibatches": 4},
                  scalar_rollout=True)
     with pytest.raises(ConfigError, match=r"scalar_rollout = true.*num_envs = 1 \(got 2\)"):
         use_scalar_rollout(forced, build_env(forced), None)
+
+
+def test_shielded_scalar_rollout_equals_the_tensor_rollout():
+    """With the shield (no delay), the float rollout filters each proposal as the tensor
+    rollout does: the same interventions, executed actions within float32 rounding."""
+    from physafe.shield import SafetyFilter
+    from physafe.training import collect_rollout
+
+    results = []
+    for fn in ("tensor", "scalar"):
+        env, policy, buf = make_case(num_envs=1, **JUMPY)
+        with torch.no_grad():  # push the proposals towards the limit: the shield must act
+            policy.actor[-1].bias.copy_(torch.tensor([1.5, -1.5]))
+        # a 10 deg limit: in these 0.5 s episodes the proposals reach it, not 30 deg
+        shield = SafetyFilter(10.0, model=env.task.params, dt=env.task.dt,
+                              substeps=env.task.substeps)
+        counts = {"interventions": 0}
+        obs, start = env.reset(seed=11), torch.ones(1)
+        torch.manual_seed(5)
+        window = buf.extras["reference_window"].shape[-1]
+        if fn == "tensor":
+            collect_rollout(env, policy, buf, obs, start, 0.97, window, [], [], shield,
+                            counts, True)
+        else:
+            collect_rollout_scalar(env, policy, buf, obs, start, 0.97, window, [], [],
+                                   shield, counts, True)
+        results.append((counts["interventions"], buf.actions.clone(), buf.costs.clone()))
+    (n_ref, a_ref, c_ref), (n_new, a_new, c_new) = results
+    assert n_ref > 0 and n_ref == n_new
+    assert (a_ref - a_new).abs().max().item() <= 1e-5
+    assert torch.equal(c_ref, c_new)

@@ -33,10 +33,14 @@ from physafe.ppo.sampler import RolloutSampler
 def collect_rollout_scalar(env, policy: ActorCritic, buffer: RolloutBuffer,
                            obs: torch.Tensor, start: torch.Tensor, gamma: float,
                            window_length: int | None = None, returns: list | None = None,
-                           costs: list | None = None):
-    """:func:`~physafe.training.trainer.collect_rollout` (no shield) for an ``env`` that
+                           costs: list | None = None, shield=None,
+                           shield_counts: dict | None = None, store_executed: bool = True):
+    """:func:`~physafe.training.trainer.collect_rollout` for an ``env`` that
     :func:`~physafe.envs.scalar.scalar_supported` accepts; the same arguments, buffer
-    fields, episode lists and returned ``(obs, start)`` (obs (1, obs_dim), start (1,))."""
+    fields, episode lists and returned ``(obs, start)`` (obs (1, obs_dim), start (1,)).
+    With a ``shield`` (no delay: the plant has none here) each proposal passes
+    ``shield.filter`` from the float state the env steps from (noise-free: what the sensors
+    report), as the tensor path's ``filter_batch`` does."""
     sim = ScalarStepper(env)
     sampler = RolloutSampler(policy, 1)
     steps = buffer.num_steps
@@ -55,8 +59,15 @@ def collect_rollout_scalar(env, policy: ActorCritic, buffer: RolloutBuffer,
             mean = sampler.mean(sampler.normalize(obs))
             action = sampler.sample(mean)
             means.append(mean)
-            actions.append(action)
             a0, a1 = action[0].tolist()
+            if shield is not None:
+                safe, info = shield.filter(sim.x, (a0, a1))
+                if info["intervened"]:
+                    shield_counts["interventions"] += 1
+                    a0, a1 = float(safe[0]), float(safe[1])
+                    if store_executed:
+                        action = torch.tensor([[a0, a1]], dtype=action.dtype, device="cpu")
+            actions.append(action)
             o, rewards[t], step_costs[t], truncated = sim.step(a0, a1)
             obs = torch.from_numpy(o)[None]
             if truncated:  # a time limit: bootstrapped from the final obs (below)

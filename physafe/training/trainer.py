@@ -211,14 +211,15 @@ def build_update(cfg: TrainConfig, safety, multiplier):
 def use_scalar_rollout(cfg: TrainConfig, env, shield) -> bool:
     """Whether the rollouts run :func:`~physafe.training.rollout.collect_rollout_scalar`
     (``scalar_rollout``; None: wherever it applies: one Aero 2 env without observation
-    noise or delay, no shield, on the CPU)."""
-    applies = scalar_supported(env) and shield is None and training_device(cfg).type == "cpu"
+    noise or delay, a shield without delay or none, on the CPU)."""
+    applies = (scalar_supported(env) and training_device(cfg).type == "cpu"
+               and (shield is None or not getattr(shield, "delay_steps", 0)))
     if cfg.scalar_rollout is None:
         return applies
     if cfg.scalar_rollout and not applies:
         raise ConfigError("scalar_rollout = true: needs physafe's Aero 2 env with "
                           f"ppo.num_envs = 1 (got {cfg.ppo.num_envs}), a plant without "
-                          "observation noise or delay, no shield and device 'cpu'; "
+                          "observation noise or delay, no delayed shield and device 'cpu'; "
                           "allowed: false or null")
     return cfg.scalar_rollout
 
@@ -437,8 +438,9 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
             ended_costs: list[float] = []  # costs of the episodes that end in this rollout
             window_length = None if safety is None else safety.window_length
             if scalar:
-                obs, start = collect_rollout_scalar(env, policy, buffer, obs, start, p.gamma,
-                                                    window_length, returns, ended_costs)
+                obs, start = collect_rollout_scalar(
+                    env, policy, buffer, obs, start, p.gamma, window_length, returns,
+                    ended_costs, shield, counts, cfg.shield.stored_action == "executed")
             else:
                 obs, start = collect_rollout(
                     env, policy, buffer, obs, start, p.gamma, window_length, returns,
