@@ -78,19 +78,22 @@ class RolloutBuffer:
                 adv[t] = last
         return adv, adv + values
 
+    def fields(self, advantages: torch.Tensor, returns: torch.Tensor,
+               cost_advantages: torch.Tensor | None = None,
+               cost_returns: torch.Tensor | None = None) -> dict:
+        """The rollout's update inputs as a dict of (T, N, ...) tensors (with the cost
+        fields if given): obs, actions, logprobs, values, advantages, returns, extras."""
+        batch = {"obs": self.obs, "actions": self.actions, "logprobs": self.logprobs,
+                 "values": self.values, "advantages": advantages, "returns": returns}
+        batch.update(self.extras)
+        if cost_advantages is not None:
+            batch.update({"cost_values": self.cost_values, "cost_advantages": cost_advantages,
+                          "cost_returns": cost_returns})
+        return batch
+
     def flatten(self, advantages: torch.Tensor, returns: torch.Tensor,
                 cost_advantages: torch.Tensor | None = None,
                 cost_returns: torch.Tensor | None = None) -> dict:
         """The rollout as a dict of (T * N, ...) tensors (with the cost fields if given)."""
-        def flat(x):
-            return x.reshape(self.num_steps * self.num_envs, *x.shape[2:])
-
-        batch = {"obs": flat(self.obs), "actions": flat(self.actions),
-                 "logprobs": flat(self.logprobs), "values": flat(self.values),
-                 "advantages": flat(advantages), "returns": flat(returns)}
-        batch.update({k: flat(v) for k, v in self.extras.items()})
-        if cost_advantages is not None:
-            batch.update({"cost_values": flat(self.cost_values),
-                          "cost_advantages": flat(cost_advantages),
-                          "cost_returns": flat(cost_returns)})
-        return batch
+        return {k: x.reshape(self.num_steps * self.num_envs, *x.shape[2:]) for k, x in
+                self.fields(advantages, returns, cost_advantages, cost_returns).items()}

@@ -87,19 +87,30 @@ class FunctionalPolicy:
     cost_value = ActorCritic.cost_value
 
     def __init__(self, layout: dict, params: list, norm: tuple | None):
+        run, lift = self._run_mlp, self._lift
         self._params = params
-        self.log_std = params[layout["log_std"]]
-        self.actor = lambda x: _run_mlp(layout["actor"], params, x)
-        self.critic = lambda x: _run_mlp(layout["critic"], params, x)
+        self.log_std = lift(params[layout["log_std"]])
+        self.actor = lambda x: run(layout["actor"], params, x)
+        self.critic = lambda x: run(layout["critic"], params, x)
         self.cost_critic = None if layout["cost_critic"] is None else (
-            lambda x: _run_mlp(layout["cost_critic"], params, x))
+            lambda x: run(layout["cost_critic"], params, x))
         if norm is None:
             self.obs_norm = lambda x: x
         else:
-            # a plain function of tensors and a float: torch.func's vmap traces it inside
-            # torch.compile (a SimpleNamespace holder broke that graph)
-            clip = layout["clip"]
-            self.obs_norm = lambda x: normalize_obs(x, *norm, clip)
+            # a plain function of tensors and a float: it traces inside torch.compile (a
+            # SimpleNamespace holder broke a transformed graph there)
+            mean, std, clip = lift(norm[0]), lift(norm[1]), layout["clip"]
+            self.obs_norm = lambda x: normalize_obs(x, mean, std, clip)
+
+    # how the parameters are applied: one policy's (here), or S stacked policies'
+    # (physafe.training.group.StackedPolicy: batched products, a seed dimension lifted)
+    _run_mlp = staticmethod(_run_mlp)
+
+    @staticmethod
+    def _lift(t: torch.Tensor) -> torch.Tensor:
+        """A per-policy vector (log-std, normalisation operands) as the MLPs' inputs
+        broadcast it: unchanged for one policy."""
+        return t
 
     def parameters(self):
         return iter(self._params)

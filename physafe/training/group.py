@@ -57,8 +57,8 @@ from physafe.envs import BatchedAero2Env, make_task
 from physafe.io import append_csv_row, atomic_torch_save, atomic_write_json
 from physafe.ppo import RolloutBuffer
 from physafe.ppo.fused import FunctionalPolicy, FusedUpdate
-from physafe.ppo.policy import ActorCritic, normalize_obs
-from physafe.ppo.ppo import STAT_KEYS, NonFiniteLossError, ppo_losses
+from physafe.ppo.policy import ActorCritic
+from physafe.ppo.ppo import STAT_KEYS, NonFiniteLossError, explained_variance, ppo_losses
 from physafe.training.policy import build_policy
 from physafe.training.run_dir import (
     PROGRESS_COLUMNS,
@@ -124,18 +124,12 @@ class StackedPolicy(FunctionalPolicy):
     (S, 1, act_dim), values (S, M). ``params``: (S, *shape) per parameter of the layout
     (:meth:`FusedUpdate.layout`); ``norm``: ``(mean, std)`` (S, obs_dim) or None."""
 
-    def __init__(self, layout: dict, params: list, norm: tuple | None):
-        self._params = params
-        self.log_std = params[layout["log_std"]].unsqueeze(1)  # (S, 1, act_dim)
-        self.actor = lambda x: _run_stacked(layout["actor"], params, x)
-        self.critic = lambda x: _run_stacked(layout["critic"], params, x)
-        self.cost_critic = None if layout["cost_critic"] is None else (
-            lambda x: _run_stacked(layout["cost_critic"], params, x))
-        if norm is None:
-            self.obs_norm = lambda x: x
-        else:
-            mean, std, clip = norm[0].unsqueeze(1), norm[1].unsqueeze(1), layout["clip"]
-            self.obs_norm = lambda x: normalize_obs(x, mean, std, clip)
+    _run_mlp = staticmethod(_run_stacked)
+
+    @staticmethod
+    def _lift(t: torch.Tensor) -> torch.Tensor:
+        """(S, d) -> (S, 1, d): each seed's vector broadcast over its M rows."""
+        return t.unsqueeze(1)
 
 
 class _FlatRows:
@@ -601,8 +595,8 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                     "safety_loss": float(stats.get("safety_loss", [math.nan] * num)[s]),
                     "predicted_violation_rate": float(
                         stats.get("predicted_violation_rate", [math.nan] * num)[s]),
-                    "explained_variance": _explained_variance(batch["values"][s],
-                                                              batch["returns"][s]),
+                    "explained_variance": explained_variance(batch["values"][s],
+                                                             batch["returns"][s]),
                     "learning_rate": lr, "rollout_seconds": (t1 - t0) / num,
                     "update_seconds": (t2 - t1) / num, "sps": batch_size * num / (t2 - t0),
                     "lagrange_multiplier": multipliers[s].value if lagrangian
@@ -679,18 +673,8 @@ def _stacked_norm(policies: list[ActorCritic]):
 def _seed_major(buffer: RolloutBuffer, advantages, value_targets, cost_advantages=None,
                 cost_returns=None) -> dict:
     """The rollout as (S, T, ...) tensors, each seed's own samples in time order."""
-    def per_seed(x):
-        return x.transpose(0, 1).contiguous()
-
-    batch = {"obs": per_seed(buffer.obs), "actions": per_seed(buffer.actions),
-             "logprobs": per_seed(buffer.logprobs), "values": per_seed(buffer.values),
-             "advantages": per_seed(advantages), "returns": per_seed(value_targets)}
-    batch.update({k: per_seed(v) for k, v in buffer.extras.items()})
-    if cost_advantages is not None:
-        batch.update({"cost_values": per_seed(buffer.cost_values),
-                      "cost_advantages": per_seed(cost_advantages),
-                      "cost_returns": per_seed(cost_returns)})
-    return batch
+    return {k: x.transpose(0, 1).contiguous() for k, x in
+            buffer.fields(advantages, value_targets, cost_advantages, cost_returns).items()}
 
 
 def _first_obs_matches(safety, batch: dict) -> torch.Tensor:
@@ -699,9 +683,3 @@ def _first_obs_matches(safety, batch: dict) -> torch.Tensor:
     flat = {k: batch[k].reshape(s * t, *batch[k].shape[2:])
             for k in ("obs", "physical_state", "reference_window")}
     return safety.rollout_keys(flat)["first_obs_matches"].reshape(s, t)
-
-
-def _explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
-    from physafe.ppo.ppo import explained_variance
-
-    return explained_variance(values, returns)
