@@ -309,9 +309,10 @@ def test_sweep_trains_seed_groups_and_keeps_earlier_single_runs(tmp_path):
     jobs = plan_jobs(out, ["balanced", "balanced_braking"], 3, GROUP_TINY, eval_episodes=1)
     planned = group_jobs(out, jobs, 2)
     groups = [j for j in planned if "members" in j]
-    # balanced: seeds 0-1 and 2 in two groups; the braking terminal (not supported) alone
-    assert [[m["seed"] for m in g["members"]] for g in groups] == [[0, 1], [2]]
-    assert sum("members" not in j for j in planned) == 3
+    # balanced: seeds 0-1 in a group, seed 2 (a group of one) alone; the braking terminal
+    # (not supported) alone
+    assert [[m["seed"] for m in g["members"]] for g in groups] == [[0, 1]]
+    assert sum("members" not in j for j in planned) == 4
     assert group_jobs(out, jobs, 1) == jobs
     with pytest.raises(ValueError, match="group_size = 0"):
         group_jobs(out, jobs, 0)
@@ -321,9 +322,8 @@ def test_sweep_trains_seed_groups_and_keeps_earlier_single_runs(tmp_path):
     train(cfg, run0, progress=False)
     (run0 / "result.json").write_text("{}")
     planned = group_jobs(out, jobs[:3], 2)
-    assert [("members" in j, j.get("seed")) for j in planned] == [(False, 0), (True, None),
-                                                                  (True, None)]
-    assert [m["seed"] for m in planned[1]["members"]] == [1]
+    assert [("members" in j, j.get("seed")) for j in planned] == [(False, 0), (True, None)]
+    assert [m["seed"] for m in planned[1]["members"]] == [1, 2]
     (run0 / "result.json").unlink()
     import shutil
 

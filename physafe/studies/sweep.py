@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -143,44 +144,153 @@ def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int =
     return jobs
 
 
-def group_jobs(out: Path, jobs: list[dict], group_size: int | None) -> list[dict]:
+# Planning constants of group_jobs (relative costs, not timings: they only decide how the
+# seeds are cut into groups and in which order the groups start). Measured idle with
+# `python bench/bench_group.py` (bench/results/group.md): an update of a group of m seeds
+# costs about a + b * m, a = GROUP_FIXED_RUNS runs' worth of b (naive 0.26 + 0.103 m s,
+# balanced 0.35 + 0.207 m s per 2,048 steps); the lookahead of horizon H adds about
+# LOOKAHEAD_COST_PER_STEP * H to a run's b; compiling a group's step costs about
+# COMPILE_RUN_STEPS steps of one run (~100 s with the lookahead, cold cache).
+GROUP_FIXED_RUNS = 2.0
+LOOKAHEAD_COST_PER_STEP = 0.3
+COMPILE_RUN_STEPS = 1_000_000
+
+
+def run_cost(cfg) -> float:
+    """Relative cost of one step of one run of ``cfg`` in a seed group (naive = 1)."""
+    lookahead = cfg.safety.lam > 0 or cfg.adaptive.enabled
+    return 1.0 + (LOOKAHEAD_COST_PER_STEP * cfg.safety.horizon if lookahead else 0.0)
+
+
+def job_cost(cfg, size: int) -> float:
+    """Relative cost of training ``size`` seeds of ``cfg`` in one job (alone: size 1)."""
+    compile_steps = COMPILE_RUN_STEPS if (cfg.compile and run_cost(cfg) > 1.0) else 0
+    return run_cost(cfg) * (cfg.total_steps * (GROUP_FIXED_RUNS + size) + compile_steps)
+
+
+def makespan(costs, workers: int) -> float:
+    """Longest worker's load when the jobs start in the given order, each on the first
+    free worker (what the runner does with ``workers`` slots)."""
+    loads = [0.0] * workers
+    for cost in costs:
+        i = loads.index(min(loads))
+        loads[i] += cost
+    return max(loads)
+
+
+def balance(pieces: list[dict], workers: int) -> list[dict]:
+    """Cut seed groups in two while that shortens the makespan on ``workers``, then order
+    the jobs longest first (LPT). ``pieces``: {"members", "cfg", "cost", "splittable"};
+    returns the same kind of dicts."""
+    def cost(p):
+        return p["cost"] if not p["splittable"] else job_cost(p["cfg"], len(p["members"]))
+
+    def ordered(ps):
+        return sorted(ps, key=cost, reverse=True)  # stable: equal costs keep plan order
+
+    pieces = list(pieces)
+    while True:
+        best = makespan([cost(p) for p in ordered(pieces)], workers)
+        trials = []
+        for i, p in enumerate(pieces):
+            if not p["splittable"] or len(p["members"]) < 2:
+                continue
+            half = (len(p["members"]) + 1) // 2
+            trial = (pieces[:i] + [{**p, "members": p["members"][:half]},
+                                   {**p, "members": p["members"][half:]}] + pieces[i + 1:])
+            trials.append((makespan([cost(q) for q in ordered(trial)], workers), i, trial))
+        if not trials:
+            break
+        span, _, trial = min(trials, key=lambda t: (t[0], t[1]))
+        if span >= best * (1 - 1e-9):
+            break
+        pieces = trial
+    return ordered(pieces)
+
+
+def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
+               workers: int | None = None) -> list[dict]:
     """``jobs`` with the seeds of each configuration (and grid setting) trained in seed
     groups of up to ``group_size`` (:mod:`physafe.training.group`; in seed order, so the
-    same plan gives the same groups); None or 1: every run alone. Configurations a group
-    cannot train (:func:`~physafe.training.group.group_unsupported`) and groups whose runs
-    are all finished stay single jobs."""
+    same plan gives the same groups); None or 1: every run alone.
+
+    ``workers``: the runner's slots. With more than one, a group is cut in two (in seed
+    order) while that shortens the estimated time to the last result (:func:`balance`,
+    with :func:`job_cost`), and the jobs are ordered longest first; so the plan, and with
+    it a group's random streams, depends on ``workers`` (meta.json records both). None:
+    no cut, plan order. A piece of one seed is a run alone (the numbers of ``physafe
+    train``). Configurations a group cannot train
+    (:func:`~physafe.training.group.group_unsupported`) run alone; runs finished alone stay
+    alone; a run directory that belongs to a group (its ``group.json``) keeps that group,
+    whatever ``group_size`` and ``workers`` say now, so an interrupted group resumes with
+    the same seeds.
+    """
     from physafe.training.group import GROUP_FILE, group_unsupported
 
     if group_size is not None and (not isinstance(group_size, int)
                                    or isinstance(group_size, bool) or group_size < 1):
         raise ValueError(f"group_size = {group_size!r}: must be an integer >= 1 or None")
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool)
+                                or workers < 1):
+        raise ValueError(f"workers = {workers!r}: must be an integer >= 1 or None")
     if not group_size or group_size == 1:
         return jobs
     by_label: dict[str, list[dict]] = {}
     for job in jobs:
         by_label.setdefault(job["config"], []).append(job)
-    planned = []
+    pieces: list[dict] = []  # {"members", "cfg", "cost", "splittable", "label"}
     for label, members in by_label.items():
         cfg = load_config(members[0]["config_path"], members[0]["overrides"])
         if group_unsupported(cfg) is not None:
-            planned.extend(members)
+            pieces += [_single(m, cfg, label) for m in members]
             continue
-        for i in range(0, len(members), group_size):
-            chunk = members[i:i + group_size]
-            # a run finished alone (an earlier plan) stays alone; a group's finished runs
-            # stay in it, so that an interrupted group resumes with the same seeds
-            alone = [m for m in chunk if is_finished(m)
-                     and not (Path(m["run_dir"]) / GROUP_FILE).exists()]
-            planned.extend(alone)
-            chunk = [m for m in chunk if m not in alone]
-            if not chunk or all(is_finished(m) for m in chunk):
-                planned.extend(chunk)
+        locked: dict[tuple, list[dict]] = {}
+        free = []
+        for m in members:
+            record = Path(m["run_dir"]) / GROUP_FILE
+            if record.exists():
+                locked.setdefault(tuple(json.loads(record.read_text())["seeds"]),
+                                  []).append(m)
+            elif is_finished(m):
+                pieces.append(_single(m, cfg, label))  # finished alone: stays alone
+            else:
+                free.append(m)
+        for seeds, chunk in locked.items():
+            if all(is_finished(m) for m in chunk):
+                pieces += [_single(m, cfg, label) for m in chunk]  # results are read back
                 continue
+            if [m["seed"] for m in chunk] != list(seeds):
+                raise ConfigError(
+                    f"{label}: seeds {[m['seed'] for m in chunk]} were started in the seed "
+                    f"group {list(seeds)}, which this plan does not hold whole; rerun with "
+                    "the seeds of that group, or choose another --out")
+            pieces.append({"members": chunk, "cfg": cfg, "label": label,
+                           "cost": job_cost(cfg, len(chunk)), "splittable": False})
+        for i in range(0, len(free), group_size):
+            chunk = free[i:i + group_size]
+            pieces.append({"members": chunk, "cfg": cfg, "label": label,
+                           "cost": job_cost(cfg, len(chunk)), "splittable": True})
+    if workers is not None and workers > 1:
+        pieces = balance(pieces, workers)
+    planned = []
+    for piece in pieces:
+        chunk = piece["members"]
+        if len(chunk) == 1 and piece["splittable"]:
+            planned.append(chunk[0])  # a group of one is a run alone
+        elif "single" in piece:
+            planned.append(chunk[0])
+        else:
             seeds = [m["seed"] for m in chunk]
-            name = f"{label}_seeds_{seeds[0]}-{seeds[-1]}"
-            planned.append({"config": label, "members": chunk,
+            name = f"{piece['label']}_seeds_{seeds[0]}-{seeds[-1]}"
+            planned.append({"config": piece["label"], "members": chunk,
                             "run_dir": str(out / "groups" / name)})
     return planned
+
+
+def _single(job: dict, cfg, label: str) -> dict:
+    cost = 0.0 if is_finished(job) else job_cost(cfg, 1)
+    return {"members": [job], "cfg": cfg, "label": label, "cost": cost,
+            "splittable": False, "single": True}
 
 
 def controller_jobs(out: Path, controllers, task_kwargs: dict, eval_episodes: int) -> list:
@@ -215,7 +325,8 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
                      config_overrides)
     task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"],
                                              jobs[0]["overrides"]).task)
-    jobs_all = group_jobs(out, jobs, group_size) + controller_jobs(
+    slots = workers if workers is not None else (os.cpu_count() if address is None else None)
+    jobs_all = group_jobs(out, jobs, group_size, slots) + controller_jobs(
         out, controllers, task_kwargs, eval_episodes)
     out.mkdir(parents=True, exist_ok=True)
     todo = sum(not is_finished(j) for j in jobs_all)
@@ -227,7 +338,8 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
             "controllers": list(controllers), "grid": grid, "seeds": seeds,
             "overrides": overrides, "eval_episodes": eval_episodes, "eval_every": eval_every,
             "address": address, "workers": workers, "wall_seconds_this_call": wall,
-            "group_size": group_size,
+            "group_size": group_size, "plan_workers": slots,
+            "seed_groups": [Path(j["run_dir"]).name for j in jobs_all if "members" in j],
             "runs_trained_this_call": todo, **(meta or {})}
     previous = out / "meta.json"
     if previous.exists() and not todo:  # nothing ran: keep the wall-clock of the real run
@@ -240,4 +352,4 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
 
 
 __all__ = ["sweep", "plan_jobs", "group_jobs", "parse_grid", "grid_settings", "setting_label",
-           "REFERENCE_CONTROLLERS"]
+           "balance", "job_cost", "makespan", "run_cost", "REFERENCE_CONTROLLERS"]

@@ -1,0 +1,87 @@
+"""The seed-group planner (physafe.studies.sweep.group_jobs with workers): costs, the
+makespan of the runner's first-free-worker dispatch, and the cuts, pinned by hand."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from physafe.config import ConfigError, builtin_config_path, load_config
+from physafe.studies.sweep import balance, group_jobs, job_cost, makespan, plan_jobs, run_cost
+
+
+def test_makespan_first_free_worker_by_hand():
+    # [5, 3, 3, 2] on 2 workers: A 5 | B 3 | B 3+3 = 6 | A 5+2 = 7
+    assert makespan([5, 3, 3, 2], 2) == 7
+    assert makespan([5, 3, 3, 2], 1) == 13
+    assert makespan([2, 3, 3, 5], 2) == 8  # A 2 | B 3 | A 5 | B 8: the order counts
+
+
+def test_job_cost_by_hand():
+    naive = load_config(builtin_config_path("naive"))
+    balanced = load_config(builtin_config_path("balanced"))
+    assert naive.total_steps == balanced.total_steps == 1_000_000
+    assert run_cost(naive) == 1.0
+    assert run_cost(balanced) == pytest.approx(1.9)  # 1 + 0.3 * H, H = 3
+    # naive, 10 seeds: 1 * 1M * (2 + 10); balanced adds its compile (1M steps)
+    assert job_cost(naive, 10) == pytest.approx(12e6)
+    assert job_cost(balanced, 10) == pytest.approx(1.9 * (12e6 + 1e6))
+    assert job_cost(balanced, 1) == pytest.approx(1.9 * (3e6 + 1e6))
+
+
+def test_balance_cuts_only_while_the_makespan_shrinks():
+    naive = load_config(builtin_config_path("naive"))
+
+    def piece(n, cost=None):
+        return {"members": list(range(n)), "cfg": naive, "label": "x",
+                "cost": cost, "splittable": cost is None}
+
+    # one group of 10 on 2 workers: 12M alone, two halves of 7M each run side by side
+    out = balance([piece(10)], 2)
+    assert [len(p["members"]) for p in out] == [5, 5]
+    assert out[0]["members"] == [0, 1, 2, 3, 4]
+    # an unsplittable 20M job beside it decides the makespan whatever the cut: no cut
+    out = balance([piece(1, 20e6), piece(10)], 2)
+    assert [len(p["members"]) for p in out] == [1, 10]
+    # a 10M job beside it on 3 workers: 12 -> 10 | 7 | 7 = 10, longest first
+    out = balance([piece(10), piece(1, 10e6)], 3)
+    assert [len(p["members"]) for p in out] == [1, 5, 5]
+    # one worker: cutting only adds fixed cost
+    assert [len(p["members"]) for p in balance([piece(10)], 1)] == [10]
+
+
+def test_the_paper_protocol_plan_on_two_workers(tmp_path):
+    """naive / balanced / overpenalised x 10 seeds, groups of 10, 2 workers (costs in M
+    run-steps): balanced 24.7, overpenalised 24.7, naive 12 -> 24.7 | 24.7 | +12 = 36.7;
+    naive cut in halves of 7: 31.7 on each worker; cutting further or cutting balanced
+    lengthens it. Longest first, the equal ones in plan order."""
+    jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
+    planned = group_jobs(tmp_path, jobs, 10, workers=2)
+    assert [Path(j["run_dir"]).name for j in planned] == [
+        "balanced_seeds_0-9", "overpenalised_seeds_0-9", "naive_seeds_0-4", "naive_seeds_5-9"]
+    # one worker, or no worker count (a cluster): no cut, plan order
+    for workers in (1, None):
+        assert [Path(j["run_dir"]).name for j in group_jobs(tmp_path, jobs, 10, workers)] == [
+            "naive_seeds_0-9", "balanced_seeds_0-9", "overpenalised_seeds_0-9"]
+    with pytest.raises(ValueError, match="workers = 0"):
+        group_jobs(tmp_path, jobs, 10, workers=0)
+
+
+def test_a_started_group_keeps_its_seeds_whatever_the_plan(tmp_path):
+    jobs = plan_jobs(tmp_path, ["naive"], 10)
+    for job in jobs[:3]:  # seeds 0-2 were started in one group (an earlier plan)
+        Path(job["run_dir"]).mkdir(parents=True)
+        (Path(job["run_dir"]) / "group.json").write_text(json.dumps({"seeds": [0, 1, 2]}))
+    planned = group_jobs(tmp_path, jobs, 10, workers=2)
+    names = sorted(Path(j["run_dir"]).name for j in planned)
+    assert "naive_seeds_0-2" in names
+    assert all(m["seed"] > 2 for j in planned if j["run_dir"].endswith(("3-6", "7-9",
+                                                                         "3-9"))
+               for m in j["members"])
+    assert sum(len(j["members"]) for j in planned if "members" in j) + sum(
+        "members" not in j for j in planned) == 10
+    # the plan holds only seeds 0-1 of that group: refused, naming the group
+    with pytest.raises(ConfigError, match=r"group \[0, 1, 2\]"):
+        group_jobs(tmp_path, jobs[:2], 10, workers=2)
