@@ -44,7 +44,7 @@ def test_compiled_step_follows_eager_over_whole_episodes(options):
     resets = 0
     with warnings.catch_warnings():
         # a failed compile falls back to eager with this warning: here it must fail
-        warnings.filterwarnings("error", message="torch.compile failed")
+        warnings.filterwarnings("error", message=".*compile failed")
         for a in actions:
             o_e, r_e, te_e, tr_e, i_e = eager.step(a)
             o_f, r_f, te_f, tr_f, i_f = fused.step(a)
@@ -69,7 +69,8 @@ def test_compiled_step_follows_eager_over_whole_episodes(options):
                 # the new episodes start from the same draws: exactly equal
                 assert torch.equal(o_e, o_f)
                 assert torch.equal(eager.physical_state, fused.physical_state)
-    assert counters["stats"]["unique_graphs"] >= 1  # dynamo really compiled the step
+    # Inductor really compiled the step (compile_static: one signature, no fallback)
+    assert len(fused._step.signatures) >= 1 and not fused._step.state["failed"]
     assert resets == 1
     assert (actions.abs() > 1).any() and eager.task.theta_max > 0
     assert worst["theta"] < THETA_TOL, worst
@@ -261,7 +262,7 @@ def test_compiled_unroll_matches_eager_loss_and_gradient():
 
     counters.clear()
     with warnings.catch_warnings():
-        warnings.filterwarnings("error", message="torch.compile failed")
+        warnings.filterwarnings("error", message=".*compile failed")
         for n in (300, 77):
             state = g.get_state()
             loss_c, grads_c = loss_and_grads(compiled, n)

@@ -287,3 +287,76 @@ def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None
             dynamo_config.specialize_float = specialize
 
     return guarded
+
+
+def compile_static(fn):
+    """``fn`` compiled by Inductor without TorchDynamo, for a function called many times with
+    the same tensor layouts (an environment's step); falls back to ``fn`` (one warning)
+    when the backend fails.
+
+    ``fn(*args)``: each argument a tensor or None; returns a dict of tensors or None. On
+    the first call with a new signature (which arguments are None, and every tensor's
+    shape, stride, dtype and device) ``fn`` is traced with ``make_fx`` and compiled by
+    Inductor's ``compile_fx`` (its on-disk graph cache makes later processes fast: ~2 s). A
+    call then only looks its signature up: no Dynamo frame and no guards, ~1/3 of a
+    ``torch.compile``'d call of the Aero 2 step (about 37 against 116 us for 10 envs,
+    measured on 2 busy cores). The trace is one straight-line graph: ``fn`` must not branch
+    on tensor values. Forward only: inputs that require grad run ``fn`` eagerly. The
+    kernels are Inductor's, as under ``torch.compile``: the same values up to rounding.
+    """
+    cache: dict = {}
+    state = {"failed": False}
+
+    def trace(args):
+        from torch._guards import TracingContext, tracing
+        from torch._inductor.compile_fx import compile_fx
+        from torch._subclasses.fake_tensor import FakeTensorMode
+        from torch.fx.experimental.proxy_tensor import make_fx
+        from torch.fx.experimental.symbolic_shapes import ShapeEnv
+
+        present = [i for i, a in enumerate(args) if a is not None]
+        layout: dict = {}
+
+        def flat(*tensors):
+            full = list(args)
+            for i, t in zip(present, tensors):
+                full[i] = t
+            out = fn(*full)
+            layout["keys"] = [k for k, v in out.items() if v is not None]
+            layout["none"] = [k for k, v in out.items() if v is None]
+            return tuple(out[k] for k in layout["keys"])
+
+        tensors = [args[i] for i in present]
+        graph = make_fx(flat)(*tensors)
+        # a tracing context with a shape environment: without one Inductor bypasses its
+        # on-disk graph cache and every process compiles again (~40 s for the Aero 2 step)
+        with tracing(TracingContext(FakeTensorMode(shape_env=ShapeEnv()))):
+            compiled = compile_fx(graph, tensors)
+        return compiled, present, layout["keys"], layout["none"]
+
+    def call(*args):
+        if state["failed"]:
+            return fn(*args)
+        key = tuple(None if a is None else (a.shape, a.stride(), a.dtype, a.device,
+                                            a.requires_grad) for a in args)
+        entry = cache.get(key)
+        if entry is None:
+            if any(a is not None and a.requires_grad for a in args):
+                return fn(*args)
+            try:
+                entry = cache[key] = trace(args)
+            except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
+                import warnings
+
+                warnings.warn(f"Inductor compile failed ({type(err).__name__}: {err}); "
+                              f"running {fn.__name__} eagerly", RuntimeWarning, stacklevel=2)
+                state["failed"] = True
+                return fn(*args)
+        compiled, present, keys, none = entry
+        out = dict(zip(keys, compiled(*[args[i] for i in present])))
+        for k in none:
+            out[k] = None
+        return out
+
+    call.signatures, call.state = cache, state  # what was compiled (tests, diagnostics)
+    return call

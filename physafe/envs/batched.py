@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from physafe.dynamics import Aero2Params
-from physafe.dynamics.model import TORCH_OPS, compile_with_fallback, rk4_components
+from physafe.dynamics.model import TORCH_OPS, compile_static, rk4_components
 from physafe.envs.aero2 import NOISE_SEED_OFFSET, check_action, raise_non_finite
 from physafe.envs.device import check_device
 from physafe.envs.task import Aero2Task, make_task, observe, safety_cost, tracking_reward
@@ -75,6 +75,26 @@ def make_step(task: Aero2Task, params: Aero2Params, *, noisy: bool, delayed: boo
     return step
 
 
+_COMPILED_STEPS: dict = {}  # (task, params, noisy, delayed) -> compiled step, per process
+
+
+def _step_function(task: Aero2Task, params: Aero2Params, noisy: bool, delayed: bool,
+                   compile: bool):
+    """:func:`make_step`'s function, compiled (:func:`compile_static`) once per process and
+    (task, plant parameters, effects): environments of the same task share it."""
+    if not compile:
+        return make_step(task, params, noisy=noisy, delayed=delayed)
+    key = (task, params, noisy, delayed)
+    try:
+        step = _COMPILED_STEPS.get(key)
+    except TypeError:  # an unhashable task (a custom reference): compiled for this env only
+        return compile_static(make_step(task, params, noisy=noisy, delayed=delayed))
+    if step is None:
+        step = _COMPILED_STEPS[key] = compile_static(
+            make_step(task, params, noisy=noisy, delayed=delayed))
+    return step
+
+
 class BatchedAero2Env:
     """``num_envs`` Aero 2 tracking environments in PyTorch (no NumPy in :meth:`step`).
 
@@ -119,8 +139,7 @@ class BatchedAero2Env:
                                        device=self.device) if noisy else None
         self._noise = torch.zeros(4, n, dtype=dtype, device=self.device) if noisy else None
         self._pending = torch.zeros(k, 2, n, dtype=dtype, device=self.device) if k else None
-        step = make_step(self.task, self.params, noisy=noisy, delayed=bool(k))
-        self._step = compile_with_fallback(step) if compile else step
+        self._step = _step_function(self.task, self.params, noisy, bool(k), compile)
 
     # --- what the safety lookahead and the rollout read ---
     @property
