@@ -27,6 +27,7 @@ from physafe.training.group import (
     GroupUpdate,
     StackedPolicy,
     collect_group_rollout,
+    group_actor,
     group_unsupported,
     train_group,
 )
@@ -214,6 +215,60 @@ def test_group_rollout_logprobs_and_values_are_each_seeds():
             values = pol.value(buffer.obs[:, s])
         torch.testing.assert_close(buffer.values[:, s], values, rtol=RTOL, atol=ATOL)
     assert len(returns[0]) == len(returns[1]) == 2  # 2 s episodes: 20 steps each
+
+
+def _policy_then_step_pairs(compile: bool, steps: int = 45):
+    """The fused step (``step_policy``: policy and physics in one function) beside the
+    two-call reference (the stacked policy eagerly, then ``step``), same draws, over two
+    2 s episode ends; yields both steps' outputs."""
+    policies = [make_policy(0), make_policy(1)]
+    layout, w, norm = stack(policies)
+    params = GroupUpdate.split(layout, w)
+    actor = group_actor(layout, True)
+    window = 3 + TASK.preview + 1
+    task = make_task(episode_seconds=2.0, reference="scurve")  # targets move every step
+    fused_env = BatchedAero2Env(2, task, seed=4, compile=compile)
+    plain_env = BatchedAero2Env(2, task, seed=4)
+    obs_f, obs_p = fused_env.reset(seed=4), plain_env.reset(seed=4)
+    g = torch.Generator().manual_seed(9)
+    policy = StackedPolicy(layout, params, norm)
+    for _ in range(steps):
+        eps = torch.randn(2, 2, generator=g) * 3  # some actions saturate
+        fused = fused_env.step_policy(actor, obs_f, [eps, *params, *norm], window)
+        with torch.no_grad():
+            mean = policy.actor(policy.obs_norm(obs_p.unsqueeze(1)))[:, 0]
+            action = mean + policy.log_std.exp()[:, 0] * eps
+        plain = plain_env.step(action)
+        yield fused, plain, mean, action, plain_env.reference_windows(window)
+        obs_f, obs_p = fused[0], plain[0]
+
+
+def test_step_policy_is_the_policy_then_step():
+    """Eagerly the fused function is the same operations: equal bit for bit, the reference
+    window of the next observation included (after the resets too)."""
+    resets = 0
+    for fused, plain, mean, action, window in _policy_then_step_pairs(compile=False):
+        for a, b in zip(fused[:4], plain[:4]):
+            assert torch.equal(a, b)
+        for key in ("cost", "physical_state", "reference", "voltage", "final_obs"):
+            assert torch.equal(fused[4][key], plain[4][key]), key
+        assert torch.equal(fused[4]["mean"], mean) and torch.equal(fused[4]["actions"], action)
+        assert torch.equal(fused[4]["reference_window"], window)
+        resets += int(plain[3].any())
+    assert resets == 2
+
+
+@pytest.mark.compile
+def test_compiled_step_policy_within_float_rounding_of_the_two_calls():
+    """Compiled, the policy's products and tanh are Inductor's kernels: the means agree
+    within 1e-5 (float32 rounding of 16-wide layers) and the states stay within 1e-4 rad
+    over 45 steps (the rounding carried through the closed loop)."""
+    for fused, plain, mean, action, window in _policy_then_step_pairs(compile=True):
+        torch.testing.assert_close(fused[4]["mean"], mean, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fused[4]["physical_state"], plain[4]["physical_state"],
+                                   rtol=0, atol=1e-4)
+        assert torch.equal(fused[3], plain[3])
+        assert torch.equal(fused[4]["reference_window"], window)
 
 
 def test_non_finite_loss_names_the_seed():

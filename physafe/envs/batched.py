@@ -140,6 +140,9 @@ class BatchedAero2Env:
         self._noise = torch.zeros(4, n, dtype=dtype, device=self.device) if noisy else None
         self._pending = torch.zeros(k, 2, n, dtype=dtype, device=self.device) if k else None
         self._step = _step_function(self.task, self.params, noisy, bool(k), compile)
+        self._eager_step = make_step(self.task, self.params, noisy=noisy, delayed=bool(k))
+        self._compile = compile
+        self._policy_steps: dict = {}  # (policy function, window length) -> fused step
 
     # --- what the safety lookahead and the rollout read ---
     @property
@@ -250,12 +253,67 @@ class BatchedAero2Env:
         """
         check_action(actions, self.num_envs, finite=False)  # finiteness: in the step itself
         a = actions.to(self.device, self.dtype).T.contiguous()
-        z = rng = None
-        if self._noise is not None:
-            rng = self._noise_generator.get_state()  # restored if the step is refused
-            z = self._noise_draw(self.num_envs)
+        z, rng = self._draw_noise()
         out = self._step(self._state, self._t, self._ref, self._return, self._cost, a,
                          self._pending, z, self._noise_std, self.scale, self._window_offsets)
+        return self._commit(out, actions, rng)
+
+    @torch.no_grad()
+    def step_policy(self, policy, obs: torch.Tensor, tensors, window_length: int | None = None):
+        """One step whose actions ``policy`` computes in the same compiled graph as the
+        physics (one call per control step instead of the policy's eager operations and
+        then :meth:`step`).
+
+        ``policy(obs, *tensors) -> (actions (N, 2), extras)``: a pure tensor function
+        (no branching on values), ``obs`` (N, obs_dim) the current observations,
+        ``extras`` a dict of tensors; the same function object should be passed each
+        step (its compiled graph is kept per function). Returns :meth:`step`'s five
+        values; ``info`` adds ``actions``, the extras and, with ``window_length``,
+        ``reference_window`` (N, window_length): the targets ahead of the returned
+        observations (:meth:`reference_windows` after the step and any reset).
+        """
+        key = (policy, window_length)
+        fused = self._policy_steps.get(key)
+        if fused is None:
+            fused = make_policy_step(self._eager_step, policy, window_length is not None)
+            if self._compile:
+                fused = compile_static(fused)
+            self._policy_steps[key] = fused
+        offsets = None
+        if window_length is not None:
+            offsets = self._offsets.get(window_length)
+            if offsets is None:
+                offsets = self._offsets[window_length] = torch.arange(window_length,
+                                                                      device=self.device)
+        z, rng = self._draw_noise()
+        out = self._fused_call(fused, obs, z, offsets, tensors)
+        result = self._commit(out, out["actions"], rng)
+        info = result[4]
+        for k, v in out.items():
+            if k not in info and k not in _STATE_KEYS:
+                info[k] = v
+        if window_length is not None and bool(result[3].any()):
+            info["reference_window"] = torch.where(
+                result[3][:, None], self.reference_windows(window_length),
+                out["reference_window"])
+        return result
+
+    def _fused_call(self, fused, obs, z, offsets, tensors):
+        return fused(self._state, self._t, self._ref, self._return, self._cost,
+                     self._pending, z, self._noise_std, self.scale, self._window_offsets,
+                     offsets, obs, *tensors)
+
+    def _draw_noise(self):
+        """This step's observation-noise draws (N, 4) and the generator state before them
+        (restored if the step is refused), or (None, None) without noise."""
+        if self._noise is None:
+            return None, None
+        rng = self._noise_generator.get_state()
+        return self._noise_draw(self.num_envs), rng
+
+    def _commit(self, out: dict, actions: torch.Tensor, rng):
+        """Commit a step's outputs (refused, nothing changed, on a non-finite action) and
+        reset the truncated environments; returns :meth:`step`'s five values."""
         finite, any_truncated = out["flags"].tolist()
         if not finite:  # nothing committed yet: the environment is as before the call
             if rng is not None:
@@ -273,6 +331,32 @@ class BatchedAero2Env:
             self._reset_envs(truncated.nonzero()[:, 0])
             obs = torch.where(truncated[:, None], self.observation(), obs)
         return obs, out["reward"], torch.zeros_like(truncated), truncated, info
+
+
+# the step's outputs that are the environment's next state (not handed out by step_policy)
+_STATE_KEYS = ("flags", "x", "t", "ret", "cost", "pending", "noise", "obs", "reward",
+               "step_cost", "truncated", "target", "voltage", "physical_state",
+               "episode_return", "episode_cost")
+
+
+def make_policy_step(step, policy, with_window: bool):
+    """:func:`make_step`'s ``step`` with the actions of ``policy`` computed first, as one
+    function (see :meth:`BatchedAero2Env.step_policy`): ``fused(x, t, ref, ret, cost,
+    pending, z, noise_std, scale, offsets, window_offsets, obs, *tensors)``; the window
+    offsets (L,) int64 or None."""
+    def fused(x, t, ref, ret, cost, pending, z, noise_std, scale, offsets, window_offsets,
+              obs, *tensors):
+        actions, extras = policy(obs, *tensors)
+        out = dict(step(x, t, ref, ret, cost, actions.to(x.dtype).T, pending, z, noise_std,
+                        scale, offsets))
+        out["actions"] = actions
+        out.update(extras)
+        if with_window:
+            idx = (out["t"][:, None] + window_offsets).clamp(max=ref.shape[1] - 1)
+            out["reference_window"] = ref.gather(1, idx)
+        return out
+
+    return fused
 
 
 class Aero2VectorEnv(gym.vector.VectorEnv):

@@ -311,37 +311,58 @@ class GroupUpdate:
 
 # ----------------------------------------------------------------------------- rollout
 
+def group_actor(layout: dict, with_norm: bool):
+    """The rollout's policy for :meth:`BatchedAero2Env.step_policy`: ``act(obs, eps,
+    *params[, norm mean, norm std]) -> (mean + std * eps, {"mean": mean})`` with obs and
+    eps (S, act_dim... ) one row per seed, params the stacked (S, *shape) parameters."""
+    count = len(layout["shapes"])
+
+    def act(obs, eps, *tensors):
+        norm = (tensors[count], tensors[count + 1]) if with_norm else None
+        policy = StackedPolicy(layout, list(tensors[:count]), norm)
+        mean = policy.actor(policy.obs_norm(obs.unsqueeze(1)))[:, 0]  # (S, act_dim)
+        return mean + policy.log_std.exp()[:, 0] * eps, {"mean": mean}
+
+    return act
+
+
 def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm,
                           buffer: RolloutBuffer, obs: torch.Tensor, start: torch.Tensor,
                           gamma: float, window_length: int | None,
-                          returns: list, costs: list):
+                          returns: list, costs: list, actor=None):
     """Fill ``buffer`` (T, S, ...) with one rollout of the S seeds' env (S envs), each acting
     with its own stacked parameters (sampled: mean + std * standard normal from torch's
     global generator); values, log-probabilities and buffer writes once per rollout.
     obs (S, obs_dim), start (S,); ``returns``/``costs``: per seed lists, finished episodes
-    appended. Returns the observations and start flags to continue from."""
+    appended; ``actor``: :func:`group_actor` of the layout (made here if None; pass the
+    same one every rollout: its compiled step with the env is kept per function), run in
+    the env's step graph (:meth:`BatchedAero2Env.step_policy`). Returns the observations
+    and start flags to continue from."""
     policy = StackedPolicy(layout, params, norm)
     std = policy.log_std.exp()[:, 0]  # (S, act_dim)
+    actor = actor if actor is not None else group_actor(layout, norm is not None)
+    tensors = [*params, *(norm if norm is not None else ())]
     with_costs = buffer.cost_values is not None  # PPO-Lagrangian
     if with_costs:
         buffer.cost_bootstrap.zero_()  # nonzero only at truncations (set below)
     fields = collections.defaultdict(list)
     dones = []
-    state = None
+    state = window = None
     with torch.no_grad():
         for t in range(buffer.num_steps):
             fields["obs"].append(obs)
             if window_length is not None:
                 state = env.physical_state if state is None else state
+                window = env.reference_windows(window_length) if window is None else window
                 fields["physical_state"].append(state)
-                fields["reference_window"].append(env.reference_windows(window_length))
-            mean = policy.actor(policy.obs_norm(obs.unsqueeze(1)))[:, 0]  # (S, act_dim)
-            action = mean + std * torch.randn(mean.shape, device="cpu")
-            fields["means"].append(mean)
-            fields["actions"].append(action)
-            obs, reward, terminated, truncated, info = env.step(action)
+                fields["reference_window"].append(window)
+            eps = torch.randn(std.shape, device="cpu")
+            obs, reward, terminated, truncated, info = env.step_policy(
+                actor, obs, [eps, *tensors], window_length)
+            fields["means"].append(info["mean"])
+            fields["actions"].append(info["actions"])
             done = terminated | truncated
-            state = info.get("physical_state")
+            state, window = info.get("physical_state"), info.get("reference_window")
             if bool(done.any()):
                 state = None
                 bootstrap = truncated & ~terminated
@@ -522,6 +543,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                desc=f"{cfg.name} x{num} seeds")
     rows: list[dict] = [{} for _ in seeds]
     calls = 0
+    actor = group_actor(layout, policies[0].obs_norm.enabled)
     try:
         while update < num_updates and (max_updates is None or calls < max_updates):
             lr = p.learning_rate * (1.0 - update / num_updates if p.anneal_lr else 1.0)
@@ -530,7 +552,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
             params = GroupUpdate.split(layout, w)
             ended = ([[] for _ in seeds], [[] for _ in seeds])
             obs, start = collect_group_rollout(env, layout, params, norm, buffer, obs, start,
-                                               p.gamma, window_length, *ended)
+                                               p.gamma, window_length, *ended, actor=actor)
             for s in range(num):
                 returns[s].extend(ended[0][s])
                 costs[s].extend(ended[1][s])
