@@ -263,7 +263,7 @@ def test_compiled_step_policy_within_float_rounding_of_the_two_calls():
     """Compiled, the policy's products and tanh are Inductor's kernels: the means agree
     within 1e-5 (float32 rounding of 16-wide layers) and the states stay within 1e-4 rad
     over 45 steps (the rounding carried through the closed loop)."""
-    for fused, plain, mean, action, window in _policy_then_step_pairs(compile=True):
+    for fused, plain, mean, _action, window in _policy_then_step_pairs(compile=True):
         torch.testing.assert_close(fused[4]["mean"], mean, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(fused[4]["physical_state"], plain[4]["physical_state"],
                                    rtol=0, atol=1e-4)
