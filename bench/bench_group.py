@@ -14,8 +14,10 @@ graphs, another lambda), each in its own process, one after the other:
 
 Extrapolated: minutes per 1M-step run and the 30-run protocol (10 seeds x naive,
 balanced, overpenalised) on 2 workers, training only (no evaluation, no process start, no
-compile warm-up). With groups the protocol is 3 jobs on 2 workers: its length is that of the
-longer worker, (naive + overpenalised group) vs the balanced group.
+compile warm-up). With one group per configuration the protocol is 3 jobs on 2 workers:
+its length is that of the longer worker, (naive + overpenalised group) vs the balanced
+group. As ``group_jobs`` plans it for 2 workers (naive cut in halves, longest first), each
+worker trains one lookahead group of 10 and one naive group of 5 (measured too).
 
 Run: ``python bench/bench_group.py [--seeds 10] [--updates 4] [--sb3-steps 4096]``.
 Writes ``bench/results/group.{json,md}``.
@@ -96,6 +98,10 @@ def main() -> None:
         group = run("group", {"config": config, "seeds": args.seeds, "updates": args.updates})
         print(json.dumps(group), flush=True)
         res["rows"].append({"config": config, "alone": alone, "group": group})
+    if "naive" in args.configs and args.seeds >= 2:  # the planner's naive halves
+        res["naive_half"] = run("group", {"config": "naive", "seeds": args.seeds // 2,
+                                          "updates": args.updates})
+        print(json.dumps(res["naive_half"]), flush=True)
     res["load_end"] = os.getloadavg()
     sb3 = res["sb3"]["s_per_2048_wall"]
     per = {r["config"]: r for r in res["rows"]}
@@ -108,6 +114,10 @@ def main() -> None:
                 protocol[kind] = 10 * (naive + 2 * pen) / 2
             else:  # 3 groups of 10 on 2 workers: the longer worker
                 protocol[kind] = max(10 * (naive + pen), 10 * pen)
+        if "naive_half" in res:  # the plan on 2 workers: a lookahead group of 10 and a
+            half = res["naive_half"]  # naive group of 5 on each
+            protocol["planned"] = (10 * per["balanced"]["group"]["min_per_1M"]
+                                   + half["seeds"] * half["min_per_1M"])
         protocol["sb3"] = 30 * sb3 * 1e6 / 2048 / 60 / 2
     res["protocol_min"] = protocol
     from physafe.io import atomic_write_text
@@ -134,8 +144,16 @@ def main() -> None:
         lines += ["The 30-run protocol, training only, on 2 workers (extrapolated from the "
                   "rows above):", "", "| how | min |", "|---|---:|",
                   f"| each run alone | {protocol['alone']:.0f} |",
-                  f"| seed groups of {args.seeds} | {protocol['group']:.0f} |",
-                  f"| SB3 | {protocol['sb3']:.0f} |"]
+                  f"| seed groups of {args.seeds}, one per configuration (3 jobs) | "
+                  f"{protocol['group']:.0f} |"]
+        if "planned" in protocol:
+            half = res["naive_half"]
+            lines.append(f"| as planned for 2 workers (`group_jobs`: balanced {args.seeds} "
+                         f"\\| over-penalised {args.seeds}, then naive {half['seeds']} \\| "
+                         f"naive {half['seeds']}; naive {half['seeds']} at "
+                         f"{half['s_per_2048']:.3f} s per 2,048 steps of a run) | "
+                         f"{protocol['planned']:.0f} |")
+        lines.append(f"| SB3 | {protocol['sb3']:.0f} |")
     atomic_write_text(out / "group.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -173,6 +173,53 @@ def test_group_step_equals_each_seeds_fused_step(case):
     assert coefs[1] < 0.5  # seed 1 below it, unclipped
 
 
+def test_braking_group_loss_is_each_seeds_braking_lookahead():
+    """The braking terminal in a seed group: per seed, lam * (H-step exceedance + terminal
+    braking peak) and its gradient equal what each seed's own BrakingLookahead gives on
+    its rows (action_mode mean: no draws), with the bar sent towards the limit so that
+    both terms are active."""
+    from physafe.safety.braking import BrakingLookahead
+    from physafe.training.group import _FlatRows
+
+    policies = [make_policy(0), make_policy(1)]
+    batches = [seed_batch(p, 150.0, s) for s, p in enumerate(policies)]
+    for b in batches:  # near the limit and moving towards it (the first obs no longer
+        # matches: the lookahead builds its own, reuse False)
+        b["physical_state"][:, 0] = 0.48
+        b["physical_state"][:, 1] = 0.9
+    layout, w, norm = stack(policies)
+    lams = (150.0, 40.0)
+    group_safety = BrakingLookahead(TASK, 150.0, 3, action_mode="mean", brake_steps=4)
+    loss_fn = group_safety.fused_group_loss_function()
+    mb = {k: torch.stack([b[k][:16] for b in batches])
+          for k in ("obs", "physical_state", "reference_window")}
+
+    def group_loss(params):
+        policy = StackedPolicy(layout, params, norm)
+        dist = policy.distribution(mb["obs"])
+        loss, stats = loss_fn(_FlatRows(policy, 2),
+                              {**mb, "actor_mean": dist.loc, "actor_std": dist.scale},
+                              {"noise": None, "reuse": False, "scale": group_safety._scale,
+                               "lam": torch.tensor(lams)})
+        return loss.sum(), (loss.detach(), stats)
+
+    params = GroupUpdate.split(layout, w)
+    grads, (loss, stats) = torch.func.grad(group_loss, has_aux=True)(params)
+    assert float(stats["braking_violation_rate"].min()) > 0
+    assert float(stats["predicted_violation_rate"].min()) > 0
+    for s, pol in enumerate(policies):
+        alone = BrakingLookahead(TASK, lams[s], 3, action_mode="mean", brake_steps=4)
+        pol.zero_grad()
+        ref, ref_stats = alone(pol, {k: batches[s][k][:16] for k in mb})
+        ref.backward()
+        torch.testing.assert_close(loss[s], ref.detach(), rtol=RTOL, atol=ATOL)
+        for key in ("safety_loss", "predicted_violation_rate", "braking_violation_rate"):
+            assert float(stats[key][s]) == pytest.approx(ref_stats[key], rel=1e-5, abs=1e-7)
+        for g, p in zip(grads, pol.parameters()):
+            if p.grad is not None:
+                torch.testing.assert_close(g[s], p.grad, rtol=1e-4, atol=1e-6)
+
+
 def test_one_seeds_data_never_reaches_another_seed():
     policies = [make_policy(0), make_policy(1)]
     batches = [seed_batch(p, 150.0, s) for s, p in enumerate(policies)]
@@ -334,10 +381,11 @@ def test_train_group_refusals(tmp_path):
         train_group(cfg, [1, 2], [tmp_path / "x"], tmp_path / "g")
     for override, field in (("shield.enabled=true", "shield.enabled"),
                             ("ppo.num_envs=2", "ppo.num_envs"),
-                            ("safety.terminal=braking", "safety.terminal"),
+                            ("safety.batch_size=16", "safety.batch_size"),
                             ("ppo.target_kl=0.02", "ppo.target_kl")):
         assert field in group_unsupported(small_config(extra=[override]))
     assert group_unsupported(cfg) is None
+    assert group_unsupported(small_config(extra=["safety.terminal=braking"])) is None
     # a directory holding a run trained alone is not silently taken over
     alone = tmp_path / "alone"
     alone.mkdir()
@@ -361,11 +409,13 @@ def test_sweep_trains_seed_groups_and_keeps_earlier_single_runs(tmp_path):
     from physafe.training import train
 
     out = tmp_path / "out"
-    jobs = plan_jobs(out, ["balanced", "balanced_braking"], 3, GROUP_TINY, eval_episodes=1)
+    jobs = plan_jobs(out, ["balanced", "balanced_braking"], 3, GROUP_TINY, eval_episodes=1,
+                     config_overrides={"balanced_braking": [*GROUP_TINY,
+                                                            "safety.batch_size=16"]})
     planned = group_jobs(out, jobs, 2)
     groups = [j for j in planned if "members" in j]
-    # balanced: seeds 0-1 in a group, seed 2 (a group of one) alone; the braking terminal
-    # (not supported) alone
+    # balanced: seeds 0-1 in a group, seed 2 (a group of one) alone; the subsampled
+    # lookahead (not supported) alone
     assert [[m["seed"] for m in g["members"]] for g in groups] == [[0, 1]]
     assert sum("members" not in j for j in planned) == 4
     assert group_jobs(out, jobs, 1) == jobs

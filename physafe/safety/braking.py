@@ -20,7 +20,21 @@ from __future__ import annotations
 import torch
 
 from physafe.dynamics.model import torch_integrator
-from physafe.safety.lookahead import SafetyLookahead
+from physafe.safety.lookahead import SafetyLookahead, exceedance_penalty
+
+
+def brake_thetas(integrate, x: torch.Tensor, brake_steps: int, v_max: float) -> torch.Tensor:
+    """theta (B, K) of K = ``brake_steps`` control steps of full braking from states x
+    (B, 4): front rotor at -sign(theta) v_max, back at +sign(theta) v_max (the sign fixed,
+    no gradient through it), stepped by ``integrate(theta, q, w0, w1, v0, v1)``."""
+    direction = torch.sign(x[:, 0]).detach()  # push back towards theta = 0
+    v0, v1 = -direction * v_max, direction * v_max
+    state = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+    thetas = []
+    for _ in range(brake_steps):
+        state = integrate(*state, v0, v1)
+        thetas.append(state[0])
+    return torch.stack(thetas, dim=1)
 
 
 class BrakingLookahead(SafetyLookahead):
@@ -50,15 +64,7 @@ class BrakingLookahead(SafetyLookahead):
 
     def brake(self, x: torch.Tensor) -> torch.Tensor:
         """theta (B, K) of ``brake_steps`` steps of full braking from states x (B, 4)."""
-        v_max = self.params.v_max
-        direction = torch.sign(x[:, 0]).detach()  # push back towards theta = 0
-        v0, v1 = -direction * v_max, direction * v_max
-        state = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
-        thetas = []
-        for _ in range(self.brake_steps):
-            state = self._brake_integrate(*state, v0, v1)
-            thetas.append(state[0])
-        return torch.stack(thetas, dim=1)
+        return brake_thetas(self._brake_integrate, x, self.brake_steps, self.params.v_max)
 
     def terminal(self, x_h: torch.Tensor) -> torch.Tensor:
         """(B,) peak exceedance T of the braking trajectory from x_H (B, 4)."""
@@ -86,4 +92,37 @@ class BrakingLookahead(SafetyLookahead):
         return loss, stats
 
 
-__all__ = ["BrakingLookahead"]
+    # ------------------------------------------------------------------ seed groups
+    fused_stat_names = ("safety_loss", "predicted_violation_rate", "braking_violation_rate")
+
+    def fused_group_loss_function(self):
+        """:meth:`SafetyLookahead.fused_group_loss_function` with the braking term:
+        per seed, lam * (mean of its M * H exceedances + mean of its M terminal peaks T),
+        the arithmetic of :meth:`__call__` (every row unrolled, as here always), traceable;
+        stats add ``braking_violation_rate`` (S,)."""
+        steps, rk4, theta_max = self._steps, self._plain_rk4, self.theta_max
+        brake_steps, v_max = self.brake_steps, self.params.v_max
+
+        def loss(policy, minibatch, inputs):
+            x0, window = minibatch["physical_state"], minibatch["reference_window"]
+            seeds, rows = x0.shape[:2]
+            mean0 = std0 = None
+            if inputs["reuse"]:
+                mean0 = minibatch["actor_mean"].reshape(seeds * rows, -1)
+                std0 = minibatch["actor_std"].reshape(seeds * rows, -1)
+            states, _ = steps(rk4, policy, x0.reshape(seeds * rows, -1),
+                              window.reshape(seeds * rows, -1), inputs["noise"], mean0, std0,
+                              inputs["scale"])
+            excess = exceedance_penalty(states[..., 0], theta_max).reshape(seeds, -1)
+            term = exceedance_penalty(brake_thetas(rk4, states[:, -1], brake_steps, v_max),
+                                      theta_max).amax(dim=1).reshape(seeds, -1)
+            safety_loss = excess.mean(-1) + term.mean(-1)
+            stats = {"safety_loss": safety_loss,
+                     "predicted_violation_rate": (excess > 0).float().mean(-1),
+                     "braking_violation_rate": (term > 0).float().mean(-1)}
+            return inputs["lam"].to(safety_loss.dtype) * safety_loss, stats
+
+        return loss
+
+
+__all__ = ["BrakingLookahead", "brake_thetas"]

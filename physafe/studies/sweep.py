@@ -159,7 +159,9 @@ COMPILE_RUN_STEPS = 1_000_000
 def run_cost(cfg) -> float:
     """Relative cost of one step of one run of ``cfg`` in a seed group (naive = 1)."""
     lookahead = cfg.safety.lam > 0 or cfg.adaptive.enabled
-    return 1.0 + (LOOKAHEAD_COST_PER_STEP * cfg.safety.horizon if lookahead else 0.0)
+    steps = cfg.safety.horizon + (cfg.safety.brake_steps if cfg.safety.terminal == "braking"
+                                  else 0)  # the braking terminal unrolls brake_steps more
+    return 1.0 + (LOOKAHEAD_COST_PER_STEP * steps if lookahead else 0.0)
 
 
 def job_cost(cfg, size: int) -> float:

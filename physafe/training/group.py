@@ -33,11 +33,12 @@ atomically), so an interrupted group resumes together, bit for bit, and a progre
 never ahead of the checkpoint it resumes from.
 
 Supported: physafe's Aero 2 env with ``ppo.num_envs = 1`` on the CPU; plain PPO with or
-without the lookahead (``safety.terminal: none``, every sample unrolled), a fixed or an
+without the lookahead (every sample unrolled; ``safety.terminal`` none or braking,
+:meth:`~physafe.safety.braking.BrakingLookahead.fused_group_loss_function`), a fixed or an
 adaptive lambda (one :class:`~physafe.safety.AdaptiveSafetyWeight` per seed, lambda a
 (S,) input of the step), PPO-Lagrangian (one multiplier and cost critic per seed).
-Refused by name (:func:`group_unsupported`): shields, the braking terminal, lookahead
-subsampling, ``target_kl``, ``init_from``, Gymnasium ids, SB3.
+Refused by name (:func:`group_unsupported`): shields, lookahead subsampling,
+``target_kl``, ``init_from``, Gymnasium ids, SB3.
 """
 
 from __future__ import annotations
@@ -82,8 +83,6 @@ def group_unsupported(cfg: TrainConfig) -> str | None:
          f"ppo.target_kl = {cfg.ppo.target_kl} (allowed: null; early stopping would end "
          "the seeds' updates at different steps)"),
         (cfg.shield.enabled, "shield.enabled = true (allowed: false)"),
-        (cfg.safety.terminal != "none",
-         f"safety.terminal = {cfg.safety.terminal!r} (allowed: 'none')"),
         (cfg.safety.batch_size is not None,
          f"safety.batch_size = {cfg.safety.batch_size} (allowed: null)"),
         (cfg.init_from is not None, f"init_from = {cfg.init_from!r} (allowed: null)"),
