@@ -10,6 +10,7 @@ products round otherwise than one seed's), and no seed's data may reach another'
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -318,6 +319,52 @@ def test_compiled_step_policy_within_float_rounding_of_the_two_calls():
         assert torch.equal(fused[4]["reference_window"], window)
 
 
+def test_shielded_group_rollout_executes_each_seeds_filtered_proposal():
+    """With a shield, every step of every seed executes shield.filter_batch(state,
+    proposal), the proposals replayed by hand from the buffer's observations and the same
+    global draws; the interventions are counted per seed; the bar stays inside the
+    shield's 10 deg limit where the unshielded rollout leaves it."""
+    from physafe.shield import SafetyFilter
+
+    policies = [make_policy(0), make_policy(1)]
+    for pol, bias in zip(policies, (1.5, -1.5)):  # proposals towards either limit
+        with torch.no_grad():
+            pol.actor[-1].bias.copy_(torch.tensor([bias, -bias]))
+    layout, w, norm = stack(policies)
+    params = GroupUpdate.split(layout, w)
+    task = make_task(episode_seconds=2.0, hold_seconds=(0.1, 0.3), transition_seconds=0.0)
+    shield = SafetyFilter(10.0, model=task.params, dt=task.dt, substeps=task.substeps)
+    window = 3 + task.preview + 1
+    runs = {}
+    for shielded in (True, False):
+        env = BatchedAero2Env(2, task, seed=0)
+        buffer = RolloutBuffer(40, 2, task.obs_dim, 2,
+                               {"physical_state": (4,), "reference_window": (window,)})
+        counts = [0, 0]
+        torch.manual_seed(5)
+        collect_group_rollout(env, layout, params, norm, buffer, env.reset(seed=0),
+                              torch.ones(2), 0.99, window, [[], []], [[], []],
+                              shield=shield if shielded else None, interventions=counts)
+        runs[shielded] = (buffer, counts)
+    buffer, counts = runs[True]
+    torch.manual_seed(5)
+    policy = StackedPolicy(layout, params, norm)
+    changed_total = torch.zeros(2, dtype=torch.long)
+    with torch.no_grad():
+        for t in range(40):
+            mean = policy.actor(policy.obs_norm(buffer.obs[t].unsqueeze(1)))[:, 0]
+            proposal = mean + policy.log_std.exp()[:, 0] * torch.randn(2, 2)
+            executed, changed, _ = shield.filter_batch(buffer.extras["physical_state"][t],
+                                                       proposal)
+            assert torch.equal(buffer.actions[t], executed), t
+            changed_total += changed.long()
+    assert counts == changed_total.tolist() and min(counts) > 0
+    limit = math.radians(10.0)
+    assert float(buffer.extras["physical_state"][..., 0].abs().max()) <= limit + 1e-6
+    unshielded = runs[False][0]
+    assert float(unshielded.extras["physical_state"][..., 0].abs().max()) > limit
+
+
 def test_non_finite_loss_names_the_seed():
     policies = [make_policy(0), make_policy(1)]
     batches = [seed_batch(p, 0.0, s) for s, p in enumerate(policies)]
@@ -342,11 +389,14 @@ def read(path):
     return path.read_text()
 
 
-@pytest.mark.parametrize("name", ["balanced", "ppo_lagrangian", "adaptive"])
+@pytest.mark.parametrize("name", ["balanced", "ppo_lagrangian", "adaptive", "shielded",
+                                  "braking"])
 def test_train_group_run_dirs_resume_and_reproducibility(tmp_path, name):
     from physafe.evaluation.policy import load_policy
 
-    cfg = small_config(name)
+    extra = {"shielded": ["shield.enabled=true", "shield.margin_deg=20.0"],
+             "braking": ["safety.terminal=braking", "safety.brake_steps=3"]}.get(name, [])
+    cfg = small_config("balanced" if name in ("shielded", "braking") else name, extra)
     seeds = [3, 5]
     dirs = [tmp_path / "a" / f"seed_{s}" for s in seeds]
     rows = train_group(cfg, seeds, dirs, tmp_path / "a" / "group", progress=False)
@@ -358,6 +408,8 @@ def test_train_group_run_dirs_resume_and_reproducibility(tmp_path, name):
         policy = load_policy(d)
         assert policy(torch.zeros(TASK.obs_dim).numpy()).shape == (2,)
     assert read(dirs[0] / "progress.csv") != read(dirs[1] / "progress.csv")
+    if name == "shielded":  # a 20 deg margin (a 10 deg limit): the shield acts
+        assert all(0 < r["shield_intervention_rate"] < 1 for r in rows)
     # interrupted after one update, then resumed: the same numbers as without the stop
     dirs_b = [tmp_path / "b" / f"seed_{s}" for s in seeds]
     train_group(cfg, seeds, dirs_b, tmp_path / "b" / "group", progress=False, max_updates=1)
@@ -379,13 +431,13 @@ def test_train_group_refusals(tmp_path):
         train_group(cfg, [1, 1], [tmp_path / "x", tmp_path / "y"], tmp_path / "g")
     with pytest.raises(ConfigError, match="run_dirs: 1 given for 2 seeds"):
         train_group(cfg, [1, 2], [tmp_path / "x"], tmp_path / "g")
-    for override, field in (("shield.enabled=true", "shield.enabled"),
-                            ("ppo.num_envs=2", "ppo.num_envs"),
+    for override, field in (("ppo.num_envs=2", "ppo.num_envs"),
                             ("safety.batch_size=16", "safety.batch_size"),
                             ("ppo.target_kl=0.02", "ppo.target_kl")):
         assert field in group_unsupported(small_config(extra=[override]))
     assert group_unsupported(cfg) is None
     assert group_unsupported(small_config(extra=["safety.terminal=braking"])) is None
+    assert group_unsupported(small_config(extra=["shield.enabled=true"])) is None
     # a directory holding a run trained alone is not silently taken over
     alone = tmp_path / "alone"
     alone.mkdir()

@@ -37,7 +37,8 @@ without the lookahead (every sample unrolled; ``safety.terminal`` none or brakin
 :meth:`~physafe.safety.braking.BrakingLookahead.fused_group_loss_function`), a fixed or an
 adaptive lambda (one :class:`~physafe.safety.AdaptiveSafetyWeight` per seed, lambda a
 (S,) input of the step), PPO-Lagrangian (one multiplier and cost critic per seed).
-Refused by name (:func:`group_unsupported`): shields, lookahead subsampling,
+A runtime shield (``shield.enabled``) filters every seed's actions as in a single run.
+Refused by name (:func:`group_unsupported`): lookahead subsampling,
 ``target_kl``, ``init_from``, Gymnasium ids, SB3.
 """
 
@@ -82,7 +83,6 @@ def group_unsupported(cfg: TrainConfig) -> str | None:
         (cfg.ppo.target_kl is not None,
          f"ppo.target_kl = {cfg.ppo.target_kl} (allowed: null; early stopping would end "
          "the seeds' updates at different steps)"),
-        (cfg.shield.enabled, "shield.enabled = true (allowed: false)"),
         (cfg.safety.batch_size is not None,
          f"safety.batch_size = {cfg.safety.batch_size} (allowed: null)"),
         (cfg.init_from is not None, f"init_from = {cfg.init_from!r} (allowed: null)"),
@@ -328,15 +328,21 @@ def group_actor(layout: dict, with_norm: bool):
 def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm,
                           buffer: RolloutBuffer, obs: torch.Tensor, start: torch.Tensor,
                           gamma: float, window_length: int | None,
-                          returns: list, costs: list, actor=None):
+                          returns: list, costs: list, actor=None, shield=None,
+                          interventions: list | None = None, store_executed: bool = True):
     """Fill ``buffer`` (T, S, ...) with one rollout of the S seeds' env (S envs), each acting
     with its own stacked parameters (sampled: mean + std * standard normal from torch's
     global generator); values, log-probabilities and buffer writes once per rollout.
     obs (S, obs_dim), start (S,); ``returns``/``costs``: per seed lists, finished episodes
     appended; ``actor``: :func:`group_actor` of the layout (made here if None; pass the
     same one every rollout: its compiled step with the env is kept per function), run in
-    the env's step graph (:meth:`BatchedAero2Env.step_policy`). Returns the observations
-    and start flags to continue from."""
+    the env's step graph (:meth:`BatchedAero2Env.step_policy`). With a ``shield``
+    (:class:`physafe.shield.SafetyFilter`) the policy runs eagerly (the same arithmetic),
+    the env gets ``shield.filter_batch`` of the proposals, certified from what the sensors
+    report (and the queued commands with a delay), as the single run's
+    :func:`~physafe.training.trainer.collect_rollout`; the buffer stores the executed
+    actions (``store_executed``) or the proposals; ``interventions[s]`` counts seed s's
+    changed actions. Returns the observations and start flags to continue from."""
     policy = StackedPolicy(layout, params, norm)
     std = policy.log_std.exp()[:, 0]  # (S, act_dim)
     actor = actor if actor is not None else group_actor(layout, norm is not None)
@@ -356,12 +362,25 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                 fields["physical_state"].append(state)
                 fields["reference_window"].append(window)
             eps = torch.randn(std.shape, device="cpu")
-            obs, reward, terminated, truncated, info = env.step_policy(
-                actor, obs, [eps, *tensors], window_length)
-            fields["means"].append(info["mean"])
-            fields["actions"].append(info["actions"])
+            if shield is None:
+                obs, reward, terminated, truncated, info = env.step_policy(
+                    actor, obs, [eps, *tensors], window_length)
+                fields["means"].append(info["mean"])
+                fields["actions"].append(info["actions"])
+            else:
+                state = env.physical_state if state is None else state
+                action, extras = actor(obs, eps, *tensors)
+                seen = env.measured_state if env.plant.noisy else state
+                pending = env.pending_commands.numpy() if shield.delay_steps else None
+                executed, changed, _ = shield.filter_batch(seen, action, pending)
+                for s in changed.nonzero()[:, 0].tolist():
+                    interventions[s] += 1
+                fields["means"].append(extras["mean"])
+                fields["actions"].append(executed if store_executed else action)
+                obs, reward, terminated, truncated, info = env.step(executed)
+                window = None  # reference_windows at the next step
             done = terminated | truncated
-            state, window = info.get("physical_state"), info.get("reference_window")
+            state, window = info.get("physical_state"), info.get("reference_window", window)
             if bool(done.any()):
                 state = None
                 bootstrap = truncated & ~terminated
@@ -425,6 +444,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
         build_adaptive,
         build_multiplier,
         build_safety,
+        build_shield,
         lookahead_model,
         save_policy,
     )
@@ -472,6 +492,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
     avg, sq = torch.zeros_like(w), torch.zeros_like(w)
     adam_steps = 0
     safety = build_safety(_with_seed(cfg, group_seed), env)
+    shield = build_shield(cfg, env)  # one filter for every seed's env (it is stateless)
     hp = _hyperparameters(cfg)
     multipliers = [build_multiplier(c) for c in cfgs]  # PPO-Lagrangian: one per seed
     lagrangian = multipliers[0] is not None
@@ -550,8 +571,11 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
             norm = _stacked_norm(policies)
             params = GroupUpdate.split(layout, w)
             ended = ([[] for _ in seeds], [[] for _ in seeds])
-            obs, start = collect_group_rollout(env, layout, params, norm, buffer, obs, start,
-                                               p.gamma, window_length, *ended, actor=actor)
+            interventions = [0] * num
+            obs, start = collect_group_rollout(
+                env, layout, params, norm, buffer, obs, start, p.gamma, window_length, *ended,
+                actor=actor, shield=shield, interventions=interventions,
+                store_executed=cfg.shield.stored_action == "executed")
             for s in range(num):
                 returns[s].extend(ended[0][s])
                 costs[s].extend(ended[1][s])
@@ -624,7 +648,9 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                     else float("nan"),
                     "cost_value_loss": float(stats["cost_value_loss"][s]) if lagrangian
                     else float("nan"),
-                    "violating_steps": violating[s], "shield_intervention_rate": float("nan"),
+                    "violating_steps": violating[s],
+                    "shield_intervention_rate": interventions[s] / batch_size
+                    if shield is not None else float("nan"),
                     "safety_lambda": lams[s],
                 }
                 for key in ("policy_gradient_loss", "value_loss", "entropy", "approx_kl",
