@@ -8,8 +8,18 @@ from pathlib import Path
 
 import pytest
 
-from physafe.config import ConfigError, builtin_config_path, load_config
-from physafe.studies.sweep import balance, group_jobs, job_cost, makespan, plan_jobs, run_cost
+from physafe.config import ConfigError, builtin_config_path, load_config, to_task_kwargs
+from physafe.envs import make_task
+from physafe.studies.sweep import (
+    balance,
+    controller_cost,
+    controller_jobs,
+    group_jobs,
+    job_cost,
+    makespan,
+    plan_jobs,
+    run_cost,
+)
 
 
 def test_makespan_first_free_worker_by_hand():
@@ -25,10 +35,16 @@ def test_job_cost_by_hand():
     assert naive.total_steps == balanced.total_steps == 1_000_000
     assert run_cost(naive) == 1.0
     assert run_cost(balanced) == pytest.approx(1.9)  # 1 + 0.3 * H, H = 3
-    # naive, 10 seeds: 1 * 1M * (2 + 10); balanced adds its compile (1M steps)
-    assert job_cost(naive, 10) == pytest.approx(12e6)
-    assert job_cost(balanced, 10) == pytest.approx(1.9 * (12e6 + 1e6))
-    assert job_cost(balanced, 1) == pytest.approx(1.9 * (3e6 + 1e6))
+    # naive, 10 seeds: 1 * 1M * (2 + 10) + 10 evaluations of 80k; balanced adds its
+    # compile (1M steps)
+    assert job_cost(naive, 10) == pytest.approx(12e6 + 0.8e6)
+    assert job_cost(balanced, 10) == pytest.approx(1.9 * (12e6 + 1e6) + 0.8e6)
+    assert job_cost(balanced, 1) == pytest.approx(1.9 * (3e6 + 1e6) + 80e3)
+    # the MPC: the 76 s profile once and 10 episodes of 300 steps, 1000 per step
+    task = make_task(**to_task_kwargs(naive.task))
+    assert task.episode_steps == 300
+    assert controller_cost("mpc", task, 10) == pytest.approx(1000 * (760 + 3000))
+    assert controller_cost("lqi", task, 3) == pytest.approx(4 * (760 + 900))
 
 
 def test_balance_cuts_only_while_the_makespan_shrinks():
@@ -38,14 +54,16 @@ def test_balance_cuts_only_while_the_makespan_shrinks():
         return {"members": list(range(n)), "cfg": naive, "label": "x",
                 "cost": cost, "splittable": cost is None}
 
-    # one group of 10 on 2 workers: 12M alone, two halves of 7M each run side by side
+    # one group of 10 on 2 workers: 12.8M alone; cut at k seeds: (2 + k) + 0.08 k and
+    # (12 - k) + 0.08 (10 - k) M side by side, shortest at k = 5: 7.4M each
     out = balance([piece(10)], 2)
     assert [len(p["members"]) for p in out] == [5, 5]
     assert out[0]["members"] == [0, 1, 2, 3, 4]
     # an unsplittable 20M job beside it decides the makespan whatever the cut: no cut
     out = balance([piece(1, 20e6), piece(10)], 2)
     assert [len(p["members"]) for p in out] == [1, 10]
-    # a 10M job beside it on 3 workers: 12 -> 10 | 7 | 7 = 10, longest first
+    # a 10M job beside it on 3 workers: 12.8 -> 10 | 7.4 | 7.4 = 10 (a 4 | 6 cut gives 10
+    # too: the evener cut), longest first
     out = balance([piece(10), piece(1, 10e6)], 3)
     assert [len(p["members"]) for p in out] == [1, 5, 5]
     # one worker: cutting only adds fixed cost
@@ -53,10 +71,11 @@ def test_balance_cuts_only_while_the_makespan_shrinks():
 
 
 def test_the_paper_protocol_plan_on_two_workers(tmp_path):
-    """naive / balanced / overpenalised x 10 seeds, groups of 10, 2 workers (costs in M
-    run-steps): balanced 24.7, overpenalised 24.7, naive 12 -> 24.7 | 24.7 | +12 = 36.7;
-    naive cut in halves of 7: 31.7 on each worker; cutting further or cutting balanced
-    lengthens it. Longest first, the equal ones in plan order."""
+    """naive / balanced / overpenalised x 10 seeds, groups of 10, 2 workers; costs in M
+    (job_cost): balanced 25.5, overpenalised 25.5, naive 12.8. Uncut: 25.5 | 25.5 | +12.8
+    = 38.3. Naive cut at k: 25.5 + (2 + k + 0.08 k) on one worker, 25.5 + (12 - k +
+    0.08 (10 - k)) on the other: 32.9 at k = 5. Cutting further or cutting balanced
+    lengthens it. Longest first, equal ones in plan order."""
     jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
     planned = group_jobs(tmp_path, jobs, 10, workers=2)
     assert [Path(j["run_dir"]).name for j in planned] == [
@@ -67,6 +86,25 @@ def test_the_paper_protocol_plan_on_two_workers(tmp_path):
             "naive_seeds_0-9", "balanced_seeds_0-9", "overpenalised_seeds_0-9"]
     with pytest.raises(ValueError, match="workers = 0"):
         group_jobs(tmp_path, jobs, 10, workers=0)
+
+
+def test_the_plan_with_the_reference_controllers(tmp_path):
+    """With the MPC (3.76M) and the LQI (0.015M) planned beside them: at k = 5 the MPC
+    lands on one worker after 32.9: 36.66. At k = 3 (naive 0-2: 5.24, naive 3-9: 9.56):
+    25.5 + 9.56 = 35.06 | 25.5 + 5.24 + 3.76 + 0.015 = 34.52: 35.06, the shortest (k = 4:
+    33.98 | 35.58; k = 2: 36.14). The controllers start last, on the first free worker."""
+    jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
+    task_kwargs = to_task_kwargs(load_config(builtin_config_path("naive")).task)
+    task = make_task(**task_kwargs)
+    refs = [(job, controller_cost(job["controller"], task, 10))
+            for job in controller_jobs(tmp_path, ("mpc", "lqi"), task_kwargs, 10)]
+    planned = group_jobs(tmp_path, jobs, 10, workers=2, others=refs)
+    assert [Path(j["run_dir"]).name for j in planned] == [
+        "balanced_seeds_0-9", "overpenalised_seeds_0-9", "naive_seeds_3-9", "naive_seeds_0-2",
+        "mpc", "lqi"]
+    # no balancing: the controllers after the groups, as given
+    assert [Path(j["run_dir"]).name for j in group_jobs(tmp_path, jobs, 10, None, refs)][-2:] \
+        == ["mpc", "lqi"]
 
 
 def test_a_started_group_keeps_its_seeds_whatever_the_plan(tmp_path):

@@ -23,6 +23,7 @@ from physafe.config import (
     load_config,
     to_task_kwargs,
 )
+from physafe.envs import make_task
 from physafe.studies.jobs import config_key, resolve_config_path, run_job
 from physafe.studies.runner import is_finished, run_jobs
 
@@ -145,15 +146,20 @@ def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int =
 
 
 # Planning constants of group_jobs (relative costs, not timings: they only decide how the
-# seeds are cut into groups and in which order the groups start). Measured idle with
-# `python bench/bench_group.py` (bench/results/group.md): an update of a group of m seeds
-# costs about a + b * m, a = GROUP_FIXED_RUNS runs' worth of b (naive 0.26 + 0.103 m s,
-# balanced 0.35 + 0.207 m s per 2,048 steps); the lookahead of horizon H adds about
-# LOOKAHEAD_COST_PER_STEP * H to a run's b; compiling a group's step costs about
-# COMPILE_RUN_STEPS steps of one run (~100 s with the lookahead, cold cache).
+# seeds are cut into groups and in which order the jobs start). The unit is one step of
+# one naive run in a seed group (~50 us on the 2-core development machine). Measured idle
+# with `python bench/bench_group.py` (bench/results/group.md): an update of a group of m
+# seeds costs about a + b * m, a = GROUP_FIXED_RUNS runs' worth of b (naive 0.26 + 0.103 m
+# s, balanced 0.35 + 0.207 m s per 2,048 steps); the lookahead adds about
+# LOOKAHEAD_COST_PER_STEP per unrolled step to a run's b; compiling a lookahead group's
+# step costs about COMPILE_RUN_STEPS (~110 s with a cold cache, ~5 s warm); evaluating a
+# trained run EVAL_RUN_STEPS (~4 s); a reference controller CONTROLLER_STEP_COST per
+# evaluation step (the MPC ~50 ms per step, bench/results/controllers.md).
 GROUP_FIXED_RUNS = 2.0
 LOOKAHEAD_COST_PER_STEP = 0.3
 COMPILE_RUN_STEPS = 1_000_000
+EVAL_RUN_STEPS = 80_000
+CONTROLLER_STEP_COST = {"mpc": 1000.0, "lqi": 4.0}
 
 
 def run_cost(cfg) -> float:
@@ -165,9 +171,20 @@ def run_cost(cfg) -> float:
 
 
 def job_cost(cfg, size: int) -> float:
-    """Relative cost of training ``size`` seeds of ``cfg`` in one job (alone: size 1)."""
+    """Relative cost of training and evaluating ``size`` seeds of ``cfg`` in one job
+    (alone: size 1)."""
     compile_steps = COMPILE_RUN_STEPS if (cfg.compile and run_cost(cfg) > 1.0) else 0
-    return run_cost(cfg) * (cfg.total_steps * (GROUP_FIXED_RUNS + size) + compile_steps)
+    return (run_cost(cfg) * (cfg.total_steps * (GROUP_FIXED_RUNS + size) + compile_steps)
+            + EVAL_RUN_STEPS * size)
+
+
+def controller_cost(name: str, task, eval_episodes: int) -> float:
+    """Relative cost of evaluating reference controller ``name``: the profile once and
+    ``eval_episodes`` episodes of ``task`` (an Aero2Task), at its cost per step."""
+    from physafe.envs.reference import profile_seconds
+
+    steps = round(profile_seconds() / task.dt) + eval_episodes * task.episode_steps
+    return CONTROLLER_STEP_COST.get(name, 1.0) * steps
 
 
 def makespan(costs, workers: int) -> float:
@@ -181,8 +198,9 @@ def makespan(costs, workers: int) -> float:
 
 
 def balance(pieces: list[dict], workers: int) -> list[dict]:
-    """Cut seed groups in two while that shortens the makespan on ``workers``, then order
-    the jobs longest first (LPT). ``pieces``: {"members", "cfg", "cost", "splittable"};
+    """Cut seed groups in two (at the seed that helps most) while that shortens the
+    makespan on ``workers``, then order the jobs longest first (LPT). ``pieces``:
+    {"members", "cfg", "cost", "splittable"};
     returns the same kind of dicts."""
     def cost(p):
         return p["cost"] if not p["splittable"] else job_cost(p["cfg"], len(p["members"]))
@@ -197,13 +215,14 @@ def balance(pieces: list[dict], workers: int) -> list[dict]:
         for i, p in enumerate(pieces):
             if not p["splittable"] or len(p["members"]) < 2:
                 continue
-            half = (len(p["members"]) + 1) // 2
-            trial = (pieces[:i] + [{**p, "members": p["members"][:half]},
-                                   {**p, "members": p["members"][half:]}] + pieces[i + 1:])
-            trials.append((makespan([cost(q) for q in ordered(trial)], workers), i, trial))
+            for cut in range(1, len(p["members"])):  # seeds [:cut] and [cut:]
+                trial = (pieces[:i] + [{**p, "members": p["members"][:cut]},
+                                       {**p, "members": p["members"][cut:]}] + pieces[i + 1:])
+                trials.append((makespan([cost(q) for q in ordered(trial)], workers),
+                               abs(2 * cut - len(p["members"])), i, trial))
         if not trials:
             break
-        span, _, trial = min(trials, key=lambda t: (t[0], t[1]))
+        span, _, _, trial = min(trials, key=lambda t: t[:3])  # ties: the evener cut
         if span >= best * (1 - 1e-9):
             break
         pieces = trial
@@ -211,7 +230,7 @@ def balance(pieces: list[dict], workers: int) -> list[dict]:
 
 
 def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
-               workers: int | None = None) -> list[dict]:
+               workers: int | None = None, others=()) -> list[dict]:
     """``jobs`` with the seeds of each configuration (and grid setting) trained in seed
     groups of up to ``group_size`` (:mod:`physafe.training.group`; in seed order, so the
     same plan gives the same groups); None or 1: every run alone.
@@ -225,7 +244,9 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
     (:func:`~physafe.training.group.group_unsupported`) run alone; runs finished alone stay
     alone; a run directory that belongs to a group (its ``group.json``) keeps that group,
     whatever ``group_size`` and ``workers`` say now, so an interrupted group resumes with
-    the same seeds.
+    the same seeds. ``others``: (job, relative cost) pairs planned beside them as they are
+    (the reference controllers, :func:`controller_cost`), appended after them when the
+    jobs are not balanced.
     """
     from physafe.training.group import GROUP_FILE, group_unsupported
 
@@ -236,7 +257,7 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
                                 or workers < 1):
         raise ValueError(f"workers = {workers!r}: must be an integer >= 1 or None")
     if not group_size or group_size == 1:
-        return jobs
+        return [*jobs, *(job for job, _ in others)]
     by_label: dict[str, list[dict]] = {}
     for job in jobs:
         by_label.setdefault(job["config"], []).append(job)
@@ -272,6 +293,8 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
             chunk = free[i:i + group_size]
             pieces.append({"members": chunk, "cfg": cfg, "label": label,
                            "cost": job_cost(cfg, len(chunk)), "splittable": True})
+    pieces += [{"members": [job], "cost": 0.0 if is_finished(job) else float(cost),
+                "splittable": False, "single": True} for job, cost in others]
     if workers is not None and workers > 1:
         pieces = balance(pieces, workers)
     planned = []
@@ -328,8 +351,10 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
     task_kwargs = to_task_kwargs(load_config(jobs[0]["config_path"],
                                              jobs[0]["overrides"]).task)
     slots = workers if workers is not None else (os.cpu_count() if address is None else None)
-    jobs_all = group_jobs(out, jobs, group_size, slots) + controller_jobs(
-        out, controllers, task_kwargs, eval_episodes)
+    task = make_task(**task_kwargs)
+    references = [(job, controller_cost(job["controller"], task, eval_episodes))
+                  for job in controller_jobs(out, controllers, task_kwargs, eval_episodes)]
+    jobs_all = group_jobs(out, jobs, group_size, slots, references)
     out.mkdir(parents=True, exist_ok=True)
     todo = sum(not is_finished(j) for j in jobs_all)
     t0 = time.perf_counter()
@@ -354,4 +379,5 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
 
 
 __all__ = ["sweep", "plan_jobs", "group_jobs", "parse_grid", "grid_settings", "setting_label",
-           "balance", "job_cost", "makespan", "run_cost", "REFERENCE_CONTROLLERS"]
+           "balance", "job_cost", "makespan", "run_cost", "controller_cost",
+           "REFERENCE_CONTROLLERS"]
