@@ -34,17 +34,17 @@ def test_job_cost_by_hand():
     balanced = load_config(builtin_config_path("balanced"))
     assert naive.total_steps == balanced.total_steps == 1_000_000
     assert run_cost(naive) == 1.0
-    assert run_cost(balanced) == pytest.approx(1.9)  # 1 + 0.3 * H, H = 3
-    # naive, 10 seeds: 1 * 1M * (2 + 10) + 10 evaluations of 80k; balanced adds its
-    # compile (1M steps)
-    assert job_cost(naive, 10) == pytest.approx(12e6 + 0.8e6)
-    assert job_cost(balanced, 10) == pytest.approx(1.9 * (12e6 + 1e6) + 0.8e6)
-    assert job_cost(balanced, 1) == pytest.approx(1.9 * (3e6 + 1e6) + 80e3)
-    # the MPC: the 76 s profile once and 10 episodes of 300 steps, 1000 per step
+    assert run_cost(balanced) == pytest.approx(3.4)  # 1 + 0.8 * H, H = 3
+    # naive, 10 seeds: 1M * (11 + 1 * 10) + a 1.6M compile + 10 evaluations of 130k
+    assert job_cost(naive, 10) == pytest.approx(21e6 + 1.6e6 + 1.3e6)
+    # balanced: 1M * (11 + 3.4 * 10) + 1.6M * 3.4 + 1.3M
+    assert job_cost(balanced, 10) == pytest.approx(45e6 + 5.44e6 + 1.3e6)
+    assert job_cost(balanced, 1) == pytest.approx(14.4e6 + 5.44e6 + 0.13e6)
+    # the MPC: the 76 s profile once and 10 episodes of 300 steps, 450 per step
     task = make_task(**to_task_kwargs(naive.task))
     assert task.episode_steps == 300
-    assert controller_cost("mpc", task, 10) == pytest.approx(1000 * (760 + 3000))
-    assert controller_cost("lqi", task, 3) == pytest.approx(4 * (760 + 900))
+    assert controller_cost("mpc", task, 10) == pytest.approx(450 * (760 + 3000))
+    assert controller_cost("lqi", task, 3) == pytest.approx(30 * (760 + 900))
 
 
 def test_balance_cuts_only_while_the_makespan_shrinks():
@@ -54,28 +54,28 @@ def test_balance_cuts_only_while_the_makespan_shrinks():
         return {"members": list(range(n)), "cfg": naive, "label": "x",
                 "cost": cost, "splittable": cost is None}
 
-    # one group of 10 on 2 workers: 12.8M alone; cut at k seeds: (2 + k) + 0.08 k and
-    # (12 - k) + 0.08 (10 - k) M side by side, shortest at k = 5: 7.4M each
+    # one group of 10 on 2 workers: 23.9M alone; cut at k seeds: (11 + k) + 1.6 + 0.13 k
+    # and (21 - k) + 1.6 + 0.13 (10 - k) M side by side, shortest at k = 5: 18.25M each
     out = balance([piece(10)], 2)
     assert [len(p["members"]) for p in out] == [5, 5]
     assert out[0]["members"] == [0, 1, 2, 3, 4]
-    # an unsplittable 20M job beside it decides the makespan whatever the cut: no cut
-    out = balance([piece(1, 20e6), piece(10)], 2)
+    # an unsplittable 30M job beside it decides the makespan whatever the cut: no cut
+    out = balance([piece(1, 30e6), piece(10)], 2)
     assert [len(p["members"]) for p in out] == [1, 10]
-    # a 10M job beside it on 3 workers: 12.8 -> 10 | 7.4 | 7.4 = 10 (a 4 | 6 cut gives 10
-    # too: the evener cut), longest first
+    # a 10M job beside it on 3 workers: 23.9 -> 18.25 | 18.25 | 10 (a 4 | 6 cut: 19.38),
+    # longest first
     out = balance([piece(10), piece(1, 10e6)], 3)
-    assert [len(p["members"]) for p in out] == [1, 5, 5]
+    assert [len(p["members"]) for p in out] == [5, 5, 1]
     # one worker: cutting only adds fixed cost
     assert [len(p["members"]) for p in balance([piece(10)], 1)] == [10]
 
 
 def test_the_paper_protocol_plan_on_two_workers(tmp_path):
     """naive / balanced / overpenalised x 10 seeds, groups of 10, 2 workers; costs in M
-    (job_cost): balanced 25.5, overpenalised 25.5, naive 12.8. Uncut: 25.5 | 25.5 | +12.8
-    = 38.3. Naive cut at k: 25.5 + (2 + k + 0.08 k) on one worker, 25.5 + (12 - k +
-    0.08 (10 - k)) on the other: 32.9 at k = 5. Cutting further or cutting balanced
-    lengthens it. Longest first, equal ones in plan order."""
+    (job_cost): balanced 51.74, overpenalised 51.74, naive 23.9. Uncut: 51.74 | 51.74 |
+    +23.9 = 75.64. Naive cut at k: 51.74 + (11 + k + 1.6 + 0.13 k) on one worker, the
+    rest on the other: 69.99 at k = 5. Cutting further or cutting balanced lengthens it.
+    Longest first, equal ones in plan order."""
     jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
     planned = group_jobs(tmp_path, jobs, 10, workers=2)
     assert [Path(j["run_dir"]).name for j in planned] == [
@@ -89,10 +89,11 @@ def test_the_paper_protocol_plan_on_two_workers(tmp_path):
 
 
 def test_the_plan_with_the_reference_controllers(tmp_path):
-    """With the MPC (3.76M) and the LQI (0.015M) planned beside them: at k = 5 the MPC
-    lands on one worker after 32.9: 36.66. At k = 3 (naive 0-2: 5.24, naive 3-9: 9.56):
-    25.5 + 9.56 = 35.06 | 25.5 + 5.24 + 3.76 + 0.015 = 34.52: 35.06, the shortest (k = 4:
-    33.98 | 35.58; k = 2: 36.14). The controllers start last, on the first free worker."""
+    """With the MPC (1.692M) and the LQI (0.1128M) planned beside them: at k = 5 the MPC
+    lands on one worker after 69.99: 71.68. At k = 4 (naive 0-3: 17.12, naive 4-9: 19.38):
+    51.74 + 19.38 = 71.12 | 51.74 + 17.12 + 1.692 + 0.1128 = 70.66: 71.12, the shortest
+    (k = 6 ties with it, the earlier cut wins; k = 3: 72.24). The controllers start last,
+    on the first free worker."""
     jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
     task_kwargs = to_task_kwargs(load_config(builtin_config_path("naive")).task)
     task = make_task(**task_kwargs)
@@ -100,7 +101,7 @@ def test_the_plan_with_the_reference_controllers(tmp_path):
             for job in controller_jobs(tmp_path, ("mpc", "lqi"), task_kwargs, 10)]
     planned = group_jobs(tmp_path, jobs, 10, workers=2, others=refs)
     assert [Path(j["run_dir"]).name for j in planned] == [
-        "balanced_seeds_0-9", "overpenalised_seeds_0-9", "naive_seeds_3-9", "naive_seeds_0-2",
+        "balanced_seeds_0-9", "overpenalised_seeds_0-9", "naive_seeds_4-9", "naive_seeds_0-3",
         "mpc", "lqi"]
     # no balancing: the controllers after the groups, as given
     assert [Path(j["run_dir"]).name for j in group_jobs(tmp_path, jobs, 10, None, refs)][-2:] \

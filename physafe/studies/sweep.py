@@ -147,19 +147,20 @@ def plan_jobs(out: Path, configs, seeds: int, overrides=(), eval_episodes: int =
 
 # Planning constants of group_jobs (relative costs, not timings: they only decide how the
 # seeds are cut into groups and in which order the jobs start). The unit is one step of
-# one naive run in a seed group (~50 us on the 2-core development machine). Measured idle
-# with `python bench/bench_group.py` (bench/results/group.md): an update of a group of m
-# seeds costs about a + b * m, a = GROUP_FIXED_RUNS runs' worth of b (naive 0.26 + 0.103 m
-# s, balanced 0.35 + 0.207 m s per 2,048 steps); the lookahead adds about
-# LOOKAHEAD_COST_PER_STEP per unrolled step to a run's b; compiling a lookahead group's
-# step costs about COMPILE_RUN_STEPS (~110 s with a cold cache, ~5 s warm); evaluating a
-# trained run EVAL_RUN_STEPS (~4 s); a reference controller CONTROLLER_STEP_COST per
-# evaluation step (the MPC ~50 ms per step, bench/results/controllers.md).
-GROUP_FIXED_RUNS = 2.0
-LOOKAHEAD_COST_PER_STEP = 0.3
-COMPILE_RUN_STEPS = 1_000_000
-EVAL_RUN_STEPS = 80_000
-CONTROLLER_STEP_COST = {"mpc": 1000.0, "lqi": 4.0}
+# one naive run in a seed group (~26 us on the 2-core development machine). Measured in
+# the paper's protocol from a fresh clone (`make reproduce`, cold compile cache; the
+# progress rows' timings): an update (2,048 steps) of a group of m seeds costs about
+# a + b * m, the rollout's ~0.5 s being most of a (a = GROUP_FIXED_RUNS runs' worth of b;
+# naive b ~0.053 s); the lookahead adds about LOOKAHEAD_COST_PER_STEP per unrolled step to
+# a run's b (balanced: ~0.18 s); compiling a group (the env step with the policy, the
+# minibatch step) costs about COMPILE_RUN_STEPS run-steps (~40 s naive, ~140 s with the
+# lookahead, scaled by its run cost), evaluating a trained run EVAL_RUN_STEPS (~3.5 s), a
+# reference controller CONTROLLER_STEP_COST per evaluation step (the MPC ~12 ms).
+GROUP_FIXED_RUNS = 11.0
+LOOKAHEAD_COST_PER_STEP = 0.8
+COMPILE_RUN_STEPS = 1_600_000
+EVAL_RUN_STEPS = 130_000
+CONTROLLER_STEP_COST = {"mpc": 450.0, "lqi": 30.0}
 
 
 def run_cost(cfg) -> float:
@@ -173,8 +174,10 @@ def run_cost(cfg) -> float:
 def job_cost(cfg, size: int) -> float:
     """Relative cost of training and evaluating ``size`` seeds of ``cfg`` in one job
     (alone: size 1)."""
-    compile_steps = COMPILE_RUN_STEPS if (cfg.compile and run_cost(cfg) > 1.0) else 0
-    return (run_cost(cfg) * (cfg.total_steps * (GROUP_FIXED_RUNS + size) + compile_steps)
+    per_run = run_cost(cfg)
+    compile_steps = COMPILE_RUN_STEPS * per_run if cfg.compile else 0.0
+    # the fixed part (the rollout's per-step calls) does not grow with the lookahead
+    return (cfg.total_steps * (GROUP_FIXED_RUNS + per_run * size) + compile_steps
             + EVAL_RUN_STEPS * size)
 
 

@@ -15,7 +15,8 @@ seeds of one configuration in lockstep:
   per-seed ones);
 * one :class:`~physafe.envs.BatchedAero2Env` of S environments, environment s is seed s's
   one environment; the policies act with their own parameters through batched matrix
-  products (:class:`StackedPolicy`).
+  products (:class:`StackedPolicy`), inside the environment's compiled step
+  (:meth:`~physafe.envs.BatchedAero2Env.step_policy`: one call per control step).
 
 What stays each seed's own: its initial network (``torch.manual_seed(seed)``, as a single
 run builds it), its observation normalisation, its episodes, progress, TensorBoard events
