@@ -426,10 +426,17 @@ def launcher(stdin, stdout) -> None:
     physics once and forks a clean child per rig (a rig starts in milliseconds); without,
     it serves the first config itself. It exits when its input ends (its client process
     is gone); each rig exits when its own link ends."""
+    import gc
     import signal
 
     import physafe.dynamics.model  # noqa: F401 - imported once, before any fork
     import physafe.identification.excite  # noqa: F401
+
+    # the imports' objects out of the collector's reach: a child's first full collection
+    # would otherwise walk (and copy, page by page) the whole inherited heap, a stall of
+    # ~0.1 s that the rig's clock does not wait for
+    gc.collect()
+    gc.freeze()
 
     can_fork = hasattr(os, "fork")
     if can_fork:
