@@ -20,7 +20,11 @@ from __future__ import annotations
 import torch
 
 from physafe.dynamics.model import torch_integrator
-from physafe.safety.lookahead import SafetyLookahead, exceedance_penalty
+from physafe.safety.lookahead import (
+    SafetyLookahead,
+    exceedance_penalty,
+    unroll_group_rows,
+)
 
 
 def brake_thetas(integrate, x: torch.Tensor, brake_steps: int, v_max: float) -> torch.Tensor:
@@ -104,15 +108,7 @@ class BrakingLookahead(SafetyLookahead):
         brake_steps, v_max = self.brake_steps, self.params.v_max
 
         def loss(policy, minibatch, inputs):
-            x0, window = minibatch["physical_state"], minibatch["reference_window"]
-            seeds, rows = x0.shape[:2]
-            mean0 = std0 = None
-            if inputs["reuse"]:
-                mean0 = minibatch["actor_mean"].reshape(seeds * rows, -1)
-                std0 = minibatch["actor_std"].reshape(seeds * rows, -1)
-            states, _ = steps(rk4, policy, x0.reshape(seeds * rows, -1),
-                              window.reshape(seeds * rows, -1), inputs["noise"], mean0, std0,
-                              inputs["scale"])
+            states, seeds = unroll_group_rows(steps, rk4, policy, minibatch, inputs)
             excess = exceedance_penalty(states[..., 0], theta_max).reshape(seeds, -1)
             term = exceedance_penalty(brake_thetas(rk4, states[:, -1], brake_steps, v_max),
                                       theta_max).amax(dim=1).reshape(seeds, -1)

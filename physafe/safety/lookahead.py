@@ -97,6 +97,22 @@ def make_unroll(params: Aero2Params, preview: int, horizon: int, sample: bool):
     return steps
 
 
+def unroll_group_rows(steps, rk4, policy, minibatch: dict, inputs: dict):
+    """A seed group's lookahead unroll (:meth:`SafetyLookahead.fused_group_loss_function`
+    and its subclasses): the minibatch's (S, M, ...) rows flattened seed-major, PPO's h = 0
+    mean reused where ``inputs["reuse"]``; returns ``(states (S * M, H, 4), S)``."""
+    x0, window = minibatch["physical_state"], minibatch["reference_window"]
+    seeds, rows = x0.shape[:2]
+    mean0 = std0 = None
+    if inputs["reuse"]:
+        mean0 = minibatch["actor_mean"].reshape(seeds * rows, -1)
+        std0 = minibatch["actor_std"].reshape(seeds * rows, -1)
+    states, _ = steps(rk4, policy, x0.reshape(seeds * rows, -1),
+                      window.reshape(seeds * rows, -1), inputs["noise"], mean0, std0,
+                      inputs["scale"])
+    return states, seeds
+
+
 class SafetyLookahead:
     """Auxiliary actor loss ``lam * L_Safety`` for :func:`physafe.ppo.ppo.ppo_update`.
 
@@ -413,15 +429,7 @@ class SafetyLookahead:
         steps, rk4, theta_max = self._steps, self._plain_rk4, self.theta_max
 
         def loss(policy, minibatch, inputs):
-            x0, window = minibatch["physical_state"], minibatch["reference_window"]
-            seeds, rows = x0.shape[:2]
-            mean0 = std0 = None
-            if inputs["reuse"]:
-                mean0 = minibatch["actor_mean"].reshape(seeds * rows, -1)
-                std0 = minibatch["actor_std"].reshape(seeds * rows, -1)
-            states, _ = steps(rk4, policy, x0.reshape(seeds * rows, -1),
-                              window.reshape(seeds * rows, -1), inputs["noise"], mean0, std0,
-                              inputs["scale"])
+            states, seeds = unroll_group_rows(steps, rk4, policy, minibatch, inputs)
             excess = exceedance_penalty(states[..., 0], theta_max).reshape(seeds, -1)
             safety_loss = excess.mean(-1)
             stats = {"safety_loss": safety_loss,
