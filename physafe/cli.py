@@ -158,7 +158,8 @@ def _reproduce(args: argparse.Namespace) -> int:
                         workers=args.workers,
                         controllers=tuple(c for c in args.controllers if c != "none"),
                         progress=not args.no_progress, address=args.address,
-                        eval_every=args.eval_every, group_size=args.group_size)
+                        eval_every=args.eval_every, group_size=args.group_size,
+                        mix=not args.separate_configs)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     for claim in summary["claims"]:
@@ -176,7 +177,8 @@ def _sweep(args: argparse.Namespace) -> int:
                     eval_every=args.eval_every,
                     controllers=tuple(c for c in args.controllers if c != "none"),
                     address=args.address, workers=args.workers,
-                    progress=not args.no_progress, group_size=args.group_size)
+                    progress=not args.no_progress, group_size=args.group_size,
+                    mix=not args.separate_configs)
     print(f"wrote {args.out}/report.md, summary.csv, table.md, "
           f"{', '.join(summary['figures'])}")
     print(f"  Pareto front (safe RMSE vs violation rate): "
@@ -310,10 +312,13 @@ def _add_runner_options(p: argparse.ArgumentParser) -> None:
                                      "(default: start a local Ray on this machine)")
     p.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all; 1: run "
                                                "in this process, without Ray)")
-    p.add_argument("--group-size", type=int, default=10, metavar="N",
-                   help="train up to N seeds of a configuration in one process, their "
-                        "minibatch steps stacked (physafe.training.group; default 10; 1: "
-                        "each run alone, the numbers of `physafe train`)")
+    p.add_argument("--group-size", type=int, default=30, metavar="N",
+                   help="train up to N runs in one process, their minibatch steps stacked "
+                        "(physafe.training.group; default 30; cut to share the workers; "
+                        "1: each run alone, the numbers of `physafe train`)")
+    p.add_argument("--separate-configs", action="store_true",
+                   help="one configuration per seed group (default: configurations that "
+                        "differ only in lambda, as the paper's three, share their groups)")
     p.add_argument("--eval-every", type=int, metavar="UPDATES",
                    help="evaluate the profile every this many updates during training "
                         "(safety over training, time to a safe policy)")

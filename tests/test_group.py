@@ -533,3 +533,145 @@ def test_compiled_group_step_within_float_rounding_of_the_eager_one():
                                    batch, idx, norm, inputs, None, adam_args()))
     for eager, fused in zip(results[0][:3], results[1][:3]):
         torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)
+
+
+# ------------------------------------------------------------------ mixed groups (lambda)
+
+MIX_KEYS = ("obs", "actions", "logprobs", "values", "advantages", "returns",
+            "physical_state", "reference_window", "first_obs_matches")
+
+
+def _mixed_case(lams):
+    policies = [make_policy(s) for s in range(len(lams))]
+    batches = [seed_batch(p, lam, s) for s, (p, lam) in enumerate(zip(policies, lams))]
+    layout, w, norm = stack(policies)
+    batch = {k: torch.stack([b[k] for b in batches]) for k in MIX_KEYS}
+    return layout, w, norm, batch
+
+
+def test_mixed_group_unrolls_only_the_penalised_members():
+    """Members with lambda 0, 150, 1000 in one step: unrolling only members 1 and 2
+    (``penalised``) gives every member the parameters and statistics of unrolling all
+    three with the naive member's lambda at 0 (whose term, 0 * L_Safety, has a zero
+    gradient), on the same draws (the unrolled members' rows of the noise)."""
+    lams = torch.tensor([0.0, 150.0, 1000.0])
+    layout, w, norm, batch = _mixed_case(lams.tolist())
+    safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
+    idx = torch.randperm(STEPS, generator=torch.Generator().manual_seed(3))[:STEPS // 2]
+    full = GroupUpdate(HP, safety, 3, compile=False)
+    part = GroupUpdate(HP, safety, 3, compile=False, penalised=[False, True, True])
+    assert full.unrolled is None and part.unrolled == [1, 2] and part.measured == [0]
+    inputs = full.aux_inputs(batch, idx, lams)
+    m = idx.shape[0]
+    sub = dict(inputs, lam=lams[1:],
+               noise=inputs["noise"].reshape(3, m, 3, 2)[1:].reshape(2 * m, 3, 2))
+    zero = torch.zeros_like(w)
+    ref = full._step(layout, w, zero, zero.clone(), batch, idx, norm, inputs, None,
+                     adam_args())
+    out = part._step(layout, w, zero, zero.clone(), batch, idx, norm, sub, None,
+                     adam_args())
+    for a, b in zip(out[:3], ref[:3]):
+        torch.testing.assert_close(a, b, rtol=RTOL, atol=ATOL)
+    names = part.names
+    for k, name in enumerate(names):
+        if name in ("safety_loss", "predicted_violation_rate"):  # member 0: not unrolled
+            assert math.isnan(float(out[3][0, k]))
+            torch.testing.assert_close(out[3][1:, k], ref[3][1:, k], rtol=1e-5, atol=1e-7)
+        else:
+            torch.testing.assert_close(out[3][:, k], ref[3][:, k], rtol=1e-5, atol=1e-7)
+    assert float(out[3][0, names.index("aux_actor_loss")]) == 0.0
+    assert float(ref[3][2, names.index("aux_actor_loss")]) > 0.0  # the penalty acts
+    # the naive member's predicted violations, measured without a graph (action_mode
+    # mean: no draws) = what the full unroll reports for it
+    mean_safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False, action_mode="mean")
+    full_mean = GroupUpdate(HP, mean_safety, 3, compile=False)
+    part_mean = GroupUpdate(HP, mean_safety, 3, compile=False, penalised=[False, True, True])
+    ref_mean = full_mean._step(layout, w, zero, zero.clone(), batch, idx, norm,
+                               full_mean.aux_inputs(batch, idx, lams), None, adam_args())
+    measured = part_mean.measure(layout, w, norm, batch, idx)
+    for name in ("safety_loss", "predicted_violation_rate"):
+        k = names.index(name)
+        torch.testing.assert_close(measured[name][0], ref_mean[3][0, k], rtol=1e-5,
+                                   atol=1e-7)
+        assert math.isnan(float(measured[name][1]))
+    assert float(ref_mean[3][0, names.index("predicted_violation_rate")]) > 0
+
+
+def test_train_mixed_group_run_dirs_resume_and_refusals(tmp_path):
+    cfgs = [small_config("naive"), small_config("balanced"), small_config("overpenalised")]
+    members = [(0, 0), (1, 0), (2, 0), (0, 1), (1, 1)]  # (configuration, seed)
+    labels = [cfgs[c].name for c, _ in members]
+    seeds = [s for _, s in members]
+    member_cfgs = [cfgs[c] for c, _ in members]
+
+    def dirs(root):
+        return [root / label / f"seed_{s}" for label, s in zip(labels, seeds)]
+
+    rows = train_group(member_cfgs, seeds, dirs(tmp_path / "a"), tmp_path / "a" / "g",
+                       progress=False, labels=labels)
+    assert [r["update"] for r in rows] == [3] * 5
+    assert [r["safety_lambda"] for r in rows] == [0.0, 150.0, 1000.0, 0.0, 150.0]
+    for d, label, s, c in zip(dirs(tmp_path / "a"), labels, seeds, member_cfgs):
+        record = json.loads((d / GROUP_FILE).read_text())
+        assert record["seeds"] == seeds and record["labels"] == labels
+        saved = load_config(d / "config.yaml")
+        assert (saved.name, saved.seed, saved.safety.lam) == (label, s, c.safety.lam)
+    for r in rows:  # every member's predicted violations are logged
+        assert 0.0 <= r["predicted_violation_rate"] <= 1.0
+    # interrupted after one update and resumed: the same numbers
+    train_group(member_cfgs, seeds, dirs(tmp_path / "b"), tmp_path / "b" / "g",
+                progress=False, labels=labels, max_updates=1)
+    train_group(member_cfgs, seeds, dirs(tmp_path / "b"), tmp_path / "b" / "g",
+                progress=False, labels=labels)
+    for da, db in zip(dirs(tmp_path / "a"), dirs(tmp_path / "b")):
+        pa = torch.load(da / "policy.pt", weights_only=False)["state_dict"]
+        pb = torch.load(db / "policy.pt", weights_only=False)["state_dict"]
+        assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    # the same members under other labels are another group
+    with pytest.raises(ConfigError, match=r"holds the seed group \[naive:0, balanced:0"):
+        train_group(member_cfgs, seeds, dirs(tmp_path / "c"), tmp_path / "a" / "g",
+                    progress=False, labels=["x", *labels[1:]])
+    with pytest.raises(ConfigError, match="each seed at most once per configuration"):
+        train_group(cfgs[:2], [0, 0], [tmp_path / "x", tmp_path / "y"], tmp_path / "g2",
+                    labels=["naive", "naive"])
+    with pytest.raises(ConfigError, match=r"only in name and safety.lam \(safety.horizon: "
+                                          r"3 vs 6"):
+        train_group([cfgs[1], small_config("balanced_h6")], [0, 0],
+                    [tmp_path / "x", tmp_path / "y"], tmp_path / "g3")
+
+
+def test_sweep_trains_a_mixed_group_and_reports_each_configuration(tmp_path):
+    from physafe.studies.sweep import sweep
+
+    out = tmp_path / "mix"
+    summary = sweep(out, configs=["naive", "balanced"], seeds=2, overrides=GROUP_TINY,
+                    eval_episodes=1, controllers=(), workers=1, progress=False,
+                    group_size=30)
+    groups = sorted(p.name for p in (out / "groups").iterdir())
+    assert groups == ["naive+balanced_seeds_0-1"]
+    results = [json.loads((out / "runs" / c / f"seed_{s}" / "result.json").read_text())
+               for c in ("naive", "balanced") for s in (0, 1)]
+    assert [(r["config"], r["seed"], r["lam"]) for r in results] == [
+        ("naive", 0, 0.0), ("naive", 1, 0.0), ("balanced", 0, 150.0), ("balanced", 1, 150.0)]
+    assert results[0]["seed_group"] == ["naive:0", "balanced:0", "naive:1", "balanced:1"]
+    assert {row["config"] for row in summary["rows"]} >= {"naive", "balanced"}
+
+
+@pytest.mark.compile
+def test_compiled_mixed_group_step_within_float_rounding_of_the_eager_one():
+    """The mixed group's compiled step (the penalised members gathered in the graph)
+    against the same function eagerly: parameters within 1e-5 relative."""
+    lams = torch.tensor([0.0, 150.0, 1000.0])
+    layout, w, norm, batch = _mixed_case(lams.tolist())
+    safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
+    idx = torch.arange(STEPS // 2)
+    penalised = [False, True, True]
+    inputs = GroupUpdate(HP, safety, 3, compile=False, penalised=penalised).aux_inputs(
+        batch, idx, lams)
+    results = []
+    for compiled in (False, True):
+        group = GroupUpdate(HP, safety, 3, compile=compiled, penalised=penalised)
+        results.append(group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w),
+                                   batch, idx, norm, inputs, None, adam_args()))
+    for eager, fused in zip(results[0][:3], results[1][:3]):
+        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)

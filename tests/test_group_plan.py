@@ -14,6 +14,7 @@ from physafe.studies.sweep import (
     balance,
     controller_cost,
     controller_jobs,
+    group_cost,
     group_jobs,
     job_cost,
     makespan,
@@ -51,7 +52,7 @@ def test_balance_cuts_only_while_the_makespan_shrinks():
     naive = load_config(builtin_config_path("naive"))
 
     def piece(n, cost=None):
-        return {"members": list(range(n)), "cfg": naive, "label": "x",
+        return {"members": list(range(n)), "cfgs": [naive] * n, "label": "x",
                 "cost": cost, "splittable": cost is None}
 
     # one group of 10 on 2 workers: 23.9M alone; cut at k seeds: (11 + k) + 1.6 + 0.13 k
@@ -77,12 +78,13 @@ def test_the_paper_protocol_plan_on_two_workers(tmp_path):
     rest on the other: 69.99 at k = 5. Cutting further or cutting balanced lengthens it.
     Longest first, equal ones in plan order."""
     jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
-    planned = group_jobs(tmp_path, jobs, 10, workers=2)
+    planned = group_jobs(tmp_path, jobs, 10, workers=2, mix=False)
     assert [Path(j["run_dir"]).name for j in planned] == [
         "balanced_seeds_0-9", "overpenalised_seeds_0-9", "naive_seeds_0-4", "naive_seeds_5-9"]
     # one worker, or no worker count (a cluster): no cut, plan order
     for workers in (1, None):
-        assert [Path(j["run_dir"]).name for j in group_jobs(tmp_path, jobs, 10, workers)] == [
+        assert [Path(j["run_dir"]).name
+                for j in group_jobs(tmp_path, jobs, 10, workers, mix=False)] == [
             "naive_seeds_0-9", "balanced_seeds_0-9", "overpenalised_seeds_0-9"]
     with pytest.raises(ValueError, match="workers = 0"):
         group_jobs(tmp_path, jobs, 10, workers=0)
@@ -99,13 +101,50 @@ def test_the_plan_with_the_reference_controllers(tmp_path):
     task = make_task(**task_kwargs)
     refs = [(job, controller_cost(job["controller"], task, 10))
             for job in controller_jobs(tmp_path, ("mpc", "lqi"), task_kwargs, 10)]
-    planned = group_jobs(tmp_path, jobs, 10, workers=2, others=refs)
+    planned = group_jobs(tmp_path, jobs, 10, workers=2, others=refs, mix=False)
     assert [Path(j["run_dir"]).name for j in planned] == [
         "balanced_seeds_0-9", "overpenalised_seeds_0-9", "naive_seeds_4-9", "naive_seeds_0-3",
         "mpc", "lqi"]
     # no balancing: the controllers after the groups, as given
-    assert [Path(j["run_dir"]).name for j in group_jobs(tmp_path, jobs, 10, None, refs)][-2:] \
+    assert [Path(j["run_dir"]).name
+            for j in group_jobs(tmp_path, jobs, 10, None, refs, mix=False)][-2:] \
         == ["mpc", "lqi"]
+
+
+def test_the_mixed_protocol_plan_on_two_workers(tmp_path):
+    """The paper's three differ only in lambda: with ``mix`` they share groups, seed-major
+    (naive 0, balanced 0, overpenalised 0, naive 1, ...). Costs in M (group_cost: 11 +
+    naive runs + 3.4 per lookahead run, a 5.44 compile with the lookahead in the graph,
+    0.13 per evaluation): all 30 in one group 98.34; cut after 15 (5 naive, 10 lookahead):
+    57.39 | 57.39, the MPC (1.692) after one of them: 59.08; after 16 (6 naive, 10
+    lookahead: 58.52 | 4 naive, 10 lookahead: 56.26, + MPC + LQI: 58.07): 58.52, the
+    shortest (after 14: 53.86 | 60.92; after 17: 62.05 | ...); a third group adds 11."""
+    jobs = plan_jobs(tmp_path, ["naive", "balanced", "overpenalised"], 10)
+    task_kwargs = to_task_kwargs(load_config(builtin_config_path("naive")).task)
+    task = make_task(**task_kwargs)
+    refs = [(job, controller_cost(job["controller"], task, 10))
+            for job in controller_jobs(tmp_path, ("mpc", "lqi"), task_kwargs, 10)]
+    cfgs = {name: load_config(builtin_config_path(name))
+            for name in ("naive", "balanced", "overpenalised")}
+    assert group_cost([cfgs["naive"]] * 6 + [cfgs["balanced"]] * 5
+                      + [cfgs["overpenalised"]] * 5) == pytest.approx(58.52e6)
+    assert group_cost([cfgs["naive"]] * 3) == pytest.approx(job_cost(cfgs["naive"], 3))
+    planned = group_jobs(tmp_path, jobs, 30, workers=2, others=refs)
+    assert [Path(j["run_dir"]).name for j in planned] == [
+        "naive+balanced+overpenalised_seeds_0-5", "naive+balanced+overpenalised_seeds_5-9",
+        "mpc", "lqi"]
+    first, second = planned[0]["members"], planned[1]["members"]
+    assert [(m["config"][0], m["seed"]) for m in first] == [
+        (c, s) for s in range(5) for c in "nbo"] + [("n", 5)]
+    assert [(m["config"][0], m["seed"]) for m in second] == [("b", 5), ("o", 5)] + [
+        (c, s) for s in range(6, 10) for c in "nbo"]
+    # more runs than group_size: even groups in seed-major order, then balanced
+    sizes = [len(j["members"]) for j in group_jobs(tmp_path, jobs, 10, workers=None)]
+    assert sizes == [10, 10, 10]
+    # configurations that differ in more than lambda keep their own groups
+    jobs = plan_jobs(tmp_path / "h", ["balanced", "balanced_h6"], 2)
+    assert sorted(Path(j["run_dir"]).name for j in group_jobs(tmp_path / "h", jobs, 30)) \
+        == ["balanced_h6_seeds_0-1", "balanced_seeds_0-1"]
 
 
 def test_a_started_group_keeps_its_seeds_whatever_the_plan(tmp_path):
@@ -122,5 +161,5 @@ def test_a_started_group_keeps_its_seeds_whatever_the_plan(tmp_path):
     assert sum(len(j["members"]) for j in planned if "members" in j) + sum(
         "members" not in j for j in planned) == 10
     # the plan holds only seeds 0-1 of that group: refused, naming the group
-    with pytest.raises(ConfigError, match=r"group \[0, 1, 2\]"):
+    with pytest.raises(ConfigError, match=r"group \[naive:0, naive:1, naive:2\]"):
         group_jobs(tmp_path, jobs[:2], 10, workers=2)

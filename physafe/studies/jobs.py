@@ -109,28 +109,33 @@ def run_group(job: dict) -> dict:
     its runs; returns ``{"members": [each run's result]}``.
 
     Job keys: ``members`` (run_one jobs of one configuration and ``--set`` items, differing
-    in seed and run_dir) and ``run_dir`` (the group's directory: its checkpoint and this
-    result). A member whose ``result.json`` exists is not evaluated again.
+    in seed and run_dir; or of configurations that differ only in lambda, a mixed group)
+    and ``run_dir`` (the group's directory: its checkpoint and this result). A member
+    whose ``result.json`` exists is not evaluated again.
     """
     from physafe.training.group import train_group
 
     members = job["members"]
-    first = members[0]
-    cfg = load_config(first["config_path"], [*first["overrides"], f"seed={first['seed']}"])
+    cfgs = [load_config(m["config_path"], [*m["overrides"], f"seed={m['seed']}"])
+            for m in members]
+    labels = [m["config"] for m in members]
     seeds = [m["seed"] for m in members]
+    mixed = len(set(labels)) > 1
     run_dirs = [Path(m["run_dir"]) for m in members]
-    every = first.get("eval_every")
-    callbacks = [profile_callback(cfg, d, int(every)) if every else None for d in run_dirs]
+    callbacks = [profile_callback(c, d, int(m["eval_every"])) if m.get("eval_every") else None
+                 for c, d, m in zip(cfgs, run_dirs, members)]
     t0 = time.perf_counter()
-    train_group(cfg, seeds, run_dirs, job["run_dir"], progress=False, callbacks=callbacks)
+    train_group(cfgs if mixed else cfgs[0], seeds, run_dirs, job["run_dir"], progress=False,
+                callbacks=callbacks, labels=labels if mixed else None)
     train_seconds = (time.perf_counter() - t0) / len(members)  # the group's time, per run
+    group = [f"{label}:{seed}" for label, seed in zip(labels, seeds)] if mixed else seeds
     results = []
-    for member in members:
+    for member, cfg in zip(members, cfgs):
         path = Path(member["run_dir"]) / "result.json"
         if path.exists():
             results.append(json.loads(path.read_text()))
             continue
-        results.append(evaluate_trained({**member, "seed_group": seeds}, cfg, train_seconds))
+        results.append(evaluate_trained({**member, "seed_group": group}, cfg, train_seconds))
     return {"members": results}
 
 

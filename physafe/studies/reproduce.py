@@ -53,13 +53,14 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
               quick: bool = False, overrides=(), workers: int | None = None,
               controllers=REFERENCE_CONTROLLERS, progress: bool = True,
               address: str | None = None, eval_every: int | None = None,
-              group_size: int | None = None) -> dict:
+              group_size: int | None = None, mix: bool = True) -> dict:
     """Run the whole protocol into ``out``; returns the summary of every run there.
 
     ``controllers`` (default MPC and LQI) are evaluated on the same episodes and appear as
     reference rows in the tables and the trade-off figure. ``workers``/``address``: where
-    the runs go (:func:`physafe.studies.runner.run_jobs`); ``group_size``: seeds of a
-    configuration trained in one process (:func:`physafe.studies.sweep.group_jobs`).
+    the runs go (:func:`physafe.studies.runner.run_jobs`); ``group_size``/``mix``: runs
+    trained in one process, the configurations that differ only in lambda together
+    (:func:`physafe.studies.sweep.group_jobs`).
     """
     seeds = seeds if seeds is not None else (QUICK["seeds"] if quick else PAPER_SEEDS)
     if not isinstance(seeds, int) or seeds < 1:
@@ -75,7 +76,7 @@ def reproduce(out: str | Path, *, configs=PAPER_CONFIGS, seeds: int | None = Non
                  controllers=controllers, address=address, workers=workers,
                  progress=progress, meta={"quick": quick, "quick_full_length": full_length,
                                           "quick_steps": quick_steps},
-                 group_size=group_size)
+                 group_size=group_size, mix=mix)
 
 
 __all__ = ["reproduce", "quick_overrides", "run_one", "run_controller", "summarise",

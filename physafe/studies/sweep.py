@@ -174,11 +174,19 @@ def run_cost(cfg) -> float:
 def job_cost(cfg, size: int) -> float:
     """Relative cost of training and evaluating ``size`` seeds of ``cfg`` in one job
     (alone: size 1)."""
-    per_run = run_cost(cfg)
-    compile_steps = COMPILE_RUN_STEPS * per_run if cfg.compile else 0.0
+    return group_cost([cfg] * size)
+
+
+def group_cost(cfgs) -> float:
+    """Relative cost of training and evaluating one seed group whose members have the
+    configurations ``cfgs`` (they share the budget; a mixed group compiles the graph of
+    its costliest member)."""
+    per_run = [run_cost(c) for c in cfgs]
+    first = cfgs[0]
+    compile_steps = COMPILE_RUN_STEPS * max(per_run) if first.compile else 0.0
     # the fixed part (the rollout's per-step calls) does not grow with the lookahead
-    return (cfg.total_steps * (GROUP_FIXED_RUNS + per_run * size) + compile_steps
-            + EVAL_RUN_STEPS * size)
+    return (first.total_steps * (GROUP_FIXED_RUNS + sum(per_run)) + compile_steps
+            + EVAL_RUN_STEPS * len(cfgs))
 
 
 def controller_cost(name: str, task, eval_episodes: int) -> float:
@@ -203,10 +211,10 @@ def makespan(costs, workers: int) -> float:
 def balance(pieces: list[dict], workers: int) -> list[dict]:
     """Cut seed groups in two (at the seed that helps most) while that shortens the
     makespan on ``workers``, then order the jobs longest first (LPT). ``pieces``:
-    {"members", "cfg", "cost", "splittable"};
+    {"members", "cfgs" (one per member), "cost", "splittable"};
     returns the same kind of dicts."""
     def cost(p):
-        return p["cost"] if not p["splittable"] else job_cost(p["cfg"], len(p["members"]))
+        return p["cost"] if not p["splittable"] else group_cost(p["cfgs"])
 
     def ordered(ps):
         return sorted(ps, key=cost, reverse=True)  # stable: equal costs keep plan order
@@ -219,8 +227,10 @@ def balance(pieces: list[dict], workers: int) -> list[dict]:
             if not p["splittable"] or len(p["members"]) < 2:
                 continue
             for cut in range(1, len(p["members"])):  # seeds [:cut] and [cut:]
-                trial = (pieces[:i] + [{**p, "members": p["members"][:cut]},
-                                       {**p, "members": p["members"][cut:]}] + pieces[i + 1:])
+                trial = (pieces[:i] + [{**p, "members": p["members"][:cut],
+                                        "cfgs": p["cfgs"][:cut]},
+                                       {**p, "members": p["members"][cut:],
+                                        "cfgs": p["cfgs"][cut:]}] + pieces[i + 1:])
                 trials.append((makespan([cost(q) for q in ordered(trial)], workers),
                                abs(2 * cut - len(p["members"])), i, trial))
         if not trials:
@@ -233,25 +243,30 @@ def balance(pieces: list[dict], workers: int) -> list[dict]:
 
 
 def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
-               workers: int | None = None, others=()) -> list[dict]:
-    """``jobs`` with the seeds of each configuration (and grid setting) trained in seed
-    groups of up to ``group_size`` (:mod:`physafe.training.group`; in seed order, so the
-    same plan gives the same groups); None or 1: every run alone.
+               workers: int | None = None, others=(), mix: bool = True) -> list[dict]:
+    """``jobs`` trained in seed groups of up to ``group_size`` runs
+    (:mod:`physafe.training.group`); None or 1: every run alone.
 
-    ``workers``: the runner's slots. With more than one, a group is cut in two (in seed
-    order) while that shortens the estimated time to the last result (:func:`balance`,
-    with :func:`job_cost`), and the jobs are ordered longest first; so the plan, and with
-    it a group's random streams, depends on ``workers`` (meta.json records both). None:
-    no cut, plan order. A piece of one seed is a run alone (the numbers of ``physafe
+    A group holds the seeds of one configuration (and grid setting) or, with ``mix``,
+    the runs of every configuration that differs from the others only in lambda
+    (:func:`~physafe.training.group.mixable_key`: the paper's three, a lambda grid), in
+    seed-major order (seed 0 of each configuration, then seed 1, ...), so that a cut
+    gives each piece its share of every configuration. More runs than ``group_size``
+    are cut into even groups, in that order; so the same plan gives the same groups.
+    ``workers``: the runner's slots. With more than one, a group is cut in two while that
+    shortens the estimated time to the last result (:func:`balance`, with
+    :func:`group_cost`), and the jobs are ordered longest first; so the plan, and with it
+    a group's random streams, depends on ``workers`` (meta.json records both). None: no
+    cut, plan order. A piece of one run is a run alone (the numbers of ``physafe
     train``). Configurations a group cannot train
     (:func:`~physafe.training.group.group_unsupported`) run alone; runs finished alone stay
     alone; a run directory that belongs to a group (its ``group.json``) keeps that group,
-    whatever ``group_size`` and ``workers`` say now, so an interrupted group resumes with
-    the same seeds. ``others``: (job, relative cost) pairs planned beside them as they are
-    (the reference controllers, :func:`controller_cost`), appended after them when the
-    jobs are not balanced.
+    whatever ``group_size``, ``mix`` and ``workers`` say now, so an interrupted group
+    resumes with the same members. ``others``: (job, relative cost) pairs planned beside
+    them as they are (the reference controllers, :func:`controller_cost`), appended after
+    them when the jobs are not balanced.
     """
-    from physafe.training.group import GROUP_FILE, group_unsupported
+    from physafe.training.group import GROUP_FILE, group_unsupported, mixable_key
 
     if group_size is not None and (not isinstance(group_size, int)
                                    or isinstance(group_size, bool) or group_size < 1):
@@ -261,46 +276,67 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
         raise ValueError(f"workers = {workers!r}: must be an integer >= 1 or None")
     if not group_size or group_size == 1:
         return [*jobs, *(job for job, _ in others)]
-    by_label: dict[str, list[dict]] = {}
+    config_order = {label: i for i, label in
+                    enumerate(dict.fromkeys(job["config"] for job in jobs))}
+
+    def group_label(members):  # the members' configurations, in plan order, by '+'
+        return "+".join(sorted({m["config"] for m in members}, key=config_order.get))
+
+    cfgs = {}  # label -> its configuration (the members of a label differ only in seed)
+    by_key: dict[str, list[dict]] = {}
+    pieces: list[dict] = []  # {"members", "cfgs", "cost", "splittable", "label"}
     for job in jobs:
-        by_label.setdefault(job["config"], []).append(job)
-    pieces: list[dict] = []  # {"members", "cfg", "cost", "splittable", "label"}
-    for label, members in by_label.items():
-        cfg = load_config(members[0]["config_path"], members[0]["overrides"])
+        label = job["config"]
+        if label not in cfgs:
+            cfgs[label] = load_config(job["config_path"], job["overrides"])
+        cfg = cfgs[label]
         if group_unsupported(cfg) is not None:
-            pieces += [_single(m, cfg, label) for m in members]
+            pieces.append(_single(job, cfg, label))
             continue
+        key = repr(mixable_key(cfg)) if mix else label
+        by_key.setdefault(key, []).append(job)
+    for members in by_key.values():
+        members = sorted(members, key=lambda m: (m["seed"], config_order[m["config"]]))
         locked: dict[tuple, list[dict]] = {}
         free = []
         for m in members:
             record = Path(m["run_dir"]) / GROUP_FILE
             if record.exists():
-                locked.setdefault(tuple(json.loads(record.read_text())["seeds"]),
-                                  []).append(m)
+                saved = json.loads(record.read_text())
+                saved_labels = saved.get("labels") or [m["config"]] * len(saved["seeds"])
+                locked.setdefault(tuple(zip(saved_labels, saved["seeds"])), []).append(m)
             elif is_finished(m):
-                pieces.append(_single(m, cfg, label))  # finished alone: stays alone
+                pieces.append(_single(m, cfgs[m["config"]], m["config"]))  # stays alone
             else:
                 free.append(m)
-        for seeds, chunk in locked.items():
+        for key, chunk in locked.items():
+            chunk_cfgs = [cfgs[m["config"]] for m in chunk]
             if all(is_finished(m) for m in chunk):
-                pieces += [_single(m, cfg, label) for m in chunk]  # results are read back
-                continue
-            if [m["seed"] for m in chunk] != list(seeds):
+                pieces += [_single(m, c, m["config"]) for m, c in zip(chunk, chunk_cfgs)]
+                continue  # its results are read back
+            order = {member: i for i, member in enumerate(key)}
+            chunk = sorted(chunk, key=lambda m: order[(m["config"], m["seed"])])
+            if [(m["config"], m["seed"]) for m in chunk] != list(key):
+                held = sorted(f"{m['config']}:{m['seed']}" for m in chunk)
                 raise ConfigError(
-                    f"{label}: seeds {[m['seed'] for m in chunk]} were started in the seed "
-                    f"group {list(seeds)}, which this plan does not hold whole; rerun with "
-                    "the seeds of that group, or choose another --out")
-            pieces.append({"members": chunk, "cfg": cfg, "label": label,
-                           "cost": job_cost(cfg, len(chunk)), "splittable": False})
-        for i in range(0, len(free), group_size):
-            chunk = free[i:i + group_size]
-            pieces.append({"members": chunk, "cfg": cfg, "label": label,
-                           "cost": job_cost(cfg, len(chunk)), "splittable": True})
+                    f"{group_label(chunk)}: {held} were started in the seed group "
+                    f"{_describe_members(key)}, which this plan does not hold whole; "
+                    "rerun with the members of that group, or choose another --out")
+            pieces.append({"members": chunk, "cfgs": [cfgs[m["config"]] for m in chunk],
+                           "label": group_label(chunk), "splittable": False,
+                           "cost": group_cost([cfgs[m["config"]] for m in chunk])})
+        count = -(-len(free) // group_size)  # even groups of at most group_size
+        bounds = [round(i * len(free) / count) for i in range(count + 1)] if free else []
+        for a, b in zip(bounds, bounds[1:]):
+            chunk = free[a:b]
+            chunk_cfgs = [cfgs[m["config"]] for m in chunk]
+            pieces.append({"members": chunk, "cfgs": chunk_cfgs, "label": group_label(chunk),
+                           "cost": group_cost(chunk_cfgs), "splittable": True})
     pieces += [{"members": [job], "cost": 0.0 if is_finished(job) else float(cost),
                 "splittable": False, "single": True} for job, cost in others]
     if workers is not None and workers > 1:
         pieces = balance(pieces, workers)
-    planned = []
+    planned, names = [], set()
     for piece in pieces:
         chunk = piece["members"]
         if len(chunk) == 1 and piece["splittable"]:
@@ -308,16 +344,25 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
         elif "single" in piece:
             planned.append(chunk[0])
         else:
+            label = group_label(chunk)
             seeds = [m["seed"] for m in chunk]
-            name = f"{piece['label']}_seeds_{seeds[0]}-{seeds[-1]}"
-            planned.append({"config": piece["label"], "members": chunk,
+            name = base = f"{label}_seeds_{min(seeds)}-{max(seeds)}"
+            k = 2
+            while name in names:  # two cuts of one mixed group over the same seeds
+                name, k = f"{base}_{k}", k + 1
+            names.add(name)
+            planned.append({"config": label, "members": chunk,
                             "run_dir": str(out / "groups" / name)})
     return planned
 
 
+def _describe_members(members) -> str:
+    return "[" + ", ".join(f"{label}:{seed}" for label, seed in members) + "]"
+
+
 def _single(job: dict, cfg, label: str) -> dict:
     cost = 0.0 if is_finished(job) else job_cost(cfg, 1)
-    return {"members": [job], "cfg": cfg, "label": label, "cost": cost,
+    return {"members": [job], "cfgs": [cfg], "label": label, "cost": cost,
             "splittable": False, "single": True}
 
 
@@ -334,15 +379,16 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
           eval_episodes: int = 10, eval_every: int | None = None,
           controllers=REFERENCE_CONTROLLERS, address: str | None = None,
           workers: int | None = None, progress: bool = True, meta: dict | None = None,
-          group_size: int | None = None) -> dict:
+          group_size: int | None = None, mix: bool = True) -> dict:
     """Plan, run (skipping finished runs) and summarise into ``out``; returns the summary.
 
     ``grid``: {key: [values as text]} or ``--grid`` items; ``config_overrides``: see
     :func:`plan_jobs` (``overrides`` is what meta.json records); ``controllers`` are evaluated on
     the task of the first configuration; ``address``/``workers``: see
     :func:`physafe.studies.runner.run_jobs`. ``meta`` entries are added to meta.json.
-    ``group_size``: train up to that many seeds of a configuration in one process
-    (:func:`group_jobs`); None: each run alone.
+    ``group_size``: train up to that many runs in one process, configurations that
+    differ only in lambda together with ``mix`` (:func:`group_jobs`); None: each run
+    alone.
     """
     from physafe.reporting.report import write_outputs
 
@@ -357,7 +403,7 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
     task = make_task(**task_kwargs)
     references = [(job, controller_cost(job["controller"], task, eval_episodes))
                   for job in controller_jobs(out, controllers, task_kwargs, eval_episodes)]
-    jobs_all = group_jobs(out, jobs, group_size, slots, references)
+    jobs_all = group_jobs(out, jobs, group_size, slots, references, mix)
     out.mkdir(parents=True, exist_ok=True)
     todo = sum(not is_finished(j) for j in jobs_all)
     t0 = time.perf_counter()
@@ -368,7 +414,7 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
             "controllers": list(controllers), "grid": grid, "seeds": seeds,
             "overrides": overrides, "eval_episodes": eval_episodes, "eval_every": eval_every,
             "address": address, "workers": workers, "wall_seconds_this_call": wall,
-            "group_size": group_size, "plan_workers": slots,
+            "group_size": group_size, "mix_configs": mix, "plan_workers": slots,
             "seed_groups": [Path(j["run_dir"]).name for j in jobs_all if "members" in j],
             "runs_trained_this_call": todo, **(meta or {})}
     previous = out / "meta.json"
@@ -382,5 +428,5 @@ def sweep(out: str | Path, *, configs, grid=None, seeds: int = 1, overrides=(),
 
 
 __all__ = ["sweep", "plan_jobs", "group_jobs", "parse_grid", "grid_settings", "setting_label",
-           "balance", "job_cost", "makespan", "run_cost", "controller_cost",
+           "balance", "job_cost", "group_cost", "makespan", "run_cost", "controller_cost",
            "REFERENCE_CONTROLLERS"]

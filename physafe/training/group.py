@@ -95,13 +95,50 @@ def group_unsupported(cfg: TrainConfig) -> str | None:
     return None
 
 
-def _check_seeds(seeds: Sequence[int]) -> list[int]:
+def _check_seeds(seeds: Sequence[int], labels: Sequence[str] | None = None) -> list[int]:
     seeds = list(seeds)
     if not seeds or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seeds):
         raise ConfigError(f"seeds = {seeds!r}: a seed group needs one or more integers >= 0")
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError(f"seeds = {seeds!r}: each seed at most once")
+    labels = [""] * len(seeds) if labels is None else list(labels)
+    if len(labels) != len(seeds):
+        raise ConfigError(f"labels: {len(labels)} given for {len(seeds)} seeds")
+    if len(set(zip(labels, seeds))) != len(seeds):
+        raise ConfigError(f"seeds = {seeds!r}: each seed at most once per configuration")
     return seeds
+
+
+def mixable_key(cfg: TrainConfig) -> TrainConfig:
+    """What the members of one seed group must share: ``cfg`` with its name, seed and
+    lambda blanked (lambda is an input of the group's minibatch step, per member)."""
+    import dataclasses
+
+    return dataclasses.replace(cfg, name="-", seed=0,
+                               safety=dataclasses.replace(cfg.safety, lam=0.0))
+
+
+def mixable_difference(a: TrainConfig, b: TrainConfig) -> str:
+    """The first fields (dotted) in which ``a`` and ``b`` differ beyond name, seed, lambda."""
+    import dataclasses
+
+    def flat(x, prefix=""):
+        out = {}
+        for f in dataclasses.fields(x):
+            value = getattr(x, f.name)
+            if dataclasses.is_dataclass(value):
+                out.update(flat(value, f"{prefix}{f.name}."))
+            else:
+                out[prefix + f.name] = value
+        return out
+
+    fa, fb = flat(mixable_key(a)), flat(mixable_key(b))
+    diff = [f"{k}: {fa[k]!r} vs {fb[k]!r}" for k in fa if fa[k] != fb[k]]
+    return "; ".join(diff[:3]) or "none"
+
+
+def _describe(seeds: Sequence[int], labels: Sequence[str] | None) -> str:
+    if labels is None:
+        return str(list(seeds))
+    return "[" + ", ".join(f"{label}:{seed}" for label, seed in zip(labels, seeds)) + "]"
 
 
 # ----------------------------------------------------------------------------- policies
@@ -130,6 +167,19 @@ class StackedPolicy(FunctionalPolicy):
     def _lift(t: torch.Tensor) -> torch.Tensor:
         """(S, d) -> (S, 1, d): each seed's vector broadcast over its M rows."""
         return t.unsqueeze(1)
+
+
+def _members(layout: dict, params: list, norm, index: torch.Tensor) -> StackedPolicy:
+    """The :class:`StackedPolicy` of the members ``index`` (K,) of a group's stacked
+    parameters (gathered: differentiable, each member's gradient flows to its own rows)."""
+    sub_norm = None if norm is None else (norm[0].index_select(0, index),
+                                          norm[1].index_select(0, index))
+    return StackedPolicy(layout, [p.index_select(0, index) for p in params], sub_norm)
+
+
+def _spread(values: torch.Tensor, index: torch.Tensor, size: int, fill: float) -> torch.Tensor:
+    """(K,) values of the members ``index`` -> (size,), ``fill`` for the other members."""
+    return torch.full((size,), fill, dtype=values.dtype).index_copy(0, index, values)
 
 
 class _FlatRows:
@@ -164,12 +214,24 @@ class GroupUpdate:
 
     def __init__(self, hp, safety, num_seeds: int, *, compile: bool = True,
                  betas=(0.9, 0.999), eps: float = 1e-5, adaptive: bool = False,
-                 cost_critic: bool = False):
+                 cost_critic: bool = False, penalised: Sequence[bool] | None = None):
         self.hp, self.safety, self.num_seeds = hp, safety, num_seeds
         self.betas, self.eps, self.cost_critic = betas, eps, cost_critic
         # the lookahead is in the graph with a positive or an adaptive lambda (a seed whose
-        # adaptive lambda reaches 0 gets a zero gradient from it, as plain PPO)
-        self.with_aux = with_aux = safety is not None and (safety.lam > 0 or adaptive)
+        # adaptive lambda reaches 0 gets a zero gradient from it, as plain PPO);
+        # ``penalised``: per member, whether its lambda is (a group of configurations that
+        # differ in lambda, :func:`mixable_key`); None: every member as ``safety.lam``
+        if penalised is None:
+            penalised = [safety is not None and (safety.lam > 0 or adaptive)] * num_seeds
+        penalised = [bool(x) and safety is not None for x in penalised]
+        if len(penalised) != num_seeds:
+            raise ValueError(f"penalised: {len(penalised)} flags for {num_seeds} members")
+        self.with_aux = with_aux = any(penalised)
+        # the members the lookahead unrolls in the graph (None: all of them), and those
+        # whose predicted violations are only measured, once per update, without a graph
+        self.unrolled = None if all(penalised) else [s for s, x in enumerate(penalised) if x]
+        self.measured = [s for s, x in enumerate(penalised) if not x] \
+            if safety is not None else []
         self._aux_loss = safety.fused_group_loss_function() if safety is not None else None
         self._aux_names = tuple(safety.fused_stat_names) if with_aux else ()
         self.names = (list(STAT_KEYS) + (["cost_value_loss"] if cost_critic else [])
@@ -191,6 +253,7 @@ class GroupUpdate:
     def _make_step(self, with_aux: bool):
         hp, aux_loss, split = self.hp, self._aux_loss, self.split
         aux_names, num_seeds = self._aux_names, self.num_seeds
+        unrolled = None if self.unrolled is None else torch.tensor(self.unrolled)
         max_norm = float(hp.max_grad_norm)
 
         def step(layout, w, avg, sq, batch, idx, norm, aux_inputs, cost_multiplier, adam):
@@ -206,9 +269,22 @@ class GroupUpdate:
                     stats.append(terms["cost_value_loss"])
                 if with_aux:
                     dist = terms["dist"]
-                    aux, aux_stats = aux_loss(
-                        _FlatRows(policy, num_seeds),
-                        {**mb, "actor_mean": dist.loc, "actor_std": dist.scale}, aux_inputs)
+                    if unrolled is None:
+                        aux, aux_stats = aux_loss(
+                            _FlatRows(policy, num_seeds),
+                            {**mb, "actor_mean": dist.loc, "actor_std": dist.scale},
+                            aux_inputs)
+                    else:  # only the penalised members: the others' term is zero
+                        part, part_stats = aux_loss(
+                            _FlatRows(_members(layout, params, norm, unrolled),
+                                      len(unrolled)),
+                            {**{k: v.index_select(0, unrolled) for k, v in mb.items()},
+                             "actor_mean": dist.loc.index_select(0, unrolled),
+                             "actor_std": dist.scale.index_select(0, unrolled)},
+                            aux_inputs)
+                        aux = _spread(part, unrolled, num_seeds, 0.0)
+                        aux_stats = {k: _spread(part_stats[k], unrolled, num_seeds, math.nan)
+                                     for k in aux_names}
                     loss = loss + aux
                     stats += [aux_stats[k] for k in aux_names] + [aux]
                 # the seeds' parameters are disjoint: d(sum)/d(params_s) = d(loss_s)/d(params_s)
@@ -244,31 +320,43 @@ class GroupUpdate:
         if not self.with_aux:
             return None
         m = int(idx.shape[0])
+        rows = self.num_seeds if self.unrolled is None else len(self.unrolled)
         noise = None
         if safety.action_mode == "sample":
-            noise = torch.randn((self.num_seeds * m, safety.horizon, 2),
+            noise = torch.randn((rows * m, safety.horizon, 2),
                                 generator=safety.generator, device="cpu")
-        reuse = bool(batch["first_obs_matches"][:, idx].all())
-        return {"noise": noise, "reuse": reuse, "scale": safety._scale, "lam": lam}
+        matches = batch["first_obs_matches"][:, idx]
+        if self.unrolled is not None:
+            matches, lam = matches[self.unrolled], lam[self.unrolled]
+        return {"noise": noise, "reuse": bool(matches.all()), "scale": safety._scale,
+                "lam": lam}
 
     def measure(self, layout, w, norm, batch, idx) -> dict[str, torch.Tensor]:
-        """lam = 0: the lookahead's predicted violations of minibatch ``idx`` without a
-        graph (for the progress log), (S,) each."""
-        safety = self.safety
-        mb = {k: v[:, idx] for k, v in batch.items()}
+        """The lookahead's predicted violations of minibatch ``idx`` for the members it
+        does not unroll in the graph (``self.measured``; lam = 0), without a graph (for the
+        progress log): (S,) each, NaN for the other members."""
+        safety, members = self.safety, self.measured
+        whole = len(members) == self.num_seeds
+        index = torch.tensor(members)
+        mb = {k: v[:, idx] if whole else v[:, idx].index_select(0, index)
+              for k, v in batch.items()}
         with torch.no_grad():
-            policy = StackedPolicy(layout, self.split(layout, w), norm)
+            params = self.split(layout, w)
+            policy = StackedPolicy(layout, params, norm) if whole else _members(
+                layout, params, norm, index)
             dist = policy.distribution(mb["obs"])
             noise = None
             if safety.action_mode == "sample":
-                noise = torch.randn((self.num_seeds * int(idx.shape[0]), safety.horizon, 2),
+                noise = torch.randn((len(members) * int(idx.shape[0]), safety.horizon, 2),
                                     generator=safety.generator, device="cpu")
-            inputs = {"noise": noise, "reuse": bool(batch["first_obs_matches"][:, idx].all()),
-                      "scale": safety._scale, "lam": torch.zeros(self.num_seeds)}
-            _, stats = self._aux_loss(_FlatRows(policy, self.num_seeds),
+            inputs = {"noise": noise, "reuse": bool(mb["first_obs_matches"].all()),
+                      "scale": safety._scale, "lam": torch.zeros(len(members))}
+            _, stats = self._aux_loss(_FlatRows(policy, len(members)),
                                       {**mb, "actor_mean": dist.loc, "actor_std": dist.scale},
                                       inputs)
-        return stats
+        if whole:
+            return stats
+        return {k: _spread(v, index, self.num_seeds, math.nan) for k, v in stats.items()}
 
     def __call__(self, w, avg, sq, step_count: int, batch: dict, generator, norm, lr: float,
                  layout: dict, lam: torch.Tensor | None = None,
@@ -283,7 +371,7 @@ class GroupUpdate:
             order = torch.randperm(size, generator=generator, device="cpu")
             for start in range(0, size - mb_size + 1, mb_size):
                 idx = order[start:start + mb_size]
-                if measured is None and self.safety is not None and not self.with_aux:
+                if measured is None and self.measured:
                     measured = self.measure(layout, w, norm, batch, idx)
                 t = step_count + count + 1
                 scalars = torch.tensor([(lr / (1 - beta1 ** t)) * -1,
@@ -303,9 +391,16 @@ class GroupUpdate:
         means = torch.stack(records).to(torch.float64).mean(0)  # (S, K)
         out = {name: means[:, k] for k, name in enumerate(self.names)}
         if measured is not None:
-            out.update({k: measured[k].to(torch.float64) for k in
-                        ("safety_loss", "predicted_violation_rate")})
-            out["aux_actor_loss"] = torch.zeros(self.num_seeds, dtype=torch.float64)
+            if len(self.measured) == self.num_seeds:
+                out.update({k: measured[k].to(torch.float64) for k in
+                            ("safety_loss", "predicted_violation_rate")})
+                out["aux_actor_loss"] = torch.zeros(self.num_seeds, dtype=torch.float64)
+            else:  # the measured members' columns; the unrolled members keep their means
+                index = torch.tensor(self.measured)
+                for k in ("safety_loss", "predicted_violation_rate"):
+                    out[k] = out[k].index_copy(0, index,
+                                               measured[k][index].to(torch.float64))
+                out["aux_actor_loss"] = out["aux_actor_loss"].index_fill(0, index, 0.0)
         return w, avg, sq, count, out
 
 
@@ -424,15 +519,21 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
 GroupCallback = Callable[[dict, ActorCritic], "bool | None"]
 
 
-def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str | Path],
-                group_dir: str | Path, *, progress: bool = True,
-                max_updates: int | None = None,
-                callbacks: Sequence[GroupCallback | None] | None = None) -> list[dict]:
+def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
+                run_dirs: Sequence[str | Path], group_dir: str | Path, *,
+                progress: bool = True, max_updates: int | None = None,
+                callbacks: Sequence[GroupCallback | None] | None = None,
+                labels: Sequence[str] | None = None) -> list[dict]:
     """Train (or resume) ``cfg`` for every seed of ``seeds`` into ``run_dirs`` (one each),
     the group's checkpoint in ``group_dir``; returns each seed's last progress row.
 
-    ``cfg.seed`` is ignored (each run directory's config holds its own seed). The group's
-    random streams are seeded from ``seeds`` (module docstring). ``callbacks[s](row,
+    ``cfg``: one configuration for every member, or one per member, differing only in
+    ``name`` and ``safety.lam`` (a mixed group, :func:`mixable_key`: the paper's three
+    configurations in one process; the lookahead is unrolled for the members whose lambda
+    is positive). ``labels``: each member's configuration label (default its ``name``;
+    a member is its (label, seed), each at most once). ``cfg.seed`` is ignored (each run
+    directory's config holds its own seed). The group's random streams are seeded from
+    ``seeds`` (and the labels of a mixed group; module docstring). ``callbacks[s](row,
     policy)``: after every update, per seed (as :func:`~physafe.training.train`'s
     ``callback``; its time excluded, the global RNG restored; returning True stops the
     group after a checkpoint). ``max_updates``: stop after that many updates in this call.
@@ -450,10 +551,24 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
         save_policy,
     )
 
-    why = group_unsupported(cfg)
-    if why:
-        raise ConfigError(why)
-    seeds = _check_seeds(seeds)
+    member_cfgs = [cfg] * len(list(seeds)) if isinstance(cfg, TrainConfig) else list(cfg)
+    if not member_cfgs:
+        raise ConfigError("a seed group needs one or more members")
+    cfg = member_cfgs[0]  # what the members share (mixable_key)
+    for c in member_cfgs:
+        why = group_unsupported(c)
+        if why:
+            raise ConfigError(why)
+    labels = [c.name for c in member_cfgs] if labels is None else list(labels)
+    seeds = _check_seeds(seeds, labels)
+    if len(member_cfgs) != len(seeds):
+        raise ConfigError(f"cfg: {len(member_cfgs)} configurations given for {len(seeds)} "
+                          "seeds")
+    for c, label in zip(member_cfgs, labels):
+        if mixable_key(c) != mixable_key(cfg):
+            raise ConfigError(f"{label}: a seed group's configurations may differ only in "
+                              f"name and safety.lam ({mixable_difference(cfg, c)})")
+    mixed = len(set(labels)) > 1
     run_dirs = [Path(d) for d in run_dirs]
     if len(run_dirs) != len(seeds):
         raise ConfigError(f"run_dirs: {len(run_dirs)} given for {len(seeds)} seeds")
@@ -465,17 +580,22 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
     group_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = group_dir / "checkpoint.pt"
     ck = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
-    if ck is not None and ck["seeds"] != seeds:  # refused before anything is written
-        raise ConfigError(f"{group_dir} holds the seed group {ck['seeds']}, not "
-                          f"{seeds}; resume with the same seeds or another directory")
-    cfgs = [_with_seed(cfg, s) for s in seeds]
+    ck_labels = None if ck is None else ck.get("labels")
+    if ck is not None and (ck["seeds"] != seeds or ck_labels != (labels if mixed else None)):
+        raise ConfigError(  # refused before anything is written
+            f"{group_dir} holds the seed group {_describe(ck['seeds'], ck_labels)}, not "
+            f"{_describe(seeds, labels if mixed else None)}; resume with the same members "
+            "or another directory")
+    cfgs = [_with_seed(c, s) for c, s in zip(member_cfgs, seeds)]
     record = {"seeds": seeds, "group_dir": str(group_dir), "trainer": "physafe seed group"}
+    if mixed:
+        record["labels"] = labels
     for c, d in zip(cfgs, run_dirs):
         d.mkdir(parents=True, exist_ok=True)
         check_run_dir(c, d)
         _check_group_record(d, record)
     torch.set_num_threads(cfg.torch_threads)
-    group_seed = _group_seed(seeds)
+    group_seed = _group_seed(seeds, labels if mixed else None)
     torch.manual_seed(group_seed)
     task = make_task(**to_task_kwargs(cfg.task))
     env = BatchedAero2Env(num, task, seed=group_seed, compile=cfg.compile, device="cpu")
@@ -492,7 +612,9 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                      for pol in policies])
     avg, sq = torch.zeros_like(w), torch.zeros_like(w)
     adam_steps = 0
-    safety = build_safety(_with_seed(cfg, group_seed), env)
+    # the lookahead of a penalised member (the members' lookaheads differ only in lambda,
+    # which is an input of the step)
+    safety = build_safety(_with_seed(max(cfgs, key=lambda c: c.safety.lam), group_seed), env)
     shield = build_shield(cfg, env)  # one filter for every seed's env (it is stateless)
     hp = _hyperparameters(cfg)
     multipliers = [build_multiplier(c) for c in cfgs]  # PPO-Lagrangian: one per seed
@@ -500,7 +622,8 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
     adaptives = [build_adaptive(c) if safety is not None else None for c in cfgs]
     adaptive = adaptives[0] is not None
     update_fn = GroupUpdate(hp, safety, num, compile=cfg.compile, adaptive=adaptive,
-                            cost_critic=lagrangian)
+                            cost_critic=lagrangian,
+                            penalised=[c.safety.lam > 0 or adaptive for c in cfgs])
     shuffle = torch.Generator().manual_seed(group_seed + 104729)
     p = cfg.ppo
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
@@ -541,7 +664,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
 
     def save_checkpoint() -> None:
         atomic_torch_save({
-            "seeds": seeds, "w": w, "avg": avg, "sq": sq, "adam_steps": adam_steps,
+            "seeds": seeds, "labels": labels if mixed else None, "w": w, "avg": avg, "sq": sq, "adam_steps": adam_steps,
             "obs_norm": [pol.obs_norm.state_dict() for pol in policies],
             "torch_rng": torch.get_rng_state(), "shuffle_rng": shuffle.get_state(),
             "safety_rng": None if safety is None else safety.generator.get_state(),
@@ -561,7 +684,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
     writers = [SummaryWriter(str(d / "tb"), purge_step=global_step) for d in run_dirs]
     bar = tqdm(total=num_updates * batch_size, initial=global_step, unit="step",
                disable=not progress, dynamic_ncols=True, smoothing=0.1,
-               desc=f"{cfg.name} x{num} seeds")
+               desc=f"{'+'.join(dict.fromkeys(labels))} x{num} runs")
     rows: list[dict] = [{} for _ in seeds]
     calls = 0
     actor = group_actor(layout, policies[0].obs_norm.enabled)
@@ -599,7 +722,7 @@ def train_group(cfg: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str |
                 # in the advantages' float32 (a float64 (S, 1) would promote it)
                 cost_multiplier = torch.tensor([[m.value] for m in multipliers],
                                                dtype=torch.float32)
-            lams = [safety.lam if a is None else a.value for a in adaptives] \
+            lams = [c.safety.lam if a is None else a.value for c, a in zip(cfgs, adaptives)] \
                 if safety is not None else [float("nan")] * num
             t1 = time.perf_counter()
             batch = _seed_major(buffer, advantages, value_targets, *cost_fields)
@@ -690,9 +813,14 @@ def _with_seed(cfg: TrainConfig, seed: int) -> TrainConfig:
     return dataclasses.replace(cfg, seed=int(seed))
 
 
-def _group_seed(seeds: Sequence[int]) -> int:
-    """One seed for the group's shared streams, from its list of seeds (order counts)."""
-    seq = np.random.SeedSequence(list(seeds))
+def _group_seed(seeds: Sequence[int], labels: Sequence[str] | None = None) -> int:
+    """One seed for the group's shared streams, from its list of seeds (order counts) and,
+    for a mixed group, its members' labels."""
+    import zlib
+
+    entropy = list(seeds) + ([zlib.crc32(label.encode()) for label in labels]
+                             if labels is not None else [])
+    seq = np.random.SeedSequence(entropy)
     return int(seq.generate_state(1)[0] % (2 ** 31))
 
 
@@ -701,9 +829,11 @@ def _check_group_record(run_dir: Path, record: dict) -> None:
     path = run_dir / GROUP_FILE
     if path.exists():
         old = json.loads(path.read_text())
-        if old.get("seeds") != record["seeds"]:
-            raise ConfigError(f"{run_dir} was trained in the seed group {old.get('seeds')}, "
-                              f"not {record['seeds']}")
+        if old.get("seeds") != record["seeds"] or old.get("labels") != record.get("labels"):
+            raise ConfigError(
+                f"{run_dir} was trained in the seed group "
+                f"{_describe(old.get('seeds'), old.get('labels'))}, not "
+                f"{_describe(record['seeds'], record.get('labels'))}")
         return
     if (run_dir / "checkpoint.pt").exists() or (run_dir / "policy.pt").exists():
         raise ConfigError(f"{run_dir} holds a run trained alone; a seed group needs fresh "
