@@ -16,8 +16,11 @@ Extrapolated: minutes per 1M-step run and the 30-run protocol (10 seeds x naive,
 balanced, overpenalised) on 2 workers, training only (no evaluation, no process start, no
 compile warm-up). With one group per configuration the protocol is 3 jobs on 2 workers:
 its length is that of the longer worker, (naive + overpenalised group) vs the balanced
-group. As ``group_jobs`` plans it for 2 workers (naive cut in halves, longest first), each
-worker trains one lookahead group of 10 and one naive group of 5 (measured too).
+group. With one configuration per group (``--separate-configs``) ``group_jobs`` plans it
+for 2 workers as one lookahead group of 10 and one naive group of 5 on each (measured
+too). By default the three configurations, which differ only in lambda, share their groups:
+two mixed groups of 15 (5 seeds of each), one per worker (``mixed``, measured: the group's
+seconds per update, the lookahead unrolled for its 10 penalised members).
 
 Run: ``python bench/bench_group.py [--seeds 10] [--updates 4] [--sb3-steps 4096]``.
 Writes ``bench/results/group.{json,md}``.
@@ -49,20 +52,26 @@ def worker_group(job: dict) -> dict:
     from physafe.config import builtin_config_path, load_config
     from physafe.training.group import train_group
 
-    cfg = load_config(builtin_config_path(job["config"]))
-    seeds = list(range(job["seeds"]))
+    names = job.get("mix") or [job["config"]]
+    cfgs = {n: load_config(builtin_config_path(n)) for n in names}
+    seeds = [s for s in range(job["seeds"]) for _ in names]  # seed-major, as planned
+    labels = [n for _ in range(job["seeds"]) for n in names]
     out = Path(tempfile.mkdtemp(prefix="bench_group_"))
-    dirs = [out / f"seed_{s}" for s in seeds]
+    dirs = [out / f"{n}_seed_{s}" for n, s in zip(labels, seeds)]
     c = time.process_time()
-    train_group(cfg, seeds, dirs, out / "group", progress=False, max_updates=job["updates"])
+    train_group([cfgs[n] for n in labels] if len(names) > 1 else cfgs[names[0]],
+                seeds if len(names) > 1 else list(range(job["seeds"])), dirs, out / "group",
+                progress=False, max_updates=job["updates"],
+                labels=labels if len(names) > 1 else None)
     c = time.process_time() - c
     with open(dirs[0] / "progress.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))[1:]
     # progress rows carry the group's seconds divided by the seeds: the cost per run
     upd = statistics.median(float(r["update_seconds"]) for r in rows)
     roll = statistics.median(float(r["rollout_seconds"]) for r in rows)
-    return {**job, "update_s": upd, "rollout_s": roll, "s_per_2048": upd + roll,
-            "process_cpu_s": c, "min_per_1M": (upd + roll) * 1e6 / 2048 / 60}
+    return {**job, "members": len(dirs), "update_s": upd, "rollout_s": roll,
+            "s_per_2048": upd + roll, "process_cpu_s": c,
+            "min_per_1M": (upd + roll) * 1e6 / 2048 / 60}
 
 
 def run(kind: str, job: dict) -> dict:
@@ -102,6 +111,10 @@ def main() -> None:
         res["naive_half"] = run("group", {"config": "naive", "seeds": args.seeds // 2,
                                           "updates": args.updates})
         print(json.dumps(res["naive_half"]), flush=True)
+    if {"naive", "balanced"} <= set(args.configs) and args.seeds >= 2:  # the default plan
+        res["mixed"] = run("group", {"mix": ["naive", "balanced", "overpenalised"],
+                                     "seeds": args.seeds // 2, "updates": args.updates})
+        print(json.dumps(res["mixed"]), flush=True)
     res["load_end"] = os.getloadavg()
     sb3 = res["sb3"]["s_per_2048_wall"]
     per = {r["config"]: r for r in res["rows"]}
@@ -118,6 +131,8 @@ def main() -> None:
             half = res["naive_half"]  # naive group of 5 on each
             protocol["planned"] = (10 * per["balanced"]["group"]["min_per_1M"]
                                    + half["seeds"] * half["min_per_1M"])
+        if "mixed" in res:  # two mixed groups, one per worker: one group's whole time
+            protocol["mixed"] = res["mixed"]["members"] * res["mixed"]["min_per_1M"]
         protocol["sb3"] = 30 * sb3 * 1e6 / 2048 / 60 / 2
     res["protocol_min"] = protocol
     from physafe.io import atomic_write_text
@@ -153,6 +168,12 @@ def main() -> None:
                          f"naive {half['seeds']}; naive {half['seeds']} at "
                          f"{half['s_per_2048']:.3f} s per 2,048 steps of a run) | "
                          f"{protocol['planned']:.0f} |")
+        if "mixed" in protocol:
+            mixed = res["mixed"]
+            lines.append(f"| as planned by default (two mixed groups of {mixed['members']}: "
+                         f"{mixed['seeds']} seeds of each configuration, one group per worker; "
+                         f"{mixed['s_per_2048'] * mixed['members']:.2f} s per update of a "
+                         f"group) | {protocol['mixed']:.0f} |")
         lines.append(f"| SB3 | {protocol['sb3']:.0f} |")
     atomic_write_text(out / "group.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

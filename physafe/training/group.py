@@ -33,6 +33,16 @@ The group checkpoints as one file (``checkpoint.pt`` in the group directory, wri
 atomically), so an interrupted group resumes together, bit for bit, and a progress row is
 never ahead of the checkpoint it resumes from.
 
+A mixed group holds configurations that differ only in ``name`` and ``safety.lam``
+(:func:`mixable_key`; the paper's naive, balanced and over-penalised, or a lambda grid):
+lambda is already an input of the step per member, so they share the process, the env
+and the graph. The lookahead is unrolled in the graph for the members whose lambda is
+positive (gathered by index); the others' predicted violations are measured once per
+update without a graph, as a naive run's are. Its members are (label, seed) pairs, its
+streams seeded from the seeds and the labels (``group.json`` records both). Unrolling
+only the penalised members gives every member the step it gets with all unrolled and the
+naive lambda at 0 (tested): mixing changes the draws, not the arithmetic.
+
 Supported: physafe's Aero 2 env with ``ppo.num_envs = 1`` on the CPU; plain PPO with or
 without the lookahead (every sample unrolled; ``safety.terminal`` none or braking,
 :meth:`~physafe.safety.braking.BrakingLookahead.fused_group_loss_function`), a fixed or an
@@ -664,7 +674,8 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
 
     def save_checkpoint() -> None:
         atomic_torch_save({
-            "seeds": seeds, "labels": labels if mixed else None, "w": w, "avg": avg, "sq": sq, "adam_steps": adam_steps,
+            "seeds": seeds, "labels": labels if mixed else None, "w": w, "avg": avg,
+            "sq": sq, "adam_steps": adam_steps,
             "obs_norm": [pol.obs_norm.state_dict() for pol in policies],
             "torch_rng": torch.get_rng_state(), "shuffle_rng": shuffle.get_state(),
             "safety_rng": None if safety is None else safety.generator.get_state(),
