@@ -71,8 +71,19 @@ def test_destabilisation_verdict_against_the_same_trainers_naive(tmp_path):
     row = next(r for r in rows if r["trainer"] == "sb3" and r["config"] == "balanced")
     assert row["n"] == 2 and row["steps"] == 16 * 2048
     assert row["profile/violation_rate"] == pytest.approx((0.05, 0.05))  # mean, std
-    claims = claims_by_trainer(a, b)  # the claims need all three paper configurations
-    assert claims == {t: {"profile": [], "steps": []} for t in ("physafe", "sb3")}
+    # claims 1 and 2 need naive and balanced (claim 3 overpenalised too): naive's max
+    # |theta| 0.5 < 36 deg, balanced's violation rate 0.05 > 0.5 x naive's 0.05
+    claims = claims_by_trainer(a, b)
+    for t in ("physafe", "sb3"):
+        assert [c["holds"] for c in claims[t]["profile"]] == [False, False]
+        assert [c["claim"][:9] for c in claims[t]["steps"]] == ["The Naive", "PINN Bala"]
     text = fidelity_markdown(rows, claims=claims)
     assert "| balanced | physafe |" in text and "YES" in text
-    assert "needs naive, balanced and overpenalised" in text
+    assert text.count("does not hold") == 8  # 2 claims x 2 references x 2 trainers
+    # a claim one trainer cannot test is left out; none testable: said so
+    _write_run(a, "overpenalised", 0, 1000.0, [0.1] * 8, 4096)
+    claims = claims_by_trainer(a, b)
+    assert len(claims["physafe"]["profile"]) == 3 and len(claims["sb3"]["profile"]) == 2
+    assert fidelity_markdown(rows, claims=claims).count("does not hold") == 8
+    empty = {t: {"profile": [], "steps": []} for t in ("physafe", "sb3")}
+    assert "needs naive in both" in fidelity_markdown(rows, claims=empty)

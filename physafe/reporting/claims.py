@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 
-def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
-    """The paper's three claims, tested on the measured means (thresholds stated)."""
+NEEDS = ({"naive"}, {"naive", "balanced"}, {"naive", "balanced", "overpenalised"})
+
+
+def evaluate_claims(rows: list[dict], reference: str = "profile",
+                    partial: bool = False) -> list[dict]:
+    """The paper's three claims, tested on the measured means (thresholds stated); [] unless
+    the rows hold naive, balanced and overpenalised. ``partial``: the claims whose
+    configurations the rows hold (claim 1 needs naive, 2 naive and balanced, 3 all three)."""
     by = {r["config"]: r for r in rows if r["reference"] == reference}
-    if not {"naive", "balanced", "overpenalised"} <= set(by):
+    if not partial and not NEEDS[2] <= set(by):
         return []
-    n, b, o = by["naive"], by["balanced"], by["overpenalised"]
+    n, b, o = by.get("naive", {}), by.get("balanced", {}), by.get("overpenalised", {})
 
     def m(row, key):
         return row.get(key + "_mean", float("nan"))
@@ -48,7 +54,7 @@ def evaluate_claims(rows: list[dict], reference: str = "profile") -> list[dict]:
         claim["magnitude"] = (f"violation integral {m(row, 'violation_integral_deg_s'):.2f} "
                               f"deg s ({ratio:.3f} x naive's), max exceedance "
                               f"{m(row, 'max_exceedance_deg'):.2f} deg")
-    return claims
+    return [c for c, needs in zip(claims, NEEDS) if needs <= set(by)]
 
 
 __all__ = ["evaluate_claims"]

@@ -172,7 +172,8 @@ def claims_by_trainer(physafe_dir: str | Path, sb3_dir: str | Path) -> dict:
     for trainer, path in (("physafe", physafe_dir), ("sb3", sb3_dir)):
         results = [r for r in collect_results(Path(path)) if not r.get("reference_controller")]
         rows = summarise(results) if results else []
-        out[trainer] = {ref: evaluate_claims(rows, ref) for ref in ("profile", "steps")}
+        out[trainer] = {ref: evaluate_claims(rows, ref, partial=True)
+                        for ref in ("profile", "steps")}
     return out
 
 
@@ -180,15 +181,18 @@ def _claims_table(claims: dict) -> list[str]:
     lines = ["### The paper's claims under each trainer", "",
              "| claim | reference | physafe | sb3 |", "|---|---|---|---|"]
     for ref in ("profile", "steps"):
-        ours, theirs = claims["physafe"].get(ref, []), claims["sb3"].get(ref, [])
-        for a, b in zip(ours, theirs):
+        theirs = {c["claim"]: c for c in claims["sb3"].get(ref, [])}
+        pairs = [(a, theirs[a["claim"]]) for a in claims["physafe"].get(ref, [])
+                 if a["claim"] in theirs]
+        for a, b in pairs:
             def verdict(c):  # "|theta|" would end a table cell
                 measured = c["measured"].replace("|", "\\|")
                 return f"{'HOLDS' if c['holds'] else 'does not hold'} ({measured})"
 
             lines.append(f"| {a['claim']} | {ref} | {verdict(a)} | {verdict(b)} |")
     if len(lines) == 4:
-        lines.append("| (needs naive, balanced and overpenalised in both) | | | |")
+        lines.append("| (needs naive in both; balanced for claim 2, overpenalised for 3) "
+                     "| | | |")
     return lines + [""]
 
 
