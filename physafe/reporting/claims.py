@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 NEEDS = ({"naive"}, {"naive", "balanced"}, {"naive", "balanced", "overpenalised"})
 
 
