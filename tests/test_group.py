@@ -541,30 +541,37 @@ MIX_KEYS = ("obs", "actions", "logprobs", "values", "advantages", "returns",
             "physical_state", "reference_window", "first_obs_matches")
 
 
-def _mixed_case(lams):
-    policies = [make_policy(s) for s in range(len(lams))]
-    batches = [seed_batch(p, lam, s) for s, (p, lam) in enumerate(zip(policies, lams))]
+def _mixed_case(lams, order=None):
+    """Members with lambdas ``lams``, member k with policy and data seed ``order[k]``."""
+    order = list(range(len(lams))) if order is None else order
+    policies = [make_policy(o) for o in order]
+    batches = [seed_batch(p, lam, o) for o, p, lam in zip(order, policies, lams)]
     layout, w, norm = stack(policies)
     batch = {k: torch.stack([b[k] for b in batches]) for k in MIX_KEYS}
     return layout, w, norm, batch
 
 
-def test_mixed_group_unrolls_only_the_penalised_members():
-    """Members with lambda 0, 150, 1000 in one step: unrolling only members 1 and 2
-    (``penalised``) gives every member the parameters and statistics of unrolling all
-    three with the naive member's lambda at 0 (whose term, 0 * L_Safety, has a zero
-    gradient), on the same draws (the unrolled members' rows of the noise)."""
-    lams = torch.tensor([0.0, 150.0, 1000.0])
-    layout, w, norm, batch = _mixed_case(lams.tolist())
+@pytest.mark.parametrize("naive", [0, 1])
+def test_mixed_group_unrolls_only_the_penalised_members(naive):
+    """Members with lambda 0, 150, 1000 in one step (the naive one first: the others
+    sliced; or in the middle: gathered by index): unrolling only the penalised members
+    gives every member the parameters and statistics of unrolling all three with the
+    naive member's lambda at 0 (whose term, 0 * L_Safety, has a zero gradient), on the
+    same draws (the unrolled members' rows of the noise)."""
+    order = [naive] + [s for s in range(3) if s != naive]
+    lams = torch.tensor([0.0, 150.0, 1000.0])[torch.tensor(order).argsort()]
+    on = [s for s in range(3) if s != naive]
+    layout, w, norm, batch = _mixed_case(lams.tolist(), order)  # naive: policy 0
     safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
     idx = torch.randperm(STEPS, generator=torch.Generator().manual_seed(3))[:STEPS // 2]
     full = GroupUpdate(HP, safety, 3, compile=False)
-    part = GroupUpdate(HP, safety, 3, compile=False, penalised=[False, True, True])
-    assert full.unrolled is None and part.unrolled == [1, 2] and part.measured == [0]
+    penalised = [s != naive for s in range(3)]
+    part = GroupUpdate(HP, safety, 3, compile=False, penalised=penalised)
+    assert full.unrolled is None and part.unrolled == on and part.measured == [naive]
     inputs = full.aux_inputs(batch, idx, lams)
     m = idx.shape[0]
-    sub = dict(inputs, lam=lams[1:],
-               noise=inputs["noise"].reshape(3, m, 3, 2)[1:].reshape(2 * m, 3, 2))
+    sub = dict(inputs, lam=lams[on],
+               noise=inputs["noise"].reshape(3, m, 3, 2)[on].reshape(2 * m, 3, 2))
     zero = torch.zeros_like(w)
     ref = full._step(layout, w, zero, zero.clone(), batch, idx, norm, inputs, None,
                      adam_args())
@@ -574,27 +581,27 @@ def test_mixed_group_unrolls_only_the_penalised_members():
         torch.testing.assert_close(a, b, rtol=RTOL, atol=ATOL)
     names = part.names
     for k, name in enumerate(names):
-        if name in ("safety_loss", "predicted_violation_rate"):  # member 0: not unrolled
-            assert math.isnan(float(out[3][0, k]))
-            torch.testing.assert_close(out[3][1:, k], ref[3][1:, k], rtol=1e-5, atol=1e-7)
+        if name in ("safety_loss", "predicted_violation_rate"):  # naive: not unrolled
+            assert math.isnan(float(out[3][naive, k]))
+            torch.testing.assert_close(out[3][on, k], ref[3][on, k], rtol=1e-5, atol=1e-7)
         else:
             torch.testing.assert_close(out[3][:, k], ref[3][:, k], rtol=1e-5, atol=1e-7)
-    assert float(out[3][0, names.index("aux_actor_loss")]) == 0.0
-    assert float(ref[3][2, names.index("aux_actor_loss")]) > 0.0  # the penalty acts
+    assert float(out[3][naive, names.index("aux_actor_loss")]) == 0.0
+    assert float(ref[3][on[1], names.index("aux_actor_loss")]) > 0.0  # the penalty acts
     # the naive member's predicted violations, measured without a graph (action_mode
     # mean: no draws) = what the full unroll reports for it
     mean_safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False, action_mode="mean")
     full_mean = GroupUpdate(HP, mean_safety, 3, compile=False)
-    part_mean = GroupUpdate(HP, mean_safety, 3, compile=False, penalised=[False, True, True])
+    part_mean = GroupUpdate(HP, mean_safety, 3, compile=False, penalised=penalised)
     ref_mean = full_mean._step(layout, w, zero, zero.clone(), batch, idx, norm,
                                full_mean.aux_inputs(batch, idx, lams), None, adam_args())
     measured = part_mean.measure(layout, w, norm, batch, idx)
     for name in ("safety_loss", "predicted_violation_rate"):
         k = names.index(name)
-        torch.testing.assert_close(measured[name][0], ref_mean[3][0, k], rtol=1e-5,
+        torch.testing.assert_close(measured[name][naive], ref_mean[3][naive, k], rtol=1e-5,
                                    atol=1e-7)
-        assert math.isnan(float(measured[name][1]))
-    assert float(ref_mean[3][0, names.index("predicted_violation_rate")]) > 0
+        assert math.isnan(float(measured[name][on[0]]))
+    assert float(ref_mean[3][naive, names.index("predicted_violation_rate")]) > 0
 
 
 def test_train_mixed_group_run_dirs_resume_and_refusals(tmp_path):
@@ -653,7 +660,7 @@ def test_sweep_trains_a_mixed_group_and_reports_each_configuration(tmp_path):
                for c in ("naive", "balanced") for s in (0, 1)]
     assert [(r["config"], r["seed"], r["lam"]) for r in results] == [
         ("naive", 0, 0.0), ("naive", 1, 0.0), ("balanced", 0, 150.0), ("balanced", 1, 150.0)]
-    assert results[0]["seed_group"] == ["naive:0", "balanced:0", "naive:1", "balanced:1"]
+    assert results[0]["seed_group"] == ["naive:0", "naive:1", "balanced:0", "balanced:1"]
     assert {row["config"] for row in summary["rows"]} >= {"naive", "balanced"}
 
 

@@ -133,11 +133,12 @@ def test_the_mixed_protocol_plan_on_two_workers(tmp_path):
     assert [Path(j["run_dir"]).name for j in planned] == [
         "naive+balanced+overpenalised_seeds_0-5", "naive+balanced+overpenalised_seeds_5-9",
         "mpc", "lqi"]
+    # cut seed-major, each group then listed configuration by configuration
     first, second = planned[0]["members"], planned[1]["members"]
-    assert [(m["config"][0], m["seed"]) for m in first] == [
-        (c, s) for s in range(5) for c in "nbo"] + [("n", 5)]
-    assert [(m["config"][0], m["seed"]) for m in second] == [("b", 5), ("o", 5)] + [
-        (c, s) for s in range(6, 10) for c in "nbo"]
+    assert [(m["config"][0], m["seed"]) for m in first] == [("n", s) for s in range(6)] + [
+        (c, s) for c in "bo" for s in range(5)]
+    assert [(m["config"][0], m["seed"]) for m in second] == [("n", s) for s in range(6, 10)] \
+        + [(c, s) for c in "bo" for s in range(5, 10)]
     # more runs than group_size: even groups in seed-major order, then balanced
     sizes = [len(j["members"]) for j in group_jobs(tmp_path, jobs, 10, workers=None)]
     assert sizes == [10, 10, 10]

@@ -249,10 +249,12 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
 
     A group holds the seeds of one configuration (and grid setting) or, with ``mix``,
     the runs of every configuration that differs from the others only in lambda
-    (:func:`~physafe.training.group.mixable_key`: the paper's three, a lambda grid), in
-    seed-major order (seed 0 of each configuration, then seed 1, ...), so that a cut
-    gives each piece its share of every configuration. More runs than ``group_size``
-    are cut into even groups, in that order; so the same plan gives the same groups.
+    (:func:`~physafe.training.group.mixable_key`: the paper's three, a lambda grid), cut
+    in seed-major order (seed 0 of each configuration, then seed 1, ...), so that a
+    cut gives each piece its share of every configuration; a new group's members are
+    then listed configuration by configuration (its penalised members contiguous). More
+    runs than ``group_size`` are cut into even groups, in that order; so the same plan
+    gives the same groups.
     ``workers``: the runner's slots. With more than one, a group is cut in two while that
     shortens the estimated time to the last result (:func:`balance`, with
     :func:`group_cost`), and the jobs are ordered longest first; so the plan, and with it
@@ -344,6 +346,9 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
         elif "single" in piece:
             planned.append(chunk[0])
         else:
+            if piece["splittable"]:  # a new group: configuration-major, so that the
+                # penalised members are contiguous (GroupUpdate slices them, no gather)
+                chunk = sorted(chunk, key=lambda m: (config_order[m["config"]], m["seed"]))
             label = group_label(chunk)
             seeds = [m["seed"] for m in chunk]
             name = base = f"{label}_seeds_{min(seeds)}-{max(seeds)}"

@@ -179,17 +179,39 @@ class StackedPolicy(FunctionalPolicy):
         return t.unsqueeze(1)
 
 
-def _members(layout: dict, params: list, norm, index: torch.Tensor) -> StackedPolicy:
-    """The :class:`StackedPolicy` of the members ``index`` (K,) of a group's stacked
-    parameters (gathered: differentiable, each member's gradient flows to its own rows)."""
-    sub_norm = None if norm is None else (norm[0].index_select(0, index),
-                                          norm[1].index_select(0, index))
-    return StackedPolicy(layout, [p.index_select(0, index) for p in params], sub_norm)
+class _Subset:
+    """K of a group's S members (``members``, increasing positions): their rows of (S, ...)
+    tensors, by slicing where they are contiguous (its backward a copy into zeros), by
+    ``index_select`` otherwise (its backward a scatter-add, slower on the CPU)."""
+
+    def __init__(self, members: Sequence[int], size: int):
+        self.members, self.size, self.count = list(members), size, len(members)
+        first = self.members[0]
+        contiguous = self.members == list(range(first, first + self.count))
+        self.span = (first, first + self.count) if contiguous else None
+        self.index = torch.tensor(self.members)
+
+    def take(self, t: torch.Tensor) -> torch.Tensor:
+        """(S, ...) -> (K, ...): the members' rows (differentiable)."""
+        if self.span is not None:
+            return t[self.span[0]:self.span[1]]
+        return t.index_select(0, self.index)
+
+    def spread(self, values: torch.Tensor, fill: float) -> torch.Tensor:
+        """(K,) values of the members -> (S,), ``fill`` for the other members."""
+        if self.span is not None:
+            a, b = self.span
+            return torch.cat([torch.full((a,), fill, dtype=values.dtype), values,
+                              torch.full((self.size - b,), fill, dtype=values.dtype)])
+        return torch.full((self.size,), fill, dtype=values.dtype).index_copy(0, self.index,
+                                                                               values)
 
 
-def _spread(values: torch.Tensor, index: torch.Tensor, size: int, fill: float) -> torch.Tensor:
-    """(K,) values of the members ``index`` -> (size,), ``fill`` for the other members."""
-    return torch.full((size,), fill, dtype=values.dtype).index_copy(0, index, values)
+def _members(layout: dict, params: list, norm, subset: _Subset) -> StackedPolicy:
+    """The :class:`StackedPolicy` of the members ``subset`` of a group's stacked parameters
+    (differentiable: each member's gradient flows to its own rows)."""
+    sub_norm = None if norm is None else (subset.take(norm[0]), subset.take(norm[1]))
+    return StackedPolicy(layout, [subset.take(p) for p in params], sub_norm)
 
 
 class _FlatRows:
@@ -222,6 +244,8 @@ class GroupUpdate:
     a dict of (S,) float64 means over the minibatch steps.
     """
 
+    OPTIONS = FusedUpdate._OPTIONS  # Inductor's options for the compiled step
+
     def __init__(self, hp, safety, num_seeds: int, *, compile: bool = True,
                  betas=(0.9, 0.999), eps: float = 1e-5, adaptive: bool = False,
                  cost_critic: bool = False, penalised: Sequence[bool] | None = None):
@@ -250,7 +274,7 @@ class GroupUpdate:
         if compile:
             from physafe.dynamics.model import compile_with_fallback
 
-            step = compile_with_fallback(step, options=FusedUpdate._OPTIONS)
+            step = compile_with_fallback(step, options=self.OPTIONS)
         self._step = step
 
     @staticmethod
@@ -263,7 +287,8 @@ class GroupUpdate:
     def _make_step(self, with_aux: bool):
         hp, aux_loss, split = self.hp, self._aux_loss, self.split
         aux_names, num_seeds = self._aux_names, self.num_seeds
-        unrolled = None if self.unrolled is None else torch.tensor(self.unrolled)
+        unrolled = _Subset(self.unrolled, num_seeds) if self.with_aux and self.unrolled \
+            else None
         max_norm = float(hp.max_grad_norm)
 
         def step(layout, w, avg, sq, batch, idx, norm, aux_inputs, cost_multiplier, adam):
@@ -287,13 +312,13 @@ class GroupUpdate:
                     else:  # only the penalised members: the others' term is zero
                         part, part_stats = aux_loss(
                             _FlatRows(_members(layout, params, norm, unrolled),
-                                      len(unrolled)),
-                            {**{k: v.index_select(0, unrolled) for k, v in mb.items()},
-                             "actor_mean": dist.loc.index_select(0, unrolled),
-                             "actor_std": dist.scale.index_select(0, unrolled)},
+                                      unrolled.count),
+                            {**{k: unrolled.take(v) for k, v in mb.items()},
+                             "actor_mean": unrolled.take(dist.loc),
+                             "actor_std": unrolled.take(dist.scale)},
                             aux_inputs)
-                        aux = _spread(part, unrolled, num_seeds, 0.0)
-                        aux_stats = {k: _spread(part_stats[k], unrolled, num_seeds, math.nan)
+                        aux = unrolled.spread(part, 0.0)
+                        aux_stats = {k: unrolled.spread(part_stats[k], math.nan)
                                      for k in aux_names}
                     loss = loss + aux
                     stats += [aux_stats[k] for k in aux_names] + [aux]
@@ -347,13 +372,12 @@ class GroupUpdate:
         progress log): (S,) each, NaN for the other members."""
         safety, members = self.safety, self.measured
         whole = len(members) == self.num_seeds
-        index = torch.tensor(members)
-        mb = {k: v[:, idx] if whole else v[:, idx].index_select(0, index)
-              for k, v in batch.items()}
+        subset = _Subset(members, self.num_seeds)
+        mb = {k: v[:, idx] if whole else subset.take(v[:, idx]) for k, v in batch.items()}
         with torch.no_grad():
             params = self.split(layout, w)
             policy = StackedPolicy(layout, params, norm) if whole else _members(
-                layout, params, norm, index)
+                layout, params, norm, subset)
             dist = policy.distribution(mb["obs"])
             noise = None
             if safety.action_mode == "sample":
@@ -366,7 +390,7 @@ class GroupUpdate:
                                       inputs)
         if whole:
             return stats
-        return {k: _spread(v, index, self.num_seeds, math.nan) for k, v in stats.items()}
+        return {k: subset.spread(v, math.nan) for k, v in stats.items()}
 
     def __call__(self, w, avg, sq, step_count: int, batch: dict, generator, norm, lr: float,
                  layout: dict, lam: torch.Tensor | None = None,
