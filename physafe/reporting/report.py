@@ -242,9 +242,11 @@ def _quick_note(meta: dict) -> list[str]:
             + (f" ({budget})" if budget else " (the overrides')") + ". It cannot "
             "show: the spread over 10 seeds (a std of 2 runs is no error bar), the "
             f"random-step rates to better than ~1/{meta['eval_episodes']} of the episodes' "
-            "variation, the final tracking after 1M steps, or the "
-            "balanced_h6 extension unless asked for. Run without --quick for the paper's "
-            "protocol."]
+            "variation, the final tracking after 1M steps (at the paper's settings "
+            "over-penalised still tracks sluggishly at 204,800 steps, so claim 3's verdict "
+            "here need not be the full run's: measured 2026-12-18, it held at 204,800 steps "
+            "and failed at 1M), or the balanced_h6 extension unless asked for. Run without "
+            "--quick for the paper's protocol."]
 
 
 def training_table(rows: list[dict]) -> str:
