@@ -37,7 +37,8 @@ A mixed group holds configurations that differ only in ``name`` and ``safety.lam
 (:func:`mixable_key`; the paper's naive, balanced and over-penalised, or a lambda grid):
 lambda is already an input of the step per member, so they share the process, the env
 and the graph. The lookahead is unrolled in the graph for the members whose lambda is
-positive (gathered by index); the others' predicted violations are measured once per
+positive (sliced when they are contiguous, as the planner lists them; gathered by index
+otherwise); the others' predicted violations are measured once per
 update without a graph, as a naive run's are. Its members are (label, seed) pairs, its
 streams seeded from the seeds and the labels (``group.json`` records both). Unrolling
 only the penalised members gives every member the step it gets with all unrolled and the
