@@ -25,13 +25,16 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 BENCH = Path(__file__).resolve()
+sys.path.insert(0, str(BENCH.parent))
+
+from _subprocess import run_worker  # noqa: E402  (bench/'s shared worker runner)
+
 CONFIGS = ("naive", "balanced", "overpenalised")
 UPDATES_PER_1M = 489  # ceil(1M / 2,048)
 
@@ -65,14 +68,8 @@ def worker(job: dict) -> dict:
 
 
 def run(job: dict) -> dict:
-    cache = tempfile.mkdtemp(prefix="bench_compile_cache_")
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore",
-               TORCHINDUCTOR_CACHE_DIR=cache)
-    proc = subprocess.run([sys.executable, str(BENCH), "_worker", json.dumps(job)],
-                          capture_output=True, text=True, check=False, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{job}: {proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    cache = tempfile.mkdtemp(prefix="bench_compile_cache_")  # a fresh clone's empty cache
+    return run_worker(BENCH, json.dumps(job), env={"TORCHINDUCTOR_CACHE_DIR": cache})
 
 
 def main() -> None:
@@ -91,7 +88,6 @@ def main() -> None:
         res["rows"].append(row)
         print(json.dumps(row), flush=True)
     res["load_end"] = os.getloadavg()
-    sys.path.insert(0, str(BENCH.parents[1]))
     from physafe.io import atomic_write_text
 
     out = Path(args.out)

@@ -40,6 +40,7 @@ from pathlib import Path
 BENCH = Path(__file__).resolve()
 sys.path.insert(0, str(BENCH.parent))
 
+from _subprocess import run_worker  # noqa: E402  (bench/'s shared worker runner)
 from bench_update import run as run_worker_of  # noqa: E402  (the same worker runner)
 
 
@@ -76,14 +77,7 @@ def worker_group(job: dict) -> dict:
 
 def run(kind: str, job: dict) -> dict:
     if kind == "group":
-        import subprocess
-
-        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-        proc = subprocess.run([sys.executable, str(BENCH), "_worker", json.dumps(job)],
-                              capture_output=True, text=True, check=False, env=env)
-        if proc.returncode != 0:
-            raise RuntimeError(f"group {job}: {proc.stderr[-2000:]}")
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return run_worker(BENCH, json.dumps(job))
     return run_worker_of(kind, job)
 
 

@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,6 +32,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 BENCH = Path(__file__).resolve()
+sys.path.insert(0, str(BENCH.parent))
+
+from _subprocess import run_worker  # noqa: E402  (bench/'s shared worker runner)
+
 UPDATES_PER_1M = 489
 
 
@@ -67,12 +70,7 @@ def worker(job: dict) -> dict:
 
 
 def run(job: dict) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    proc = subprocess.run([sys.executable, str(BENCH), "_worker", json.dumps(job)],
-                          capture_output=True, text=True, check=False, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{job}: {proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_worker(BENCH, json.dumps(job))
 
 
 def main() -> None:
@@ -98,7 +96,6 @@ def main() -> None:
     res["load_end"] = os.getloadavg()
     by = {r["name"]: r for r in res["rows"]}
     separate = by["balanced x10"]["total_s"] + by["naive x5"]["total_s"]
-    sys.path.insert(0, str(BENCH.parents[1]))
     from physafe.io import atomic_write_text
 
     out = Path(args.out)

@@ -38,13 +38,16 @@ import copy
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 BENCH = Path(__file__).resolve()
+sys.path.insert(0, str(BENCH.parent))
+
+from _subprocess import run_worker  # noqa: E402  (bench/'s shared worker runner)
+
 PAPER = ["ppo.num_envs=1", "ppo.num_steps=2048", "ppo.num_minibatches=32",
          "ppo.update_epochs=10", "ppo.anneal_lr=false", "ppo.init_log_std=0.0"]
 
@@ -204,12 +207,7 @@ QUICK_NAIVE_STEPS = 409_600  # reproduce --quick: lam = 0 configurations shorten
 
 
 def run(kind: str, job: dict) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    proc = subprocess.run([sys.executable, str(BENCH), "_worker", kind, json.dumps(job)],
-                          capture_output=True, text=True, check=False, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{kind} {job}: {proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_worker(BENCH, kind, json.dumps(job))
 
 
 def protocol(rows: list, sb3_s_per_2048: float) -> dict:

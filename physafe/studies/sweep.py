@@ -268,7 +268,12 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
     them as they are (the reference controllers, :func:`controller_cost`), appended after
     them when the jobs are not balanced.
     """
-    from physafe.training.group import GROUP_FILE, group_unsupported, mixable_key
+    from physafe.training.group import (
+        GROUP_FILE,
+        describe_members,
+        group_unsupported,
+        mixable_key,
+    )
 
     if group_size is not None and (not isinstance(group_size, int)
                                    or isinstance(group_size, bool) or group_size < 1):
@@ -322,7 +327,8 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
                 held = sorted(f"{m['config']}:{m['seed']}" for m in chunk)
                 raise ConfigError(
                     f"{group_label(chunk)}: {held} were started in the seed group "
-                    f"{_describe_members(key)}, which this plan does not hold whole; "
+                    f"{describe_members([s for _, s in key], [c for c, _ in key])}, which "
+                    "this plan does not hold whole; "
                     "rerun with the members of that group, or choose another --out")
             pieces.append({"members": chunk, "cfgs": [cfgs[m["config"]] for m in chunk],
                            "label": group_label(chunk), "splittable": False,
@@ -359,10 +365,6 @@ def group_jobs(out: Path, jobs: list[dict], group_size: int | None,
             planned.append({"config": label, "members": chunk,
                             "run_dir": str(out / "groups" / name)})
     return planned
-
-
-def _describe_members(members) -> str:
-    return "[" + ", ".join(f"{label}:{seed}" for label, seed in members) + "]"
 
 
 def _single(job: dict, cfg, label: str) -> dict:

@@ -146,7 +146,8 @@ def mixable_difference(a: TrainConfig, b: TrainConfig) -> str:
     return "; ".join(diff[:3]) or "none"
 
 
-def _describe(seeds: Sequence[int], labels: Sequence[str] | None) -> str:
+def describe_members(seeds: Sequence[int], labels: Sequence[str] | None) -> str:
+    """A group's members as text: ``[0, 1]``, or ``[naive:0, balanced:0]`` with labels."""
     if labels is None:
         return str(list(seeds))
     return "[" + ", ".join(f"{label}:{seed}" for label, seed in zip(labels, seeds)) + "]"
@@ -618,8 +619,8 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
     ck_labels = None if ck is None else ck.get("labels")
     if ck is not None and (ck["seeds"] != seeds or ck_labels != (labels if mixed else None)):
         raise ConfigError(  # refused before anything is written
-            f"{group_dir} holds the seed group {_describe(ck['seeds'], ck_labels)}, not "
-            f"{_describe(seeds, labels if mixed else None)}; resume with the same members "
+            f"{group_dir} holds the seed group {describe_members(ck['seeds'], ck_labels)}, not "
+            f"{describe_members(seeds, labels if mixed else None)}; resume with the same members "
             "or another directory")
     cfgs = [_with_seed(c, s) for c, s in zip(member_cfgs, seeds)]
     record = {"seeds": seeds, "group_dir": str(group_dir), "trainer": "physafe seed group"}
@@ -868,8 +869,8 @@ def _check_group_record(run_dir: Path, record: dict) -> None:
         if old.get("seeds") != record["seeds"] or old.get("labels") != record.get("labels"):
             raise ConfigError(
                 f"{run_dir} was trained in the seed group "
-                f"{_describe(old.get('seeds'), old.get('labels'))}, not "
-                f"{_describe(record['seeds'], record.get('labels'))}")
+                f"{describe_members(old.get('seeds'), old.get('labels'))}, not "
+                f"{describe_members(record['seeds'], record.get('labels'))}")
         return
     if (run_dir / "checkpoint.pt").exists() or (run_dir / "policy.pt").exists():
         raise ConfigError(f"{run_dir} holds a run trained alone; a seed group needs fresh "
