@@ -1,9 +1,13 @@
-"""What a seed group's cold compile costs, and what Inductor's C++ wrapper buys per update.
+"""What a seed group's cold compile costs, and what the way its step is compiled buys per
+update: without Dynamo, with Dynamo, without Inductor's C++ wrapper.
 
-The group's minibatch step is compiled with ``cpp_wrapper`` (Inductor generates the graph's
-calling code as C++, compiled once, instead of Python): fewer microseconds per call, more
-seconds of compile. This benchmark trains the same mixed group (naive, balanced and
-over-penalised, ``--seeds`` seeds each, seed-major as the planner orders them) for
+The group's minibatch step is traced once and handed to Inductor without TorchDynamo
+(``GroupUpdate(compiler="static")``, physafe's default: no guards evaluated per call) or
+through ``torch.compile`` (``"dynamo"``), each with ``cpp_wrapper`` (Inductor generates the
+graph's calling code as C++, compiled once, instead of Python: fewer microseconds per call,
+more seconds of compile). This benchmark trains the same mixed group (naive, balanced and
+over-penalised, ``--seeds`` seeds each, configuration by configuration as the planner
+lists them) for
 ``--updates`` updates in a fresh process per variant, each with its own empty Inductor
 cache (a fresh clone's first run), and reports from the progress rows:
 
@@ -12,8 +16,10 @@ cache (a fresh clone's first run), and reports from the progress rows:
 * the median seconds per later update (2,048 steps of every member);
 * what that makes of a group's 1M-step training (489 updates): compile + 488 later updates.
 
-Variants: ``cpp_wrapper`` on (physafe's default) and off, one after the other in the same
-benchmark run (compare rows of one run only: the machines are noisy).
+Variants, one after the other in the same benchmark run (compare rows of one run only:
+the machines are noisy): static with ``cpp_wrapper`` (physafe's default), Dynamo with
+``cpp_wrapper``, static without it. The final parameters of the two compilers are compared
+bit for bit (the same graph, the same kernels).
 
 Run: ``python bench/bench_compile.py [--seeds 1] [--updates 6]``.
 Writes ``bench/results/compile.{json,md}``.
@@ -49,9 +55,11 @@ def worker(job: dict) -> dict:
     from physafe.training.group import GroupUpdate, train_group
 
     GroupUpdate.OPTIONS = {"cpp_wrapper": job["cpp_wrapper"]}
-    cfgs = {n: load_config(builtin_config_path(n)) for n in CONFIGS}
-    labels = [n for _ in range(job["seeds"]) for n in CONFIGS]
-    seeds = [s for s in range(job["seeds"]) for _ in CONFIGS]
+    GroupUpdate.COMPILER = job["compiler"]
+    # a checkpoint after every update: the final parameters are read from it
+    cfgs = {n: load_config(builtin_config_path(n), ["checkpoint_every=1"]) for n in CONFIGS}
+    labels = [n for n in CONFIGS for _ in range(job["seeds"])]
+    seeds = [s for _ in CONFIGS for s in range(job["seeds"])]
     out = Path(tempfile.mkdtemp(prefix="bench_compile_"))
     dirs = [out / f"{n}_seed_{s}" for n, s in zip(labels, seeds)]
     t0 = time.perf_counter()
@@ -63,8 +71,13 @@ def worker(job: dict) -> dict:
     members = len(dirs)  # the rows hold the group's seconds divided by its members
     per_update = [members * (float(r["rollout_seconds"]) + float(r["update_seconds"]))
                   for r in rows]
+    import hashlib
+
+    final = torch.load(out / "group" / "checkpoint.pt", weights_only=False)["w"]
+    digest = hashlib.sha256(final.numpy().tobytes()).hexdigest()[:16]
     return {**job, "members": members, "first_update_s": per_update[0],
-            "later_update_s": statistics.median(per_update[1:]), "process_wall_s": wall}
+            "later_update_s": statistics.median(per_update[1:]), "process_wall_s": wall,
+            "parameters_sha256": digest}
 
 
 def run(job: dict) -> dict:
@@ -81,8 +94,9 @@ def main() -> None:
     started, load0 = time.strftime("%Y-%m-%dT%H:%M:%S%z"), os.getloadavg()
     res = {"command": "python bench/bench_compile.py " + " ".join(sys.argv[1:]),
            "started": started, "load_start": load0, "rows": []}
-    for wrapper in (True, False):
-        row = run({"cpp_wrapper": wrapper, "seeds": args.seeds, "updates": args.updates})
+    for compiler, wrapper in (("static", True), ("dynamo", True), ("static", False)):
+        row = run({"compiler": compiler, "cpp_wrapper": wrapper, "seeds": args.seeds,
+                   "updates": args.updates})
         row["group_1M_min"] = (row["first_update_s"]
                                + (UPDATES_PER_1M - 1) * row["later_update_s"]) / 60
         res["rows"].append(row)
@@ -93,22 +107,29 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "compile.json", json.dumps(res, indent=2) + "\n")
-    on, off = res["rows"]
-    lines = ["# A seed group's cold compile and Inductor's C++ wrapper (bench/bench_compile.py)",
+    static, dynamo, off = res["rows"]
+    lines = ["# A seed group's cold compile: without Dynamo, with it, without Inductor's C++ "
+             "wrapper (bench/bench_compile.py)",
              "", f"{started}; load average at start / end "
              f"{', '.join(f'{x:.1f}' for x in load0)} / "
              f"{', '.join(f'{x:.1f}' for x in res['load_end'])} (2 cores: compare rows of "
              "this run only).", "", f"Command: `{res['command']}`", "",
-             f"A mixed group of {on['members']} runs ({args.seeds} seed(s) each of naive, "
+             f"A mixed group of {static['members']} runs ({args.seeds} seed(s) each of naive, "
              "balanced, over-penalised), each variant in a fresh process with an empty "
              "Inductor cache:", "",
-             "| cpp_wrapper | first update s (compiles) | later update s (median) | "
-             "1M-step group, min |", "|---|---:|---:|---:|"]
+             "| compiler | cpp_wrapper | first update s (compiles) | later update s (median) "
+             "| 1M-step group, min | parameters (sha256) |", "|---|---|---:|---:|---:|---|"]
     for r in res["rows"]:
-        lines.append(f"| {'on' if r['cpp_wrapper'] else 'off'} | {r['first_update_s']:.1f} | "
-                     f"{r['later_update_s']:.3f} | {r['group_1M_min']:.1f} |")
-    lines += ["", f"Off / on: first update {off['first_update_s'] / on['first_update_s']:.2f}x, "
-              f"later updates {off['later_update_s'] / on['later_update_s']:.2f}x."]
+        lines.append(f"| {r['compiler']} | {'on' if r['cpp_wrapper'] else 'off'} | "
+                     f"{r['first_update_s']:.1f} | {r['later_update_s']:.3f} | "
+                     f"{r['group_1M_min']:.1f} | `{r['parameters_sha256']}` |")
+    same = static["parameters_sha256"] == dynamo["parameters_sha256"]
+    lines += ["", "Against static with the C++ wrapper: Dynamo first update "
+              f"{dynamo['first_update_s'] / static['first_update_s']:.2f}x, later updates "
+              f"{dynamo['later_update_s'] / static['later_update_s']:.2f}x; without the "
+              f"wrapper {off['first_update_s'] / static['first_update_s']:.2f}x and "
+              f"{off['later_update_s'] / static['later_update_s']:.2f}x. Static and Dynamo "
+              f"final parameters: {'bit-identical' if same else 'DIFFERENT'}."]
     atomic_write_text(out / "compile.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 

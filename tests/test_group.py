@@ -515,7 +515,7 @@ def test_cli_train_seeds_range(tmp_path):
 @pytest.mark.compile
 def test_compiled_group_step_within_float_rounding_of_the_eager_one():
     """The compiled stack step (Inductor fuses and reorders) against the same function
-    eagerly, with the lookahead in the graph: parameters within 1e-5 relative."""
+    eagerly, with the lookahead in the graph (:func:`_check_compilers`)."""
     policies = [make_policy(0), make_policy(1)]
     batches = [seed_batch(p, 150.0, s) for s, p in enumerate(policies)]
     safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
@@ -524,15 +524,29 @@ def test_compiled_group_step_within_float_rounding_of_the_eager_one():
             "physical_state", "reference_window", "first_obs_matches")
     batch = {k: torch.stack([b[k] for b in batches]) for k in keys}
     idx = torch.arange(STEPS // 2)
-    results = []
     inputs = GroupUpdate(HP, safety, 2, compile=False).aux_inputs(
-        batch, idx, torch.tensor([150.0, 150.0]))  # the same draws for both
-    for compiled in (False, True):
-        group = GroupUpdate(HP, safety, 2, compile=compiled)
-        results.append(group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w),
-                                   batch, idx, norm, inputs, None, adam_args()))
-    for eager, fused in zip(results[0][:3], results[1][:3]):
-        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)
+        batch, idx, torch.tensor([150.0, 150.0]))  # the same draws for all
+    _check_compilers(lambda **k: GroupUpdate(HP, safety, 2, **k),
+                     (layout, w, torch.zeros_like(w), torch.zeros_like(w), batch, idx, norm,
+                      inputs, None, adam_args()))
+
+
+def _check_compilers(make, args):
+    """The step of ``make(compile=..., compiler=...)`` on ``args``: each compiler within
+    float32 rounding of the eager step (1e-5 relative; Inductor fuses and reorders), the
+    static one really compiled (one signature, no fallback) and bit for bit Dynamo's (the
+    same graph handed to Inductor)."""
+    eager = make(compile=False)._step(*args)
+    static_update = make(compile=True, compiler="static")
+    static = static_update._step(*args)
+    dynamo = make(compile=True, compiler="dynamo")._step(*args)
+    for out in (static, dynamo):
+        for got, want in zip(out[:3], eager[:3]):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+    (fn, _layout), = static_update._step.compiled.values()
+    assert len(fn.signatures) == 1 and not fn.state["failed"]
+    for a, b in zip(static, dynamo):  # bit for bit (NaN: an unpenalised member's stats)
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
 
 
 # ------------------------------------------------------------------ mixed groups (lambda)
@@ -667,7 +681,7 @@ def test_sweep_trains_a_mixed_group_and_reports_each_configuration(tmp_path):
 @pytest.mark.compile
 def test_compiled_mixed_group_step_within_float_rounding_of_the_eager_one():
     """The mixed group's compiled step (the penalised members gathered in the graph)
-    against the same function eagerly: parameters within 1e-5 relative."""
+    against the same function eagerly (:func:`_check_compilers`)."""
     lams = torch.tensor([0.0, 150.0, 1000.0])
     layout, w, norm, batch = _mixed_case(lams.tolist())
     safety = SafetyLookahead(TASK, 150.0, 3, seed=5, screen=False)
@@ -675,10 +689,11 @@ def test_compiled_mixed_group_step_within_float_rounding_of_the_eager_one():
     penalised = [False, True, True]
     inputs = GroupUpdate(HP, safety, 3, compile=False, penalised=penalised).aux_inputs(
         batch, idx, lams)
-    results = []
-    for compiled in (False, True):
-        group = GroupUpdate(HP, safety, 3, compile=compiled, penalised=penalised)
-        results.append(group._step(layout, w, torch.zeros_like(w), torch.zeros_like(w),
-                                   batch, idx, norm, inputs, None, adam_args()))
-    for eager, fused in zip(results[0][:3], results[1][:3]):
-        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)
+    _check_compilers(lambda **k: GroupUpdate(HP, safety, 3, penalised=penalised, **k),
+                     (layout, w, torch.zeros_like(w), torch.zeros_like(w), batch, idx, norm,
+                      inputs, None, adam_args()))
+
+
+def test_group_update_refuses_an_unknown_compiler():
+    with pytest.raises(ValueError, match="compiler = 'jit': one of static, dynamo"):
+        GroupUpdate(HP, None, 2, compiler="jit")

@@ -289,7 +289,7 @@ def compile_with_fallback(fn, dynamic: bool = False, options: dict | None = None
     return guarded
 
 
-def compile_static(fn):
+def compile_static(fn, options: dict | None = None):
     """``fn`` compiled by Inductor without TorchDynamo, for a function called many times with
     the same tensor layouts (an environment's step); falls back to ``fn`` (one warning)
     when the backend fails.
@@ -311,6 +311,7 @@ def compile_static(fn):
         from torch._guards import TracingContext, tracing
         from torch._inductor.compile_fx import compile_fx
         from torch._subclasses.fake_tensor import FakeTensorMode
+        from torch.fx import config as fx_config
         from torch.fx.experimental.proxy_tensor import make_fx
         from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
@@ -327,11 +328,18 @@ def compile_static(fn):
             return tuple(out[k] for k in layout["keys"])
 
         tensors = [args[i] for i in present]
-        graph = make_fx(flat)(*tensors)
+        # without FX's per-node stack traces (error messages only): ~5 s of a group step's
+        # trace
+        emit = fx_config.do_not_emit_stack_traces
+        fx_config.do_not_emit_stack_traces = True
+        try:
+            graph = make_fx(flat)(*tensors)
+        finally:
+            fx_config.do_not_emit_stack_traces = emit
         # a tracing context with a shape environment: without one Inductor bypasses its
         # on-disk graph cache and every process compiles again (~40 s for the Aero 2 step)
         with tracing(TracingContext(FakeTensorMode(shape_env=ShapeEnv()))):
-            compiled = compile_fx(graph, tensors)
+            compiled = compile_fx(graph, tensors, config_patches=options)
         return compiled, present, layout["keys"], layout["none"]
 
     def call(*args):

@@ -239,6 +239,13 @@ class GroupUpdate:
     """One PPO update of S seeds on their stacked rollouts, each minibatch step one
     compiled function (``compile``; False: the same function eagerly).
 
+    ``compiler``: ``"static"`` (default: :attr:`COMPILER`) traces the step once per
+    signature and calls Inductor's kernel directly
+    (:func:`~physafe.dynamics.model.compile_static`, no Dynamo guards: ~0.6 ms less per
+    minibatch step, ``bench/bench_compile.py``); ``"dynamo"``: ``torch.compile``. Both
+    hand Inductor the same graph: the same kernels, the same numbers bit for bit (tested),
+    both within float32 rounding of the eager step.
+
     Call: ``update(w, avg, sq, step_count, batch, generator, norm, lr, layout)`` with w,
     avg, sq (S, P) float32 (parameters, Adam moments), the Adam step count, ``batch`` of
     (S, T, ...) tensors, the minibatch-order generator, ``norm`` ((S, d), (S, d)) or None,
@@ -247,8 +254,11 @@ class GroupUpdate:
     """
 
     OPTIONS = FusedUpdate._OPTIONS  # Inductor's options for the compiled step
+    COMPILERS = ("static", "dynamo")
+    COMPILER = "static"  # the default of ``compiler``
 
     def __init__(self, hp, safety, num_seeds: int, *, compile: bool = True,
+                 compiler: str | None = None,
                  betas=(0.9, 0.999), eps: float = 1e-5, adaptive: bool = False,
                  cost_critic: bool = False, penalised: Sequence[bool] | None = None):
         self.hp, self.safety, self.num_seeds = hp, safety, num_seeds
@@ -273,10 +283,15 @@ class GroupUpdate:
         self.names = (list(STAT_KEYS) + (["cost_value_loss"] if cost_critic else [])
                       + [*self._aux_names] + (["aux_actor_loss"] if with_aux else []))
         step = self._make_step(with_aux)
-        if compile:
+        compiler = self.COMPILER if compiler is None else compiler
+        if compiler not in self.COMPILERS:
+            raise ValueError(f"compiler = {compiler!r}: one of {', '.join(self.COMPILERS)}")
+        if compile and compiler == "dynamo":
             from physafe.dynamics.model import compile_with_fallback
 
             step = compile_with_fallback(step, options=self.OPTIONS)
+        elif compile:
+            step = _static_step(step, self.OPTIONS)
         self._step = step
 
     @staticmethod
@@ -438,6 +453,43 @@ class GroupUpdate:
                                                measured[k][index].to(torch.float64))
                 out["aux_actor_loss"] = out["aux_actor_loss"].index_fill(0, index, 0.0)
         return w, avg, sq, count, out
+
+
+def _static_step(step, options: dict):
+    """``step`` (:meth:`GroupUpdate._make_step`'s signature) compiled by
+    :func:`~physafe.dynamics.model.compile_static`: its non-tensor inputs (the layout, the
+    batch's keys, whether PPO's h = 0 mean is reused, Adam's constants) are closed over,
+    one compiled function per distinct set of them; the tensors are its arguments."""
+    from physafe.dynamics.model import compile_static
+
+    compiled: dict = {}
+
+    def call(layout, w, avg, sq, batch, idx, norm, aux_inputs, cost_multiplier, adam):
+        scalars, constants = adam
+        keys = tuple(batch)
+        reuse = None if aux_inputs is None else bool(aux_inputs["reuse"])
+        key = (id(layout), keys, reuse, constants)
+        entry = compiled.get(key)
+        if entry is None:
+            def flat(w, avg, sq, idx, scalars, norm_mean, norm_std, noise, scale, lam,
+                     cost_multiplier, *values):
+                norm = None if norm_mean is None else (norm_mean, norm_std)
+                aux = None if reuse is None else {"noise": noise, "reuse": reuse,
+                                                  "scale": scale, "lam": lam}
+                out = step(layout, w, avg, sq, dict(zip(keys, values)), idx, norm, aux,
+                           cost_multiplier, (scalars, constants))
+                return dict(zip(("w", "avg", "sq", "stats", "flags"), out))
+
+            flat.__name__ = "group_minibatch_step"
+            # the layout is kept with its function: its id stays this layout's
+            entry = compiled[key] = (compile_static(flat, options), layout)
+        aux = aux_inputs or {}
+        out = entry[0](w, avg, sq, idx, scalars, *(norm or (None, None)), aux.get("noise"),
+                       aux.get("scale"), aux.get("lam"), cost_multiplier, *batch.values())
+        return out["w"], out["avg"], out["sq"], out["stats"], out["flags"]
+
+    call.compiled = compiled
+    return call
 
 
 # ----------------------------------------------------------------------------- rollout
