@@ -60,3 +60,26 @@ def test_publish_refuses_a_target_outside_the_docs(tmp_path):
     with pytest.raises(SystemExit, match="not inside the docs directory"):
         publish.main(["--from", str(tmp_path), "--to", str(tmp_path / "elsewhere"),
                       "--docs", str(tmp_path / "docs")])
+
+
+def test_publish_runs_copies_each_finished_runs_record_only(tmp_path):
+    """--runs: config, plant, progress and result of every run with a result.json; never
+    its checkpoint, policy or TensorBoard files, nor an unfinished run."""
+    study = tmp_path / "sb3"
+    done = study / "runs" / "naive" / "seed_0"
+    unfinished = study / "runs" / "naive" / "seed_1"
+    for run in (done, unfinished):
+        (run / "tb").mkdir(parents=True)
+        for name in ("config.yaml", "plant.json", "progress.csv", "checkpoint_sb3.pt"):
+            (run / name).write_text(name)
+    (done / "result.json").write_text('{"seed": 0}')
+    (done / "policy.pt").write_bytes(b"\x00")
+    dst = tmp_path / "data" / "sb3"
+    publish.main(["--from", str(study), "--to", str(dst), "--runs"])
+    assert [p.relative_to(dst).as_posix() for p in sorted(dst.rglob("*"))] == [
+        "runs", "runs/naive", "runs/naive/seed_0", "runs/naive/seed_0/config.yaml",
+        "runs/naive/seed_0/plant.json", "runs/naive/seed_0/progress.csv",
+        "runs/naive/seed_0/result.json"]
+    assert (dst / "runs/naive/seed_0/progress.csv").read_text() == "progress.csv"
+    with pytest.raises(SystemExit, match="no finished run"):
+        publish.main(["--from", str(unfinished.parent), "--to", str(dst), "--runs"])

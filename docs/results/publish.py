@@ -3,7 +3,10 @@
     python docs/results/publish.py --from results/reproduce --to docs/results/reproduce --readme
 
 copies ``summary.csv``, ``training.csv``, ``table.md`` and the PNG figures that
-``physafe reproduce`` / ``physafe report`` wrote (never the runs themselves), writes
+``physafe reproduce`` / ``physafe report`` wrote (never the runs' checkpoints or
+policies; with ``--runs`` each finished run's record: ``config.yaml``, ``plant.json``,
+``progress.csv``, ``result.json``, all a report reads, so that a study too costly to
+repeat for every report, e.g. SB3's runs, is data in the repository), writes
 ``SOURCE.md`` with the command that made them and ``figures.md`` (the figures as Markdown
 images, included by docs/results.md), and with ``--readme`` puts the evaluation
 profile table into README.md between its ``results-table`` markers. ``make docs-results``
@@ -20,6 +23,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 FILES = ("summary.csv", "training.csv", "table.md")
+RUN_FILES = ("config.yaml", "plant.json", "progress.csv", "result.json")  # a run's record
 BEGIN, END = "<!-- results-table: begin -->", "<!-- results-table: end -->"
 
 
@@ -34,6 +38,21 @@ def profile_table(table_md: str) -> str:
     if not table:
         raise SystemExit("table.md holds no table")
     return "\n".join(table)
+
+
+def copy_run_records(src: Path, dst: Path) -> list[Path]:
+    """Each finished run's record (:data:`RUN_FILES`, those present) from
+    ``src/runs/*/seed_*`` to the same place under ``dst``; returns the runs copied."""
+    copied = []
+    for result in sorted(src.glob("runs/*/seed_*/result.json")):
+        run = result.parent
+        target = dst / run.relative_to(src)
+        target.mkdir(parents=True, exist_ok=True)
+        for name in RUN_FILES:
+            if (run / name).is_file():
+                shutil.copyfile(run / name, target / name)
+        copied.append(target)
+    return copied
 
 
 def _shown(path: Path) -> str:
@@ -54,8 +73,18 @@ def main(argv=None) -> None:
                     help="also put the profile table into this README (default README.md)")
     ap.add_argument("--docs", type=Path, default=REPO / "docs",
                     help="the site's docs_dir: figures.md links are relative to it")
+    ap.add_argument("--runs", action="store_true",
+                    help="also copy each finished run's record (runs/CONFIG/seed_K/: "
+                         + ", ".join(RUN_FILES) + ")")
     args = ap.parse_args(argv)
     args.dst = (args.dst if args.dst.is_absolute() else REPO / args.dst).resolve()
+    if args.runs:
+        records = copy_run_records(args.src, args.dst)
+        if not records:
+            raise SystemExit(f"--from {args.src}: no finished run (runs/*/seed_*/result.json)")
+        print(f"{args.dst}: {len(records)} run records", file=sys.stderr)
+    if args.runs and not (args.src / "table.md").is_file():
+        return  # the records only (a study without its own report)
     if not (args.src / "table.md").is_file():
         raise SystemExit(f"--from {args.src}: no table.md (run `{args.command}` first)")
     try:

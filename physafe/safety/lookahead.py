@@ -64,30 +64,41 @@ def clip_straight_through(a: torch.Tensor) -> torch.Tensor:
 def make_unroll(params: Aero2Params, preview: int, horizon: int, sample: bool):
     """The lookahead's H steps as one function of tensors (and the policy).
 
-    ``steps(integrate, policy, x0, window, noise, mean0, std0, scale, draw=None)`` ->
-    ``(states (B, H, 4), observations (B, H, obs_dim))``: from x0 (B, 4), the policy acts on
-    :func:`~physafe.envs.task.observe` of the predicted state and the shifted window, its
-    action ``mean + std * noise[:, h]`` (``sample``; ``draw(mean)`` draws it when noise is
-    None) or ``mean`` is clipped (:func:`clip_straight_through`), scaled to volts and
-    integrated by ``integrate`` (:func:`~physafe.dynamics.model.torch_integrator`'s
-    signature). ``mean0, std0``: the policy's output on the h = 0 observation, if known.
+    ``steps(integrate, policy, x0, window, noise, mean0, std0, scale, draw=None,
+    pending=None)`` -> ``(states (B, H, 4), observations (B, H, obs_dim))``: from x0 (B, 4),
+    the policy acts on :func:`~physafe.envs.task.observe` of the predicted state and the
+    shifted window, its action ``mean + std * noise[:, h]`` (``sample``; ``draw(mean)``
+    draws it when noise is None) or ``mean`` is clipped (:func:`clip_straight_through`),
+    scaled to volts and integrated by ``integrate``
+    (:func:`~physafe.dynamics.model.torch_integrator`'s signature). ``mean0, std0``: the
+    policy's output on the h = 0 observation, if known. ``pending`` (B, k, 2): with an
+    actuation delay of k steps, the normalised commands sent but not applied yet, oldest
+    first (:attr:`~physafe.envs.batched.BatchedAero2Env.pending_commands`): step h < k
+    integrates ``pending[:, h]``, step h >= k the policy's action of step h - k (the
+    policy's last k actions reach the plant after the horizon and are not computed; the
+    noise keeps its (B, H, 2) draws). k must be < H.
     Eager, or compiled whole (``compile=True``: one graph for policy, clip and RK4, forward
     and backward).
     """
 
-    def steps(integrate, policy, x0, window, noise, mean0, std0, scale, draw=None):
+    def steps(integrate, policy, x0, window, noise, mean0, std0, scale, draw=None,
+              pending=None):
+        delay = 0 if pending is None else pending.shape[1]
         state = (x0[:, 0], x0[:, 1], x0[:, 2], x0[:, 3])
-        states, observations = [], []
+        states, observations, sent = [], [], []
         for h in range(horizon):
             obs = observe(torch.stack(state, dim=1), window[:, h:h + preview + 1], scale)
-            if h == 0 and mean0 is not None:
-                mean, std = mean0, std0
-            else:
-                mean, std = policy.actor_params(obs)
-            if sample:
-                action = mean + std * (noise[:, h] if draw is None else draw(mean))
-            else:
-                action = mean
+            if h < horizon - delay:  # this step's action reaches the plant in the horizon
+                if h == 0 and mean0 is not None:
+                    mean, std = mean0, std0
+                else:
+                    mean, std = policy.actor_params(obs)
+                if sample:
+                    sent.append(mean + std * (noise[:, h] if draw is None else draw(mean)))
+                else:
+                    sent.append(mean)
+            # with a delay the motors get the command of `delay` steps ago
+            action = pending[:, h] if h < delay else sent[h - delay]
             voltage = params.v_max * clip_straight_through(action)
             state = integrate(*state, voltage[:, 0], voltage[:, 1])
             states.append(torch.stack(state, dim=1))
@@ -97,19 +108,48 @@ def make_unroll(params: Aero2Params, preview: int, horizon: int, sample: bool):
     return steps
 
 
+def delay_extras(safety, env) -> dict[str, tuple[int, ...]]:
+    """The rollout buffer's field for a lookahead through the plant's actuation delay:
+    ``{"pending_commands": (k, 2)}`` (each sample's queued commands,
+    :attr:`~physafe.envs.batched.BatchedAero2Env.pending_commands`) when ``env``'s plant
+    delays its commands by k > 0 steps and there is a lookahead, else ``{}``. Refuses a
+    horizon that does not exceed the delay (no action of the policy would reach the plant
+    within it) and the braking terminal (its braking commands would be delayed too)."""
+    delay = int(getattr(getattr(env, "plant", None), "delay_steps", 0) or 0)
+    if safety is None or delay == 0:
+        return {}
+    if delay >= safety.horizon:
+        raise ValueError(f"safety.horizon = {safety.horizon}: must exceed the plant's "
+                         f"actuation delay of {delay} steps (task.delay_steps), else no "
+                         "action of the policy reaches the plant within the lookahead")
+    if getattr(safety, "brake_steps", None) is not None:
+        raise ValueError(f"safety.brake_steps = {safety.brake_steps}: the braking terminal "
+                         f"does not model an actuation delay ({delay} steps here); train "
+                         "this plant without it")
+    if not hasattr(env, "pending_commands"):
+        raise ValueError(f"{type(env).__name__}: a plant with an actuation delay of {delay} "
+                         "steps needs the batched env (pending_commands) for the lookahead")
+    return {"pending_commands": (delay, 2)}
+
+
 def unroll_group_rows(steps, rk4, policy, minibatch: dict, inputs: dict):
     """A seed group's lookahead unroll (:meth:`SafetyLookahead.fused_group_loss_function`
     and its subclasses): the minibatch's (S, M, ...) rows flattened seed-major, PPO's h = 0
-    mean reused where ``inputs["reuse"]``; returns ``(states (S * M, H, 4), S)``."""
+    mean reused where ``inputs["reuse"]``, the queued commands ``pending_commands``
+    (S, M, k, 2) where the plant has an actuation delay; returns
+    ``(states (S * M, H, 4), S)``."""
     x0, window = minibatch["physical_state"], minibatch["reference_window"]
     seeds, rows = x0.shape[:2]
     mean0 = std0 = None
     if inputs["reuse"]:
         mean0 = minibatch["actor_mean"].reshape(seeds * rows, -1)
         std0 = minibatch["actor_std"].reshape(seeds * rows, -1)
+    pending = minibatch.get("pending_commands")
+    if pending is not None:
+        pending = pending.reshape(seeds * rows, *pending.shape[2:])
     states, _ = steps(rk4, policy, x0.reshape(seeds * rows, -1),
                       window.reshape(seeds * rows, -1), inputs["noise"], mean0, std0,
-                      inputs["scale"])
+                      inputs["scale"], pending=pending)
     return states, seeds
 
 
@@ -162,8 +202,9 @@ class SafetyLookahead:
             rk4 = torch_integrator(self.params, task.dt, self.substeps)  # traced inside
             steps = self._steps
 
-            def unroll_graph(policy, x0, window, noise, mean0, std0, scale):
-                return steps(rk4, policy, x0, window, noise, mean0, std0, scale)
+            def unroll_graph(policy, x0, window, noise, mean0, std0, scale, pending):
+                return steps(rk4, policy, x0, window, noise, mean0, std0, scale,
+                             pending=pending)
 
             self._compiled_unroll = compile_with_fallback(unroll_graph, dynamic=True)
         self._plain_rk4 = torch_integrator(self.params, task.dt, self.substeps)  # fused graph
@@ -174,29 +215,34 @@ class SafetyLookahead:
         self.screened = [0, 0]  # samples skipped by the screen, samples seen (for reports)
 
     def unroll(self, policy, x0: torch.Tensor, window: torch.Tensor,
-               noise: torch.Tensor | None = None, first: tuple | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+               noise: torch.Tensor | None = None, first: tuple | None = None,
+               pending: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Predicted states (B, H, 4) and the observations the policy saw (B, H, obs_dim).
 
         x0: (B, 4) SI; window: (B, H + preview + 1) rad; noise: (B, H, 2) standard normal
         for ``action_mode == "sample"`` (drawn from this module's generator if None);
         first: ``(mean, std)`` (B, 2) of the policy on the h = 0 observation, if the caller
-        has them already (PPO computes them on the same observation).
+        has them already (PPO computes them on the same observation); pending: (B, k, 2)
+        the commands already sent, with an actuation delay of k < H steps
+        (:func:`make_unroll`).
         """
+        if pending is not None and pending.shape[1] >= self.horizon:
+            raise ValueError(f"pending commands for a delay of {pending.shape[1]} steps: "
+                             f"the horizon H = {self.horizon} must exceed the delay")
         mean0, std0 = (None, None) if first is None else first
         if self._compiled_unroll is not None and torch.is_grad_enabled() and (
                 noise is not None or self.action_mode == "mean"):
             # the one graph pays where the backward follows; a measurement without grad
             # (lam = 0) runs the eager steps with the compiled RK4 (no graph to compile)
             return self._compiled_unroll(policy, x0, window, noise, mean0, std0,
-                                         self._scale.to(x0.device, x0.dtype))
+                                         self._scale.to(x0.device, x0.dtype), pending)
         draw = None
         if noise is None and self.action_mode == "sample":
             def draw(mean):  # one (B, 2) draw per step, in step order (the RNG stream)
                 return torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype,
                                    device="cpu").to(mean.device)
         return self._steps(self._integrate, policy, x0, window, noise, mean0, std0,
-                           self._scale.to(x0.device, x0.dtype), draw)
+                           self._scale.to(x0.device, x0.dtype), draw, pending)
 
     def screen(self, x0: torch.Tensor) -> torch.Tensor:
         """(B,) bool: the samples that could violate within H steps under *some* admissible
@@ -244,6 +290,7 @@ class SafetyLookahead:
         exact zeros they are, so the loss and its gradient are the full computation's.
         """
         x0, window = minibatch["physical_state"], minibatch["reference_window"]
+        pending = minibatch.get("pending_commands")  # (B, k, 2) with an actuation delay
         active = minibatch.get("could_violate")
         obs, mean0 = minibatch.get("obs"), minibatch.get("actor_mean")
         std0, matches = minibatch.get("actor_std"), minibatch.get("first_obs_matches")
@@ -253,6 +300,7 @@ class SafetyLookahead:
             keep = torch.randperm(x0.shape[0], generator=self.generator,
                                   device="cpu")[:self.batch_size].to(x0.device)
             x0, window = x0[keep], window[keep]
+            pending = None if pending is None else pending[keep]
             active = None if active is None else active[keep]
             obs = None if obs is None else obs[keep]
             mean0 = None if mean0 is None else mean0[keep]
@@ -264,17 +312,19 @@ class SafetyLookahead:
                 return x0.new_zeros(()), {}
             self._measured = True
             with torch.no_grad():
-                excess = self._excess(policy, x0, window, active, obs, mean0, std0, matches)
+                excess = self._excess(policy, x0, window, active, obs, mean0, std0, matches,
+                                      pending)
         else:
-            excess = self._excess(policy, x0, window, active, obs, mean0, std0, matches)
+            excess = self._excess(policy, x0, window, active, obs, mean0, std0, matches,
+                                  pending)
         safety_loss = excess.mean()
         stats = {"safety_loss": safety_loss.item(),
                  "predicted_violation_rate": (excess > 0).float().mean().item()}
         loss = self.lam * safety_loss if self.lam > 0 else safety_loss.new_zeros(())
         return loss, stats
 
-    def _excess(self, policy, x0, window, active, obs, mean0, std0, matches=None
-                ) -> torch.Tensor:
+    def _excess(self, policy, x0, window, active, obs, mean0, std0, matches=None,
+                pending=None) -> torch.Tensor:
         """(B, H) penalty terms; unrolls only the rows ``active`` (or :meth:`screen`) marks,
         the others are exact zeros (placed, not computed, so the mean is the same sum)."""
         n = x0.shape[0]
@@ -313,7 +363,8 @@ class SafetyLookahead:
                 reuse = torch.equal(first_obs, obs[idx])
             if reuse:
                 first = (mean0[idx], std0[idx])
-        states, _ = self.unroll(policy, xs, ws, noise, first=first)
+        states, _ = self.unroll(policy, xs, ws, noise, first=first,
+                                pending=None if pending is None else pending[idx])
         pen = self.penalty(states[..., 0])
         return pen.new_zeros((n, self.horizon)).index_put((idx,), pen)
 
@@ -396,19 +447,22 @@ class SafetyLookahead:
         def loss(policy, minibatch, inputs):
             x0, window = minibatch["physical_state"], minibatch["reference_window"]
             mean0, std0 = minibatch["actor_mean"], minibatch["actor_std"]
+            pending = minibatch.get("pending_commands")  # (M, k, 2) with a delay
             keep, rows = inputs["keep"], inputs["rows"]
             if keep is not None:
                 x0, window, mean0, std0 = x0[keep], window[keep], mean0[keep], std0[keep]
+                pending = None if pending is None else pending[keep]
             n = x0.shape[0]
             if rows is not None and inputs["empty"]:
                 excess = x0.new_zeros((n, horizon))
             else:
                 if rows is not None:
                     x0, window, mean0, std0 = x0[rows], window[rows], mean0[rows], std0[rows]
+                    pending = None if pending is None else pending[rows]
                 if not inputs["reuse"]:
                     mean0 = std0 = None
                 states, _ = steps(rk4, policy, x0, window, inputs["noise"], mean0, std0,
-                                  inputs["scale"])
+                                  inputs["scale"], pending=pending)
                 pen = exceedance_penalty(states[..., 0], theta_max)
                 excess = pen if rows is None else pen.new_zeros((n, horizon)).index_put(
                     (rows,), pen)

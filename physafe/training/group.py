@@ -73,6 +73,7 @@ from physafe.ppo import RolloutBuffer
 from physafe.ppo.fused import FunctionalPolicy, FusedUpdate
 from physafe.ppo.policy import ActorCritic
 from physafe.ppo.ppo import STAT_KEYS, NonFiniteLossError, explained_variance, ppo_losses
+from physafe.safety.lookahead import delay_extras
 from physafe.training.policy import build_policy
 from physafe.training.run_dir import (
     PROGRESS_COLUMNS,
@@ -545,6 +546,8 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                 window = env.reference_windows(window_length) if window is None else window
                 fields["physical_state"].append(state)
                 fields["reference_window"].append(window)
+                if "pending_commands" in buffer.extras:  # the lookahead through a delay
+                    fields["pending_commands"].append(env.pending_commands)
             eps = torch.randn(std.shape, device="cpu")
             if shield is None:
                 obs, reward, terminated, truncated, info = env.step_policy(
@@ -582,7 +585,7 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
             fields["costs"].append(info["cost"])
             dones.append(done)
         for name in ("obs", "actions", "rewards", "costs", "physical_state",
-                     "reference_window"):
+                     "reference_window", "pending_commands"):
             if name in fields:
                 target = buffer.extras[name] if name in buffer.extras else getattr(buffer,
                                                                                    name)
@@ -717,7 +720,8 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
     window_length = None if safety is None else safety.window_length
     extras = {} if safety is None else {"physical_state": (4,),
-                                        "reference_window": (window_length,)}
+                                        "reference_window": (window_length,),
+                                        **delay_extras(safety, env)}
     buffer = RolloutBuffer(p.num_steps, num, env.obs_dim, 2, extras, cost_critic=lagrangian)
     update, global_step = 0, 0
     returns = [collections.deque(maxlen=EPISODE_WINDOW) for _ in seeds]

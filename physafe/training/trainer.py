@@ -72,6 +72,7 @@ from physafe.ppo import (
 from physafe.ppo.sampler import RolloutSampler
 from physafe.ppo.vec import GymVectorAdapter
 from physafe.safety import AdaptiveSafetyWeight, BrakingLookahead, SafetyLookahead
+from physafe.safety.lookahead import delay_extras
 from physafe.training.policy import build_policy
 from physafe.training.rollout import collect_rollout_scalar
 from physafe.training.run_dir import (
@@ -243,7 +244,8 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
 
     obs: (N, obs_dim) current observations; start: (N,) 1 where obs begins an episode.
     With ``window_length`` it also stores the privileged ``physical_state`` (N, 4) and the
-    ``reference_window`` (N, window_length) of each sample for the safety lookahead.
+    ``reference_window`` (N, window_length) of each sample for the safety lookahead, and
+    its ``pending_commands`` (N, k, 2) where the buffer has that field (a delayed plant).
     Finished episodes' return and cost are appended to ``returns`` / ``costs``.
     With a ``shield`` (:class:`physafe.shield.SafetyFilter`) the environment gets the
     filtered action; the buffer stores it and its log-probability if ``store_executed``,
@@ -273,6 +275,8 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
             if window_length is not None:
                 fields["physical_state"].append(state)
                 fields["reference_window"].append(env.reference_windows(window_length))
+                if "pending_commands" in buffer.extras:  # the lookahead through a delay
+                    fields["pending_commands"].append(env.pending_commands)
             z = sampler.normalize(obs)
             mean = sampler.mean(z)
             action = executed = sampler.sample(mean)
@@ -369,7 +373,8 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
     p = cfg.ppo
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
     extras = {} if safety is None else {"physical_state": (4,),
-                                        "reference_window": (safety.window_length,)}
+                                        "reference_window": (safety.window_length,),
+                                        **delay_extras(safety, env)}
     buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, policy.log_std.numel(),
                            extras, cost_critic=multiplier is not None, device=device)
 
