@@ -221,3 +221,22 @@ def test_eager_fused_and_group_losses_all_see_the_queued_commands():
         assert values[1] == pytest.approx(values[0], rel=1e-6)
         assert values[2] == pytest.approx(values[0], rel=1e-6)
     assert abs(delayed[0] - undelayed[0]) > 1e-3 * undelayed[0]
+
+
+def test_a_lookahead_model_with_another_delay_than_the_plant_is_refused(tmp_path):
+    """safety.model_params recording delay_steps 2 on a plant with delay 1: refused,
+    naming both (the lookahead unrolls the plant's own queue)."""
+    from physafe.config import builtin_config_path, load_config
+    from physafe.dynamics import Aero2Params
+    from physafe.identification.params_io import save_params_yaml
+    from physafe.training.trainer import train_physafe
+
+    path = save_params_yaml(Aero2Params(), tmp_path / "params.yaml", delay_steps=2)
+    cfg = load_config(builtin_config_path("balanced"),
+                      TINY + [f"safety.model_params={path}"])
+    with pytest.raises(ValueError, match="records an actuation delay of 2 steps, the "
+                                         r"training plant \(task.delay_steps\) one of 1"):
+        train_physafe(cfg, tmp_path / "run", progress=False)
+    env = BatchedAero2Env(1, make_task(delay_steps=1))
+    look = SafetyLookahead(make_task(delay_steps=1), 1.0)
+    assert delay_extras(look, env, model_delay=1) == {"pending_commands": (1, 2)}

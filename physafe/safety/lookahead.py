@@ -108,15 +108,23 @@ def make_unroll(params: Aero2Params, preview: int, horizon: int, sample: bool):
     return steps
 
 
-def delay_extras(safety, env) -> dict[str, tuple[int, ...]]:
+def delay_extras(safety, env, model_delay: int | None = None) -> dict[str, tuple[int, ...]]:
     """The rollout buffer's field for a lookahead through the plant's actuation delay:
     ``{"pending_commands": (k, 2)}`` (each sample's queued commands,
-    :attr:`~physafe.envs.batched.BatchedAero2Env.pending_commands`) when ``env``'s plant
-    delays its commands by k > 0 steps and there is a lookahead, else ``{}``. Refuses a
-    horizon that does not exceed the delay (no action of the policy would reach the plant
-    within it) and the braking terminal (its braking commands would be delayed too)."""
+    :attr:`~physafe.envs.batched.BatchedAero2Env.pending_commands`, privileged as the
+    physical state is) when ``env``'s plant delays its commands by k > 0 steps and there is
+    a lookahead, else ``{}``. Refuses a horizon that does not exceed the delay (no action
+    of the policy would reach the plant within it), the braking terminal (its braking
+    commands would be delayed too) and a lookahead model whose recorded delay
+    (``model_delay``, a params.yaml's ``delay_steps``) is not the plant's."""
     delay = int(getattr(getattr(env, "plant", None), "delay_steps", 0) or 0)
-    if safety is None or delay == 0:
+    if safety is None:
+        return {}
+    if model_delay is not None and model_delay != delay:
+        raise ValueError(f"safety.model_params records an actuation delay of {model_delay} "
+                         f"steps, the training plant (task.delay_steps) one of {delay}: they "
+                         "must agree (the lookahead unrolls the plant's queued commands)")
+    if delay == 0:
         return {}
     if delay >= safety.horizon:
         raise ValueError(f"safety.horizon = {safety.horizon}: must exceed the plant's "

@@ -137,6 +137,19 @@ def lookahead_model(cfg: TrainConfig):
             from None
 
 
+def lookahead_delay(cfg: TrainConfig) -> int | None:
+    """The actuation delay ``safety.model_params`` records (None without a model file)."""
+    if cfg.safety.model_params is None:
+        return None
+    from physafe.identification.params_io import load_delay_steps
+
+    try:
+        return load_delay_steps(cfg.safety.model_params)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"safety.model_params = {cfg.safety.model_params!r}: {exc}") \
+            from None
+
+
 def build_multiplier(cfg: TrainConfig) -> LagrangeMultiplier | None:
     """The Lagrange multiplier of PPO-Lagrangian (None unless ``lagrangian.enabled``)."""
     lg = cfg.lagrangian
@@ -374,7 +387,8 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
     extras = {} if safety is None else {"physical_state": (4,),
                                         "reference_window": (safety.window_length,),
-                                        **delay_extras(safety, env)}
+                                        **delay_extras(safety, env,
+                                                       lookahead_delay(cfg))}
     buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, policy.log_std.numel(),
                            extras, cost_critic=multiplier is not None, device=device)
 
