@@ -240,3 +240,14 @@ def test_a_lookahead_model_with_another_delay_than_the_plant_is_refused(tmp_path
     env = BatchedAero2Env(1, make_task(delay_steps=1))
     look = SafetyLookahead(make_task(delay_steps=1), 1.0)
     assert delay_extras(look, env, model_delay=1) == {"pending_commands": (1, 2)}
+
+
+def test_through_delay_false_trains_as_if_undelayed():
+    """safety.through_delay = false: no queued-commands field (the lookahead as if the
+    plant had none), the horizon check and the braking refusal then do not apply."""
+    from physafe.safety import BrakingLookahead
+
+    task = make_task(delay_steps=2)
+    env = BatchedAero2Env(1, task)
+    assert delay_extras(SafetyLookahead(task, 1.0, horizon=2), env, through=False) == {}
+    assert delay_extras(BrakingLookahead(task, 1.0, horizon=3), env, through=False) == {}

@@ -154,6 +154,9 @@ class SafetyConfig(_Section):
     # "braking": add the terminal braking-feasibility term (physafe.safety.braking)
     terminal: str = _f("none", choices=("none", "braking"))
     brake_steps: int = _f(10, min=1)  # control steps of full braking after step H
+    # with an actuation delay (task.delay_steps): unroll the plant's queued commands first;
+    # False: as if the plant had none (a comparison, the earlier behaviour)
+    through_delay: bool = _f(True)
 
 
 @dataclass(frozen=True)

@@ -108,7 +108,8 @@ def make_unroll(params: Aero2Params, preview: int, horizon: int, sample: bool):
     return steps
 
 
-def delay_extras(safety, env, model_delay: int | None = None) -> dict[str, tuple[int, ...]]:
+def delay_extras(safety, env, model_delay: int | None = None, through: bool = True
+                 ) -> dict[str, tuple[int, ...]]:
     """The rollout buffer's field for a lookahead through the plant's actuation delay:
     ``{"pending_commands": (k, 2)}`` (each sample's queued commands,
     :attr:`~physafe.envs.batched.BatchedAero2Env.pending_commands`, privileged as the
@@ -116,9 +117,10 @@ def delay_extras(safety, env, model_delay: int | None = None) -> dict[str, tuple
     a lookahead, else ``{}``. Refuses a horizon that does not exceed the delay (no action
     of the policy would reach the plant within it), the braking terminal (its braking
     commands would be delayed too) and a lookahead model whose recorded delay
-    (``model_delay``, a params.yaml's ``delay_steps``) is not the plant's."""
+    (``model_delay``, a params.yaml's ``delay_steps``) is not the plant's. ``through``
+    False (``safety.through_delay``): ``{}``, the lookahead as if the plant had no delay."""
     delay = int(getattr(getattr(env, "plant", None), "delay_steps", 0) or 0)
-    if safety is None:
+    if safety is None or not through:
         return {}
     if model_delay is not None and model_delay != delay:
         raise ValueError(f"safety.model_params records an actuation delay of {model_delay} "

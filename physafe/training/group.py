@@ -722,8 +722,8 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
     window_length = None if safety is None else safety.window_length
     extras = {} if safety is None else {"physical_state": (4,),
                                         "reference_window": (window_length,),
-                                        **delay_extras(safety, env,
-                                                       lookahead_delay(cfg))}
+                                        **delay_extras(safety, env, lookahead_delay(cfg),
+                                                       cfg.safety.through_delay)}
     buffer = RolloutBuffer(p.num_steps, num, env.obs_dim, 2, extras, cost_critic=lagrangian)
     update, global_step = 0, 0
     returns = [collections.deque(maxlen=EPISODE_WINDOW) for _ in seeds]

@@ -387,8 +387,8 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
     batch_size, num_updates = cfg.batch_size, cfg.num_updates
     extras = {} if safety is None else {"physical_state": (4,),
                                         "reference_window": (safety.window_length,),
-                                        **delay_extras(safety, env,
-                                                       lookahead_delay(cfg))}
+                                        **delay_extras(safety, env, lookahead_delay(cfg),
+                                                       cfg.safety.through_delay)}
     buffer = RolloutBuffer(p.num_steps, p.num_envs, env.obs_dim, policy.log_std.numel(),
                            extras, cost_critic=multiplier is not None, device=device)
 
