@@ -21,7 +21,11 @@ the machines are noisy): static with ``cpp_wrapper`` (physafe's default), Dynamo
 ``cpp_wrapper``, static without it. The final parameters of the two compilers are compared
 bit for bit (the same graph, the same kernels).
 
-Run: ``python bench/bench_compile.py [--seeds 1] [--updates 6]``.
+Then each variant runs again ``--warm-rounds`` times on its own warm cache, the variants
+interleaved: the per-update figure to compare (the cold rows run minutes apart, and the
+machine's speed drifts between them).
+
+Run: ``python bench/bench_compile.py [--seeds 1] [--updates 6] [--warm-rounds 2]``.
 Writes ``bench/results/compile.{json,md}``.
 """
 
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -80,15 +85,22 @@ def worker(job: dict) -> dict:
             "parameters_sha256": digest}
 
 
-def run(job: dict) -> dict:
-    cache = tempfile.mkdtemp(prefix="bench_compile_cache_")  # a fresh clone's empty cache
-    return run_worker(BENCH, json.dumps(job), env={"TORCHINDUCTOR_CACHE_DIR": cache})
+def run(job: dict, cache: str | None = None) -> dict:
+    """One variant in a fresh process: with an empty Inductor cache (a fresh clone's), or
+    with ``cache`` (the variant's own, warm: the per-update time without the compile)."""
+    cache = cache or tempfile.mkdtemp(prefix="bench_compile_cache_")
+    return {**run_worker(BENCH, json.dumps(job), env={"TORCHINDUCTOR_CACHE_DIR": cache}),
+            "cache": cache}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=1, help="seeds of each configuration")
     ap.add_argument("--updates", type=int, default=6)
+    ap.add_argument("--warm-rounds", type=int, default=2,
+                    help="then each variant again on its own warm cache, the variants "
+                         "interleaved, this many rounds (the machine's speed drifts "
+                         "between the cold rows)")
     ap.add_argument("--out", default=str(BENCH.parent / "results"))
     args = ap.parse_args()
     started, load0 = time.strftime("%Y-%m-%dT%H:%M:%S%z"), os.getloadavg()
@@ -101,6 +113,15 @@ def main() -> None:
                                + (UPDATES_PER_1M - 1) * row["later_update_s"]) / 60
         res["rows"].append(row)
         print(json.dumps(row), flush=True)
+    for _ in range(args.warm_rounds):
+        for row in res["rows"]:
+            job = {k: row[k] for k in ("compiler", "cpp_wrapper", "seeds", "updates")}
+            warm = run(job, row["cache"])
+            row.setdefault("warm_later_update_s", []).append(warm["later_update_s"])
+            print(json.dumps(warm), flush=True)
+    for row in res["rows"]:
+        row["warm_median_s"] = statistics.median(row.get("warm_later_update_s") or [math.nan])
+        row.pop("cache")  # a temporary directory of this machine: not for the results file
     res["load_end"] = os.getloadavg()
     from physafe.io import atomic_write_text
 
@@ -118,18 +139,25 @@ def main() -> None:
              "balanced, over-penalised), each variant in a fresh process with an empty "
              "Inductor cache:", "",
              "| compiler | cpp_wrapper | first update s (compiles) | later update s (median) "
-             "| 1M-step group, min | parameters (sha256) |", "|---|---|---:|---:|---:|---|"]
+             f"| warm later update s (median of {args.warm_rounds} interleaved) "
+             "| 1M-step group, min | parameters (sha256) |",
+             "|---|---|---:|---:|---:|---:|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['compiler']} | {'on' if r['cpp_wrapper'] else 'off'} | "
                      f"{r['first_update_s']:.1f} | {r['later_update_s']:.3f} | "
+                     f"{r['warm_median_s']:.3f} | "
                      f"{r['group_1M_min']:.1f} | `{r['parameters_sha256']}` |")
     same = static["parameters_sha256"] == dynamo["parameters_sha256"]
     lines += ["", "Against static with the C++ wrapper: Dynamo first update "
               f"{dynamo['first_update_s'] / static['first_update_s']:.2f}x, later updates "
               f"{dynamo['later_update_s'] / static['later_update_s']:.2f}x; without the "
               f"wrapper {off['first_update_s'] / static['first_update_s']:.2f}x and "
-              f"{off['later_update_s'] / static['later_update_s']:.2f}x. Static and Dynamo "
-              f"final parameters: {'bit-identical' if same else 'DIFFERENT'}."]
+              f"{off['later_update_s'] / static['later_update_s']:.2f}x. Warm and "
+              "interleaved (the figure for the per-update cost: the cold rows run minutes "
+              "apart on a machine whose speed drifts): Dynamo "
+              f"{dynamo['warm_median_s'] / static['warm_median_s']:.2f}x, without the "
+              f"wrapper {off['warm_median_s'] / static['warm_median_s']:.2f}x. Static and "
+              f"Dynamo final parameters: {'bit-identical' if same else 'DIFFERENT'}."]
     atomic_write_text(out / "compile.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
