@@ -242,8 +242,9 @@ class GroupUpdate:
 
     ``compiler``: ``"static"`` (default: :attr:`COMPILER`) traces the step once per
     signature and calls Inductor's kernel directly
-    (:func:`~physafe.dynamics.model.compile_static`, no Dynamo guards: ~0.6 ms less per
-    minibatch step, ``bench/bench_compile.py``); ``"dynamo"``: ``torch.compile``. Both
+    (:func:`~physafe.dynamics.model.compile_static`, no Dynamo frame or guards per call:
+    ``bench/bench_compile.py`` measures Dynamo at 1.03x its time per update, warm, for a
+    group of 3); ``"dynamo"``: ``torch.compile``. Both
     hand Inductor the same graph: the same kernels, the same numbers bit for bit (tested),
     both within float32 rounding of the eager step.
 
