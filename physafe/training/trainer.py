@@ -124,30 +124,29 @@ def build_safety(cfg: TrainConfig, env) -> SafetyLookahead | None:
                            s.action_mode, **kwargs)
 
 
-def lookahead_model(cfg: TrainConfig):
-    """The lookahead's model: ``safety.model_params`` (a params.yaml), or None (task's)."""
+def _read_model_file(cfg: TrainConfig, what: str):
+    """``what`` (``"params"`` or ``"delay"``) of the ``safety.model_params`` file, None
+    without one; a file it cannot read is a :class:`ConfigError` naming the field."""
     if cfg.safety.model_params is None:
         return None
-    from physafe.identification.params_io import load_params_yaml
+    from physafe.identification.params_io import load_delay_steps, load_params_yaml
 
+    load = load_params_yaml if what == "params" else load_delay_steps
     try:
-        return load_params_yaml(cfg.safety.model_params)
+        return load(cfg.safety.model_params)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"safety.model_params = {cfg.safety.model_params!r}: {exc}") \
             from None
+
+
+def lookahead_model(cfg: TrainConfig):
+    """The lookahead's model: ``safety.model_params`` (a params.yaml), or None (task's)."""
+    return _read_model_file(cfg, "params")
 
 
 def lookahead_delay(cfg: TrainConfig) -> int | None:
     """The actuation delay ``safety.model_params`` records (None without a model file)."""
-    if cfg.safety.model_params is None:
-        return None
-    from physafe.identification.params_io import load_delay_steps
-
-    try:
-        return load_delay_steps(cfg.safety.model_params)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"safety.model_params = {cfg.safety.model_params!r}: {exc}") \
-            from None
+    return _read_model_file(cfg, "delay")
 
 
 def build_multiplier(cfg: TrainConfig) -> LagrangeMultiplier | None:
