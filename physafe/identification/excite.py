@@ -8,6 +8,14 @@ rotor speed, differential and common mode, are excited. A supervisor drops the P
 the measured |theta| exceeds ``guard_deg`` (default 20 deg) and the setpoints stay well
 inside, so the pitch keeps inside the 30 deg limit (checked: the record says its peak).
 
+The supervisor also backs the LQI off. An LQI designed on the nominal model can be unstable
+on the plant (severe plants 102 and 103: a 1-step delay and ~1.5x the nominal loop gain
+grow a bang-bang limit cycle that reached 53 deg). Each time the measured |theta| crosses
+``guard_deg`` upwards, the LQI is redesigned with its effort weight R times
+:data:`BACKOFF_R` (a lower gain, a larger delay and gain margin), at most
+:data:`MAX_BACKOFFS` times; its integrator is kept. A record that never crosses the guard
+is the same as without the back-off.
+
 Measurements as a rig makes them: the pitch encoder's 2880 counts/rev (0.125 deg
 quantisation) on top of the plant's own pitch noise (``obs_noise_std[0]``), and the plant's
 rotor speed noise (``obs_noise_std[2:]``; ``OMEGA_NOISE`` rad/s, an assumption, for a
@@ -27,20 +35,25 @@ from physafe.identification.data import Experiment
 
 ENCODER_COUNTS = 2880  # pitch encoder counts per revolution (Aero 2 user manual)
 OMEGA_NOISE = 1.0  # rad/s, std of the rotor speed measurement (assumption)
+BACKOFF_R = 10.0  # the LQI's effort weight grows this much at each guard crossing
+MAX_BACKOFFS = 3  # after that the gain stays (R x 1000: the LQI still holds the bar)
 
 
 def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.0,
                       seed: int = 0, *, noise: bool = True, prbs_volts: float = 4.0,
                       target_deg: float = 15.0, guard_deg: float = 20.0,
-                      common_volts: float = 0.0,
-                      name: str = "excitation") -> tuple[Experiment, np.ndarray]:
+                      common_volts: float = 0.0, name: str = "excitation",
+                      supervisor: dict | None = None) -> tuple[Experiment, np.ndarray]:
     """Run the experiment on ``task.plant`` at 10 Hz; returns (record, true states (T, 4)).
 
     The record's voltage k is the command sent at t_k (held until t_k+1).
     ``common_volts`` > 0: both rotors also get a common-mode bias of that size whose sign
     alternates with each setpoint (:func:`common_mode_phase` says why).
+    ``supervisor``: a dict that receives ``backoff_steps``, the sample indices at which the
+    LQI was backed off (module docstring).
     """
     from physafe.controllers import make_controller
+    from physafe.controllers.lqi import DEFAULT_R
 
     task = make_task(task)
     rng = np.random.default_rng(seed)
@@ -56,8 +69,10 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
                      episode_seconds=steps * task.dt)
     env = BatchedAero2Env(1, task, dtype=torch.float64)
     env.reset(seed=seed)
-    lqi = make_controller("lqi", make_task(task, mismatch="none"))
+    nominal = make_task(task, mismatch="none")
+    lqi = make_controller("lqi", nominal)
     lqi.reset(1)
+    backoff_steps, above = [], False
     prbs = rng.choice([-1.0, 1.0], size=2)
     v_max = task.params.v_max
     true, meas, volts = [], [], []
@@ -69,11 +84,20 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
             if previous is not None:
                 rate = 0.5 * rate + 0.5 * (m[0] - previous) / task.dt
             previous, m[1] = m[0], rate
+        crossed = abs(m[0]) >= math.radians(guard_deg) and not above
+        above = abs(m[0]) >= math.radians(guard_deg)
+        if crossed and len(backoff_steps) < MAX_BACKOFFS:
+            backoff_steps.append(len(volts))
+            integral = lqi.z.copy()
+            weight = BACKOFF_R ** len(backoff_steps)
+            lqi = make_controller("lqi", nominal, r=tuple(weight * r for r in DEFAULT_R))
+            lqi.reset(1)
+            lqi.z = integral
         window = env.reference_windows(task.preview + 1)
         a = lqi.act(None, torch.as_tensor(m[None]), window).numpy()[0]
         flip = rng.uniform(size=2) < 0.3
         prbs = np.where(flip, -prbs, prbs)
-        if abs(m[0]) < math.radians(guard_deg):
+        if not above:
             a = a + prbs * prbs_volts / v_max
         if common_volts:  # the LQI holds the pitch through it (it adds no torque at rest)
             a = a + bias[len(volts)] / v_max
@@ -83,6 +107,8 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
         volts.append(a * v_max)
         env.step(torch.as_tensor(a[None]))
     meas, true = np.array(meas), np.array(true)
+    if supervisor is not None:
+        supervisor["backoff_steps"] = backoff_steps
     record = Experiment(name, task.dt, meas[:, 0], meas[:, 2:], np.array(volts))
     return record, true
 
@@ -127,4 +153,5 @@ def rest_noise_std(task: Aero2Task | dict | None = None, seconds: float = 10.0,
     return tuple(float(s) for s in std)
 
 
-__all__ = ["record_excitation", "measure", "rest_noise_std", "ENCODER_COUNTS", "OMEGA_NOISE"]
+__all__ = ["record_excitation", "measure", "rest_noise_std", "ENCODER_COUNTS", "OMEGA_NOISE",
+           "BACKOFF_R", "MAX_BACKOFFS"]

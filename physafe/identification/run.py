@@ -79,11 +79,15 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
         from physafe.io import atomic_write_json as write_json
 
         task = make_task(mismatch=plant, mismatch_seed=mismatch_seed)
+        supervisor = {}
         record, true_states = record_excitation(task, seconds, seed=mismatch_seed,
-                                                noise=noise)
+                                                noise=noise, supervisor=supervisor)
         peak = math.degrees(float(np.abs(true_states[:, 0]).max()))
+        # the samples at which the experiment's supervisor backed the LQI off, per record
+        backoffs = {record.name: supervisor["backoff_steps"]}
         write_csv(out / "experiment.csv", [record])
-        write_json(out / "plant.json", {**task.plant.to_dict(), "experiment_peak_deg": peak})
+        write_json(out / "plant.json", {**task.plant.to_dict(), "experiment_peak_deg": peak,
+                                        "experiment_backoffs": backoffs})
         experiments = read_experiments([out / "experiment.csv"])
         truth = task.plant.params
         fit = fit or PLANT_FIT
@@ -110,11 +114,13 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
         if plant is not None and law == "quadratic" and common_seconds > 0:
             second, second_true = record_excitation(
                 task, common_seconds, seed=mismatch_seed + COMMON_SEED_OFFSET, noise=noise,
-                common_volts=COMMON_VOLTS, name="common_mode")
+                common_volts=COMMON_VOLTS, name="common_mode", supervisor=supervisor)
             peak = max(peak, math.degrees(float(np.abs(second_true[:, 0]).max())))
+            backoffs[second.name] = supervisor["backoff_steps"]
             write_csv(out / "experiment.csv", [record, second])
             write_json(out / "plant.json", {**task.plant.to_dict(),
-                                            "experiment_peak_deg": peak})
+                                            "experiment_peak_deg": peak,
+                                            "experiment_backoffs": backoffs})
             delay = result.delay_steps
             experiments = read_experiments([out / "experiment.csv"])
             if delay:
