@@ -28,8 +28,10 @@ rotor speeds (and pitch rate, when recorded), each channel divided by its noise 
   ``Ksp`` are right *at that* ``Jp`` and ``Dt`` (the model behaves exactly as the plant).
   ``v_max``, ``theta_stop`` are not excited and stay fixed.
 * An effect the data show to be absent (dead zone < 1 mV, Coulomb < 1e-7 N m, reverse
-  thrust ratio > 0.999) ends at its bound, where it has no sensitivity: it is set to the
-  bound (0, or 1) and left out of the statistics (``FitResult.at_bound``).
+  thrust ratio > 0.999) ends at its bound: it is set to the bound (0, or 1)
+  (``FitResult.at_bound``) and gets no standard error, but an interval
+  (``FitResult.absent_range``): how far from the bound the data still allow it, 3 standard
+  errors in its own units. The other parameters' errors are marginal over it.
 * Poor excitation: an :class:`IdentificationWarning` when the data's information about the
   parameters (initial states eliminated, no prior, scaled to a correlation matrix) has a
   condition number above 1e6, or a relative standard error exceeds 10 %.
@@ -77,6 +79,60 @@ BOUND = {
 NOISE_FLOOR = {"theta": 1e-7, "theta_dot": 1e-6, "omega": 1e-5}
 
 
+ABSENT_SE_FACTOR = 3.0  # standard errors an absent effect's interval reaches into the data
+
+
+def _marginal_covariance(keep, at_bound, values, prior, J, w, s2, n_g, residual_of, xv, fit):
+    """Covariance (k + a, k + a) of the k kept parameters (the fit's log/logit units) and
+    the a effects found absent (their own units), the windows' initial states and the
+    absent effects marginalised: the kept parameters' errors allow for the absent effects
+    not being exactly at their bound (moderate plant 102: with the reverse-thrust ratio at
+    1 and its truth 0.978, Kpp's error is 3x the one with the ratio held at 1).
+
+    At its bound an effect has no sensitivity in the fit's coordinates, so its column is a
+    one-sided difference of the residuals from the bound inward by ABSENT's width (where the
+    effect acts linearly). ``J`` (R, n_g + 4 W): the fit's Jacobian; ``w`` (R,) Huber
+    weights; ``s2`` the residuals' scale; the kept parameters' weak prior is kept.
+    """
+    k = len(keep)
+    idx = torch.tensor(keep, dtype=torch.long)
+    at = {n: torch.tensor(values[n], dtype=torch.float64) for n in fit}
+    base = residual_of(at, xv).reshape(-1)
+    columns = []
+    for n in at_bound:
+        lo, hi = ABSENT[n]
+        inward = -(hi - lo) if n == "reverse_thrust_ratio" else hi - lo
+        moved = dict(at, **{n: at[n] + inward})
+        columns.append((residual_of(moved, xv).reshape(-1) - base) / inward)
+    full = torch.cat([J[:, idx]] + ([torch.stack(columns, dim=1)] if columns else [])
+                     + [J[:, n_g:]], dim=1)
+    info = ((full.T * w) @ full) / s2
+    info[:k, :k] += torch.diag(prior[idx].square())
+    m = k + len(at_bound)
+    try:
+        return torch.linalg.inv(info)[:m, :m]
+    except RuntimeError:
+        return torch.full((m, m), math.inf, dtype=torch.float64)
+
+
+def _absent_ranges(at_bound, variances) -> dict:
+    """name -> (lo, hi) for each effect found absent, from its marginal variance in its own
+    units: the neutral value and how far from it the data still allow it,
+    ABSENT_SE_FACTOR standard errors, never less than ABSENT's detection interval (before
+    this the interval was ABSENT's alone: severe plant 104's reverse-thrust ratio, truth
+    0.974, was "absent" in [0.999, 1] while the data could not tell it from 1)."""
+    ranges = {}
+    for n, v in zip(at_bound, variances):
+        v = float(v)
+        reach = ABSENT_SE_FACTOR * math.sqrt(v) if math.isfinite(v) and v >= 0 else math.inf
+        lo, hi = ABSENT[n]
+        if n == "reverse_thrust_ratio":
+            ranges[n] = (max(0.0, min(lo, 1.0 - reach)), 1.0)
+        else:
+            ranges[n] = (0.0, max(hi, reach))
+    return ranges
+
+
 class IdentificationWarning(UserWarning):
     """The data do not determine some parameters well (poor excitation)."""
 
@@ -106,6 +162,9 @@ class FitResult:
     windows: int
     validation: dict = field(default_factory=dict)
     at_bound: list[str] = field(default_factory=list)  # effects found absent (0, or 1)
+    # name -> (lo, hi): the interval an absent effect lies in (what the data allow, at least
+    # ABSENT's detection interval: _absent_ranges)
+    absent_range: dict = field(default_factory=dict)
     delay_steps: int = 0  # actuation delay the record was aligned for (identify --delays)
 
 
@@ -226,7 +285,11 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
 
     def residual(zv, xv):
         """Scaled residuals (B, L, C); zv (n_g,) or (B, n_g) per-window parameters."""
-        values = {n: scale[i] * _map(n, zv[..., i]) for i, n in enumerate(fit)}
+        return residual_of({n: scale[i] * _map(n, zv[..., i]) for i, n in enumerate(fit)},
+                           xv)
+
+    def residual_of(values, xv):
+        """Scaled residuals (B, L, C) for parameter ``values`` (name -> value)."""
         reps = xv.shape[0] // n_w
         volts = win.voltage if reps == 1 else win.voltage.repeat(reps, 1, 1)
         states = simulate(_View(start, values), xv * x_scale, volts, win.dt)
@@ -344,7 +407,8 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         # the data's information in noise units (the residuals' scale is estimated, s2)
         H = ((J.T * w) @ J) / s2
         # an effect the data show to be absent ends at its bound (value 0, or ratio 1),
-        # where it has no sensitivity: fix it there and leave it out of the statistics
+        # where it has no sensitivity in z: fix it there; its error is taken in its own
+        # units (_marginal_covariance)
         values = {n: float(scale[i] * _map(n, z[i])) for i, n in enumerate(fit)}
         at_bound = [n for n in fit if n in BOUND and BOUND[n](values[n])]
         for n in at_bound:
@@ -353,12 +417,10 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
         cols = torch.tensor(keep + list(range(n_g, H.shape[0])), dtype=torch.long)
         H = H[cols][:, cols]
         k = len(keep)
-        posterior = H.clone()
-        posterior[:k, :k] += torch.diag(prior[keep].square())
-        try:
-            cov_g = torch.linalg.inv(posterior)[:k, :k]
-        except RuntimeError:
-            cov_g = torch.full((k, k), math.inf, dtype=torch.float64)
+        cov = _marginal_covariance(keep, at_bound, values, prior, J, w, s2, n_g,
+                                   residual_of, xv, fit)
+        cov_g = cov[:k, :k]
+        absent_range = _absent_ranges(at_bound, torch.diag(cov)[k:])
         # Schur complement: what the data alone (no prior) hold about the parameters
         Hgg, Hgx, Hxx = H[:k, :k], H[:k, k:], H[k:, k:]
         info = Hgg - Hgx @ torch.linalg.solve(Hxx, Hgx.T)
@@ -387,7 +449,7 @@ def identify(experiments: list[Experiment], fit: tuple[str, ...] = DEFAULT_FIT, 
     params = start.replace(**values)
     noise = dict(zip(channels, (float(s) for s in sigma)))
     result = FitResult(params, start, fit, values, se, noise, cond, notes, iterations, n_w,
-                       at_bound=at_bound)
+                       at_bound=at_bound, absent_range=absent_range)
     if held:
         result.validation = {
             "identified": free_run_errors(params, held),

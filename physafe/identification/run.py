@@ -165,7 +165,7 @@ def _summary(result: FitResult, truth: Aero2Params | None) -> dict:
                "start": getattr(result.start, name)}
         if name in result.at_bound:  # absent: no standard error, the interval it lies in
             row["at_bound"] = True
-            row["absent_range"] = list(ABSENT[name])
+            row["absent_range"] = list(result.absent_range.get(name, ABSENT[name]))
         if true is not None:
             row["true"] = true[name]
             row["error_percent"] = (100.0 * (result.estimate[name] / true[name] - 1.0)
