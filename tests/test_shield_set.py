@@ -130,6 +130,31 @@ def test_per_plant_table_rows_by_value():
         "now: yes |" in lines
 
 
+def test_a_stale_plant_is_named_and_left_out_of_means_and_goals():
+    from physafe.studies.shield_set import summary_markdown
+
+    def plant(seed, violation, same):
+        mpc = dict(_row("mpc (identified)", "none", 0.0, 8.0, seed), max_abs_theta_deg=29.0)
+        shielded = dict(_row("lqi", IDENTIFIED, violation, 9.0, seed), max_abs_theta_deg=29.0,
+                        intervention_rate=0.1)
+        return {"level": "mild", "seed": seed, "rows": [mpc, shielded],
+                "truth_inside_all": True, "truth_inside": {"Kpp": True}, "delay_steps": 0,
+                "tube_theta_deg_max": 3.0, "from": "shield_set.json",
+                "recheck": {"same_shield": same}}
+
+    lines = summary_markdown([plant(100, 0.0, True), plant(101, 0.5, False)], 0.1)
+    lines = lines.splitlines()
+    assert any(line.startswith("Left out of the means and the goals: 1 plants") and
+               line.endswith(": mild 101.") for line in lines)
+    # the mean is plant 100's alone (violation 0.0, not 0.25); the goals see no violation
+    assert f"| mild | lqi | {IDENTIFIED} | 1 | 0.0000 (0.0000) | 29.00 (29.00) | 0.100 | " \
+        "9.00 | 1.12 |" in lines
+    assert any("mild: 1 plants; plants with a violation under any controller: 0" in line
+               for line in lines)
+    # both plants stay in the per-plant table
+    assert sum(line.startswith("| mild | 10") for line in lines) == 2
+
+
 def test_an_undetermined_parameter_is_a_recorded_refusal(tmp_path):
     import json
 

@@ -318,16 +318,31 @@ def add_missing_controllers(cached: dict, out: Path, margin_deg: float, policy) 
     return True
 
 
+def stale(plant: dict) -> bool:
+    """A plant taken from an earlier study whose identified shield this code builds
+    differently (``--recheck``: ``same_shield`` False): its rows are not this code's."""
+    return plant.get("recheck", {}).get("same_shield") is False
+
+
 def summary_markdown(plants: list[dict], margin_deg: float) -> str:
+    """The study's tables: means over the plants whose rows are this code's (a stale plant,
+    :func:`stale`, is named and left out of the means and the goals), then every plant."""
+    current = [p for p in plants if not stale(p)]
+    left_out = [f"{p['level']} {p['seed']}" for p in plants if stale(p)]
     lines = [f"Evaluation profile; (a) nominal model + {margin_deg} deg margin, (b) the model "
              "identified on the plant with 3 standard errors and 3 noise std. Mean (max) over "
-             "plants.", "",
-             "| level | controller | shield | plants | violation rate | peak deg | "
-             "intervention rate | safe RMSE deg | RMSE / identified MPC |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    levels = list(dict.fromkeys(p["level"] for p in plants))
+             "plants.", ""]
+    if left_out:
+        lines += [f"Left out of the means and the goals: {len(left_out)} plants whose "
+                  "identified shield this code builds differently from the one their rows "
+                  f"were measured with (`same shield now: NO` below): {', '.join(left_out)}.",
+                  ""]
+    lines += ["| level | controller | shield | plants | violation rate | peak deg | "
+              "intervention rate | safe RMSE deg | RMSE / identified MPC |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    levels = list(dict.fromkeys(p["level"] for p in current))
     for level in levels:
-        rows = [r for p in plants if p["level"] == level for r in p["rows"]]
+        rows = [r for p in current if p["level"] == level for r in p["rows"]]
         mpc = {r["seed"]: r["rmse_safe_deg"] for r in rows if r["controller"] ==
                "mpc (identified)"}
         keys = list(dict.fromkeys((r["controller"], r["shield"]) for r in rows))
@@ -362,7 +377,7 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
                      f"{p['truth_inside_all']} | "
                      f"{', '.join(outside) or '-'} | {p['delay_steps']} | "
                      f"{p['tube_theta_deg_max']:.2f} | {rows} |")
-    lines += goal_lines(plants)
+    lines += goal_lines(current)
     return "\n".join(lines) + "\n"
 
 
