@@ -76,3 +76,25 @@ def test_the_backed_off_lqi_has_the_larger_effort_weight(monkeypatch):
                          for i in range(1, n + 1)]
     assert built == expected
     assert expected[1] == pytest.approx((1e-2, 1e-2))  # 10 x the default 1e-3 by hand
+
+
+def test_a_later_record_starts_at_the_gain_the_first_ended_with():
+    # severe plant 102's common-mode record (identify's second record): from the nominal
+    # gain again it leaves the limit; from the first record's back-offs it does not
+    task = make_task(mismatch="severe", mismatch_seed=102)
+    first = {}
+    record_excitation(task, 60.0, seed=102, supervisor=first)
+    carried = len(first["backoff_steps"])
+    assert carried >= 1
+    peaks = {}
+    for start in (0, carried):
+        _, true = record_excitation(task, 30.0, seed=1102, common_volts=10.0,
+                                    start_backoffs=start)
+        peaks[start] = math.degrees(float(np.abs(true[:, 0]).max()))
+    assert peaks[0] > LIMIT_DEG > peaks[carried], peaks
+
+
+@pytest.mark.parametrize("bad", [-1, excite.MAX_BACKOFFS + 1, 1.0, True])
+def test_start_backoffs_out_of_range_is_refused(bad):
+    with pytest.raises(ValueError, match=r"start_backoffs = .*: allowed an integer in \[0, 3\]"):
+        record_excitation(make_task(), 1.0, start_backoffs=bad)

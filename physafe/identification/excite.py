@@ -14,7 +14,9 @@ grow a bang-bang limit cycle that reached 53 deg). Each time the measured |theta
 ``guard_deg`` upwards, the LQI is redesigned with its effort weight R times
 :data:`BACKOFF_R` (a lower gain, a larger delay and gain margin), at most
 :data:`MAX_BACKOFFS` times; its integrator is kept. A record that never crosses the guard
-is the same as without the back-off.
+is the same as without the back-off. A later record on the same plant starts at the gain
+the earlier one ended with (``start_backoffs``): severe plant 102's common-mode record,
+started at the nominal gain again, reached 31.8 deg.
 
 Measurements as a rig makes them: the pitch encoder's 2880 counts/rev (0.125 deg
 quantisation) on top of the plant's own pitch noise (``obs_noise_std[0]``), and the plant's
@@ -43,14 +45,17 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
                       seed: int = 0, *, noise: bool = True, prbs_volts: float = 4.0,
                       target_deg: float = 15.0, guard_deg: float = 20.0,
                       common_volts: float = 0.0, name: str = "excitation",
-                      supervisor: dict | None = None) -> tuple[Experiment, np.ndarray]:
+                      supervisor: dict | None = None,
+                      start_backoffs: int = 0) -> tuple[Experiment, np.ndarray]:
     """Run the experiment on ``task.plant`` at 10 Hz; returns (record, true states (T, 4)).
 
     The record's voltage k is the command sent at t_k (held until t_k+1).
     ``common_volts`` > 0: both rotors also get a common-mode bias of that size whose sign
     alternates with each setpoint (:func:`common_mode_phase` says why).
     ``supervisor``: a dict that receives ``backoff_steps``, the sample indices at which the
-    LQI was backed off (module docstring).
+    LQI was backed off (module docstring). ``start_backoffs``: back-offs already made on this
+    plant (an earlier record's): the LQI starts at that gain and they count towards
+    :data:`MAX_BACKOFFS`.
     """
     from physafe.controllers import make_controller
     from physafe.controllers.lqi import DEFAULT_R
@@ -69,8 +74,18 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
                      episode_seconds=steps * task.dt)
     env = BatchedAero2Env(1, task, dtype=torch.float64)
     env.reset(seed=seed)
+    if not (isinstance(start_backoffs, int) and not isinstance(start_backoffs, bool)
+            and 0 <= start_backoffs <= MAX_BACKOFFS):
+        raise ValueError(f"start_backoffs = {start_backoffs!r}: allowed an integer in "
+                         f"[0, {MAX_BACKOFFS}]")
     nominal = make_task(task, mismatch="none")
-    lqi = make_controller("lqi", nominal)
+
+    def lqi_after(backoffs: int):
+        weight = BACKOFF_R ** backoffs
+        return make_controller("lqi", nominal, **(
+            {"r": tuple(weight * r for r in DEFAULT_R)} if backoffs else {}))
+
+    lqi = lqi_after(start_backoffs)
     lqi.reset(1)
     backoff_steps, above = [], False
     prbs = rng.choice([-1.0, 1.0], size=2)
@@ -86,11 +101,10 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
             previous, m[1] = m[0], rate
         crossed = abs(m[0]) >= math.radians(guard_deg) and not above
         above = abs(m[0]) >= math.radians(guard_deg)
-        if crossed and len(backoff_steps) < MAX_BACKOFFS:
+        if crossed and start_backoffs + len(backoff_steps) < MAX_BACKOFFS:
             backoff_steps.append(len(volts))
             integral = lqi.z.copy()
-            weight = BACKOFF_R ** len(backoff_steps)
-            lqi = make_controller("lqi", nominal, r=tuple(weight * r for r in DEFAULT_R))
+            lqi = lqi_after(start_backoffs + len(backoff_steps))
             lqi.reset(1)
             lqi.z = integral
         window = env.reference_windows(task.preview + 1)

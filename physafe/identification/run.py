@@ -114,7 +114,8 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
         if plant is not None and law == "quadratic" and common_seconds > 0:
             second, second_true = record_excitation(
                 task, common_seconds, seed=mismatch_seed + COMMON_SEED_OFFSET, noise=noise,
-                common_volts=COMMON_VOLTS, name="common_mode", supervisor=supervisor)
+                common_volts=COMMON_VOLTS, name="common_mode", supervisor=supervisor,
+                start_backoffs=len(backoffs[record.name]))  # the gain the first ended at
             peak = max(peak, math.degrees(float(np.abs(second_true[:, 0]).max())))
             backoffs[second.name] = supervisor["backoff_steps"]
             write_csv(out / "experiment.csv", [record, second])
