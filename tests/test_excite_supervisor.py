@@ -83,7 +83,7 @@ def test_a_later_record_starts_at_the_gain_the_first_ended_with():
     # gain again it leaves the limit; from the first record's back-offs it does not
     task = make_task(mismatch="severe", mismatch_seed=102)
     first = {}
-    record_excitation(task, 60.0, seed=102, supervisor=first)
+    record_excitation(task, 30.0, seed=102, supervisor=first)
     carried = len(first["backoff_steps"])
     assert carried >= 1
     peaks = {}
