@@ -99,8 +99,8 @@ def record_excitation(task: Aero2Task | dict | None = None, seconds: float = 60.
             if previous is not None:
                 rate = 0.5 * rate + 0.5 * (m[0] - previous) / task.dt
             previous, m[1] = m[0], rate
-        crossed = abs(m[0]) >= math.radians(guard_deg) and not above
-        above = abs(m[0]) >= math.radians(guard_deg)
+        beyond = abs(m[0]) >= math.radians(guard_deg)
+        crossed, above = beyond and not above, beyond
         if crossed and start_backoffs + len(backoff_steps) < MAX_BACKOFFS:
             backoff_steps.append(len(volts))
             integral = lqi.z.copy()
