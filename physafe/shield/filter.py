@@ -167,6 +167,9 @@ class SafetyFilter:
             if uncertainty.empty:
                 uncertainty = None
         self.uncertainty = uncertainty
+        # the state estimator the certificate assumes (from_identified(estimator=...)):
+        # None, the state handed to filter() is the measurement itself
+        self.estimate = None
         # the compiled certificate: the centre one (constant bounds) once the backup exists,
         # the runtime one (the tube's bounds) once the tube does; floats until then
         self._c = self._vm = self._c_centre = None
@@ -300,7 +303,8 @@ class SafetyFilter:
                         horizon: int | None = None, candidates: int = DEFAULT_CANDIDATES,
                         dt: float = CONTROL_DT, substeps: int = SUBSTEPS,
                         delay_steps: int | None = None, kernel: str | None = None,
-                        overrides: dict | None = None) -> SafetyFilter:
+                        overrides: dict | None = None,
+                        estimator: str | None = None) -> SafetyFilter:
         """The shield for an identified model (``physafe identify``'s params.yaml, its
         delay), certifying the set its ``fit.json`` gives: every fitted parameter within
         ``se_factor`` standard errors (``ranges`` {name: (lo, hi)} override or add), the
@@ -309,7 +313,12 @@ class SafetyFilter:
         encoder quantisation on theta. ``fit_json`` None: the fit.json beside params.yaml
         if there is one, else only ``ranges`` and ``noise_std``. ``overrides``: fields set
         on the loaded model that the fit does not estimate (e.g. ``v_max`` for a rig whose
-        actions are rescaled)."""
+        actions are rescaled). ``estimator="ekf"``: the shield certifies from an extended
+        Kalman filter's estimate on its model, over ``noise_factor`` times the filter's
+        steady-state std (:mod:`physafe.shield.estimate`; :attr:`estimate` carries the
+        filter, :class:`~physafe.shield.ShieldedController` runs it) instead of the
+        sensors' std."""
+        from physafe.shield.estimate import check_estimator, estimate_spec
         from physafe.shield.uncertainty import (
             load_fit_uncertainty,
             noise_std_from_fit,
@@ -328,11 +337,20 @@ class SafetyFilter:
         param_ranges.update(ranges or {})
         if noise_std is None:
             noise_std = noise_std_from_fit(fit_noise, dt)
-        unc = ShieldUncertainty(state_radius_from_noise(noise_std, noise_factor,
-                                                        quantisation_deg), param_ranges)
-        return cls(theta_max_deg, margin_deg, horizon, candidates, params, dt, substeps,
-                   uncertainty=unc, delay_steps=file_delay if delay_steps is None
-                   else delay_steps, kernel=kernel)
+        spec = None
+        if check_estimator(estimator) is not None:
+            limit = math.radians(_check_real("theta_max_deg", theta_max_deg, 0.0, 90.0)
+                                 - _check_real("margin_deg", margin_deg, 0.0, 90.0))
+            spec = estimate_spec(params, param_ranges, noise_std, se_factor, limit, dt,
+                                 substeps)
+        unc = ShieldUncertainty(state_radius_from_noise(
+            noise_std if spec is None else spec.std, noise_factor, quantisation_deg),
+            param_ranges)
+        shield = cls(theta_max_deg, margin_deg, horizon, candidates, params, dt, substeps,
+                     uncertainty=unc, delay_steps=file_delay if delay_steps is None
+                     else delay_steps, kernel=kernel)
+        shield.estimate = spec
+        return shield
 
     # --- the tube of a set certificate ---
     def _starts(self):

@@ -54,6 +54,13 @@ def _make_filter(env_task, shield: SafetyFilter | None, options: dict) -> Safety
     if shield is not None:
         if options:
             raise ValueError(f"pass either a SafetyFilter or its options, not both: {options}")
+        if getattr(shield, "estimate", None) is not None:
+            # its box is the EKF's error, not the sensors': certifying from the raw
+            # measurement here would assume a state box the measurement does not have
+            raise ValueError("shield.estimate: this wrapper certifies from the measurement; "
+                             "a shield built with estimator='ekf' certifies from the EKF's "
+                             "estimate, which ShieldedController runs (or build this one "
+                             "with estimator=None)")
         return shield
     opts = {"theta_max_deg": env_task.theta_max_deg, "dt": env_task.dt,
             "substeps": env_task.substeps, **options}
@@ -165,12 +172,25 @@ class ShieldedController:
         self.controller, self.shield = controller, shield
         self.steps = self.interventions = self.recoveries = 0
         self.change_sum = 0.0
+        # a shield built to certify from an EKF's estimate (from_identified(estimator=)):
+        # the filter runs here, on the measurements and the commands sent
+        spec = getattr(shield, "estimate", None)
+        self.estimator = None
+        if spec is not None:
+            from physafe.shield.estimate import StateEstimator
+
+            self.estimator = StateEstimator(shield.params, spec, shield.delay_steps,
+                                            shield.dt, shield.substeps)
+        self.estimates: list[np.ndarray] = []  # (N, 4) per step, with an estimator
 
     def reset(self, num_envs: int) -> None:
         self.controller.reset(num_envs)
         self.steps = self.interventions = self.recoveries = 0
         self.change_sum = 0.0
         self._sent = np.zeros((num_envs, getattr(self.shield, "delay_steps", 0), 2))
+        self.estimates = []
+        if self.estimator is not None:
+            self.estimator.reset(num_envs)
 
     def act(self, obs: torch.Tensor, state: torch.Tensor, window: torch.Tensor):
         """``state``: what the controller is given (the measurement on a noisy plant, as
@@ -181,8 +201,18 @@ class ShieldedController:
         d = getattr(self.shield, "delay_steps", 0)
         if d and self._sent.shape[0] != proposed.shape[0]:
             self._sent = np.zeros((proposed.shape[0], d, 2))
+        certified_from = state
+        if self.estimator is not None:
+            measured = torch.as_tensor(state).detach().cpu().numpy().astype(np.float64)
+            if self.estimator.num_envs != measured.shape[0]:
+                self.estimator.reset(measured.shape[0])
+            estimate = self.estimator.update(measured)
+            self.estimates.append(estimate)
+            certified_from = torch.as_tensor(estimate, dtype=torch.float64)
         safe, intervened, recovering = self.shield.filter_batch(
-            state, proposed, self._sent if d else None)
+            certified_from, proposed, self._sent if d else None)
+        if self.estimator is not None:
+            self.estimator.sent(safe.detach().cpu().numpy())
         if d:
             self._sent = np.concatenate(
                 [self._sent[:, 1:], safe.clamp(-1, 1).numpy()[:, None]], axis=1)
@@ -210,4 +240,8 @@ class ShieldedController:
                 "shield_terminal_covers_noise": getattr(self.shield, "terminal_covers_noise",
                                                         None),
                 "shield_uncertainty": None if getattr(self.shield, "uncertainty", None)
-                is None else self.shield.uncertainty.to_dict()}
+                is None else self.shield.uncertainty.to_dict(),
+                "shield_estimator": None if self.estimator is None
+                else self.estimator.spec.to_dict(),
+                **({} if self.estimator is None else
+                   {f"shield_{k}": v for k, v in self.estimator.report().items()})}

@@ -1,0 +1,233 @@
+"""The shield's state estimate: the MPC's EKF on the shield's own model, and the box it gives.
+
+Why. The certificate covers a box around the state it is handed. Around a raw measurement
+that box is 3 sensor std wide; at ``severe`` sensors (0.5 deg, 2 deg/s, 5 rad/s) no terminal
+set about the origin is invariant with the backup acting on measurements that far off, and
+the certificate drops the noise (``terminal_covers_noise = False``). The model predicts each
+step from the command it knows was sent; folding the measurements into that prediction (the
+extended Kalman filter of :mod:`physafe.controllers.estimator`) leaves an error a fraction of
+the sensors' (nominal model, severe sensors: 0.37x pitch, 0.15x rate, 0.42x rotor speed).
+
+How (``SafetyFilter.from_identified(..., estimator="ekf")``):
+
+* process noise Q: how far one step of the model may be off the plant. Per state, the
+  largest one-step deviation over the parameter box (:func:`model_step_error`: every axis
+  end of the box, from ``STEP_ERROR_SAMPLES`` states and commands across the operating
+  range, the parameters' deviations combined as independent errors) divided by the box's
+  ``se_factor`` (one standard error's worth), never below the EKF's default
+  (:data:`~physafe.controllers.estimator.DEFAULT_PROCESS_STD`);
+* the estimate's std: the steady state of the filter's covariance recursion
+  (:func:`riccati_steady_state`) at the model's linearisations at those states, the
+  largest per state over them (:func:`steady_state_std`);
+* the certified box: ``noise_factor`` times that std plus the encoder count on the pitch
+  (:func:`~physafe.shield.uncertainty.state_radius_from_noise`), in place of the
+  sensors' std.
+
+At run time :class:`StateEstimator` runs the EKF on the measurements and the commands the
+plant acted on (with a k-step delay, the one sent k steps before the last), and the shield
+certifies from its estimate. It counts the steps where the filter's own std exceeds the std
+the box was built for (:attr:`StateEstimator.wide_steps`: the first steps after a reset,
+before the covariance has converged) and the steps it falls back to the raw measurement (the
+consistency monitor tripped: the model does not explain the data).
+
+What it assumes, beyond the certificate's own assumptions: the estimate's error stays within
+``noise_factor`` of its steady-state std. That holds for a Gaussian error with that
+covariance; a parameter error is not white noise, it biases the prediction for as long as
+it lasts, so whether the box holds the true state is measured, not proven
+(``estimate_inside_rate`` in the shield study).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from physafe.dynamics import Aero2Params, rk4_components
+
+ESTIMATORS = ("ekf",)
+STEP_ERROR_SAMPLES = 256
+RICCATI_ITERATIONS = 400
+
+
+@dataclass(frozen=True)
+class EstimateSpec:
+    """The EKF a shield certifies from: sensor ``noise_std``, ``process_std`` and the
+    steady-state estimate ``std`` its box was built from, each (4,) SI."""
+
+    noise_std: tuple[float, float, float, float]
+    process_std: tuple[float, float, float, float]
+    std: tuple[float, float, float, float]
+
+    def to_dict(self) -> dict:
+        return {"estimator": "ekf", "noise_std": list(self.noise_std),
+                "process_std": list(self.process_std), "std": list(self.std)}
+
+
+def check_estimator(value) -> str | None:
+    """None (the raw measurement) or one of :data:`ESTIMATORS`."""
+    if value is not None and value not in ESTIMATORS:
+        raise ValueError(f"estimator = {value!r}: allowed None (the raw measurement) or one "
+                         f"of {ESTIMATORS}")
+    return value
+
+
+def operating_samples(params: Aero2Params, theta_limit: float, samples: int = STEP_ERROR_SAMPLES,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(states (S, 4), normalised commands (S, 2)) spread over the operating range: pitch
+    within the limit, rate within +/-1.5 rad/s, rotor speeds and commands within their
+    ranges (commands at -1, 0 or 1 half the time: saturation is common)."""
+    rng = np.random.default_rng(seed)
+    states = np.column_stack([rng.uniform(-theta_limit, theta_limit, samples),
+                              rng.uniform(-1.5, 1.5, samples),
+                              rng.uniform(-1.0, 1.0, (samples, 2)) * params.omega_max])
+    cmds = rng.uniform(-1.0, 1.0, (samples, 2))
+    corner = rng.random(samples) < 0.5
+    cmds[corner] = rng.choice([-1.0, 0.0, 1.0], (int(corner.sum()), 2))
+    return states, cmds
+
+
+def model_step_error(params: Aero2Params, param_ranges: dict, states: np.ndarray,
+                     cmds: np.ndarray, dt: float, substeps: int) -> np.ndarray:
+    """(4,) SI: one step's deviation from the centre model over the parameter box, per state
+    component: per parameter the larger deviation of its two ends, combined over the
+    parameters as independent errors (root sum of squares), the largest over the samples
+    ``states`` (S, 4) under ``cmds`` (S, 2)."""
+    from physafe.shield.uncertainty import RowParams
+
+    names = [n for n, (lo, hi) in param_ranges.items()
+             if (lo, hi) != (getattr(params, n),) * 2]
+    if not names:
+        return np.zeros(4)
+    s = states.shape[0]
+    ends = [{}] + [{n: e} for n in names for e in param_ranges[n]]  # centre, lo, hi, ...
+    values = {n: np.repeat([ch.get(n, getattr(params, n)) for ch in ends], s)
+              for n in names}
+    x = np.tile(np.asarray(states, dtype=np.float64), (len(ends), 1))
+    a = np.tile(np.asarray(cmds, dtype=np.float64), (len(ends), 1)) * params.v_max
+    nxt = np.stack(rk4_components(tuple(x.T), (a[:, 0], a[:, 1]),
+                                  RowParams(params, values), dt, substeps), axis=-1)
+    nxt = nxt.reshape(len(ends), s, 4)
+    dev = np.abs(nxt[1:] - nxt[:1]).reshape(len(names), 2, s, 4).max(axis=1)  # (A, S, 4)
+    return np.sqrt(np.square(dev).sum(axis=0)).max(axis=0)
+
+
+def linearisations(params: Aero2Params, states: np.ndarray, cmds: np.ndarray, dt: float,
+                   substeps: int) -> np.ndarray:
+    """(S, 4, 4): dF/dx of the model's control step at each (state, command), by central
+    differences (steps scaled to each component)."""
+    v = params.v_max
+    volts = (v * cmds[:, 0], v * cmds[:, 1])
+    scale = np.array([1e-5, 1e-5, 1e-3, 1e-3])
+    out = np.empty((states.shape[0], 4, 4))
+    for j in range(4):
+        hi, lo = states.copy(), states.copy()
+        hi[:, j] += scale[j]
+        lo[:, j] -= scale[j]
+        f_hi = np.stack(rk4_components(tuple(hi.T), volts, params, dt, substeps), axis=-1)
+        f_lo = np.stack(rk4_components(tuple(lo.T), volts, params, dt, substeps), axis=-1)
+        out[:, :, j] = (f_hi - f_lo) / (2.0 * scale[j])
+    return out
+
+
+def riccati_steady_state(a: np.ndarray, q_std, r_std,
+                         iterations: int = RICCATI_ITERATIONS) -> np.ndarray:
+    """Posterior covariance (..., n, n) the EKF settles to for x+ = A x + w, y = x + e
+    (Q = diag(q_std^2), R = diag(r_std^2)), iterated from P = R:
+    ``P- = A P A^T + Q``, ``P = P- - P- (P- + R)^-1 P-``. ``a``: (n, n) or (..., n, n)."""
+    a = np.asarray(a, dtype=np.float64)
+    q = np.diag(np.square(np.asarray(q_std, dtype=np.float64)))
+    r = np.diag(np.square(np.asarray(r_std, dtype=np.float64)))
+    p = np.broadcast_to(r, a.shape).copy()
+    for _ in range(iterations):
+        pm = a @ p @ np.swapaxes(a, -1, -2) + q
+        gain = np.swapaxes(np.linalg.solve(pm + r, np.swapaxes(pm, -1, -2)), -1, -2)
+        p = pm - gain @ pm
+        p = 0.5 * (p + np.swapaxes(p, -1, -2))
+    return p
+
+
+def steady_state_std(params: Aero2Params, noise_std, process_std, states: np.ndarray,
+                     cmds: np.ndarray, dt: float, substeps: int) -> np.ndarray:
+    """(4,) SI: per state, the largest steady-state estimate std over the linearisations
+    at ``states`` / ``cmds``."""
+    p = riccati_steady_state(linearisations(params, states, cmds, dt, substeps),
+                             process_std, noise_std)
+    return np.sqrt(np.max(np.diagonal(p, axis1=-2, axis2=-1), axis=0))
+
+
+def estimate_spec(params: Aero2Params, param_ranges: dict, noise_std, se_factor: float,
+                  theta_limit: float, dt: float, substeps: int) -> EstimateSpec:
+    """The EKF for a shield on ``params`` with ``param_ranges`` (the box, ``se_factor``
+    standard errors wide) and sensors of ``noise_std`` (4,) SI (module docstring)."""
+    from physafe.controllers.estimator import DEFAULT_PROCESS_STD
+
+    noise = np.asarray(noise_std, dtype=np.float64)
+    if noise.shape != (4,) or not np.all(np.isfinite(noise)) or np.any(noise <= 0):
+        raise ValueError(f"estimator: noise_std = {noise_std!r}: need 4 finite values > 0 "
+                         "(the EKF weighs each sensor by its noise)")
+    if not (math.isfinite(se_factor) and se_factor > 0):
+        raise ValueError(f"estimator: se_factor = {se_factor!r}: allowed range (0, inf)")
+    states, cmds = operating_samples(params, theta_limit)
+    step_err = model_step_error(params, param_ranges, states, cmds, dt, substeps)
+    process = np.maximum(step_err / se_factor, np.asarray(DEFAULT_PROCESS_STD))
+    std = steady_state_std(params, noise, process, states, cmds, dt, substeps)
+    return EstimateSpec(tuple(float(s) for s in noise), tuple(float(s) for s in process),
+                        tuple(float(s) for s in std))
+
+
+class StateEstimator:
+    """The EKF a shield certifies from, over ``num_envs`` rows in lockstep.
+
+    ``update(measured (N, 4) SI) -> estimate (N, 4)``, then ``sent(commands (N, 2))`` with
+    the normalised commands sent this step. With a k-step delay the command that acted over
+    the last step is the one sent k + 1 steps ago (zeros before: the plant starts with
+    zeros queued, as the environment does).
+    """
+
+    def __init__(self, params: Aero2Params, spec: EstimateSpec, delay_steps: int, dt: float,
+                 substeps: int):
+        from physafe.controllers.estimator import KalmanEstimator
+        from physafe.controllers.mpc import discrete_step_function
+
+        self.params, self.spec, self.delay_steps = params, spec, int(delay_steps)
+        self.kalman = KalmanEstimator(discrete_step_function(params, dt, substeps),
+                                      spec.noise_std, spec.process_std)
+        self._std_limit = np.asarray(spec.std) * (1.0 + 1e-6)
+        self.reset(1)
+
+    def reset(self, num_envs: int) -> None:
+        self.kalman.reset(num_envs)
+        self.num_envs = num_envs
+        self._history = np.zeros((num_envs, self.delay_steps + 1, 2))
+        self._first = True
+        self.steps = self.wide_steps = self.fallback_steps = 0
+
+    def update(self, measured: np.ndarray) -> np.ndarray:
+        y = np.asarray(measured, dtype=np.float64)
+        if y.shape != (self.num_envs, 4):
+            raise ValueError(f"measured state: shape {y.shape}, expected ({self.num_envs}, 4)")
+        v = self.params.v_max * self._history[:, 0]
+        out = np.stack([self.kalman.estimate(i, y[i], None if self._first else v[i])
+                        for i in range(self.num_envs)])
+        self._first = False
+        std = np.sqrt(np.clip(np.diagonal(self.kalman.p, axis1=1, axis2=2), 0.0, None))
+        self.steps += self.num_envs
+        self.fallback_steps += int((~self.kalman.consistent).sum())
+        self.wide_steps += int(np.any(std > self._std_limit, axis=1).sum())
+        return out
+
+    def sent(self, commands: np.ndarray) -> None:
+        c = np.clip(np.asarray(commands, dtype=np.float64), -1.0, 1.0)
+        self._history = np.concatenate([self._history[:, 1:], c[:, None]], axis=1)
+
+    def report(self) -> dict:
+        n = self.steps
+        return {"estimate_wide_rate": self.wide_steps / n if n else float("nan"),
+                "estimate_fallback_rate": self.fallback_steps / n if n else float("nan")}
+
+
+__all__ = ["EstimateSpec", "StateEstimator", "estimate_spec", "riccati_steady_state",
+           "steady_state_std", "model_step_error", "linearisations", "operating_samples",
+           "check_estimator", "ESTIMATORS"]
