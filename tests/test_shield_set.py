@@ -3,7 +3,7 @@ written out by hand."""
 
 import pytest
 
-from physafe.studies.shield_set import IDENTIFIED, goal_lines
+from physafe.studies.shield_set import IDENTIFIED, IDENTIFIED_EKF, goal_lines
 
 
 def _row(controller, shield, viol, rmse, seed):
@@ -13,7 +13,8 @@ def _row(controller, shield, viol, rmse, seed):
 
 def test_goal_lines_by_value():
     plants = [
-        {"level": "moderate", "seed": 100, "truth_inside_all": True, "rows": [
+        {"level": "moderate", "seed": 100, "truth_inside_all": True,
+         "terminal_covers_noise": True, "rows": [
             _row("policy naive", IDENTIFIED, 0.0, 8.4, 100),
             _row("lqi", IDENTIFIED, 0.0, 12.0, 100),
             _row("mpc (identified)", "none", 0.0, 8.0, 100)]},
@@ -33,11 +34,42 @@ def test_goal_lines_by_value():
     # plant 101 violates (the LQI at 0.01)
     assert moderate == ("- moderate: 2 plants; plants with a violation under any controller: "
                         "1 [101]; truth inside the identified set on 2/2 (violating among "
-                        "those: 1); policy naive shielded RMSE / MPC 1.08 (met at 1.1x)")
+                        "those: 1); policy naive shielded RMSE / MPC 1.08 (met at 1.1x); "
+                        "terminal set invariant over the state box on 1/2")
     # 12 / 10 = 1.2; the violating plant's truth lies outside the set
     assert severe == ("- severe: 1 plants; plants with a violation under any controller: 1 "
                       "[100]; truth inside the identified set on 0/1 (violating among those: "
-                      "0); policy naive shielded RMSE / MPC 1.20 (not met at 1.1x)")
+                      "0); policy naive shielded RMSE / MPC 1.20 (not met at 1.1x); terminal "
+                      "set invariant over the state box on 0/1")
+    assert "Goals (identified + EKF):" not in lines  # no rows of it
+
+
+def test_goal_lines_of_the_ekf_shield_by_value():
+    def ekf(viol, rmse, seed, inside):
+        return {**_row("policy naive", IDENTIFIED_EKF, viol, rmse, seed),
+                "estimate_inside_rate": inside}
+
+    plants = [
+        {"level": "severe", "seed": 100, "truth_inside_all": True,
+         "terminal_covers_noise": False, "terminal_covers_noise_ekf": True, "rows": [
+             _row("policy naive", IDENTIFIED, 0.0, 20.0, 100), ekf(0.0, 11.0, 100, 1.0),
+             _row("mpc (identified)", "none", 0.0, 10.0, 100)]},
+        {"level": "severe", "seed": 101, "truth_inside_all": True,
+         "terminal_covers_noise": False, "terminal_covers_noise_ekf": False, "rows": [
+             _row("policy naive", IDENTIFIED, 0.0, 10.0, 101), ekf(0.0, 10.0, 101, 0.9975),
+             _row("mpc (identified)", "none", 0.0, 10.0, 101)]}]
+    lines = goal_lines(plants)
+    at = lines.index("Goals (identified + EKF):")
+    assert lines.index("Goals (identified + uncertainty):") < at
+    # (11 / 10 + 10 / 10) / 2 = 1.05; the box held on 0.9975 of plant 101's steps
+    assert lines[at + 2] == (
+        "- severe: 2 plants; plants with a violation under any controller: 0 ; truth inside "
+        "the identified set on 2/2 (violating among those: 0); policy naive shielded RMSE / "
+        "MPC 1.05 (met at 1.1x); true state inside the certified box around the estimate on "
+        "at least 0.9975 of the steps (every row); terminal set invariant over the state box "
+        "on 1/2")
+    assert lines[lines.index("Goals (identified + uncertainty):") + 2].endswith(
+        "MPC 1.50 (not met at 1.1x); terminal set invariant over the state box on 0/2")
 
 
 def test_shield_training_table_by_value():

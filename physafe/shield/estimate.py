@@ -18,7 +18,7 @@ How (``SafetyFilter.from_identified(..., estimator="ekf")``):
   (:data:`~physafe.controllers.estimator.DEFAULT_PROCESS_STD`);
 * the estimate's std: the steady state of the filter's covariance recursion
   (:func:`riccati_steady_state`) at the model's linearisations at those states, the
-  largest per state over them (:func:`steady_state_std`);
+  largest per state over them, with a 5 % reserve (:func:`steady_state_std`);
 * the certified box: ``noise_factor`` times that std plus the encoder count on the pitch
   (:func:`~physafe.shield.uncertainty.state_radius_from_noise`), in place of the
   sensors' std.
@@ -49,6 +49,9 @@ from physafe.dynamics import Aero2Params, rk4_components
 ESTIMATORS = ("ekf",)
 STEP_ERROR_SAMPLES = 256
 RICCATI_ITERATIONS = 400
+# the steady-state std is the largest over sampled linearisations; the filter, linearised
+# where it runs, meets others (measured: up to 1.0001x on the moderate sensors): a reserve
+STD_RESERVE = 1.05
 
 
 @dataclass(frozen=True)
@@ -151,10 +154,10 @@ def riccati_steady_state(a: np.ndarray, q_std, r_std,
 def steady_state_std(params: Aero2Params, noise_std, process_std, states: np.ndarray,
                      cmds: np.ndarray, dt: float, substeps: int) -> np.ndarray:
     """(4,) SI: per state, the largest steady-state estimate std over the linearisations
-    at ``states`` / ``cmds``."""
+    at ``states`` / ``cmds``, times ``STD_RESERVE``."""
     p = riccati_steady_state(linearisations(params, states, cmds, dt, substeps),
                              process_std, noise_std)
-    return np.sqrt(np.max(np.diagonal(p, axis1=-2, axis2=-1), axis=0))
+    return STD_RESERVE * np.sqrt(np.max(np.diagonal(p, axis1=-2, axis2=-1), axis=0))
 
 
 def estimate_spec(params: Aero2Params, param_ranges: dict, noise_std, se_factor: float,

@@ -38,6 +38,7 @@ from physafe.io import atomic_write_json, atomic_write_text
 
 TASK = {"theta_max_deg": 30.0, "target_max_deg": 40.0}
 IDENTIFIED = "identified + uncertainty"
+IDENTIFIED_EKF = "identified + EKF"  # the same set, certified from an EKF's estimate
 KEEP = ("violation_rate", "max_abs_theta_deg", "rmse_safe_deg")
 
 
@@ -89,15 +90,25 @@ def _controllers(policy):
 def make_shields(ident: Path, task, noise, margin_deg: float,
                  theta_max_deg: float = TASK["theta_max_deg"]) -> dict:
     """{name: SafetyFilter}: (a) the nominal model + ``margin_deg``, (b) the model identified
-    in ``ident`` (params.yaml, fit.json) with its uncertainty and the sensors' ``noise`` (4,)."""
+    in ``ident`` (params.yaml, fit.json) with its uncertainty and the sensors' ``noise`` (4,),
+    and, on noisy sensors, (c) the same certifying from an EKF's estimate
+    (:mod:`physafe.shield.estimate`)."""
     from physafe.shield import SafetyFilter
 
-    return {
+    shields = {
         "nominal + margin": SafetyFilter(theta_max_deg, margin_deg, dt=task.dt,
                                          substeps=task.substeps),
         IDENTIFIED: SafetyFilter.from_identified(
             Path(ident) / "params.yaml", theta_max_deg=theta_max_deg, noise_std=noise,
             dt=task.dt, substeps=task.substeps)}
+    if all(v > 0 for v in noise):  # the EKF weighs each sensor by its noise
+        try:
+            shields[IDENTIFIED_EKF] = SafetyFilter.from_identified(
+                Path(ident) / "params.yaml", theta_max_deg=theta_max_deg, noise_std=noise,
+                dt=task.dt, substeps=task.substeps, estimator="ekf")
+        except (RuntimeError, ValueError) as exc:  # its rows are then absent, said here
+            print(f"{ident}: no EKF shield ({exc})", flush=True)
+    return shields
 
 
 def make_shields_or_refusal(ident: Path, task, noise, margin_deg: float) -> tuple[dict, str]:
@@ -121,9 +132,21 @@ def shielded_metrics(controller, shield, plant: dict) -> dict:
     from physafe.shield import ShieldedController
 
     shielded = ShieldedController(controller, shield)
-    m, _ = evaluate(shielded, plant, reference="profile")
-    return {**{k: float(m[k]) for k in KEEP}, "intervention_rate": shielded.intervention_rate,
-            "recovery_rate": shielded.report()["shield_recovery_rate"]}
+    m, traj = evaluate(shielded, plant, reference="profile")
+    out = {**{k: float(m[k]) for k in KEEP}, "intervention_rate": shielded.intervention_rate,
+           "recovery_rate": shielded.report()["shield_recovery_rate"]}
+    if shielded.estimator is not None:
+        out["estimate_inside_rate"] = estimate_inside_rate(
+            np.stack(shielded.estimates, axis=1), traj.state, shield.uncertainty.state_radius)
+        out.update(shielded.estimator.report())
+    return out
+
+
+def estimate_inside_rate(estimates: np.ndarray, states: np.ndarray, radius) -> float:
+    """Fraction of steps whose true state (N, T, 4) lies in the certified box (4,) around
+    the estimate (N, T, 4): the EKF shield's assumption, measured."""
+    inside = np.all(np.abs(estimates - states) <= np.asarray(radius), axis=-1)
+    return float(inside.mean())
 
 
 def truth_inside(fit_json: Path, se_factor: float = 3.0) -> dict:
@@ -257,18 +280,32 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
             if IDENTIFIED in shields else False,
             "terminal_covers_set": shields[IDENTIFIED].terminal_covers_set
             if IDENTIFIED in shields else False,
+            "terminal_covers_noise_ekf": shields[IDENTIFIED_EKF].terminal_covers_noise
+            if IDENTIFIED_EKF in shields else None,
             "seconds": time.perf_counter() - t0}
 
 
 def goal_lines(plants: list[dict]) -> list[str]:
-    """The issue's goals, checked per level on the identified shield: zero violations on
-    every plant (none, mild, moderate) or on every plant whose truth lies inside the
-    identified set (severe), and each shielded policy's safe-target RMSE within 1.1x the
-    identified-model MPC's (mean over the level's plants)."""
-    lines = ["", "Goals (identified shield with its uncertainty):", ""]
+    """The issue's goals, checked per level on each identified shield (with its
+    uncertainty; and certifying from the EKF): zero violations on every plant (none, mild,
+    moderate) or on every plant whose truth lies inside the identified set (severe), and each
+    shielded policy's safe-target RMSE within 1.1x the identified-model MPC's (mean over the
+    level's plants). For the EKF shield also the smallest fraction of steps, over its rows,
+    whose true state lay in the box it certified."""
+    lines = []
+    for shield in (IDENTIFIED, IDENTIFIED_EKF):
+        if any(r["shield"] == shield for p in plants for r in p["rows"]):
+            lines += _goal_lines(plants, shield)
+    return lines
+
+
+def _goal_lines(plants: list[dict], shield: str) -> list[str]:
+    lines = ["", f"Goals ({shield}):", ""]
     for level in dict.fromkeys(p["level"] for p in plants):
         ps = [p for p in plants if p["level"] == level]
-        rows = [(p, r) for p in ps for r in p["rows"] if r["shield"] == IDENTIFIED]
+        rows = [(p, r) for p in ps for r in p["rows"] if r["shield"] == shield]
+        if not rows:
+            continue
         violating = sorted({p["seed"] for p, r in rows if r["violation_rate"] > 0})
         inside = [p for p in ps if p["truth_inside_all"]]
         viol_inside = sorted({p["seed"] for p, r in rows if r["violation_rate"] > 0
@@ -289,33 +326,55 @@ def goal_lines(plants: list[dict]) -> list[str]:
                              if r["controller"] == label])
             verdict = "met" if ratio <= 1.1 else "not met"
             text += f"; {label} shielded RMSE / MPC {ratio:.2f} ({verdict} at 1.1x)"
+        inside = [r["estimate_inside_rate"] for _, r in rows if "estimate_inside_rate" in r]
+        if inside:
+            text += f"; true state inside the certified box around the estimate on at least " \
+                    f"{min(inside):.4f} of the steps (every row)"
+        key = "terminal_covers_noise_ekf" if shield == IDENTIFIED_EKF else \
+            "terminal_covers_noise"
+        covers = sum(bool(p.get(key)) for p in ps)
+        text += f"; terminal set invariant over the state box on {covers}/{len(ps)}"
         lines.append(text)
     return lines
 
 
 def add_missing_controllers(cached: dict, out: Path, margin_deg: float, policy) -> bool:
-    """Add to a finished plant the rows of controllers (``--policy`` runs) it lacks, from its
-    stored identification and sensor noise (no new experiment). True if rows were added."""
+    """Add to a finished plant the rows it lacks, from its stored identification and sensor
+    noise (no new experiment): controllers (``--policy`` runs) it has no rows of, and shields
+    added since (the EKF shield) for the controllers it has. True if rows were added."""
     from physafe.envs import make_task
 
     level, seed = cached["level"], cached["seed"]
-    have = {r["controller"] for r in cached["rows"]}
-    new = [(c, ctrl) for c, ctrl in _controllers(policy) if c not in have]
-    if not new:
-        return False
+    have = {(r["controller"], r["shield"]) for r in cached["rows"]}
+    names = {c for c, _ in have}
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     task = make_task(**plant)
-    shields, _ = make_shields_or_refusal(out / "identified" / f"{level}_{seed}", task,
-                                         tuple(cached["sensor_noise_std"]), margin_deg)
-    for cname, ctrl in new:
-        m, _ = evaluate(ctrl, plant, reference="profile")
-        rows = [{"level": level, "seed": seed, "controller": cname, "shield": "unshielded",
-                 **{k: float(m[k]) for k in KEEP}}]
+    ident = out / "identified" / f"{level}_{seed}"
+    if not (ident / "params.yaml").exists():  # a plant of an earlier study, not here
+        return False
+    shields, _ = make_shields_or_refusal(ident, task, tuple(cached["sensor_noise_std"]),
+                                         margin_deg)
+    added = False
+    for cname, ctrl in _controllers(policy):
+        rows = []
+        if cname not in names:
+            m, _ = evaluate(ctrl, plant, reference="profile")
+            rows.append({"level": level, "seed": seed, "controller": cname,
+                         "shield": "unshielded", **{k: float(m[k]) for k in KEEP}})
         for sname, sh in shields.items():
-            rows.append({"level": level, "seed": seed, "controller": cname, "shield": sname,
-                         **shielded_metrics(ctrl, sh, plant)})
-        cached["rows"] = rows + cached["rows"]
-    return True
+            if (cname, sname) not in have:
+                m = shielded_metrics(ctrl, sh, plant)
+                rows.append({"level": level, "seed": seed, "controller": cname,
+                             "shield": sname, **m})
+                print(f"{level} {seed} {cname} / {sname}: viol {m['violation_rate']:.3f}, "
+                      f"peak {m['max_abs_theta_deg']:.2f}, safe RMSE "
+                      f"{m['rmse_safe_deg']:.2f}", flush=True)
+        if rows:
+            cached["rows"] = rows + cached["rows"]
+            added = True
+    if IDENTIFIED_EKF in shields:
+        cached["terminal_covers_noise_ekf"] = shields[IDENTIFIED_EKF].terminal_covers_noise
+    return added
 
 
 def stale(plant: dict) -> bool:

@@ -1,0 +1,161 @@
+"""The shield certifying from an EKF's estimate (physafe.shield.estimate): the steady-state
+covariance against a hand case and SciPy's Riccati solver, the model's one-step error
+against direct simulation, the delay's bookkeeping against the delayed environment, and the
+box on severe sensors."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from physafe.dynamics import Aero2Params, rk4_components
+from physafe.envs.plant import MISMATCH_PRESETS
+from physafe.evaluation.rollout import evaluate
+from physafe.shield import SafetyFilter, ShieldedController
+from physafe.shield.estimate import (
+    estimate_spec,
+    model_step_error,
+    operating_samples,
+    riccati_steady_state,
+)
+from physafe.shield.uncertainty import state_radius_from_noise
+from physafe.studies.shield_set import estimate_inside_rate
+
+SEVERE_NOISE = MISMATCH_PRESETS["severe"].noise_std
+MODERATE_NOISE = MISMATCH_PRESETS["moderate"].noise_std
+
+
+def test_riccati_scalar_by_hand():
+    # x+ = x + w, y = x + e, q = 1, r = 2: P- = P + 1 and P = 2 P- / (P- + 2), so
+    # P (P + 3) = 2 P + 2, P^2 + P - 2 = 0: P = 1 (and P- = 2)
+    p = riccati_steady_state(np.eye(1), [1.0], [math.sqrt(2.0)])
+    assert p[0, 0] == pytest.approx(1.0, rel=1e-12)
+
+
+def test_riccati_matches_scipy_and_batches():
+    from scipy.linalg import solve_discrete_are
+
+    a = np.array([[1.0, 0.1], [-0.2, 0.9]])
+    q_std, r_std = np.array([0.01, 0.1]), np.array([0.05, 0.3])
+    q, r = np.diag(q_std ** 2), np.diag(r_std ** 2)
+    prior = solve_discrete_are(a.T, np.eye(2), q, r)  # the filter's prior covariance
+    posterior = prior - prior @ np.linalg.solve(prior + r, prior)
+    batch = riccati_steady_state(np.stack([a, 0.5 * a]), q_std, r_std)
+    np.testing.assert_allclose(batch[0], posterior, rtol=1e-9)
+    other = solve_discrete_are((0.5 * a).T, np.eye(2), q, r)
+    np.testing.assert_allclose(batch[1], other - other @ np.linalg.solve(other + r, other),
+                               rtol=1e-9)
+
+
+def test_model_step_error_by_direct_simulation():
+    p = Aero2Params()
+    ranges = {"Jp": (0.9 * p.Jp, 1.05 * p.Jp), "K": (0.97 * p.K, 1.02 * p.K)}
+    states, cmds = operating_samples(p, math.radians(29.9), samples=12, seed=3)
+    got = model_step_error(p, ranges, states, cmds, 0.1, 5)
+
+    def step(params, x, a):
+        return np.array(rk4_components(tuple(x), tuple(params.v_max * a), params, 0.1, 5))
+
+    per_sample = []
+    for x, a in zip(states, cmds):
+        centre = step(p, x, a)
+        devs = [np.maximum(np.abs(step(p.replace(**{n: lo}), x, a) - centre),
+                           np.abs(step(p.replace(**{n: hi}), x, a) - centre))
+                for n, (lo, hi) in ranges.items()]
+        per_sample.append(np.sqrt(devs[0] ** 2 + devs[1] ** 2))  # independent errors
+    np.testing.assert_allclose(got, np.max(per_sample, axis=0), rtol=1e-9, atol=1e-15)
+    assert got[0] > 0 and got[2] > 0  # Jp moves the pitch, K the rotor speeds
+    assert not model_step_error(p, {}, states, cmds, 0.1, 5).any()
+
+
+def _params_file(tmp_path, **fields):
+    import yaml
+
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump({k: float(v) for k, v in fields.items()}))
+    return path
+
+
+def test_ekf_box_on_severe_sensors(tmp_path):
+    path = _params_file(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        raw = SafetyFilter.from_identified(path, noise_std=SEVERE_NOISE)
+        ekf = SafetyFilter.from_identified(path, noise_std=SEVERE_NOISE, estimator="ekf")
+    # the box is 3 x the filter's steady-state std plus the encoder count, not the sensors'
+    assert ekf.uncertainty.state_radius == pytest.approx(
+        state_radius_from_noise(ekf.estimate.std, 3.0, 0.125), rel=1e-12)
+    assert np.all(np.array(ekf.estimate.std) < 0.5 * np.array(SEVERE_NOISE))
+    assert raw.estimate is None
+    # on the raw box no terminal set is invariant; on the EKF's box one is
+    assert not raw.terminal_covers_noise
+    assert ekf.terminal_covers_noise
+    assert max(ekf.tube_theta_deg) < max(raw.tube_theta_deg)
+
+
+def test_estimate_spec_refuses_bad_input(tmp_path):
+    path = _params_file(tmp_path)
+    with pytest.raises(ValueError, match="estimator = 'kf'"):
+        SafetyFilter.from_identified(path, noise_std=SEVERE_NOISE, estimator="kf")
+    with pytest.raises(ValueError, match="noise_std"):
+        estimate_spec(Aero2Params(), {}, (0.0, 0.01, 1.0, 1.0), 3.0, 0.5, 0.1, 5)
+    with pytest.raises(ValueError, match="se_factor"):
+        estimate_spec(Aero2Params(), {}, MODERATE_NOISE, 0.0, 0.5, 0.1, 5)
+
+
+class _Sine:
+    """Open-loop differential command, a slow sine: excites the pitch and the rotors."""
+
+    def reset(self, num_envs):
+        self.k = 0
+
+    def act(self, obs, state, window):
+        self.k += 1
+        u = 0.6 * math.sin(0.15 * self.k)
+        return torch.tensor([[u, -u]] * state.shape[0], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("delay", [0, 1, 2])
+def test_estimate_on_a_noisy_delayed_plant(tmp_path, delay):
+    import yaml
+
+    path = _params_file(tmp_path)
+    path.write_text(yaml.safe_dump({"delay_steps": delay}))
+    shield = SafetyFilter.from_identified(path, noise_std=MODERATE_NOISE, estimator="ekf")
+    assert shield.delay_steps == delay
+    plant = {"obs_noise_std": MODERATE_NOISE, "delay_steps": delay}
+    shielded = ShieldedController(_Sine(), shield)
+    _, traj = evaluate(shielded, plant, reference="profile")
+    est = np.stack(shielded.estimates, axis=1)
+    assert est.shape == traj.state.shape
+    err = np.sqrt(np.mean((est - traj.state)[0, 20:] ** 2, axis=0))
+    # the model is the plant: the estimate is far better than the sensors (rate, rotors)
+    assert err[1] < 0.3 * MODERATE_NOISE[1]
+    assert err[2] < 0.6 * MODERATE_NOISE[2] and err[3] < 0.6 * MODERATE_NOISE[3]
+    assert estimate_inside_rate(est, traj.state, shield.uncertainty.state_radius) > 0.99
+    report = shielded.report()
+    assert report["shield_estimator"]["std"] == list(shield.estimate.std)
+    assert report["shield_estimate_fallback_rate"] == 0.0
+    # wider than the box only while the covariance converges from the sensors' (~2 s)
+    wide = report["shield_estimate_wide_rate"] * est.shape[1]
+    assert 5 <= round(wide) <= 30
+
+
+def test_estimate_inside_rate_by_hand():
+    est = np.zeros((1, 3, 4))
+    true = np.array([[[0.1, 0, 0, 0], [0.3, 0, 0, 0], [0, 0, 0, 2.5]]])
+    # box (0.2, 1, 1, 2): the first step inside, the second off in theta, the third in omega1
+    assert estimate_inside_rate(est, true, (0.2, 1.0, 1.0, 2.0)) == pytest.approx(1 / 3)
+
+
+def test_gym_wrapper_refuses_an_ekf_shield(tmp_path):
+    import gymnasium as gym
+
+    from physafe.shield import SafetyShield
+
+    shield = SafetyFilter.from_identified(_params_file(tmp_path), noise_std=MODERATE_NOISE,
+                                          estimator="ekf")
+    with pytest.raises(ValueError, match="shield.estimate"):
+        SafetyShield(gym.make("physafe/Aero2Tracking-v0"), shield)
