@@ -90,7 +90,8 @@ def _evaluate(args: argparse.Namespace) -> int:
                                     ("horizon", args.shield_horizon),
                                     ("model", args.shield_model),
                                     ("fit", False if args.shield_no_uncertainty
-                                     else args.shield_fit)) if v is not None}
+                                     else args.shield_fit),
+                                    ("estimator", args.shield_estimator)) if v is not None}
     result = evaluate_target(args.target, reference=args.reference, episodes=args.episodes,
                              out=args.out, shield=shield, model_params=args.model_params,
                              plant=plant)
@@ -380,6 +381,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "--shield-model (default: the one beside it)")
     ev.add_argument("--shield-no-uncertainty", action="store_true",
                     help="certify the --shield-model point model only (no fit.json)")
+    ev.add_argument("--shield-estimator", choices=("ekf",),
+                    help="certify from an extended Kalman filter's estimate on the shield's "
+                         "identified model, over the filter's error box instead of the "
+                         "sensors' (needs --shield-model with its fit.json)")
     ev.set_defaults(func=_evaluate)
 
     ide = sub.add_parser("identify", help="fit the model's parameters to recorded data "

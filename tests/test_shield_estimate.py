@@ -159,3 +159,52 @@ def test_gym_wrapper_refuses_an_ekf_shield(tmp_path):
                                           estimator="ekf")
     with pytest.raises(ValueError, match="shield.estimate"):
         SafetyShield(gym.make("physafe/Aero2Tracking-v0"), shield)
+
+
+@pytest.mark.slow  # builds two set certificates and evaluates a closed loop (~30 s CPU)
+def test_cli_evaluate_with_the_ekf_shield(tmp_path, capsys):
+    import json
+
+    from test_shield_uncertainty import _write_identified
+
+    from physafe.cli import main
+
+    (tmp_path / "id").mkdir()
+    path = _write_identified(tmp_path / "id")
+    args = ["evaluate", "lqi", "--reference", "steps", "--episodes", "1", "--mismatch",
+            "moderate", "--mismatch-seed", "0", "--shield", "--shield-model", str(path)]
+    assert main([*args, "--shield-estimator", "ekf", "--out", str(tmp_path / "ev")]) == 0
+    result = json.loads((tmp_path / "ev" / "eval_shield.json").read_text())
+    assert result["shield_estimator"]["estimator"] == "ekf"
+    assert result["shield_estimate_fallback_rate"] == 0.0
+    box = result["shield_uncertainty"]["state_radius"]
+    assert main([*args, "--out", str(tmp_path / "raw")]) == 0
+    raw = json.loads((tmp_path / "raw" / "eval_shield.json").read_text())
+    assert raw["shield_estimator"] is None
+    assert all(b < r for b, r in zip(box[1:], raw["shield_uncertainty"]["state_radius"][1:]))
+    assert main([*args[:-2], "--shield-estimator", "ekf", "--out", str(tmp_path / "no")]) != 0
+    assert "shield estimator: needs an identified model" in capsys.readouterr().err
+
+
+def test_the_shield_certifies_from_the_estimate(tmp_path):
+    shield = SafetyFilter.from_identified(_params_file(tmp_path), noise_std=MODERATE_NOISE,
+                                          estimator="ekf")
+    handed, measured = [], []
+    filter_batch = shield.filter_batch
+
+    def spy(states, actions, pending=None):
+        handed.append(np.asarray(states, dtype=np.float64).copy())
+        return filter_batch(states, actions, pending)
+
+    shield.filter_batch = spy
+
+    class Recording(_Sine):
+        def act(self, obs, state, window):
+            measured.append(state.numpy().copy())
+            return super().act(obs, state, window)
+
+    shielded = ShieldedController(Recording(), shield)
+    evaluate(shielded, {"obs_noise_std": MODERATE_NOISE}, reference="profile")
+    np.testing.assert_array_equal(np.concatenate(handed), np.concatenate(shielded.estimates))
+    # the controller itself still sees the sensors; the estimate differs from them
+    assert not np.allclose(np.concatenate(handed)[5:], np.concatenate(measured)[5:])

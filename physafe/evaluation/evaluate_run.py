@@ -91,6 +91,10 @@ def shield_controller(controller, task_kwargs: dict, shield_options: dict | None
             options.pop("model")
             return ShieldedController(controller, SafetyFilter.from_identified(
                 model, fit, **options))
+    if options.pop("estimator", None) is not None:
+        raise ValueError(f"shield estimator: needs an identified model with its fit.json "
+                         f"(the sensors' noise and the parameters' errors); got model = "
+                         f"{model!r}, fit = {fit!r}")
     return ShieldedController(controller, SafetyFilter(**options))
 
 
