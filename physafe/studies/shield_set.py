@@ -352,6 +352,12 @@ def add_missing_controllers(cached: dict, out: Path, margin_deg: float, policy) 
     ident = out / "identified" / f"{level}_{seed}"
     if not (ident / "params.yaml").exists():  # a plant of an earlier study, not here
         return False
+    expected = ["nominal + margin", IDENTIFIED]
+    if all(v > 0 for v in cached["sensor_noise_std"]):
+        expected.append(IDENTIFIED_EKF)
+    if "terminal_covers_noise_ekf" in cached and all(
+            (c, sname) in have for c, _ in _controllers(policy) for sname in expected):
+        return False  # nothing to add: no shield built
     shields, _ = make_shields_or_refusal(ident, task, tuple(cached["sensor_noise_std"]),
                                          margin_deg)
     added = False
@@ -389,8 +395,9 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
     current = [p for p in plants if not stale(p)]
     left_out = [f"{p['level']} {p['seed']}" for p in plants if stale(p)]
     lines = [f"Evaluation profile; (a) nominal model + {margin_deg} deg margin, (b) the model "
-             "identified on the plant with 3 standard errors and 3 noise std. Mean (max) over "
-             "plants.", ""]
+             "identified on the plant with 3 standard errors and 3 noise std ('identified + "
+             "uncertainty'), (c) the same set certified from an EKF's estimate, 3 of its "
+             "error std ('identified + EKF'; noisy plants only). Mean (max) over plants.", ""]
     if left_out:
         lines += [f"Left out of the means and the goals: {len(left_out)} plants whose "
                   "identified shield this code builds differently from the one their rows "
