@@ -13,6 +13,9 @@ the same filter with ``kernel="python"``, the rollouts on Python floats) in the 
   proposals;
 * batched (training): ``filter_batch`` over 128 rows of states and proposals from a
   random-action rollout, nominal and identified;
+* certifying from the EKF's estimate (``--identified``; :mod:`physafe.shield.estimate`)
+  against from the raw measurement, per step on the identified model's noisy plant, the
+  EKF's own update timed beside the certificate;
 * shielded training against unshielded, same config, after a warm-up run in the same
   process: the fast config (128 envs) and the paper's ``naive`` config (preset sb3, one env,
   2,048 steps per update), shielded with the kernel and with the float path.
@@ -125,6 +128,58 @@ def per_step(models: dict, tasks: dict) -> dict:
     return out
 
 
+def ekf_per_step(identified: Path) -> dict:
+    """Per step, one environment, on the identified model's plant: the set certificate from
+    the raw measurement against the same set certified from the EKF's estimate
+    (``estimator="ekf"``), same run; for the EKF also its own update (``StateEstimator.
+    update``) and the step's total (update + ``filter_batch``). Sensors: the plant's
+    (``plant.json``), the noise the shields assume: the plant's own std."""
+    info = json.loads((identified / "plant.json").read_text())
+    task = make_task({"mismatch": info["mismatch"], "mismatch_seed": info["mismatch_seed"]})
+    noise = tuple(task.plant.obs_noise_std)
+    t0 = time.perf_counter()
+    shields = {"identified + uncertainty": SafetyFilter.from_identified(
+        identified / "params.yaml", noise_std=noise)}
+    raw_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    shields["identified + EKF"] = SafetyFilter.from_identified(
+        identified / "params.yaml", noise_std=noise, estimator="ekf")
+    out = {"plant": f"{info['mismatch']} {info['mismatch_seed']}", "noise_std": list(noise),
+           "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_at_start": os.getloadavg(),
+           "build_s": {"identified + uncertainty": raw_build,
+                       "identified + EKF": time.perf_counter() - t0}, "rows": {}}
+    for cname, ctrl in (("full thrust", FullThrust()),
+                        ("bang-bang at resonance", BangBang(task.params, task.dt)),
+                        ("random", RandomActions())):
+        for sname, sh in shields.items():
+            timed = TimedFilter(sh)
+            shielded = ShieldedController(ctrl, timed)
+            est_cpu = []
+            if shielded.estimator is not None:
+                update = shielded.estimator.update
+
+                def timed_update(measured, update=update):
+                    t = time.thread_time()
+                    result = update(measured)
+                    est_cpu.append(time.thread_time() - t)
+                    return result
+
+                shielded.estimator.update = timed_update
+            m, _ = evaluate(shielded, task, reference="profile")
+            total = np.asarray(timed.cpu) + (np.asarray(est_cpu) if est_cpu else 0.0)
+            out["rows"][f"{sname} | {cname}"] = {
+                "filter_cpu": stats(timed.cpu), "estimator_cpu": stats(est_cpu)
+                if est_cpu else None, "total_cpu": stats(total),
+                "intervention_rate": timed.changed / len(timed.cpu),
+                "violation_rate": m["violation_rate"],
+                "max_abs_theta_deg": m["max_abs_theta_deg"],
+                "rmse_safe_deg": m["rmse_safe_deg"],
+                "terminal_covers_noise": sh.terminal_covers_noise}
+            print(sname, cname, json.dumps(stats(total)), flush=True)
+    out["load_at_end"] = os.getloadavg()
+    return out
+
+
 def batched(models: dict, rows: int = 128) -> dict:
     from physafe.envs import BatchedAero2Env
 
@@ -229,10 +284,12 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
     path = out_dir / "shield.json"
     result = json.loads(path.read_text()) if only and path.exists() else {}
     result.setdefault("machine", {})
-    result["machine"].update({"python": sys.version.split()[0],
-                              "platform": platform.platform(), "cpu_count": os.cpu_count(),
-                              "load_at_start": os.getloadavg()})
-    result["date"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    if only != "ekf":  # the EKF part records its own date and load
+        result["machine"].update({"python": sys.version.split()[0],
+                                  "platform": platform.platform(),
+                                  "cpu_count": os.cpu_count(),
+                                  "load_at_start": os.getloadavg()})
+        result["date"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     if only in (None, "filters"):
         t0 = time.perf_counter()
         nominal = SafetyFilter(30.0)  # the first in this process: traces (and compiles, cold)
@@ -258,11 +315,14 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
         result["kernel_library"] = nominal._kernel.library and nominal._kernel.library.name
         result["per_step"] = per_step(models, tasks)
         result["batched_128"] = batched(models)
+    if only in (None, "ekf") and identified:
+        result["ekf_per_step"] = ekf_per_step(Path(identified))
     if only in (None, "training"):
         result["training"] = {}
         for config, steps, warm in train_configs:
             result["training"][config] = training(config, steps, warm, repeats)
-    result["machine"]["load_at_end"] = os.getloadavg()
+    if only != "ekf":
+        result["machine"]["load_at_end"] = os.getloadavg()
     out_dir.mkdir(parents=True, exist_ok=True)
     from physafe.io import atomic_write_json, atomic_write_text
 
@@ -305,6 +365,31 @@ def markdown(r: dict) -> str:
         worst = max(v["cpu"]["p99_ms"] for k, v in r["per_step"].items()
                     if k.endswith("| kernel"))
         lines.append(f"\nWorst p99 of the kernel over these cases: {worst:.3f} ms (goal <= 1 ms).")
+    if "ekf_per_step" in r:
+        e = r["ekf_per_step"]
+        lines += ["", f"## Per step: certifying from the EKF's estimate (plant {e['plant']})",
+                  "", f"Measured {e['date']} (load {e['load_at_start'][0]:.1f} at start, "
+                  f"{e['load_at_end'][0]:.1f} at end), apart from the rest of this file. "
+                  "The identified model with its uncertainty, on its plant's noisy "
+                  "sensors: from the raw measurement (3 sensor std) against from the EKF's "
+                  "estimate (3 of its error std, `estimator=\"ekf\"`), kernel certificate, "
+                  "same run. 'total' = the EKF's update + `filter_batch`.", "",
+                  "| shield | proposals | filter_batch median / p99 ms | EKF update median / "
+                  "p99 ms | total median / p99 / max ms | interventions | violations | peak "
+                  "deg | safe RMSE deg |", "|---|---|---|---|---|---|---|---|---|"]
+        for k, v in e["rows"].items():
+            sname, c = k.split(" | ")
+            f, t, u = v["filter_cpu"], v["total_cpu"], v["estimator_cpu"]
+            us = "-" if u is None else f"{u['median_ms']:.3f} / {u['p99_ms']:.3f}"
+            lines.append(f"| {sname} | {c} | {f['median_ms']:.3f} / {f['p99_ms']:.3f} | {us} "
+                         f"| {t['median_ms']:.3f} / {t['p99_ms']:.3f} / {t['max_ms']:.3f} | "
+                         f"{v['intervention_rate']:.3f} | {v['violation_rate']:.3f} | "
+                         f"{v['max_abs_theta_deg']:.2f} | {v['rmse_safe_deg']:.2f} |")
+        worst = max(v["total_cpu"]["p99_ms"] for k, v in e["rows"].items()
+                    if k.startswith("identified + EKF"))
+        lines.append(f"\nWorst p99 of the EKF shield's step (update + certificate): "
+                     f"{worst:.3f} ms (goal <= 1 ms). Building: "
+                     + ", ".join(f"{k} {v:.1f} s" for k, v in e["build_s"].items()) + ".")
     if "batched_128" in r:
         bt = r["batched_128"]
         lines += ["", "## Batched: filter_batch over 128 rows", "",
@@ -368,7 +453,7 @@ def main() -> None:
                         help="training steps of the paper's naive config (2,048 per update)")
     parser.add_argument("--repeats", type=int, default=3,
                         help="repeats of each training run (interleaved; median ratio)")
-    parser.add_argument("--only", choices=("filters", "training"),
+    parser.add_argument("--only", choices=("filters", "ekf", "training"),
                         help="rerun one part into an existing shield.json")
     args = parser.parse_args()
     configs = [("fast", args.fast_steps, 2048), ("naive", args.naive_steps, 2048)]

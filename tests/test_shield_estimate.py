@@ -208,3 +208,52 @@ def test_the_shield_certifies_from_the_estimate(tmp_path):
     np.testing.assert_array_equal(np.concatenate(handed), np.concatenate(shielded.estimates))
     # the controller itself still sees the sensors; the estimate differs from them
     assert not np.allclose(np.concatenate(handed)[5:], np.concatenate(measured)[5:])
+
+
+def _effects_model():
+    return Aero2Params(thrust_quadratic=True, kf=8.4e-7, reverse_thrust_ratio=0.8,
+                       v_deadzone=0.3, K1_scale=1.05, Dc=2e-4)
+
+
+def test_compiled_ekf_step_is_the_numpy_filter():
+    from physafe.controllers.estimator import KalmanEstimator
+    from physafe.controllers.mpc import discrete_step_function
+    from physafe.shield.estimate import compiled_ekf_step
+
+    p = _effects_model()
+    compiled = compiled_ekf_step(p, 0.1, 5)
+    if compiled is None:
+        pytest.skip("no C compiler: the NumPy equations run (nothing to compare)")
+    noise, process = (0.01, 0.03, 5.0, 5.0), (1e-4, 3e-3, 2.0, 2.0)
+    ref = KalmanEstimator(discrete_step_function(p, 0.1, 5), noise, process)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = rng.normal(size=4) * [0.3, 1.0, 100.0, 100.0]
+        cov = np.diag(np.square([0.005, 0.01, 2.0, 2.0])) * rng.uniform(0.5, 2.0)
+        cov[0, 1] = cov[1, 0] = 0.3 * math.sqrt(cov[0, 0] * cov[1, 1])
+        y = x + rng.normal(size=4) * noise
+        v = rng.uniform(-24.0, 24.0, 2)
+        got = compiled(x, cov, y, v, np.square(process), np.square(noise))
+        want = ref.step(x, cov, y, v)
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-10, atol=1e-14 * np.abs(want[1]).max())
+        assert got[2] == pytest.approx(want[2], rel=1e-10)
+
+
+def test_state_estimator_backends_agree_on_a_closed_loop(tmp_path, monkeypatch):
+    import physafe.shield.estimate as estimate
+
+    path = _params_file(tmp_path)
+    shield = SafetyFilter.from_identified(path, noise_std=MODERATE_NOISE, estimator="ekf")
+    plant = {"obs_noise_std": MODERATE_NOISE}
+    runs = {}
+    for backend in ("c", "numpy"):
+        if backend == "numpy":
+            monkeypatch.setattr(estimate, "compiled_ekf_step", lambda *a: None)
+        shielded = ShieldedController(_Sine(), shield)
+        if backend == "c" and shielded.estimator.backend != "c":
+            pytest.skip("no C compiler")
+        assert shielded.estimator.backend == backend
+        evaluate(shielded, plant, reference="profile")
+        runs[backend] = np.stack(shielded.estimates, axis=1)
+    np.testing.assert_allclose(runs["c"], runs["numpy"], rtol=1e-9, atol=1e-12)

@@ -108,17 +108,25 @@ class KalmanEstimator:
             self.x[row], self.p[row] = y.copy(), self.r.copy()
             self.started[row] = True
             return self.x[row].copy()
-        nxt, jac = self._f(self.x[row], v_applied)
-        x_pred, p_pred = kalman_predict(self.x[row], self.p[row], np.asarray(jac),
-                                        np.asarray(nxt).ravel(), self.q)
-        nis = innovation_nis(x_pred, p_pred, y, self.r)
+        x_new, p_new, nis = self.step(self.x[row], self.p[row], y, v_applied)
         self.nis_mean[row] += (nis - self.nis_mean[row]) / NIS_MEMORY
         if not self.nis_mean[row] <= NIS_LIMIT:  # (NaN fails too)
             self.consistent[row] = False
             self.x[row], self.p[row] = y.copy(), self.r.copy()
             return self.x[row].copy()
-        self.x[row], self.p[row] = kalman_update(x_pred, p_pred, y, self.r)
+        self.x[row], self.p[row] = x_new, p_new
         return self.x[row].copy()
+
+    def step(self, x: np.ndarray, p: np.ndarray, y: np.ndarray,
+             v_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """One predict + update from (x (4,), P (4, 4)) with measurement y and command
+        ``v_applied`` volts: (x, P, NIS of the innovation). (The shield's compiled filter,
+        :mod:`physafe.shield.estimate`, overrides this with the same equations in C.)"""
+        nxt, jac = self._f(x, v_applied)
+        x_pred, p_pred = kalman_predict(x, p, np.asarray(jac), np.asarray(nxt).ravel(), self.q)
+        nis = innovation_nis(x_pred, p_pred, y, self.r)
+        x_new, p_new = kalman_update(x_pred, p_pred, y, self.r)
+        return x_new, p_new, nis
 
     def theta_std(self, row: int) -> float:
         """Std of the pitch estimate, rad (the posterior's; the sensor's with the filter

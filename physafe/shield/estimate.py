@@ -25,7 +25,11 @@ How (``SafetyFilter.from_identified(..., estimator="ekf")``):
 
 At run time :class:`StateEstimator` runs the EKF on the measurements and the commands the
 plant acted on (with a k-step delay, the one sent k steps before the last), and the shield
-certifies from its estimate. It counts the steps where the filter's own std exceeds the std
+certifies from its estimate. Its predict + update is
+:meth:`KalmanEstimator.step <physafe.controllers.estimator.KalmanEstimator.step>`'s equations
+traced through CasADi and compiled to C with the shield kernel's compiler and cache
+(:func:`compiled_ekf_step`; equal to the NumPy equations to 1e-10, tested; ~3x cheaper per
+step); without a C compiler the NumPy equations run (``StateEstimator.backend``). It counts the steps where the filter's own std exceeds the std
 the box was built for (:attr:`StateEstimator.wide_steps`: the first steps after a reset,
 before the covariance has converged) and the steps it falls back to the raw measurement (the
 consistency monitor tripped: the model does not explain the data).
@@ -39,6 +43,7 @@ it lasts, so whether the box holds the true state is measured, not proven
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -180,6 +185,98 @@ def estimate_spec(params: Aero2Params, param_ranges: dict, noise_std, se_factor:
                         tuple(float(s) for s in std))
 
 
+EKF_DRIVER = r"""
+#define PE_W %(sz_w)d
+#define PE_IW %(sz_iw)d
+CASADI_SYMBOL_EXPORT void physafe_ekf_call(const double* x, const double* p, const double* y,
+    const double* v, const double* q, const double* r, double* xo, double* po, double* nis) {
+  const casadi_real* arg[6]; casadi_real* res[3];
+  casadi_int iw[PE_IW + 1]; casadi_real w[PE_W + 1];
+  arg[0] = x; arg[1] = p; arg[2] = y; arg[3] = v; arg[4] = q; arg[5] = r;
+  res[0] = xo; res[1] = po; res[2] = nis;
+  casadi_f0(arg, res, iw, w, 0);
+}
+"""
+
+
+def ekf_step_function(params: Aero2Params, dt: float, substeps: int):
+    """CasADi function (x (4,), P (4, 4), y (4,), v (2,) volts, q (4,), r (4,) variances) ->
+    (x, P, NIS): :meth:`KalmanEstimator.step <physafe.controllers.estimator.KalmanEstimator.step>`'s
+    equations (predict with the model's RK4 and its exact Jacobian, update in Joseph form,
+    symmetrised), traced symbolically so that they can be compiled."""
+    from physafe.dynamics.symbolic import casadi, casadi_ops
+
+    x, p = casadi.SX.sym("x", 4), casadi.SX.sym("p", 4, 4)
+    y, v = casadi.SX.sym("y", 4), casadi.SX.sym("v", 2)
+    q, r = casadi.SX.sym("q", 4), casadi.SX.sym("r", 4)
+    nxt = casadi.vertcat(*rk4_components((x[0], x[1], x[2], x[3]), (v[0], v[1]), params, dt,
+                                         substeps, casadi_ops()))
+    a = casadi.jacobian(nxt, x)
+    p_pred = casadi.mtimes([a, p, a.T]) + casadi.diag(q)
+    s = p_pred + casadi.diag(r)
+    nu = y - nxt
+    nis = casadi.mtimes(nu.T, casadi.solve(s, nu))
+    gain = casadi.solve(s, p_pred).T  # P- S^-1, both symmetric
+    i_k = casadi.SX.eye(4) - gain
+    p_new = casadi.mtimes([i_k, p_pred, i_k.T]) + casadi.mtimes([gain, casadi.diag(r), gain.T])
+    return casadi.Function("physafe_ekf", [x, p, y, v, q, r],
+                           [nxt + casadi.mtimes(gain, nu), 0.5 * (p_new + p_new.T), nis])
+
+
+_EKF_LIBRARIES: dict = {}
+
+
+def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
+    """``step(x, p, y, v, q_var, r_var) -> (x, P, nis)`` compiled to C (the shield kernel's
+    compiler and cache, :mod:`physafe.shield.kernel`), or None (no compiler or CasADi: the
+    caller keeps the NumPy equations)."""
+    import ctypes
+
+    from physafe.shield import kernel
+
+    if kernel.casadi is None or kernel.compiler() is None:
+        return None
+    key = (dataclasses.astuple(params), float(dt), int(substeps), str(kernel.cache_dir()))
+    if key not in _EKF_LIBRARIES:
+        fn = ekf_step_function(params, dt, substeps)
+        gen = kernel.casadi.CodeGenerator("physafe_ekf", {"with_header": False})
+        gen.add(fn)
+        source = gen.dump() + EKF_DRIVER % {"sz_w": int(fn.sz_w()), "sz_iw": int(fn.sz_iw())}
+        try:
+            lib = ctypes.CDLL(str(kernel.compile_library(source, kernel.compiler())))
+        except (RuntimeError, OSError):
+            return None
+        lib.physafe_ekf_call.argtypes = [ctypes.c_void_p] * 9
+        lib.physafe_ekf_call.restype = None
+        _EKF_LIBRARIES[key] = lib
+    lib = _EKF_LIBRARIES[key]
+    xo, po, nis = np.zeros(4), np.zeros((4, 4)), np.zeros(1)
+
+    def step(x, p, y, v, q_var, r_var):
+        args = [np.ascontiguousarray(a, dtype=np.float64) for a in (x, p, y, v, q_var, r_var)]
+        lib.physafe_ekf_call(*(a.ctypes.data for a in args), xo.ctypes.data, po.ctypes.data,
+                             nis.ctypes.data)
+        return xo.copy(), po.T.copy(), float(nis[0])  # CasADi's matrices are column-major
+
+    return step
+
+
+def _kalman(params: Aero2Params, spec: EstimateSpec, dt: float, substeps: int):
+    """The MPC's EKF on ``params``; its predict + update compiled when a C compiler is
+    there (:func:`compiled_ekf_step`), else the NumPy equations. Returns (filter, backend)."""
+    from physafe.controllers.estimator import KalmanEstimator
+    from physafe.controllers.mpc import discrete_step_function
+
+    kalman = KalmanEstimator(discrete_step_function(params, dt, substeps), spec.noise_std,
+                             spec.process_std)
+    compiled = compiled_ekf_step(params, dt, substeps)
+    if compiled is None:
+        return kalman, "numpy"
+    q_var, r_var = np.diag(kalman.q).copy(), np.diag(kalman.r).copy()
+    kalman.step = lambda x, p, y, v: compiled(x, p, y, v, q_var, r_var)
+    return kalman, "c"
+
+
 class StateEstimator:
     """The EKF a shield certifies from, over ``num_envs`` rows in lockstep.
 
@@ -191,12 +288,8 @@ class StateEstimator:
 
     def __init__(self, params: Aero2Params, spec: EstimateSpec, delay_steps: int, dt: float,
                  substeps: int):
-        from physafe.controllers.estimator import KalmanEstimator
-        from physafe.controllers.mpc import discrete_step_function
-
         self.params, self.spec, self.delay_steps = params, spec, int(delay_steps)
-        self.kalman = KalmanEstimator(discrete_step_function(params, dt, substeps),
-                                      spec.noise_std, spec.process_std)
+        self.kalman, self.backend = _kalman(params, spec, dt, substeps)
         self._std_limit = np.asarray(spec.std) * (1.0 + 1e-6)
         self.reset(1)
 
@@ -215,14 +308,15 @@ class StateEstimator:
         out = np.stack([self.kalman.estimate(i, y[i], None if self._first else v[i])
                         for i in range(self.num_envs)])
         self._first = False
-        std = np.sqrt(np.clip(np.diagonal(self.kalman.p, axis1=1, axis2=2), 0.0, None))
+        # np.maximum, not np.clip: np.clip(..., 0.0, None) measured ~0.3 ms a call here
+        std = np.sqrt(np.maximum(np.diagonal(self.kalman.p, axis1=1, axis2=2), 0.0))
         self.steps += self.num_envs
         self.fallback_steps += int((~self.kalman.consistent).sum())
         self.wide_steps += int(np.any(std > self._std_limit, axis=1).sum())
         return out
 
     def sent(self, commands: np.ndarray) -> None:
-        c = np.clip(np.asarray(commands, dtype=np.float64), -1.0, 1.0)
+        c = np.minimum(np.maximum(np.asarray(commands, dtype=np.float64), -1.0), 1.0)
         self._history = np.concatenate([self._history[:, 1:], c[:, None]], axis=1)
 
     def report(self) -> dict:
