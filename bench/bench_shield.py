@@ -158,7 +158,7 @@ def ekf_per_step(identified: Path) -> dict:
             if shielded.estimator is not None:
                 update = shielded.estimator.update
 
-                def timed_update(measured, update=update):
+                def timed_update(measured, update=update, est_cpu=est_cpu):
                     t = time.thread_time()
                     result = update(measured)
                     est_cpu.append(time.thread_time() - t)

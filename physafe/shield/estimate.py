@@ -24,15 +24,16 @@ How (``SafetyFilter.from_identified(..., estimator="ekf")``):
   sensors' std.
 
 At run time :class:`StateEstimator` runs the EKF on the measurements and the commands the
-plant acted on (with a k-step delay, the one sent k steps before the last), and the shield
+plant acted on (with a k-step delay, the one sent k + 1 steps ago), and the shield
 certifies from its estimate. Its predict + update is
 :meth:`KalmanEstimator.step <physafe.controllers.estimator.KalmanEstimator.step>`'s equations
 traced through CasADi and compiled to C with the shield kernel's compiler and cache
 (:func:`compiled_ekf_step`; equal to the NumPy equations to 1e-10, tested; ~3x cheaper per
-step); without a C compiler the NumPy equations run (``StateEstimator.backend``). It counts the steps where the filter's own std exceeds the std
-the box was built for (:attr:`StateEstimator.wide_steps`: the first steps after a reset,
-before the covariance has converged) and the steps it falls back to the raw measurement (the
-consistency monitor tripped: the model does not explain the data).
+step); without a C compiler the NumPy equations run (``StateEstimator.backend``). It
+counts the steps where the filter's own std exceeds the std the box was built for
+(:attr:`StateEstimator.wide_steps`: mostly the first ~2 s after a reset, while the
+covariance converges from the sensors') and the steps it falls back to the raw measurement
+(the consistency monitor tripped: the model does not explain the data).
 
 What it assumes, beyond the certificate's own assumptions: the estimate's error stays within
 ``noise_factor`` of its steady-state std. That holds for a Gaussian error with that
