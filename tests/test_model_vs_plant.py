@@ -222,6 +222,12 @@ def test_robustness_shield_rows_keep_the_nominal_plant_inside_the_limit(tmp_path
         # the nominal plant is the nominal shield's model: never beyond the limit
         assert r["violation_rate"] == 0.0 and 0.0 <= r["intervention_rate"] <= 1.0
         assert r["max_abs_theta_deg"] <= 30.0
+    # noisy sensors: the EKF shield's rows join, labelled
+    noisy = shield_rows(job, plant, ident, (0.003, 0.017, 2.0, 2.0))
+    assert [r["controller"] for r in noisy] == ["small + shield (nominal)",
+                                                "small + shield (identified)",
+                                                "small + shield (identified, EKF)"]
+    assert noisy[2]["violation_rate"] == 0.0
     nominal_only = shield_rows(job, plant, None, None)  # no identification on this plant
     assert [r["controller"] for r in nominal_only] == ["small + shield (nominal)"]
     assert nominal_only[0] == rows[0]  # the same shield, the same numbers

@@ -18,7 +18,9 @@ take it):
    model with a hand margin (``<config> + shield (nominal)``) and the model identified on
    this plant with its uncertainty (``<config> + shield (identified)``: 3 standard errors,
    3 noise std plus the encoder count, the identified delay; at ``severe`` the
-   identification scans delays 0 and 1), with the intervention rate
+   identification scans delays 0 and 1), and on a noisy plant the same set certified from
+   an EKF's estimate (``<config> + shield (identified, EKF)``,
+   :mod:`physafe.shield.estimate`), with the intervention rate
    (:func:`physafe.studies.shield_set.make_shields`, the shield study's own).
 
 The jobs go to the one runner of multi-run work (:func:`physafe.studies.runner.run_jobs`:
@@ -46,7 +48,8 @@ POLICY_CONFIGS = ("naive", "balanced", "overpenalised", "balanced_h6")
 METRICS = ("violation_rate", "rmse_safe_deg", "rmse_deg", "violation_integral_deg_s",
            "max_abs_theta_deg", "predicted_violation_rate", "intervention_rate")
 SHIELD_LABELS = {"nominal + margin": "shield (nominal)",
-                 "identified + uncertainty": "shield (identified)"}
+                 "identified + uncertainty": "shield (identified)",
+                 "identified + EKF": "shield (identified, EKF)"}
 
 
 def robustness_job(job: dict) -> dict:
