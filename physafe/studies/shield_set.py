@@ -10,8 +10,10 @@ seeds >= 100): ``physafe identify``'s 60 s experiment on the plant (``--delays 0
 lab measures it, :func:`physafe.identification.excite.rest_noise_std`), then on the
 evaluation profile, each controller shielded by (a) the nominal model + ``--margin`` deg and
 (b) :meth:`SafetyFilter.from_identified` (3 standard errors, 3 noise std + the encoder
-count, the identified delay): violation rate, peak |theta|, intervention rate, safe-target
-RMSE; each controller unshielded; and the identified-model MPC (EKF, back-off) as the
+count, the identified delay) and, on noisy sensors, (c) the same set certified from an EKF's
+estimate (``estimator="ekf"``, :mod:`physafe.shield.estimate`; the fraction of steps whose
+true state lay in its box, ``estimate_inside_rate``): violation rate, peak |theta|,
+intervention rate, safe-target RMSE; each controller unshielded; and the identified-model MPC (EKF, back-off) as the
 RMSE reference.
 Controllers: the LQI (designed on the nominal model), uniformly random actions, full thrust
 towards the limit (adversarial) and, with ``--policy`` (repeatable), trained policies. Whether
