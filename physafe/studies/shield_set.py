@@ -13,8 +13,8 @@ evaluation profile, each controller shielded by (a) the nominal model + ``--marg
 count, the identified delay) and, on noisy sensors, (c) the same set certified from an EKF's
 estimate (``estimator="ekf"``, :mod:`physafe.shield.estimate`; the fraction of steps whose
 true state lay in its box, ``estimate_inside_rate``): violation rate, peak |theta|,
-intervention rate, safe-target RMSE; each controller unshielded; and the identified-model MPC (EKF, back-off) as the
-RMSE reference.
+intervention rate, safe-target RMSE; each controller unshielded; and the identified-model
+MPC (EKF, back-off) as the RMSE reference.
 Controllers: the LQI (designed on the nominal model), uniformly random actions, full thrust
 towards the limit (adversarial) and, with ``--policy`` (repeatable), trained policies. Whether
 the plant's truth (identifiable values) lies inside the identified ranges is recorded, and
