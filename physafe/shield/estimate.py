@@ -233,18 +233,18 @@ def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
     caller keeps the NumPy equations)."""
     import ctypes
 
-    from physafe.shield import kernel
+    from physafe.shield.kernel import cache_dir, casadi, compile_library, compiler
 
-    if kernel.casadi is None or kernel.compiler() is None:
+    if casadi is None or compiler() is None:
         return None
-    key = (dataclasses.astuple(params), float(dt), int(substeps), str(kernel.cache_dir()))
+    key = (dataclasses.astuple(params), float(dt), int(substeps), str(cache_dir()))
     if key not in _EKF_LIBRARIES:
         fn = ekf_step_function(params, dt, substeps)
-        gen = kernel.casadi.CodeGenerator("physafe_ekf", {"with_header": False})
+        gen = casadi.CodeGenerator("physafe_ekf", {"with_header": False})
         gen.add(fn)
         source = gen.dump() + EKF_DRIVER % {"sz_w": int(fn.sz_w()), "sz_iw": int(fn.sz_iw())}
         try:
-            lib = ctypes.CDLL(str(kernel.compile_library(source, kernel.compiler())))
+            lib = ctypes.CDLL(str(compile_library(source, compiler())))
         except (RuntimeError, OSError):
             return None
         lib.physafe_ekf_call.argtypes = [ctypes.c_void_p] * 9
