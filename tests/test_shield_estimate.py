@@ -150,15 +150,62 @@ def test_estimate_inside_rate_by_hand():
     assert estimate_inside_rate(est, true, (0.2, 1.0, 1.0, 2.0)) == pytest.approx(1 / 3)
 
 
-def test_gym_wrapper_refuses_an_ekf_shield(tmp_path):
+def test_gym_wrapper_certifies_from_the_estimate(tmp_path):
     import gymnasium as gym
 
     from physafe.shield import SafetyShield
 
     shield = SafetyFilter.from_identified(_params_file(tmp_path), noise_std=MODERATE_NOISE,
                                           estimator="ekf")
-    with pytest.raises(ValueError, match="shield.estimate"):
-        SafetyShield(gym.make("physafe/Aero2Tracking-v0"), shield)
+    handed, estimates = [], []
+    certify = shield.filter
+
+    def spy(x, action, pending=None):
+        handed.append(np.array(x, dtype=np.float64))
+        return certify(x, action, pending)
+
+    shield.filter = spy
+    env = SafetyShield(gym.make("physafe/Aero2Tracking-v0", obs_noise_std=MODERATE_NOISE),
+                       shield)
+    env.reset(seed=3)
+    errors = []
+    for k in range(150):  # full thrust towards the limit, every step
+        _, _, terminated, truncated, info = env.step(np.array([1.0, -1.0]))
+        assert abs(info["physical_state"][0]) <= math.radians(30.0)
+        estimates.append(info["shield_estimate"])
+        if k >= 20:
+            errors.append(info["shield_estimate"] - info["physical_state"])
+        assert not (terminated or truncated)
+    # each step certifies from the estimate the previous step ended with
+    np.testing.assert_array_equal(np.stack(handed[1:]), np.stack(estimates[:-1]))
+    rms = np.sqrt(np.mean(np.square(errors), axis=0))
+    assert rms[1] < 0.5 * MODERATE_NOISE[1]  # the rate it brakes on: far below the sensor's
+
+
+def test_vector_wrapper_restarts_the_estimate_of_a_reset_env(tmp_path):
+    import gymnasium as gym
+
+    from physafe.shield import SafetyShield
+
+    shield = SafetyFilter.from_identified(_params_file(tmp_path), noise_std=MODERATE_NOISE,
+                                          estimator="ekf")
+    vec = gym.make_vec("physafe/Aero2Tracking-v0", num_envs=2, obs_noise_std=MODERATE_NOISE,
+                       episode_seconds=3.0)
+    env = SafetyShield(vec, shield)
+    env.reset(seed=1)
+    batched = vec.unwrapped.batched
+    restarted = 0
+    for _ in range(70):
+        _, _, terminated, truncated, info = env.step(np.tile([[1.0, -1.0]], (2, 1)))
+        assert (np.abs(info["physical_state"][:, 0]) <= math.radians(30.0)).all()
+        done = np.asarray(terminated) | np.asarray(truncated)
+        measured = batched.measured_state.numpy()
+        # a reset env's first sample initialises its filter: the estimate is that sample;
+        # a running env's estimate is the filter's, not the sample
+        np.testing.assert_array_equal(info["shield_estimate"][done], measured[done])
+        assert not np.any(np.all(info["shield_estimate"][~done] == measured[~done], axis=1))
+        restarted += int(done.sum())
+    assert restarted >= 2
 
 
 @pytest.mark.slow  # builds two set certificates and evaluates a closed loop (~30 s CPU)

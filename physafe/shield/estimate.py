@@ -298,17 +298,24 @@ class StateEstimator:
         self.kalman.reset(num_envs)
         self.num_envs = num_envs
         self._history = np.zeros((num_envs, self.delay_steps + 1, 2))
-        self._first = True
         self.steps = self.wide_steps = self.fallback_steps = 0
+
+    def reset_rows(self, rows: np.ndarray) -> None:
+        """Start the rows ``rows`` ((N,) bool) afresh: a new episode (the next measurement
+        initialises them, no command is queued), the others untouched."""
+        rows = np.asarray(rows, dtype=bool)
+        self.kalman.started[rows] = False
+        self.kalman.consistent[rows] = True
+        self.kalman.nis_mean[rows] = 4.0
+        self._history[rows] = 0.0
 
     def update(self, measured: np.ndarray) -> np.ndarray:
         y = np.asarray(measured, dtype=np.float64)
         if y.shape != (self.num_envs, 4):
             raise ValueError(f"measured state: shape {y.shape}, expected ({self.num_envs}, 4)")
         v = self.params.v_max * self._history[:, 0]
-        out = np.stack([self.kalman.estimate(i, y[i], None if self._first else v[i])
-                        for i in range(self.num_envs)])
-        self._first = False
+        # a row's first measurement after a reset initialises it (KalmanEstimator.started)
+        out = np.stack([self.kalman.estimate(i, y[i], v[i]) for i in range(self.num_envs)])
         # np.maximum, not np.clip: np.clip(..., 0.0, None) measured ~0.3 ms a call here
         std = np.sqrt(np.maximum(np.diagonal(self.kalman.p, axis1=1, axis2=2), 0.0))
         self.steps += self.num_envs

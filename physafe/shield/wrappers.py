@@ -9,9 +9,11 @@
 
 Every filter certifies from what is measured: the observation's noisy state
 (``env.unwrapped.measured_state`` on a noisy plant, which is also what the policy sees), never
-the simulator's true state (a rig has none). With a d-step actuation delay in the shield's
-model, each wrapper keeps the d commands it has sent (zeros after a reset, as the plant's
-queue) and passes them as ``pending``.
+the simulator's true state (a rig has none); a shield built with ``estimator="ekf"``
+(:mod:`physafe.shield.estimate`) certifies from the EKF's estimate folding those
+measurements in, which every wrapper here runs (``info["shield_estimate"]``). With a d-step
+actuation delay in the shield's model, each wrapper keeps the d commands it has sent (zeros
+after a reset, as the plant's queue) and passes them as ``pending``.
 
 A start state outside the certified set (e.g. beyond the limit) cannot be made safe in the
 first steps by any action. ``on_unsafe_start="raise"`` (default) refuses it at ``reset``;
@@ -50,17 +52,20 @@ def _check_start(shield: SafetyFilter, x: np.ndarray, mode: str, pending=None) -
     return False
 
 
+def _estimator(shield: SafetyFilter):
+    """The EKF a shield built with ``estimator="ekf"`` certifies from, else None."""
+    spec = getattr(shield, "estimate", None)
+    if spec is None:
+        return None
+    from physafe.shield.estimate import StateEstimator
+
+    return StateEstimator(shield.params, spec, shield.delay_steps, shield.dt, shield.substeps)
+
+
 def _make_filter(env_task, shield: SafetyFilter | None, options: dict) -> SafetyFilter:
     if shield is not None:
         if options:
             raise ValueError(f"pass either a SafetyFilter or its options, not both: {options}")
-        if getattr(shield, "estimate", None) is not None:
-            # its box is the EKF's error, not the sensors': certifying from the raw
-            # measurement here would assume a state box the measurement does not have
-            raise ValueError("shield.estimate: this wrapper certifies from the measurement; "
-                             "a shield built with estimator='ekf' certifies from the EKF's "
-                             "estimate, which ShieldedController runs (or build this one "
-                             "with estimator=None)")
         return shield
     opts = {"theta_max_deg": env_task.theta_max_deg, "dt": env_task.dt,
             "substeps": env_task.substeps, **options}
@@ -88,28 +93,43 @@ class SafetyShield(gym.Wrapper):
             raise ValueError(f"on_unsafe_start = {on_unsafe_start!r}: allowed {UNSAFE_START}")
         self.on_unsafe_start = on_unsafe_start
         self.shield = _make_filter(env.unwrapped.task, shield, filter_options)
+        self.estimator = _estimator(self.shield)
 
     def _measured(self) -> np.ndarray:
         env = self.env.unwrapped
         return env.measured_state if env.plant.noisy else env.physical_state
 
+    def _certified_from(self) -> np.ndarray:
+        """What the filter certifies from: the measurement, or the EKF's estimate folding
+        it in (a shield built with ``estimator="ekf"``)."""
+        if self.estimator is None:
+            return self._measured()
+        return self.estimator.update(np.asarray(self._measured(), dtype=np.float64)[None])[0]
+
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         self._sent = np.zeros((getattr(self.shield, "delay_steps", 0), 2))
         pending = self._sent if getattr(self.shield, "delay_steps", 0) else None
-        ok = _check_start(self.shield, self._measured(), self.on_unsafe_start, pending)
+        if self.estimator is not None:
+            self.estimator.reset(1)
+        self._state = self._certified_from()
+        ok = _check_start(self.shield, self._state, self.on_unsafe_start, pending)
         info["shield_start_certified"] = ok
         return obs, info
 
     def step(self, action):
         proposed = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         d = getattr(self.shield, "delay_steps", 0)
-        safe, report = self.shield.filter(self._measured(), action,
-                                          self._sent if d else None)
+        safe, report = self.shield.filter(self._state, action, self._sent if d else None)
         if d:
             self._sent = np.concatenate([self._sent[1:], np.clip(
                 np.asarray(safe, dtype=np.float64), -1, 1)[None]])
+        if self.estimator is not None:
+            self.estimator.sent(np.asarray(safe, dtype=np.float64)[None])
         obs, reward, terminated, truncated, info = self.env.step(safe)
+        self._state = self._certified_from()
+        if self.estimator is not None:
+            info["shield_estimate"] = self._state
         info["shield_intervened"] = report["intervened"]
         info["shield_recovering"] = report["recovering"]
         info["shield_action_change"] = np.clip(np.asarray(safe, dtype=np.float64), -1, 1) \
@@ -129,14 +149,22 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
         self.on_unsafe_start = on_unsafe_start
         self._batched = env.unwrapped.batched
         self.shield = _make_filter(self._batched.task, shield, filter_options)
+        self.estimator = _estimator(self.shield)
 
     def _measured(self) -> np.ndarray:
         b = self._batched
         return (b.measured_state if b.plant.noisy else b.physical_state).numpy()
 
+    def _certified_from(self) -> np.ndarray:
+        if self.estimator is None:
+            return self._measured()
+        return self.estimator.update(self._measured().astype(np.float64))
+
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        states = self._measured()
+        if self.estimator is not None:
+            self.estimator.reset(self.num_envs)
+        states = self._state = self._certified_from()
         d = getattr(self.shield, "delay_steps", 0)
         self._sent = np.zeros((states.shape[0], d, 2))
         info["shield_start_certified"] = np.array(
@@ -148,13 +176,20 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
         actions = np.asarray(actions, dtype=np.float64)
         d = getattr(self.shield, "delay_steps", 0)
         safe, intervened, recovering = self.shield.filter_batch(
-            self._measured(), actions, self._sent if d else None)
+            self._state, actions, self._sent if d else None)
         if d:  # an env that resets starts with an empty queue (zeros), as the plant's
             self._sent = np.concatenate([self._sent[:, 1:], np.clip(safe, -1, 1)[:, None]], 1)
+        if self.estimator is not None:
+            self.estimator.sent(safe)
         obs, reward, terminated, truncated, info = self.env.step(safe)
+        done = np.asarray(terminated) | np.asarray(truncated)
         if d:
-            done = np.asarray(terminated) | np.asarray(truncated)
             self._sent[done] = 0.0
+        if self.estimator is not None:  # same-step autoreset: a new episode's first sample
+            self.estimator.reset_rows(done)
+        self._state = self._certified_from()
+        if self.estimator is not None:
+            info["shield_estimate"] = self._state
         info["shield_intervened"] = intervened
         info["shield_recovering"] = recovering
         info["shield_action_change"] = np.clip(safe, -1, 1) - np.clip(actions, -1, 1)
