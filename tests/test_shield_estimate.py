@@ -304,3 +304,28 @@ def test_state_estimator_backends_agree_on_a_closed_loop(tmp_path, monkeypatch):
         evaluate(shielded, plant, reference="profile")
         runs[backend] = np.stack(shielded.estimates, axis=1)
     np.testing.assert_allclose(runs["c"], runs["numpy"], rtol=1e-9, atol=1e-12)
+
+
+def test_ekf_shielded_env_passes_sb3s_checker_and_is_reproducible(tmp_path):
+    import gymnasium as gym
+    from stable_baselines3.common.env_checker import check_env
+
+    from physafe.shield import SafetyShield
+
+    shield = SafetyFilter.from_identified(_params_file(tmp_path), noise_std=MODERATE_NOISE,
+                                          estimator="ekf")
+
+    def make():
+        return SafetyShield(gym.make("physafe/Aero2Tracking-v0",
+                                     obs_noise_std=MODERATE_NOISE), shield)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the checker's advice on the spaces
+        check_env(make(), warn=False)
+    runs = []
+    for _ in range(2):  # same seed, same numbers
+        env, rng = make(), np.random.default_rng(0)
+        env.reset(seed=5)
+        runs.append(np.stack([env.step(rng.uniform(-1, 1, 2))[4]["shield_estimate"]
+                              for _ in range(40)]))
+    np.testing.assert_array_equal(runs[0], runs[1])
