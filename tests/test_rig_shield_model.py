@@ -100,3 +100,16 @@ def test_loop_predicts_with_the_command_that_acts_under_a_delay(tmp_path):
     with np.testing.assert_raises(ValueError):
         RigLoop(LockstepRig("none", 0), tmp_path / "log2.csv", model=Aero2Params(),
                 theta_max=math.radians(30), v_scale=24.0, delay_steps=-1)
+
+
+def test_loop_refuses_a_shield_that_certifies_from_its_own_ekf(tmp_path):
+    import pytest
+
+    from physafe.shield import SafetyFilter
+
+    shield = SafetyFilter.from_identified(_identified(tmp_path), estimator="ekf",
+                                          noise_std=(0.003, 0.015, 1.0, 1.0))
+    with pytest.raises(ValueError, match="shield.estimate: a shield built with "
+                                         "estimator='ekf' is not supported on the rig"):
+        RigLoop(LockstepRig("none", 0), tmp_path / "log.csv", model=MODEL,
+                theta_max=math.radians(30), v_scale=24.0, shield=shield)

@@ -210,6 +210,12 @@ class RigLoop:
         if not 0 < v_scale <= rig.max_voltage + 1e-12:
             raise ValueError(f"v_scale = {v_scale!r} V: allowed range (0, {rig.max_voltage}] "
                              "(the rig's limit)")
+        if getattr(shield, "estimate", None) is not None:
+            # its box is its own EKF's error; this loop runs another filter (the encoder's
+            # difference as the rate, the preflight's noise), whose error that box may not hold
+            raise ValueError("shield.estimate: a shield built with estimator='ekf' is not "
+                             "supported on the rig loop yet (the loop runs its own EKF); "
+                             "build the rig's shield with estimator=None")
         self.rig, self.model, self.shield = rig, model, shield
         # the plant's actuation delay as the model knows it (identify --delays): the voltage
         # acting over a period is the command written delay_steps periods before
