@@ -149,7 +149,8 @@ def test_per_plant_table_rows_by_value():
     plants = [
         {"level": "severe", "seed": 100, "rows": [mpc], "truth_inside_all": True,
          "truth_inside": {"kf": True}, "delay_steps": 1, "tube_theta_deg_max": 9.4705,
-         "thrust": "quadratic", "common_mode_seconds": 30.0, "experiment_peak_deg": 23.24},
+         "thrust": "quadratic", "common_mode_seconds": 30.0, "experiment_peak_deg": 23.24,
+         "terminal_covers_noise": False, "terminal_covers_noise_ekf": True},
         {"level": "mild", "seed": 100, "rows": [dict(mpc, seed=100)],
          "truth_inside_all": False, "truth_inside": {"Kpp": True, "Dc": False},
          "delay_steps": 0, "tube_theta_deg_max": 3.87, "thrust": "linear",
@@ -157,9 +158,10 @@ def test_per_plant_table_rows_by_value():
     ]
     lines = summary_markdown(plants, 0.1).splitlines()
     assert "| severe | 100 | 23.2 | quadratic (+30 s common mode) | True | - | 1 | 9.47 | " \
-        "this run |" in lines
-    assert "| mild | 100 | - | linear | False | Dc | 0 | 3.87 | shield_set.json; same shield " \
-        "now: yes |" in lines
+        "no / yes | this run |" in lines
+    # a plant measured before the EKF shield (neither field stored)
+    assert "| mild | 100 | - | linear | False | Dc | 0 | 3.87 | - / - | shield_set.json; " \
+        "same shield now: yes |" in lines
 
 
 def test_a_stale_plant_is_named_and_left_out_of_means_and_goals():

@@ -428,7 +428,8 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
                          f"{ratio.mean():.2f} |")
     lines += ["", "| level | seed | identification experiment peak deg | thrust law | truth "
               "inside the certified ranges (all fitted parameters) | outside | delay | tube "
-              "max deg | rows |", "|---|---|---|---|---|---|---|---|---|"]
+              "max deg | terminal set covers the state box: raw / EKF | rows |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for p in plants:
         outside = [k for k, v in p["truth_inside"].items() if not v]
         law = p.get("thrust", "-")
@@ -441,10 +442,12 @@ def summary_markdown(plants: list[dict], margin_deg: float) -> str:
                                     f"; same shield now: {'yes' if same else 'NO'}")
         peak = p.get("experiment_peak_deg")
         peak = "-" if peak is None else f"{peak:.1f}"
+        covers = " / ".join("-" if p.get(k) is None else ("yes" if p[k] else "no")
+                            for k in ("terminal_covers_noise", "terminal_covers_noise_ekf"))
         lines.append(f"| {p['level']} | {p['seed']} | {peak} | {law} | "
                      f"{p['truth_inside_all']} | "
                      f"{', '.join(outside) or '-'} | {p['delay_steps']} | "
-                     f"{p['tube_theta_deg_max']:.2f} | {rows} |")
+                     f"{p['tube_theta_deg_max']:.2f} | {covers} | {rows} |")
     lines += goal_lines(current)
     return "\n".join(lines) + "\n"
 
