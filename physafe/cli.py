@@ -432,7 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--shield", action="store_true",
                      help="also each policy behind the runtime shield: the nominal model + "
                           "--shield-margin, and the model identified on the plant with its "
-                          "uncertainty (rows '<config> + shield (nominal|identified)')")
+                          "uncertainty, and on noisy plants the same from an EKF's estimate "
+                          "(rows '<config> + shield (nominal|identified|identified, EKF)')")
     rob.add_argument("--shield-margin", type=float, default=0.1,
                      help="the nominal shield's hand margin, deg (default 0.1)")
     rob.add_argument("--first-plant-seed", type=int, default=0,
