@@ -209,13 +209,7 @@ class ShieldedController:
         self.change_sum = 0.0
         # a shield built to certify from an EKF's estimate (from_identified(estimator=)):
         # the filter runs here, on the measurements and the commands sent
-        spec = getattr(shield, "estimate", None)
-        self.estimator = None
-        if spec is not None:
-            from physafe.shield.estimate import StateEstimator
-
-            self.estimator = StateEstimator(shield.params, spec, shield.delay_steps,
-                                            shield.dt, shield.substeps)
+        self.estimator = _estimator(shield)
         self.estimates: list[np.ndarray] = []  # (N, 4) per step, with an estimator
 
     def reset(self, num_envs: int) -> None:
@@ -241,9 +235,8 @@ class ShieldedController:
             measured = torch.as_tensor(state).detach().cpu().numpy().astype(np.float64)
             if self.estimator.num_envs != measured.shape[0]:
                 self.estimator.reset(measured.shape[0])
-            estimate = self.estimator.update(measured)
-            self.estimates.append(estimate)
-            certified_from = torch.as_tensor(estimate, dtype=torch.float64)
+            certified_from = self.estimator.update(measured)  # filter_batch takes arrays
+            self.estimates.append(certified_from)
         safe, intervened, recovering = self.shield.filter_batch(
             certified_from, proposed, self._sent if d else None)
         if self.estimator is not None:

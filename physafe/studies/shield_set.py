@@ -357,13 +357,14 @@ def add_missing_controllers(cached: dict, out: Path, margin_deg: float, policy) 
     expected = ["nominal + margin", IDENTIFIED]
     if all(v > 0 for v in cached["sensor_noise_std"]):
         expected.append(IDENTIFIED_EKF)
+    controllers = _controllers(policy)
     if "terminal_covers_noise_ekf" in cached and all(
-            (c, sname) in have for c, _ in _controllers(policy) for sname in expected):
+            (c, sname) in have for c, _ in controllers for sname in expected):
         return False  # nothing to add: no shield built
     shields, _ = make_shields_or_refusal(ident, task, tuple(cached["sensor_noise_std"]),
                                          margin_deg)
     added = False
-    for cname, ctrl in _controllers(policy):
+    for cname, ctrl in controllers:
         rows = []
         if cname not in names:
             m, _ = evaluate(ctrl, plant, reference="profile")
