@@ -13,6 +13,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -365,6 +366,51 @@ def test_shielded_group_rollout_executes_each_seeds_filtered_proposal():
     assert float(unshielded.extras["physical_state"][..., 0].abs().max()) > limit
 
 
+def test_ekf_shielded_group_rollout_certifies_from_each_envs_estimate(tmp_path):
+    """An EKF shield in a group rollout is handed the filter's estimate over the seeds'
+    envs: replayed on a fresh filter from the measurements, the executed actions and the
+    episode starts the rollout recorded."""
+    from test_shield_model_file import _identified_with_noise
+
+    from physafe.shield import SafetyFilter
+    from physafe.shield.estimate import estimator_for
+
+    noise = (0.0035, 0.017, 2.0, 2.0)
+    policies = [make_policy(0), make_policy(1)]
+    layout, w, norm = stack(policies)
+    params = GroupUpdate.split(layout, w)
+    task = make_task(episode_seconds=2.0, obs_noise_std=noise)
+    shield = SafetyFilter.from_identified(_identified_with_noise(tmp_path), estimator="ekf",
+                                          dt=task.dt, substeps=task.substeps)
+    env = BatchedAero2Env(2, task, seed=0)
+    handed, measured = [], []
+    filter_batch = shield.filter_batch
+
+    def spy(states, actions, pending=None):
+        handed.append(np.array(states, dtype=np.float64))
+        measured.append(env.measured_state.double().numpy().copy())
+        return filter_batch(states, actions, pending)
+
+    shield.filter_batch = spy
+    estimator = estimator_for(shield)
+    estimator.reset(2)
+    buffer = RolloutBuffer(45, 2, task.obs_dim, 2)
+    torch.manual_seed(5)
+    collect_group_rollout(env, layout, params, norm, buffer, env.reset(seed=0), torch.ones(2),
+                          0.99, None, [[], []], [[], []], shield=shield,
+                          interventions=[0, 0], estimator=estimator)
+    starts = buffer.starts.numpy().astype(bool)  # (T, 2): the step begins an episode
+    assert starts[1:].sum() == 2 * 2  # episodes of 20 steps: restarts at steps 20 and 40
+    replay = estimator_for(shield)
+    replay.reset(2)
+    for t in range(45):
+        if t:
+            replay.reset_rows(starts[t])
+        np.testing.assert_array_equal(handed[t], replay.update(measured[t]))
+        replay.sent(buffer.actions[t].double().numpy())
+        assert not np.any(np.all(handed[t][~starts[t]] == measured[t][~starts[t]], axis=1))
+
+
 def test_non_finite_loss_names_the_seed():
     policies = [make_policy(0), make_policy(1)]
     batches = [seed_batch(p, 0.0, s) for s, p in enumerate(policies)]
@@ -390,13 +436,21 @@ def read(path):
 
 
 @pytest.mark.parametrize("name", ["balanced", "ppo_lagrangian", "adaptive", "shielded",
-                                  "braking"])
+                                  "braking", "ekf_shielded"])
 def test_train_group_run_dirs_resume_and_reproducibility(tmp_path, name):
     from physafe.evaluation.policy import load_policy
 
     extra = {"shielded": ["shield.enabled=true", "shield.margin_deg=20.0"],
              "braking": ["safety.terminal=braking", "safety.brake_steps=3"]}.get(name, [])
-    cfg = small_config("balanced" if name in ("shielded", "braking") else name, extra)
+    if name == "ekf_shielded":  # the filter's rows are checkpointed with the env's
+        from test_shield_model_file import _identified_with_noise
+
+        (tmp_path / "id").mkdir()
+        extra = ["shield.enabled=true", "shield.estimator=ekf",
+                 f"shield.model_file={_identified_with_noise(tmp_path / 'id')}",
+                 "task.obs_noise_std=[0.0035,0.017,2.0,2.0]"]
+    cfg = small_config("balanced" if name in ("shielded", "braking", "ekf_shielded")
+                       else name, extra)
     seeds = [3, 5]
     dirs = [tmp_path / "a" / f"seed_{s}" for s in seeds]
     rows = train_group(cfg, seeds, dirs, tmp_path / "a" / "group", progress=False)

@@ -208,9 +208,20 @@ class ShieldConfig(_Section):
     # fit.json gives (3 standard errors, the estimated sensor noise) through its delay;
     # None: the nominal model with ``model_params`` overrides (exact, with the margin)
     model_file: str | None = _f(None, min_len=1)
+    # certify from what: None, the measurement (the sensors' box); "ekf": the estimate of
+    # an EKF on the identified model, over its steady-state error (needs model_file;
+    # physafe.shield.estimate)
+    estimator: str | None = _f(None, choices=("ekf",))
     # which action PPO learns from: the proposal (the shield is part of the environment;
     # default, on-policy) or the executed one with its log-probability; see train.py
     stored_action: str = _f("proposed", choices=("proposed", "executed"))
+
+    def _check(self) -> None:
+        if self.estimator is not None and self.model_file is None:
+            raise ConfigError(f"shield.estimator = {self.estimator!r}: needs shield.model_file "
+                              "(physafe identify's params.yaml with its fit.json: the "
+                              "filter's box is built from the fit's noise and standard "
+                              "errors); allowed without it: null")
 
 
 @dataclass(frozen=True)

@@ -327,12 +327,43 @@ class StateEstimator:
         c = np.minimum(np.maximum(np.asarray(commands, dtype=np.float64), -1.0), 1.0)
         self._history = np.concatenate([self._history[:, 1:], c[:, None]], axis=1)
 
+    def state_dict(self) -> dict:
+        """Everything the filter carries between steps (a training checkpoint's)."""
+        k = self.kalman
+        return {"x": k.x.copy(), "p": k.p.copy(), "started": k.started.copy(),
+                "consistent": k.consistent.copy(), "nis_mean": k.nis_mean.copy(),
+                "history": self._history.copy(), "steps": self.steps,
+                "wide_steps": self.wide_steps, "fallback_steps": self.fallback_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        k = self.kalman
+        n = state["x"].shape[0]
+        if state["history"].shape != (n, self.delay_steps + 1, 2):
+            raise ValueError(f"estimator state: command history of shape "
+                             f"{state['history'].shape}, expected ({n}, "
+                             f"{self.delay_steps + 1}, 2) for a {self.delay_steps}-step delay")
+        self.num_envs = n
+        k.x, k.p = state["x"].copy(), state["p"].copy()
+        k.started, k.consistent = state["started"].copy(), state["consistent"].copy()
+        k.nis_mean, self._history = state["nis_mean"].copy(), state["history"].copy()
+        self.steps, self.wide_steps = state["steps"], state["wide_steps"]
+        self.fallback_steps = state["fallback_steps"]
+
     def report(self) -> dict:
         n = self.steps
         return {"estimate_wide_rate": self.wide_steps / n if n else float("nan"),
                 "estimate_fallback_rate": self.fallback_steps / n if n else float("nan")}
 
 
-__all__ = ["EstimateSpec", "StateEstimator", "estimate_spec", "riccati_steady_state",
+def estimator_for(shield) -> StateEstimator | None:
+    """The EKF a shield built with ``estimator="ekf"`` certifies from (on one row; ``reset``
+    it to the number of envs), else None (the shield certifies from the measurement)."""
+    spec = getattr(shield, "estimate", None)
+    if spec is None:
+        return None
+    return StateEstimator(shield.params, spec, shield.delay_steps, shield.dt, shield.substeps)
+
+
+__all__ = ["EstimateSpec", "StateEstimator", "estimator_for", "estimate_spec", "riccati_steady_state",
            "steady_state_std", "model_step_error", "linearisations", "operating_samples",
            "check_estimator", "ESTIMATORS"]

@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from physafe.shield.estimate import estimator_for
 from physafe.shield.filter import SafetyFilter
 
 UNSAFE_START = ("raise", "recover")
@@ -50,16 +51,6 @@ def _check_start(shield: SafetyFilter, x: np.ndarray, mode: str, pending=None) -
         raise ValueError(msg)
     warnings.warn(msg, RuntimeWarning, stacklevel=3)
     return False
-
-
-def _estimator(shield: SafetyFilter):
-    """The EKF a shield built with ``estimator="ekf"`` certifies from, else None."""
-    spec = getattr(shield, "estimate", None)
-    if spec is None:
-        return None
-    from physafe.shield.estimate import StateEstimator
-
-    return StateEstimator(shield.params, spec, shield.delay_steps, shield.dt, shield.substeps)
 
 
 def _make_filter(env_task, shield: SafetyFilter | None, options: dict) -> SafetyFilter:
@@ -93,7 +84,7 @@ class SafetyShield(gym.Wrapper):
             raise ValueError(f"on_unsafe_start = {on_unsafe_start!r}: allowed {UNSAFE_START}")
         self.on_unsafe_start = on_unsafe_start
         self.shield = _make_filter(env.unwrapped.task, shield, filter_options)
-        self.estimator = _estimator(self.shield)
+        self.estimator = estimator_for(self.shield)
 
     def _measured(self) -> np.ndarray:
         env = self.env.unwrapped
@@ -149,7 +140,7 @@ class ShieldedVectorEnv(gym.vector.VectorWrapper):
         self.on_unsafe_start = on_unsafe_start
         self._batched = env.unwrapped.batched
         self.shield = _make_filter(self._batched.task, shield, filter_options)
-        self.estimator = _estimator(self.shield)
+        self.estimator = estimator_for(self.shield)
 
     def _measured(self) -> np.ndarray:
         b = self._batched
@@ -209,7 +200,7 @@ class ShieldedController:
         self.change_sum = 0.0
         # a shield built to certify from an EKF's estimate (from_identified(estimator=)):
         # the filter runs here, on the measurements and the commands sent
-        self.estimator = _estimator(shield)
+        self.estimator = estimator_for(shield)
         self.estimates: list[np.ndarray] = []  # (N, 4) per step, with an estimator
 
     def reset(self, num_envs: int) -> None:

@@ -515,7 +515,8 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                           buffer: RolloutBuffer, obs: torch.Tensor, start: torch.Tensor,
                           gamma: float, window_length: int | None,
                           returns: list, costs: list, actor=None, shield=None,
-                          interventions: list | None = None, store_executed: bool = True):
+                          interventions: list | None = None, store_executed: bool = True,
+                          estimator=None):
     """Fill ``buffer`` (T, S, ...) with one rollout of the S seeds' env (S envs), each acting
     with its own stacked parameters (sampled: mean + std * standard normal from torch's
     global generator); values, log-probabilities and buffer writes once per rollout.
@@ -528,7 +529,8 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
     report (and the queued commands with a delay), as the single run's
     :func:`~physafe.training.trainer.collect_rollout`; the buffer stores the executed
     actions (``store_executed``) or the proposals; ``interventions[s]`` counts seed s's
-    changed actions. Returns the observations and start flags to continue from."""
+    changed actions; an EKF shield certifies from ``estimator``'s estimate over the S
+    envs. Returns the observations and start flags to continue from."""
     policy = StackedPolicy(layout, params, norm)
     std = policy.log_std.exp()[:, 0]  # (S, act_dim)
     actor = actor if actor is not None else group_actor(layout, norm is not None)
@@ -559,8 +561,12 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                 state = env.physical_state if state is None else state
                 action, extras = actor(obs, eps, *tensors)
                 seen = env.measured_state if env.plant.noisy else state
+                if estimator is not None:
+                    seen = estimator.update(seen.numpy().astype(np.float64))
                 pending = env.pending_commands.numpy() if shield.delay_steps else None
                 executed, changed, _ = shield.filter_batch(seen, action, pending)
+                if estimator is not None:
+                    estimator.sent(executed.numpy())
                 for s in changed.nonzero()[:, 0].tolist():
                     interventions[s] += 1
                 fields["means"].append(extras["mean"])
@@ -568,6 +574,8 @@ def collect_group_rollout(env: BatchedAero2Env, layout: dict, params: list, norm
                 obs, reward, terminated, truncated, info = env.step(executed)
                 window = None  # reference_windows at the next step
             done = terminated | truncated
+            if estimator is not None:  # a new episode's first measurement starts its row
+                estimator.reset_rows(done.numpy())
             state, window = info.get("physical_state"), info.get("reference_window", window)
             if bool(done.any()):
                 state = None
@@ -640,6 +648,7 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
         build_safety,
         build_shield,
         lookahead_delay,
+        shield_estimator,
         lookahead_model,
         save_policy,
     )
@@ -709,6 +718,7 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
     # which is an input of the step)
     safety = build_safety(_with_seed(max(cfgs, key=lambda c: c.safety.lam), group_seed), env)
     shield = build_shield(cfg, env)  # one filter for every seed's env (it is stateless)
+    estimator = shield_estimator(shield, num)  # an EKF shield's filter: one row per env
     hp = _hyperparameters(cfg)
     multipliers = [build_multiplier(c) for c in cfgs]  # PPO-Lagrangian: one per seed
     lagrangian = multipliers[0] is not None
@@ -742,6 +752,8 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
             safety.generator.set_state(ck["safety_rng"])
         env.load_state_dict(ck["env"])
         obs, start = ck["obs"], ck["start"]
+        if estimator is not None:
+            estimator.load_state_dict(ck["shield_estimator"])
         update, global_step = ck["update"], ck["global_step"]
         for dq, saved in zip(returns, ck["returns"]):
             dq.extend(saved)
@@ -769,6 +781,7 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
             "costs": [list(c) for c in costs], "violating_steps": violating,
             "multipliers": [None if m is None else m.state_dict() for m in multipliers],
             "adaptive": [None if a is None else a.state_dict() for a in adaptives],
+            "shield_estimator": None if estimator is None else estimator.state_dict(),
         }, ckpt_path)
 
     def write_back() -> None:  # the stacked parameters into each seed's module
@@ -795,7 +808,7 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
             obs, start = collect_group_rollout(
                 env, layout, params, norm, buffer, obs, start, p.gamma, window_length, *ended,
                 actor=actor, shield=shield, interventions=interventions,
-                store_executed=cfg.shield.stored_action == "executed")
+                store_executed=cfg.shield.stored_action == "executed", estimator=estimator)
             for s in range(num):
                 returns[s].extend(ended[0][s])
                 costs[s].extend(ended[1][s])

@@ -184,7 +184,7 @@ def build_shield(cfg: TrainConfig, env):
             shield = SafetyFilter.from_identified(
                 sh.model_file, theta_max_deg=cfg.task.theta_max_deg, margin_deg=sh.margin_deg,
                 horizon=sh.horizon, candidates=sh.candidates, dt=env.task.dt,
-                substeps=env.task.substeps)
+                substeps=env.task.substeps, estimator=sh.estimator)
         except (OSError, ValueError) as exc:
             raise ConfigError(f"shield.model_file = {sh.model_file!r}: {exc}") from None
         plant_delay = env.plant.delay_steps
@@ -199,6 +199,17 @@ def build_shield(cfg: TrainConfig, env):
                             dict(sh.model_params), env.task.dt, env.task.substeps)
     except ValueError as exc:
         raise ConfigError(f"shield.{exc}") from None
+
+
+def shield_estimator(shield, num_envs: int):
+    """The EKF a shield built with ``shield.estimator = "ekf"`` certifies from, over the
+    run's ``num_envs`` envs (:class:`~physafe.shield.estimate.StateEstimator`), else None."""
+    from physafe.shield.estimate import estimator_for
+
+    estimator = estimator_for(shield)
+    if estimator is not None:
+        estimator.reset(num_envs)
+    return estimator
 
 
 def build_update(cfg: TrainConfig, safety, multiplier):
@@ -224,16 +235,17 @@ def build_update(cfg: TrainConfig, safety, multiplier):
 def use_scalar_rollout(cfg: TrainConfig, env, shield) -> bool:
     """Whether the rollouts run :func:`~physafe.training.rollout.collect_rollout_scalar`
     (``scalar_rollout``; None: wherever it applies: one Aero 2 env without observation
-    noise or delay, a shield without delay or none, on the CPU)."""
+    noise or delay, a shield without delay or EKF or none, on the CPU)."""
     applies = (scalar_supported(env) and training_device(cfg).type == "cpu"
-               and (shield is None or not getattr(shield, "delay_steps", 0)))
+               and (shield is None or not (getattr(shield, "delay_steps", 0)
+                                           or getattr(shield, "estimate", None))))
     if cfg.scalar_rollout is None:
         return applies
     if cfg.scalar_rollout and not applies:
         raise ConfigError("scalar_rollout = true: needs physafe's Aero 2 env with "
                           f"ppo.num_envs = 1 (got {cfg.ppo.num_envs}), a plant without "
-                          "observation noise or delay, no delayed shield and device 'cpu'; "
-                          "allowed: false or null")
+                          "observation noise or delay, no delayed or EKF shield and device "
+                          "'cpu'; allowed: false or null")
     return cfg.scalar_rollout
 
 
@@ -251,7 +263,7 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
                     start: torch.Tensor, gamma: float, window_length: int | None = None,
                     returns: list | None = None, costs: list | None = None,
                     shield=None, shield_counts: dict | None = None,
-                    store_executed: bool = True):
+                    store_executed: bool = True, estimator=None):
     """Fill ``buffer`` with ``buffer.num_steps`` steps of ``env`` under ``policy`` (sampled).
 
     obs: (N, obs_dim) current observations; start: (N,) 1 where obs begins an episode.
@@ -262,7 +274,10 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
     With a ``shield`` (:class:`physafe.shield.SafetyFilter`) the environment gets the
     filtered action; the buffer stores it and its log-probability if ``store_executed``,
     else the proposal and its log-probability (module docstring);
-    ``shield_counts["interventions"]`` counts the changed actions.
+    ``shield_counts["interventions"]`` counts the changed actions. A shield built with
+    ``estimator="ekf"`` certifies from ``estimator``'s estimate
+    (:class:`~physafe.shield.estimate.StateEstimator` over the N envs, carried across
+    rollouts), folding in each step's measurement and the command executed.
     Returns the observations and episode-start flags to continue from.
     The policy acts through :class:`~physafe.ppo.sampler.RolloutSampler` (the same numbers
     as ``policy.distribution`` / ``policy.value``, cheaper); ``env.step`` must return
@@ -296,10 +311,14 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
                 # the shield certifies from what the sensors report (issue 20), as on a rig
                 seen = env.measured_state if getattr(getattr(env, "plant", None), "noisy",
                                                      False) else state
+                if estimator is not None:
+                    seen = estimator.update(seen.cpu().numpy().astype(np.float64))
                 # with a delay: the commands already queued, as the rig loop hands them
                 pending = env.pending_commands.cpu().numpy() if shield.delay_steps else None
                 executed, changed, _ = shield.filter_batch(seen, action, pending)
                 shield_counts["interventions"] += int(changed.sum())
+                if estimator is not None:
+                    estimator.sent(executed.cpu().numpy())
                 if store_executed:
                     action = executed
             means.append(mean)
@@ -309,6 +328,8 @@ def collect_rollout(env, policy: ActorCritic, buffer: RolloutBuffer, obs: torch.
                 fields["cost_values"].append(sampler.cost_value(z))
             obs, reward, terminated, truncated, info = env.step(executed)
             done = terminated | truncated
+            if estimator is not None:  # a new episode's first measurement starts its row
+                estimator.reset_rows(done.cpu().numpy())
             # the state after the step is the next one's unless an episode ended (reset)
             state = info.get("physical_state")
             if bool(done.any()):  # bootstrap (below) is a subset of done
@@ -378,6 +399,7 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
     multiplier = build_multiplier(cfg)
     adaptive = build_adaptive(cfg) if safety is not None else None
     shield = build_shield(cfg, env)
+    estimator = shield_estimator(shield, cfg.ppo.num_envs)
     counts = {"interventions": 0, "violating_steps": 0}
     update_fn = build_update(cfg, safety, multiplier)
     scalar = use_scalar_rollout(cfg, env, shield)
@@ -414,6 +436,8 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
         if isinstance(env, BatchedAero2Env):
             env.load_state_dict(ck["env"])
             obs, start = ck["obs"].to(device), ck["start"].to(device)
+        if estimator is not None:  # the filter's rows continue with the env's episodes
+            estimator.load_state_dict(ck["shield_estimator"])
         # a Gymnasium env cannot be restored: it continues from its fresh reset (new
         # episodes), so the saved observation would not match it
         update, global_step = ck["update"], ck["global_step"]
@@ -439,6 +463,7 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
             "multiplier": None if multiplier is None else multiplier.state_dict(),
             "violating_steps": counts["violating_steps"],
             "adaptive": None if adaptive is None else adaptive.state_dict(),
+            "shield_estimator": None if estimator is None else estimator.state_dict(),
         }, ckpt_path)
 
     writer = SummaryWriter(str(out / "tb"), purge_step=global_step)  # hides stale events
@@ -462,7 +487,8 @@ def train_physafe(cfg: TrainConfig, out_dir: str | Path, *, progress: bool = Tru
             else:
                 obs, start = collect_rollout(
                     env, policy, buffer, obs, start, p.gamma, window_length, returns,
-                    ended_costs, shield, counts, cfg.shield.stored_action == "executed")
+                    ended_costs, shield, counts, cfg.shield.stored_action == "executed",
+                    estimator)
             costs.extend(ended_costs)
             counts["violating_steps"] += int((buffer.costs > 0).sum())
             with torch.no_grad():
