@@ -235,7 +235,7 @@ def _deploy(args: argparse.Namespace) -> int:
                     theta_max_deg=args.theta_max, rescale_actions=args.rescale_actions,
                     estimator=args.estimator, hard_margin_deg=args.hard_margin,
                     max_missed=args.max_missed, progress=not args.no_progress,
-                    rig_options=_rig_options(args))
+                    rig_options=_rig_options(args), shield_estimator=args.shield_estimator)
     loop, stop = result["loop"], result["stop"]
     print(f"{args.target} on {args.rig}: {result['steps']} steps, stop: {stop['reason']}"
           + (f" ({stop['detail']})" if stop["detail"] else ""))
@@ -478,6 +478,11 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--shield", action="store_true", help="act through the runtime shield")
     dp.add_argument("--model-params", metavar="PARAMS.yaml",
                     help="the controller's model (mpc, lqi), as in physafe evaluate")
+    dp.add_argument("--shield-estimator", choices=("ekf",),
+                    help="the shield certifies from the loop's EKF on its identified model, "
+                         "over the filter's error box (needs --shield-model with its "
+                         "fit.json); the preflight waits at zero volts for the filter to "
+                         "settle and stops a rig noisier than the fit")
     _add_deploy_options(dp)
     dp.set_defaults(func=_deploy)
 

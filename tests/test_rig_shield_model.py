@@ -102,14 +102,121 @@ def test_loop_predicts_with_the_command_that_acts_under_a_delay(tmp_path):
                 theta_max=math.radians(30), v_scale=24.0, delay_steps=-1)
 
 
-def test_loop_refuses_a_shield_that_certifies_from_its_own_ekf(tmp_path):
+# --------------------------------------------------------------------------- EKF shield
+
+# a quiet rig's sensors as identify would report them (the encoder's count / sqrt 12 is
+# 0.00063 rad), the tachometers at the floor
+RIG_NOISE = {"theta": 0.001, "omega0": 0.1, "omega1": 0.1}
+
+
+def _identified_nominal(tmp_path):
+    model, stderr = Aero2Params(), {"Kpp": 2e-6, "K": 0.03}
+    save_params_yaml(model, tmp_path / "params.yaml", "test", 0)
+    fit = FitResult(params=model, start=Aero2Params(), fitted=tuple(stderr),
+                    estimate={k: getattr(model, k) for k in stderr}, stderr=dict(stderr),
+                    noise=dict(RIG_NOISE), condition_number=1.0, warnings=[], iterations=1,
+                    windows=1)
+    (tmp_path / "fit.json").write_text(json.dumps(fit_summary(fit)))
+    return tmp_path / "params.yaml"
+
+
+def test_rig_ekf_shield_weighs_the_loops_measurements(tmp_path):
+    """The filter's noise is the loop's measurement's: the fit's pitch noise, the rate an
+    encoder difference (sqrt 2 x 0.001 rad / 0.1 s = 0.014142 rad/s) with the 3 deg/s lag
+    term (0.052360 rad/s): hypot = 0.054236 rad/s; the rotor speeds the fit's."""
     import pytest
 
-    from physafe.shield import SafetyFilter
+    sh = rig_shield(_identified_nominal(tmp_path), make_task(), 0.5, estimator="ekf")
+    assert sh.estimate.noise_std == pytest.approx((0.001, 0.054236, 0.1, 0.1), rel=1e-4)
+    with pytest.raises(ValueError, match="--shield-estimator ekf: needs --shield-model"):
+        rig_shield(None, make_task(), 0.5, estimator="ekf")
+    with pytest.raises(ValueError, match="estimator = 'kf'"):
+        rig_shield(_identified_nominal(tmp_path), make_task(), 0.5, estimator="kf")
 
-    shield = SafetyFilter.from_identified(_identified(tmp_path), estimator="ekf",
-                                          noise_std=(0.003, 0.015, 1.0, 1.0))
-    with pytest.raises(ValueError, match="shield.estimate: a shield built with "
-                                         "estimator='ekf' is not supported on the rig"):
-        RigLoop(LockstepRig("none", 0), tmp_path / "log.csv", model=MODEL,
-                theta_max=math.radians(30), v_scale=24.0, shield=shield)
+
+def _ekf_loop(tmp_path, level="none", **options):
+    shield = rig_shield(_identified_nominal(tmp_path), make_task(), 0.5, estimator="ekf")
+    # the loop's own model (jump checks) a little off the shield's: the filter is the shield's
+    return RigLoop(LockstepRig(level, 0), tmp_path / "log.csv", model=Aero2Params(Kpp=2.2e-4),
+                   theta_max=math.radians(30), v_scale=24.0, shield=shield, **options)
+
+
+def test_rig_loop_certifies_from_the_ekf_shields_own_filter(tmp_path):
+    """The loop runs the shield's filter (its noise kept, not the preflight's), waits at zero
+    volts until its std is within the box, and hands the shield and the controller that
+    filter's estimate; full thrust towards the limit never crosses it."""
+    loop = _ekf_loop(tmp_path, settle_samples=2)  # too few for the filter to settle
+    shield = loop.shield
+    handed, filtered, seen = [], [], []
+    certify = shield.filter
+
+    def spy(x, action, pending=None):
+        handed.append(np.array(x))
+        filtered.append(loop.estimator.ekf.x[0].copy())
+        return certify(x, action, pending)
+
+    shield.filter = spy
+    x0 = loop.open()
+    assert loop.estimator.model == shield.params != loop.model
+    assert loop.converge_samples > 0  # it waited at zero volts, and logged those samples
+    logged = (tmp_path / "log.csv").read_text().splitlines()[1:]
+    assert len(logged) == 2 + loop.converge_samples
+    try:
+        np.testing.assert_array_equal(np.diag(loop.estimator.ekf.r),
+                                      np.square(shield.estimate.noise_std))
+        assert np.all(loop.estimator.std() <= np.array(shield.estimate.std) * (1 + 1e-6))
+        np.testing.assert_array_equal(x0, loop.estimator.ekf.x[0])
+        thetas = []
+        for _ in range(40):
+            rec = loop.step(lambda x: (seen.append(np.array(x)), np.array([1.0, -1.0]))[1])
+            thetas.append(rec["sample"].theta)
+    finally:
+        loop.close()
+    np.testing.assert_array_equal(np.array(handed), np.array(filtered))
+    np.testing.assert_array_equal(np.array(handed), np.array(seen))
+    # the estimate is the filter's, not the quantised encoder reading
+    assert np.mean([h[0] != t for h, t in zip(handed[1:], thetas)]) > 0.9
+    assert loop.interventions > 0 and loop.estimate_wide == 0
+    assert max(abs(t) for t in thetas) <= math.radians(30)
+
+
+def test_rig_loop_stops_where_the_ekf_shields_box_does_not_hold(tmp_path):
+    import pytest
+
+    from physafe.rig.loop import SafeStop
+
+    # sensors noisier than the fit (moderate: 0.2 deg = 0.0035 rad against 0.001 rad)
+    loop = _ekf_loop(tmp_path, level="moderate")
+    with pytest.raises(SafeStop, match="preflight theta noise std") as info:
+        loop.open()
+    assert info.value.reason == "noise" and loop.rig.stopped
+    # the filter switched off by its consistency monitor: the next period stops the rig
+    (tmp_path / "b").mkdir()
+    loop = _ekf_loop(tmp_path / "b")
+    loop.open()
+    try:
+        loop.step(lambda x: np.zeros(2))
+        loop.estimator.ekf.consistent[0] = False
+        with pytest.raises(SafeStop, match="failed its consistency monitor") as info:
+            loop.step(lambda x: np.zeros(2))
+    finally:
+        loop.close()
+    assert info.value.reason == "estimate" and loop.rig.stopped
+    with pytest.raises(ValueError, match="estimator = 'diff': a shield built with "
+                                         "estimator='ekf'"):
+        _ekf_loop(tmp_path / "b", estimator="diff")
+
+
+def test_deploy_with_the_ekf_shield_reports_it(tmp_path):
+    from physafe.rig.deploy import deploy
+
+    path = _identified_nominal(tmp_path)
+    result = deploy("lqi", "lockstep:none:0", tmp_path / "run", seconds=15.0, shield=True,
+                    shield_model=path, shield_estimator="ekf")
+    assert result["stop"]["reason"] == "completed" and result["violation_rate"] == 0.0
+    assert result["shield_estimator"]["estimator"] == "ekf"
+    assert result["shield_estimate_wide_rate"] == 0.0 and result["shield_converge_samples"] >= 0
+    import pytest
+
+    with pytest.raises(ValueError, match="--shield-estimator ekf: needs --shield"):
+        deploy("lqi", "lockstep:none:0", tmp_path / "no", seconds=2.0, shield_estimator="ekf")

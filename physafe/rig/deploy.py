@@ -103,23 +103,45 @@ def build_reference(kind: str, task, steps: int, seed: int) -> np.ndarray:
     return np.concatenate([arr, np.full(max(0, length - arr.size), arr[-1])])[:length]
 
 
-def rig_shield(shield_model, task, margin_deg: float, v_max: float | None = None):
+def rig_shield(shield_model, task, margin_deg: float, v_max: float | None = None,
+               estimator: str | None = None):
     """The deployment's shield. An identified model (a params.yaml with identify's fit.json
     beside it) certifies its uncertainty set and its delay
     (:meth:`~physafe.shield.SafetyFilter.from_identified`: 3 standard errors, the fit's
     sensor noise estimate plus an encoder count); any other model (None: nominal, a dict, a
     params.yaml alone) is taken as exact, with ``margin_deg``. ``v_max``: the volts of a
-    normalised action when the policy's actions are rescaled to the rig."""
+    normalised action when the policy's actions are rescaled to the rig. ``estimator="ekf"``
+    (an identified model only): the shield certifies from the loop's EKF on its model, over
+    that filter's error box, the filter weighing the loop's measurements with the fit's
+    sensor noise (:func:`~physafe.rig.loop.measurement_noise_std`: the rate an encoder
+    difference)."""
     from physafe.shield import SafetyFilter, resolve_model
+    from physafe.shield.estimate import check_estimator
 
     overrides = {} if v_max is None else {"v_max": float(v_max)}
+    estimator = check_estimator(estimator)
     if isinstance(shield_model, (str, Path)):
         path = Path(shield_model)
         fit = (path if path.is_dir() else path.parent) / "fit.json"
         if fit.exists():
+            noise = None
+            if estimator is not None:
+                from physafe.identification.params_io import load_params_yaml
+                from physafe.rig.loop import measurement_noise_std
+                from physafe.shield.uncertainty import load_fit_uncertainty, noise_std_from_fit
+
+                params = load_params_yaml(path / "params.yaml" if path.is_dir() else path)
+                _, fit_noise = load_fit_uncertainty(fit, params, 3.0)
+                theta, _, om0, om1 = noise_std_from_fit(fit_noise, task.dt)
+                noise = measurement_noise_std(theta, None, (om0, om1), task.dt)
             return SafetyFilter.from_identified(
                 path, theta_max_deg=task.theta_max_deg, margin_deg=margin_deg, dt=task.dt,
-                substeps=task.substeps, overrides=overrides)
+                substeps=task.substeps, overrides=overrides, noise_std=noise,
+                estimator=estimator)
+    if estimator is not None:
+        raise ValueError(f"--shield-estimator {estimator}: needs --shield-model with an "
+                         "identified model (params.yaml with identify's fit.json beside it; "
+                         f"got {shield_model!r})")
     model = resolve_model(shield_model)
     return SafetyFilter(task.theta_max_deg, margin_deg=margin_deg,
                         model=model.replace(**overrides), dt=task.dt, substeps=task.substeps)
@@ -197,10 +219,12 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
            estimator: str = "ekf", hard_margin_deg: float = HARD_MARGIN_DEG,
            max_missed: int | None = MAX_MISSED, deadline_s: float | None = None,
            seed: int = REFERENCE_SEED, progress: bool = False, act_hook=None,
-           rig_options: dict | None = None, max_lag_periods: float | None = 1.0) -> dict:
+           rig_options: dict | None = None, max_lag_periods: float | None = 1.0,
+           shield_estimator: str | None = None) -> dict:
     """Run ``target`` on ``rig`` (a spec or a :class:`Rig`) and write DIR/log.csv and
     DIR/eval.json; returns the eval.json dict. ``act_hook(k)`` (tests) runs inside each
-    period before the controller acts."""
+    period before the controller acts. ``shield_estimator="ekf"``: the shield certifies
+    from the loop's EKF (:func:`rig_shield`)."""
     out = Path(out)
     if (out / "log.csv").exists():
         raise ValueError(f"--out {out}: already holds a log (log.csv); choose another "
@@ -240,7 +264,10 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
     if shield:
 
         margin = RIG_SHIELD_MARGIN_DEG if shield_margin_deg is None else shield_margin_deg
-        filt = rig_shield(shield_model, task, margin, v_scale if rescaled else None)
+        filt = rig_shield(shield_model, task, margin, v_scale if rescaled else None,
+                          shield_estimator)
+    elif shield_estimator is not None:
+        raise ValueError(f"--shield-estimator {shield_estimator}: needs --shield")
     out.mkdir(parents=True, exist_ok=True)
     delay = filt.delay_steps if filt is not None else 0
     if not delay and model_params is not None:
@@ -316,6 +343,11 @@ def _result(target, spec, reference, task, thetas, actions, states, ref, loop, s
                        "shield_action_change_mean": loop.change_sum / (2 * steps),
                        "shield_margin_deg": filt.margin_deg, "shield_horizon": filt.horizon,
                        "shield_model": None if shield_model is None else str(shield_model)})
+        spec = getattr(filt, "estimate", None)
+        result["shield_estimator"] = None if spec is None else spec.to_dict()
+        if spec is not None:
+            result["shield_estimate_wide_rate"] = loop.estimate_wide / steps
+            result["shield_converge_samples"] = loop.converge_samples
     result["model_params"] = None if model_params is None else str(model_params)
     result["action"] = {"v_scale": v_scale, "rescaled": rescaled,
                         "rig_max_voltage": loop.rig.max_voltage}

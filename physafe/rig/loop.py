@@ -35,6 +35,10 @@ detects the cause, before anything else is written, on:
   a soft constraint the metrics count; the hard limit ends the run well before the end
   stop at 70 deg);
 * ``rig_error``: any :class:`~physafe.rig.RigError` (read, write, device);
+* with a shield built with ``estimator="ekf"`` (its box is its own filter's error, and the
+  loop runs that filter): ``noise``, the preflight's sensor noise beyond the one the filter
+  was built for (past its sampling spread); ``estimate``, the filter not within its box after
+  ``CONVERGE_SAMPLES`` more zero-volt samples, or switched off by its consistency monitor;
 * ``stale`` also when a sample arrives more than ``max_lag_periods`` (default 1) wall
   periods later against the rig clock than the earliest one did: the process stalled and
   the loop is reading buffered, old samples (a buffered task read, as Quanser's, or the
@@ -96,7 +100,13 @@ MAX_MISSED = 2
 SETTLE_SAMPLES = 10
 ESTIMATORS = ("ekf", "diff")
 STOP_REASONS = ("completed", "stale", "nan", "jump", "frozen", "hard_limit", "rig_error",
-                "sigint", "sigterm", "deadline", "error")
+                "sigint", "sigterm", "deadline", "error", "noise", "estimate")
+# an EKF shield's preflight: zero volts until the filter's std is within the box it was built
+# for, at most this many samples (10 s) after the settle samples
+CONVERGE_SAMPLES = 100
+# the preflight's noise against the EKF shield's: a sample std above this quantile of its
+# sampling distribution under the shield's std (chi-square) says the rig is noisier
+NOISE_QUANTILE = 0.999
 PHASES = {"settle": 0, "run": 1, "hold": 2}
 P = ANNOTATION_PREFIX
 LOOP_COLUMNS = tuple(P + c for c in (
@@ -142,19 +152,49 @@ class LoopStats:
                 "period_jitter_ms_max": float(jitter.max()) if jitter.size else float("nan")}
 
 
-class RateEstimator:
-    """Full state (4,) SI from samples: pitch rate by EKF or backward difference (module)."""
+def measurement_noise_std(theta_std: float, rate_std: float | None,
+                          omega_std: tuple[float, float], dt: float
+                          ) -> tuple[float, float, float, float]:
+    """(4,) SI std of the loop's measurement (theta, rate, omega0, omega1) from the sensors'
+    std: theta floored at the encoder's quantisation (count / sqrt 12); the rate a backward
+    difference (``rate_std`` None: sqrt 2 theta std / dt) or the rig's own (``rate_std``),
+    floored at the difference of quantised samples, with ``LAG_STD`` for its lag; the rotor
+    speeds floored at ``OMEGA_NOISE_FLOOR``. The preflight and the rig's EKF shield both
+    take their filter's noise from here."""
+    q = ENCODER_QUANTUM / math.sqrt(12)
+    theta = max(float(theta_std), q)
+    raw_rate = math.sqrt(2) * theta / dt if rate_std is None else float(rate_std)
+    rate = math.hypot(max(raw_rate, math.sqrt(2) * q / dt), LAG_STD)
+    return (theta, rate, *(max(float(w), OMEGA_NOISE_FLOOR) for w in omega_std))
 
-    def __init__(self, kind: str, model: Aero2Params, dt: float, substeps: int):
+
+class RateEstimator:
+    """Full state (4,) SI from samples: pitch rate by EKF or backward difference (module).
+
+    ``spec``: an EKF shield's :class:`~physafe.shield.estimate.EstimateSpec`: the filter is
+    then the shield's own (its model ``model``, its Q and R, compiled), which the shield
+    certifies from and whose noise the preflight checks rather than replaces."""
+
+    def __init__(self, kind: str, model: Aero2Params, dt: float, substeps: int, spec=None):
         if kind not in ESTIMATORS:
             raise ValueError(f"estimator = {kind!r}: allowed {ESTIMATORS}")
+        if spec is not None and kind != "ekf":
+            raise ValueError(f"estimator = {kind!r}: a shield built with estimator='ekf' "
+                             "certifies from its EKF, which the loop runs (the controller "
+                             "sees the same estimate); allowed: 'ekf'")
         self.kind, self.model, self.dt, self.substeps = kind, model, dt, substeps
+        self.spec = spec
         self.ekf = None
         self.prev: RigSample | None = None
 
     def prepare(self) -> None:
         """Build the EKF (CasADi, ~0.1-1 s): before the rig runs, never inside a period."""
         if self.kind == "ekf" and self.ekf is None:
+            if self.spec is not None:
+                from physafe.shield.estimate import shield_kalman
+
+                self.ekf, _ = shield_kalman(self.model, self.spec, self.dt, self.substeps)
+                return
             from physafe.controllers.estimator import DEFAULT_PROCESS_STD, KalmanEstimator
             from physafe.controllers.mpc import discrete_step_function
 
@@ -162,9 +202,19 @@ class RateEstimator:
             self.ekf = KalmanEstimator(step, (1.0, 1.0, 1.0, 1.0), DEFAULT_PROCESS_STD)
 
     def configure(self, noise_std: tuple[float, float, float, float]) -> None:
-        """Sensor noise (theta, rate measurement, omega0, omega1 std, SI) for the EKF."""
-        if self.ekf is not None:
+        """Sensor noise (theta, rate measurement, omega0, omega1 std, SI) for the EKF (an
+        EKF shield's filter keeps the noise its box was built for)."""
+        if self.ekf is not None and self.spec is None:
             self.ekf.r = np.diag(np.square(np.asarray(noise_std, dtype=float)))
+
+    def std(self) -> np.ndarray:
+        """(4,) std of the EKF's estimate (its covariance's diagonal), SI."""
+        return np.sqrt(np.maximum(np.diagonal(self.ekf.p[0]), 0.0))
+
+    @property
+    def consistent(self) -> bool:
+        """False once the EKF's consistency monitor has switched it off (raw measurement)."""
+        return self.ekf is None or bool(self.ekf.consistent[0])
 
     def rate_measurement(self, s: RigSample) -> float:
         if s.theta_dot is not None:
@@ -210,12 +260,6 @@ class RigLoop:
         if not 0 < v_scale <= rig.max_voltage + 1e-12:
             raise ValueError(f"v_scale = {v_scale!r} V: allowed range (0, {rig.max_voltage}] "
                              "(the rig's limit)")
-        if getattr(shield, "estimate", None) is not None:
-            # its box is its own EKF's error; this loop runs another filter (the encoder's
-            # difference as the rate, the preflight's noise), whose error that box may not hold
-            raise ValueError("shield.estimate: a shield built with estimator='ekf' is not "
-                             "supported on the rig loop yet (the loop runs its own EKF); "
-                             "build the rig's shield with estimator=None")
         self.rig, self.model, self.shield = rig, model, shield
         # the plant's actuation delay as the model knows it (identify --delays): the voltage
         # acting over a period is the command written delay_steps periods before
@@ -238,7 +282,13 @@ class RigLoop:
             else max_lag_periods * self.wall_period
         self._lag_floor: float | None = None
         self.settle_samples = int(settle_samples)
-        self.estimator = RateEstimator(estimator, model, self.dt, substeps)
+        # an EKF shield certifies over its own filter's error: the loop runs that filter
+        # (the shield's model, Q and R), and the controller sees the same estimate
+        spec = getattr(shield, "estimate", None)
+        self.estimator = RateEstimator(estimator, model if spec is None else shield.params,
+                                       self.dt, substeps, spec)
+        self.estimate_wide = 0  # periods whose filter std exceeded the shield's box
+        self.converge_samples = 0  # preflight samples an EKF shield waited for its filter
         self.log_path, self.experiment, self.append = Path(log_path), experiment, append
         self.progress = progress
         self.stats = LoopStats()
@@ -290,7 +340,10 @@ class RigLoop:
                 self._log(s, PHASES["settle"], -1, 0.0, None, np.zeros(2), np.zeros(2),
                           False, False, 0.0)
             self._configure_noise(samples)
-            self.x = self.estimator.update(samples[-1], None)
+            if self.estimator.spec is None:
+                self.x = self.estimator.update(samples[-1], None)
+            else:
+                self.x = self._converge(samples)
             return self.x.copy()
         except BaseException as exc:  # the preflight failed: a safe stop like any other
             self._abort(exc)
@@ -301,13 +354,63 @@ class RigLoop:
         om = np.array([[s.omega0, s.omega1] for s in samples])
         rate = np.diff(th) / self.dt if samples[0].theta_dot is None else \
             np.array([s.theta_dot for s in samples])
-        q = ENCODER_QUANTUM / math.sqrt(12)
-        std_theta = max(float(np.std(th, ddof=1)), q)
-        std_rate = math.hypot(max(float(np.std(rate, ddof=1)) if rate.size > 1 else 0.0,
-                                  math.sqrt(2) * q / self.dt), LAG_STD)
-        std_om = [max(float(np.std(om[:, i], ddof=1)), OMEGA_NOISE_FLOOR) for i in (0, 1)]
-        self.noise_std = (std_theta, std_rate, *std_om)
+        self.noise_std = measurement_noise_std(
+            float(np.std(th, ddof=1)), float(np.std(rate, ddof=1)) if rate.size > 1 else 0.0,
+            (float(np.std(om[:, 0], ddof=1)), float(np.std(om[:, 1], ddof=1))), self.dt)
+        spec = self.estimator.spec
+        if spec is not None:
+            # the shield's box holds for the noise its filter was built for: a rig that is
+            # noisier (beyond the sample std's sampling spread) stops before the run
+            from scipy.stats import chi2
+
+            dof = len(samples) - 1
+            spread = math.sqrt(chi2.ppf(NOISE_QUANTILE, dof) / dof)
+            names = ("theta", "theta_dot", "omega0", "omega1")
+            for name, got, built in zip(names, self.noise_std, spec.noise_std):
+                if got > built * spread:
+                    raise SafeStop("noise", f"preflight {name} noise std {got:.4g} (SI) "
+                                            f"beyond the {built:.4g} the EKF shield's box was "
+                                            f"built for (x {spread:.2f}, its "
+                                            f"{NOISE_QUANTILE:.1%} sampling bound over {dof + 1}"
+                                            " samples): identify on this rig's data again")
         self.estimator.configure(self.noise_std)
+
+    def _converge(self, samples: list[RigSample]) -> np.ndarray:
+        """An EKF shield's filter through the preflight's samples (zero volts), then more
+        samples at zero volts until its std is within the shield's box: the run starts only
+        where the box holds. Returns the estimate (4,)."""
+        x = self.estimator.update(samples[0], None)
+        for s in samples[1:]:
+            x = self.estimator.update(s, np.zeros(2))
+        limit = np.asarray(self.estimator.spec.std) * (1.0 + 1e-6)
+        extra = 0
+        while np.any(self.estimator.std() > limit) or not self.estimator.consistent:
+            if extra >= CONVERGE_SAMPLES or not self.estimator.consistent:
+                raise SafeStop("estimate", f"the EKF shield's filter did not settle within "
+                                           f"its box at zero volts ({extra} samples after the "
+                                           "preflight; std "
+                                           f"{np.round(self.estimator.std(), 5).tolist()}, box "
+                                           f"built for {np.round(limit, 5).tolist()}, "
+                                           f"consistent: {self.estimator.consistent})")
+            s = self._read_checked(settle=True)
+            self.rig.write(np.zeros(2))
+            self._log(s, PHASES["settle"], -1, 0.0, None, np.zeros(2), np.zeros(2), False,
+                      False, 0.0)
+            x = self.estimator.update(s, np.zeros(2))
+            extra += 1
+        self.converge_samples = extra
+        return x
+
+    def _check_estimate(self) -> None:
+        """An EKF shield's filter, each period: a filter its consistency monitor has switched
+        off no longer bounds the state within the box (safe stop); a std above the box's
+        is counted."""
+        if not self.estimator.consistent:
+            raise SafeStop("estimate", "the EKF shield's filter failed its consistency "
+                                       "monitor: the model does not explain the rig's samples,"
+                                       " so the box the shield certifies over does not hold")
+        self.estimate_wide += int(np.any(self.estimator.std()
+                                         > np.asarray(self.estimator.spec.std) * (1 + 1e-6)))
 
     def close(self) -> None:
         """Zero volts and release the rig (idempotent); restore signal handlers."""
@@ -441,6 +544,8 @@ class RigLoop:
             t_read = self.last_read
             x = self.estimator.update(s, self.v_acting)
             self.x = x
+            if self.estimator.spec is not None:
+                self._check_estimate()
             raw = np.asarray(act(x), dtype=np.float64).reshape(-1)
             if raw.shape != (2,) or not np.all(np.isfinite(raw)):
                 raise SafeStop("error", f"controller returned {raw!r}: need 2 finite values")
@@ -557,4 +662,4 @@ class RigLoop:
 
 __all__ = ["RigLoop", "SafeStop", "LoopStats", "RateEstimator", "predict", "LOOP_COLUMNS",
            "STOP_REASONS", "ESTIMATORS", "HARD_MARGIN_DEG", "JUMP_DEG", "FROZEN_DEG",
-           "MAX_MISSED", "ENCODER_QUANTUM"]
+           "MAX_MISSED", "ENCODER_QUANTUM", "measurement_noise_std", "CONVERGE_SAMPLES"]

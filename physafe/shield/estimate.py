@@ -262,7 +262,7 @@ def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
     return step
 
 
-def _kalman(params: Aero2Params, spec: EstimateSpec, dt: float, substeps: int):
+def shield_kalman(params: Aero2Params, spec: EstimateSpec, dt: float, substeps: int):
     """The MPC's EKF on ``params``; its predict + update compiled when a C compiler is
     there (:func:`compiled_ekf_step`), else the NumPy equations. Returns (filter, backend)."""
     from physafe.controllers.estimator import KalmanEstimator
@@ -290,7 +290,7 @@ class StateEstimator:
     def __init__(self, params: Aero2Params, spec: EstimateSpec, delay_steps: int, dt: float,
                  substeps: int):
         self.params, self.spec, self.delay_steps = params, spec, int(delay_steps)
-        self.kalman, self.backend = _kalman(params, spec, dt, substeps)
+        self.kalman, self.backend = shield_kalman(params, spec, dt, substeps)
         self._std_limit = np.asarray(spec.std) * (1.0 + 1e-6)
         self.reset(1)
 
@@ -364,6 +364,6 @@ def estimator_for(shield) -> StateEstimator | None:
     return StateEstimator(shield.params, spec, shield.delay_steps, shield.dt, shield.substeps)
 
 
-__all__ = ["EstimateSpec", "StateEstimator", "estimator_for", "estimate_spec", "riccati_steady_state",
+__all__ = ["EstimateSpec", "StateEstimator", "estimator_for", "shield_kalman", "estimate_spec", "riccati_steady_state",
            "steady_state_std", "model_step_error", "linearisations", "operating_samples",
            "check_estimator", "ESTIMATORS"]
