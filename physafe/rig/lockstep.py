@@ -42,9 +42,11 @@ class LockstepRig(Rig):
         self.k = -1
         self._cmd = np.zeros(2)
         self.stopped = True
+        self.true_theta: list[float] = []  # the plant's pitch at each sample, rad (studies)
 
     def open(self) -> None:
         self.env.reset(seed=0)
+        self.true_theta = []
         self.k = -1
         self._cmd = np.zeros(2)
         self.stopped = False
@@ -54,6 +56,7 @@ class LockstepRig(Rig):
             a = torch.as_tensor(self._cmd[None] / self.v_max, dtype=torch.float64)
             self.env.step(a)
         self.k += 1
+        self.true_theta.append(float(self.env.physical_state[0, 0]))
         m = self.env.measured_state[0].numpy() if self.env.plant.noisy \
             else self.env.physical_state[0].numpy()
         theta = float(m[0])
