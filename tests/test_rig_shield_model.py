@@ -164,7 +164,7 @@ def test_rig_loop_certifies_from_the_ekf_shields_own_filter(tmp_path):
     try:
         np.testing.assert_array_equal(np.diag(loop.estimator.ekf.r),
                                       np.square(shield.estimate.noise_std))
-        assert np.all(loop.estimator.std() <= np.array(shield.estimate.std) * (1 + 1e-6))
+        assert np.all(np.array(loop.estimator.std()) <= np.array(shield.estimate.std) * (1 + 1e-6))
         np.testing.assert_array_equal(x0, loop.estimator.ekf.x[0])
         thetas = []
         for _ in range(40):

@@ -207,9 +207,10 @@ class RateEstimator:
         if self.ekf is not None and self.spec is None:
             self.ekf.r = np.diag(np.square(np.asarray(noise_std, dtype=float)))
 
-    def std(self) -> np.ndarray:
-        """(4,) std of the EKF's estimate (its covariance's diagonal), SI."""
-        return np.sqrt(np.maximum(np.diagonal(self.ekf.p[0]), 0.0))
+    def std(self) -> list[float]:
+        """(4,) std of the EKF's estimate (its covariance's diagonal), SI. In Python floats:
+        NumPy on the strided diagonal measured ~0.25 ms a call inside a period."""
+        return [math.sqrt(max(v, 0.0)) for v in self.ekf.p[0].diagonal().tolist()]
 
     @property
     def consistent(self) -> bool:
@@ -382,15 +383,16 @@ class RigLoop:
         x = self.estimator.update(samples[0], None)
         for s in samples[1:]:
             x = self.estimator.update(s, np.zeros(2))
-        limit = np.asarray(self.estimator.spec.std) * (1.0 + 1e-6)
+        limit = [s * (1.0 + 1e-6) for s in self.estimator.spec.std]
         extra = 0
-        while np.any(self.estimator.std() > limit) or not self.estimator.consistent:
+        while any(s > m for s, m in zip(self.estimator.std(), limit)) \
+                or not self.estimator.consistent:
             if extra >= CONVERGE_SAMPLES or not self.estimator.consistent:
                 raise SafeStop("estimate", f"the EKF shield's filter did not settle within "
                                            f"its box at zero volts ({extra} samples after the "
                                            "preflight; std "
-                                           f"{np.round(self.estimator.std(), 5).tolist()}, box "
-                                           f"built for {np.round(limit, 5).tolist()}, "
+                                           f"{[round(v, 5) for v in self.estimator.std()]}, "
+                                           f"box built for {[round(v, 5) for v in limit]}, "
                                            f"consistent: {self.estimator.consistent})")
             s = self._read_checked(settle=True)
             self.rig.write(np.zeros(2))
@@ -409,8 +411,8 @@ class RigLoop:
             raise SafeStop("estimate", "the EKF shield's filter failed its consistency "
                                        "monitor: the model does not explain the rig's samples,"
                                        " so the box the shield certifies over does not hold")
-        self.estimate_wide += int(np.any(self.estimator.std()
-                                         > np.asarray(self.estimator.spec.std) * (1 + 1e-6)))
+        self.estimate_wide += any(s > m * (1.0 + 1e-6) for s, m in
+                                  zip(self.estimator.std(), self.estimator.spec.std))
 
     def close(self) -> None:
         """Zero volts and release the rig (idempotent); restore signal handlers."""

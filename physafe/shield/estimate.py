@@ -291,7 +291,7 @@ class StateEstimator:
                  substeps: int):
         self.params, self.spec, self.delay_steps = params, spec, int(delay_steps)
         self.kalman, self.backend = shield_kalman(params, spec, dt, substeps)
-        self._std_limit = np.asarray(spec.std) * (1.0 + 1e-6)
+        self._std_limit_list = [s * (1.0 + 1e-6) for s in spec.std]
         self.reset(1)
 
     def reset(self, num_envs: int) -> None:
@@ -316,11 +316,15 @@ class StateEstimator:
         v = self.params.v_max * self._history[:, 0]
         # a row's first measurement after a reset initialises it (KalmanEstimator.started)
         out = np.stack([self.kalman.estimate(i, y[i], v[i]) for i in range(self.num_envs)])
-        # np.maximum, not np.clip: np.clip(..., 0.0, None) measured ~0.3 ms a call here
-        std = np.sqrt(np.maximum(np.diagonal(self.kalman.p, axis1=1, axis2=2), 0.0))
+        # a ufunc on the strided diagonal view measured ~0.25 ms a call between environment
+        # steps (~0.01 ms on a contiguous copy); np.clip(..., 0.0, None) was as slow
+        std = np.sqrt(np.maximum(np.diagonal(self.kalman.p, axis1=1, axis2=2).copy(), 0.0))
         self.steps += self.num_envs
-        self.fallback_steps += int((~self.kalman.consistent).sum())
-        self.wide_steps += int(np.any(std > self._std_limit, axis=1).sum())
+        # counted without NumPy reductions: np.any(..., axis=1).sum() measured ~0.3 ms a call
+        # between environment steps, the loop below ~0.01 ms per row
+        self.fallback_steps += self.num_envs - int(np.count_nonzero(self.kalman.consistent))
+        limit = self._std_limit_list
+        self.wide_steps += sum(any(s > m for s, m in zip(row, limit)) for row in std.tolist())
         return out
 
     def sent(self, commands: np.ndarray) -> None:
