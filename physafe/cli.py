@@ -268,7 +268,8 @@ def _rig_finetune(args: argparse.Namespace) -> int:
                            learning_rate=args.learning_rate,
                            rescale_actions=args.rescale_actions, seed=args.seed,
                            progress=not args.no_progress, rig_options=_rig_options(args),
-                           model_params=args.model_params)
+                           model_params=args.model_params,
+                           shield_estimator=args.shield_estimator)
     print(f"{args.target} on {args.rig}: {summary['episodes']} episodes, "
           f"{summary['rig_seconds'] / 60:.1f} rig minutes, {summary['model_updates']} model "
           f"updates, {summary['violating_samples']} violating samples, stop: "
@@ -500,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--learning-rate", type=float, default=1e-4)
     rf.add_argument("--model-params", metavar="PARAMS.yaml",
                     help="starting model of the shield and the lookahead (default: the run's)")
+    rf.add_argument("--shield-estimator", choices=("ekf",),
+                    help="the shield certifies from the loop's EKF on each identified model "
+                         "(needs --model-params with its fit.json)")
     rf.add_argument("--rescale-actions", action="store_true")
     rf.add_argument("--rig-max-voltage", type=float, metavar="V",
                     help="a simulated rig's largest voltage (default 15, as Quanser's driver)")

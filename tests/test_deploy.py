@@ -363,6 +363,30 @@ def test_rig_finetune_updates_policy_and_model_and_resumes(tmp_path):
     assert [e.name.split(":")[1] for e in exps] == ["session0", "session1"]
 
 
+@pytest.mark.slow  # ~15 s CPU: PPO updates, identifications and EKF shields rebuilt
+def test_rig_finetune_with_the_ekf_shield(tmp_path):
+    """The shield certifies from the loop's EKF from the start (the identified model given)
+    and after each model update (the new fit's filter); no violation, the rig at zero."""
+    import csv
+
+    from test_rig_shield_model import _identified_nominal
+
+    from physafe.rig.online import rig_finetune
+
+    run = _untrained_run(tmp_path, ["safety.lam=0"])
+    (tmp_path / "id").mkdir()
+    p = Aero2Params().replace(Ksp=Aero2Params().Ksp * 1.2)
+    rig = PlantRig(p, quantise=True, pace=0.005)
+    summ = rig_finetune(str(run), rig, tmp_path / "ft", minutes=0.25, episode_seconds=5.0,
+                        reidentify_every=1, identify_seconds=30, fit=("Ksp",),
+                        model_params=str(_identified_nominal(tmp_path / "id")),
+                        shield_estimator="ekf")
+    assert summ["stop"] == "completed" and summ["violating_samples"] == 0
+    assert rig.v == (0.0, 0.0)
+    rows = list(csv.DictReader((tmp_path / "ft" / "models.csv").open()))
+    assert len(rows) >= 1
+
+
 # the shared test machine stalls processes for tenths of a second: a longer amplifier
 # watchdog than the real rig's two periods, so that a stall is not a test failure
 RIG = {"max_voltage": 24.0, "watchdog_periods": 20}

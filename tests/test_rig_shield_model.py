@@ -220,3 +220,59 @@ def test_deploy_with_the_ekf_shield_reports_it(tmp_path):
 
     with pytest.raises(ValueError, match="--shield-estimator ekf: needs --shield"):
         deploy("lqi", "lockstep:none:0", tmp_path / "no", seconds=2.0, shield_estimator="ekf")
+
+
+def test_a_model_update_moves_the_loops_filter_to_the_new_model(tmp_path):
+    """After a model update (rig-finetune) the loop's EKF is the new EKF shield's filter:
+    its model, its noise, the estimate and covariance carried over; a new shield built for
+    quieter sensors than the preflight measured stops the rig (noise)."""
+    import pytest
+
+    from physafe.rig.loop import SafeStop
+
+    loop = _ekf_loop(tmp_path)
+    loop.open()
+    try:
+        for _ in range(5):
+            loop.step(lambda x: np.array([0.3, -0.3]))
+        before = loop.estimator.ekf
+        x, p = before.x.copy(), before.p.copy()
+        (tmp_path / "new").mkdir()
+        new_shield = rig_shield(_identified_nominal(tmp_path / "new"), make_task(), 0.5,
+                                estimator="ekf")
+        new_model = Aero2Params(Kpp=2.2e-4)
+        new_shield.params = new_model  # as if re-identified (the box is the fixture's)
+        loop.replace_models(new_shield, new_model)
+        assert loop.shield is new_shield and loop.model == new_model
+        assert loop.estimator.model == new_model and loop.estimator.ekf is not before
+        np.testing.assert_array_equal(loop.estimator.ekf.x, x)
+        np.testing.assert_array_equal(loop.estimator.ekf.p, p)
+        np.testing.assert_array_equal(np.diag(loop.estimator.ekf.r),
+                                      np.square(new_shield.estimate.noise_std))
+        # the new filter predicts with the new model: its next estimate differs from the
+        # old filter's on the same sample
+        old_next = before.step(x[0], p[0], x[0], np.array([7.2, -7.2]))[0]
+        new_next = loop.estimator.ekf.step(x[0], p[0], x[0], np.array([7.2, -7.2]))[0]
+        assert not np.allclose(old_next, new_next)
+        loop.step(lambda x: np.zeros(2))
+        import dataclasses
+
+        quiet = dataclasses.replace(new_shield.estimate, noise_std=(1e-5, 1e-3, 1e-3, 1e-3))
+        new_shield.estimate = quiet
+        with pytest.raises(SafeStop, match="preflight theta noise std") as info:
+            loop.replace_models(new_shield, new_model, loop.new_estimator(new_shield,
+                                                                          new_model))
+        assert info.value.reason == "noise" and loop.rig.stopped
+    finally:
+        loop.close()
+
+
+def test_rig_finetune_refuses_an_ekf_shield_without_an_identified_start(tmp_path):
+    import pytest
+
+    from physafe.rig.online import rig_finetune
+
+    with pytest.raises(ValueError, match="--shield-estimator ekf: needs --model-params with "
+                                         "identify's fit.json"):
+        rig_finetune(str(tmp_path), "lockstep:none:0", tmp_path / "ft", minutes=0.1,
+                     shield_estimator="ekf")

@@ -352,7 +352,7 @@ def _result(target, spec, reference, task, thetas, actions, states, ref, loop, s
     result["action"] = {"v_scale": v_scale, "rescaled": rescaled,
                         "rig_max_voltage": loop.rig.max_voltage}
     result["estimator"] = estimator
-    result["sensor_noise_std"] = list(getattr(loop, "noise_std", ()))
+    result["sensor_noise_std"] = list(loop.noise_std or ())
     result["loop"] = {**loop.stats.summary(loop.wall_period),
                       "deadline_ms": loop.deadline * 1e3, "wall_period_ms":
                       loop.wall_period * 1e3, "speedup": loop.speedup,

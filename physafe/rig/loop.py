@@ -290,6 +290,9 @@ class RigLoop:
                                        self.dt, substeps, spec)
         self.estimate_wide = 0  # periods whose filter std exceeded the shield's box
         self.converge_samples = 0  # preflight samples an EKF shield waited for its filter
+        self.noise_std: tuple | None = None  # measured in the preflight
+        self._noise_samples = 0
+        self._spread: float | None = None
         self.log_path, self.experiment, self.append = Path(log_path), experiment, append
         self.progress = progress
         self.stats = LoopStats()
@@ -325,6 +328,8 @@ class RigLoop:
     def open(self) -> np.ndarray:
         """Open the rig, run the preflight (zero volts, sensor noise), return x_0 (4,)."""
         self.estimator.prepare()
+        if self.estimator.spec is not None:
+            self._noise_spread()  # before the rig's clock runs (SciPy's import)
         self._install_signals()
         try:
             self.rig.open()  # a board that fails to open: its own error, raised as is
@@ -358,23 +363,67 @@ class RigLoop:
         self.noise_std = measurement_noise_std(
             float(np.std(th, ddof=1)), float(np.std(rate, ddof=1)) if rate.size > 1 else 0.0,
             (float(np.std(om[:, 0], ddof=1)), float(np.std(om[:, 1], ddof=1))), self.dt)
-        spec = self.estimator.spec
-        if spec is not None:
-            # the shield's box holds for the noise its filter was built for: a rig that is
-            # noisier (beyond the sample std's sampling spread) stops before the run
+        self._noise_samples = len(samples)
+        if self.estimator.spec is not None:
+            self._check_noise(self.estimator.spec)
+        self.estimator.configure(self.noise_std)
+
+    def _noise_spread(self) -> float:
+        """The ``NOISE_QUANTILE`` of a sample std over its true std, for the preflight's
+        sample count (chi-square). Computed before the rig opens: importing SciPy's stats
+        takes ~1 s, which inside the preflight the rig's clock would see as a stall."""
+        if self._spread is None:
             from scipy.stats import chi2
 
-            dof = len(samples) - 1
-            spread = math.sqrt(chi2.ppf(NOISE_QUANTILE, dof) / dof)
-            names = ("theta", "theta_dot", "omega0", "omega1")
-            for name, got, built in zip(names, self.noise_std, spec.noise_std):
-                if got > built * spread:
-                    raise SafeStop("noise", f"preflight {name} noise std {got:.4g} (SI) "
-                                            f"beyond the {built:.4g} the EKF shield's box was "
-                                            f"built for (x {spread:.2f}, its "
-                                            f"{NOISE_QUANTILE:.1%} sampling bound over {dof + 1}"
-                                            " samples): identify on this rig's data again")
-        self.estimator.configure(self.noise_std)
+            dof = max(2, self.settle_samples) - 1
+            self._spread = math.sqrt(chi2.ppf(NOISE_QUANTILE, dof) / dof)
+        return self._spread
+
+    def _check_noise(self, spec) -> None:
+        """An EKF shield's box holds for the noise its filter was built for: a rig whose
+        preflight noise is larger (beyond the sample std's sampling spread) stops."""
+        dof = self._noise_samples - 1
+        spread = self._noise_spread()
+        names = ("theta", "theta_dot", "omega0", "omega1")
+        for name, got, built in zip(names, self.noise_std, spec.noise_std):
+            if got > built * spread:
+                raise SafeStop("noise", f"preflight {name} noise std {got:.4g} (SI) beyond "
+                                        f"the {built:.4g} the EKF shield's box was built for "
+                                        f"(x {spread:.2f}, its {NOISE_QUANTILE:.1%} sampling "
+                                        f"bound over {dof + 1} samples): identify on this "
+                                        "rig's data again")
+
+    def new_estimator(self, shield, model: Aero2Params) -> RateEstimator:
+        """The loop's estimator for a new shield and model, prepared (the EKF built and
+        compiled: call it off the loop's thread, e.g. while the rig holds)."""
+        spec = getattr(shield, "estimate", None)
+        est = RateEstimator(self.estimator.kind, model if spec is None else shield.params,
+                            self.dt, self.substeps, spec)
+        est.prepare()
+        return est
+
+    def replace_models(self, shield, model: Aero2Params,
+                       estimator: RateEstimator | None = None) -> None:
+        """Between periods, after a model update: the shield, the loop's model, and its
+        EKF on the new model (an EKF shield's: the shield's own filter, its noise checked
+        against the preflight's), the estimate, covariance and last sample carried over.
+        ``estimator``: one from :meth:`new_estimator`, else built here. A rig noisier than
+        the new EKF shield was built for stops (``noise``)."""
+        try:
+            new = estimator if estimator is not None else self.new_estimator(shield, model)
+            if new.spec is not None:
+                self._check_noise(new.spec)
+            new.configure(self.noise_std)
+            old = self.estimator
+            if old.ekf is not None and new.ekf is not None:
+                a, b = new.ekf, old.ekf
+                a.x, a.p, a.started = b.x.copy(), b.p.copy(), b.started.copy()
+                a.consistent, a.nis_mean = b.consistent.copy(), b.nis_mean.copy()
+            new.prev = old.prev
+        except BaseException as exc:
+            self._abort(exc)
+            raise self.stopped from (exc if not isinstance(exc, SafeStop) else None)
+        self.estimator, self.shield, self.model = new, shield, model
 
     def _converge(self, samples: list[RigSample]) -> np.ndarray:
         """An EKF shield's filter through the preflight's samples (zero volts), then more

@@ -71,11 +71,14 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                  fit: tuple[str, ...] = DEFAULT_FIT, snapshot_every: int = 1,
                  rescale_actions: bool = False, seed: int = 0,
                  progress: bool = False, rig_options: dict | None = None,
-                 model_params: str | None = None) -> dict:
+                 model_params: str | None = None, shield_estimator: str | None = None) -> dict:
     """Fine-tune the policy of run directory ``target`` on ``rig`` for ``minutes`` of rig
     time (module docstring); resumes from DIR/checkpoint.pt. Returns a summary dict.
     ``model_params``: the starting model of the shield and the lookahead (a params.yaml,
-    e.g. identified from a deployment log); default the run's lookahead model."""
+    e.g. identified from a deployment log); default the run's lookahead model.
+    ``shield_estimator="ekf"``: the shield certifies from the loop's EKF on each identified
+    model (:func:`~physafe.rig.deploy.rig_shield`); needs ``model_params`` with its fit.json
+    (the starting shield is then identified too)."""
     from physafe.config import config_to_dict, load_config, save_config, to_task_kwargs
     from physafe.evaluation.policy import load_policy
     from physafe.identification.params_io import save_params_yaml
@@ -92,6 +95,11 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
         raise ValueError(f"--reidentify-every {reidentify_every!r}: an integer >= 1")
     if not episode_seconds >= 2.0:
         raise ValueError(f"--episode-seconds {episode_seconds!r}: allowed range [2, inf)")
+    if shield_estimator is not None and not (
+            model_params is not None and (Path(model_params).parent / "fit.json").exists()):
+        raise ValueError(f"--shield-estimator {shield_estimator}: needs --model-params with "
+                         "identify's fit.json beside it (the starting shield certifies that "
+                         f"fit from its EKF; got {model_params!r})")
     run = Path(target)
     if not (run / "config.yaml").exists():
         raise ValueError(f"TARGET {target!r}: rig fine-tuning needs a run directory of "
@@ -145,7 +153,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
         identify's fit.json beside it) the shield certifies that fit's uncertainty set."""
         t0 = time.perf_counter()
         if identified is not None:
-            shield = rig_shield(identified, task, shield_margin, v_scale)
+            shield = rig_shield(identified, task, shield_margin, v_scale, shield_estimator)
         else:
             shield = SafetyFilter(task.theta_max_deg, shield_margin, model=params,
                                   dt=task.dt, substeps=task.substeps)
@@ -286,6 +294,8 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                                          f"rig-finetune model update {k}")
                         job["models"] = build_models(new, mdir / "params.yaml")
                         job["model"] = new
+                        # the loop's EKF on the new model (compiled here, not in a period)
+                        job["estimator"] = loop.new_estimator(job["models"][0], new)
                 except Exception as exc:  # noqa: BLE001 - reported in the main thread
                     job["error"] = exc
 
@@ -322,8 +332,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
             if "model" in job:
                 model = job["model"]
                 shield, look, build_s = job["models"]
-                loop.shield, loop.model = shield, model
-                loop.estimator.model = model
+                loop.replace_models(shield, model, job["estimator"])
                 state["model_updates"] += 1
                 res = job["fit"]
                 mrow = {"update": state["model_updates"], "episode": ep + 1,
