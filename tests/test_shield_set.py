@@ -84,13 +84,16 @@ def test_shield_training_table_by_value():
         return base | kw
 
     rows = [row("unshielded", 0, 100.0, 10.0), row("unshielded", 1, 300.0, 20.0),
-            row("shielded", 0, 0.0, 12.0), row("shielded", 1, 0.0, 30.0)]
+            row("shielded", 0, 0.0, 12.0), row("shielded", 1, 0.0, 30.0),
+            row("shielded (EKF)", 0, 0.0, 15.0)]
     lines = summary_markdown(rows, "fast", 4096).splitlines()
     unshielded = next(x for x in lines if "| unshielded |" in x)
     shielded = next(x for x in lines if "| shielded |" in x)
     # violating steps 200 ± 100; per-seed time ratios 1.2 and 1.5: 1.35 ± 0.15
     assert unshielded.startswith("| nominal | unshielded | 2 | 200 ± 1e+02 | 15 ± 5 | 1 ± 0 |")
     assert shielded.startswith("| nominal | shielded | 2 | 0 ± 0 | 21 ± 9 | 1.35 ± 0.15 |")
+    ekf = next(x for x in lines if "| shielded (EKF) |" in x)  # seed 0 alone: 15 / 10
+    assert ekf.startswith("| nominal | shielded (EKF) | 1 | 0 ± 0 | 15 ± 0 | 1.5 ± 0 |")
 
 
 def test_truth_inside_uses_the_certified_ranges(tmp_path):

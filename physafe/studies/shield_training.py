@@ -2,14 +2,17 @@
 with and without the shield, wall clock against the same run unshielded.
 
     python -m physafe.studies.shield_training --out DIR [--config fast] [--seeds 10]
-        [--steps N] [--level moderate] [--plant-seed 100] [--set KEY=VALUE ...]
+        [--steps N] [--level moderate] [--plant-seed 100] [--estimator ekf]
+        [--set KEY=VALUE ...]
 
 Two plants: the nominal one (the shield's model is the nominal model with its margin) and
 one held-out mismatched plant (``--level``, ``--plant-seed``), whose shield model is the one
 ``physafe identify`` finds from its 60 s safe experiment, with that fit's uncertainty
 (``shield.model_file``). On each plant and seed, the same configuration trains twice:
 unshielded and with ``shield.enabled`` (the shield is part of the environment, the
-proposals are stored: ``shield.stored_action = proposed``). Each final policy is evaluated
+proposals are stored: ``shield.stored_action = proposed``); with ``--estimator ekf`` a third
+time on the mismatched plant, its shield certifying from the EKF's estimate
+(``shield.estimator``, :mod:`physafe.shield.estimate`). Each final policy is evaluated
 on the evaluation profile of its plant with and without the same shield. Runs live in
 ``DIR/runs/<plant>/<variant>/seed_<k>`` and resume; the table (mean +/- std over seeds) is
 ``DIR/shield_training.md`` and the rows ``shield_training.json``.
@@ -64,8 +67,12 @@ def _evaluate(run_dir: Path, plant: dict, shield: dict | None) -> dict:
         if shield is not None else {})
 
 
+EKF = "shielded (EKF)"
+
+
 def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | None = None,
-              level: str = "moderate", plant_seed: int = 100, extra=()) -> dict:
+              level: str = "moderate", plant_seed: int = 100, extra=(),
+              estimator: str | None = None) -> dict:
     """The study (module docstring); returns {"rows": [...], "table": markdown}."""
     from physafe.config import builtin_config_path
     from physafe.identification.run import run_identify
@@ -74,20 +81,28 @@ def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | Non
     ident = out / "identified" / f"{level}_{plant_seed}"
     if not (ident / "params.yaml").exists():
         run_identify(ident, plant=level, mismatch_seed=plant_seed, figure=False)
-    plants = {"nominal": ({}, {}, []),
+    model_item = f"shield.model_file={ident / 'params.yaml'}"
+    # per plant: the plant, and per variant its training overrides and evaluation shield
+    plants = {"nominal": ({}, {"unshielded": ([], {}),
+                               "shielded": (["shield.enabled=true"], {})}),
               f"{level}:{plant_seed}": (
                   {"mismatch": level, "mismatch_seed": plant_seed},
-                  {"model": str(ident / "params.yaml")},
-                  [f"shield.model_file={ident / 'params.yaml'}"])}
+                  {"unshielded": ([], {"model": str(ident / "params.yaml")}),
+                   "shielded": (["shield.enabled=true", model_item],
+                                {"model": str(ident / "params.yaml")}),
+                   **({EKF: (["shield.enabled=true", model_item,
+                              f"shield.estimator={estimator}"],
+                             {"model": str(ident / "params.yaml"), "estimator": estimator})}
+                      if estimator else {})})}
     rows = []
-    for pname, (plant, eval_shield, shield_items) in plants.items():
+    for pname, (plant, variants) in plants.items():
         plant_items = [f"task.{k}={v}" for k, v in plant.items()]
         for seed in range(seeds):
             base = [f"seed={seed}", *plant_items, *(f"total_steps={steps}",) * bool(steps),
                     *extra]
-            for variant, items in (("unshielded", []),
-                                   ("shielded", ["shield.enabled=true", *shield_items])):
-                run_dir = out / "runs" / pname.replace(":", "_") / variant / f"seed_{seed}"
+            for variant, (items, eval_shield) in variants.items():
+                folder = variant.replace(" (", "_").replace(")", "")
+                run_dir = out / "runs" / pname.replace(":", "_") / folder / f"seed_{seed}"
                 tr = _train(cfg_path, [*base, *items], run_dir)
                 row = {"plant": pname, "variant": variant, "seed": seed, **tr}
                 for tag, sh in (("bare", None), ("shield", eval_shield)):
@@ -111,7 +126,8 @@ def summary_markdown(rows: list[dict], config: str, steps: int | None) -> str:
     lines = [f"Config `{config}`{f', {steps} steps' if steps else ''}; mean ± std over "
              "seeds. Evaluation profile of the run's own plant, the final policy without "
              "and with the shield (the nominal one on the nominal plant, the identified one "
-             "with its uncertainty on the mismatched plant).", "",
+             "with its uncertainty on the mismatched plant; `shielded (EKF)`: that shield "
+             "certifying from the EKF's estimate, in training and evaluation).", "",
              "| plant | training | seeds | violating steps in training | train s | "
              "shielded / unshielded train s | violation rate (bare) | safe RMSE deg (bare) "
              "| violation rate (shield) | peak deg (shield) | safe RMSE deg (shield) | "
@@ -119,7 +135,7 @@ def summary_markdown(rows: list[dict], config: str, steps: int | None) -> str:
     for plant in dict.fromkeys(r["plant"] for r in rows):
         base = {r["seed"]: r["train_seconds"] for r in rows
                 if r["plant"] == plant and r["variant"] == "unshielded"}
-        for variant in ("unshielded", "shielded"):
+        for variant in ("unshielded", "shielded", EKF):
             rs = [r for r in rows if r["plant"] == plant and r["variant"] == variant]
             if not rs:
                 continue
@@ -146,6 +162,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="total_steps per run")
     ap.add_argument("--level", default="moderate", choices=("mild", "moderate"))
     ap.add_argument("--plant-seed", type=int, default=100)
+    ap.add_argument("--estimator", choices=("ekf",),
+                    help="also train on the mismatched plant with its shield certifying from "
+                         "the EKF's estimate (shield.estimator)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     if args.seeds < 1:
@@ -154,7 +173,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     result = run_study(args.out, args.config, args.seeds, args.steps, args.level,
-                       args.plant_seed, args.set)
+                       args.plant_seed, args.set, args.estimator)
     print(result["table"])
     return 0
 
