@@ -368,6 +368,7 @@ def estimator_for(shield) -> StateEstimator | None:
     return StateEstimator(shield.params, spec, shield.delay_steps, shield.dt, shield.substeps)
 
 
-__all__ = ["EstimateSpec", "StateEstimator", "estimator_for", "shield_kalman", "estimate_spec", "riccati_steady_state",
+__all__ = ["EstimateSpec", "StateEstimator", "estimator_for", "shield_kalman", "estimate_spec",
+           "riccati_steady_state",
            "steady_state_std", "model_step_error", "linearisations", "operating_samples",
            "check_estimator", "ESTIMATORS"]

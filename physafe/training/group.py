@@ -648,9 +648,9 @@ def train_group(cfg: TrainConfig | Sequence[TrainConfig], seeds: Sequence[int],
         build_safety,
         build_shield,
         lookahead_delay,
-        shield_estimator,
         lookahead_model,
         save_policy,
+        shield_estimator,
     )
 
     member_cfgs = [cfg] * len(list(seeds)) if isinstance(cfg, TrainConfig) else list(cfg)
