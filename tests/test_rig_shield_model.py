@@ -110,14 +110,9 @@ RIG_NOISE = {"theta": 0.001, "omega0": 0.1, "omega1": 0.1}
 
 
 def _identified_nominal(tmp_path):
-    model, stderr = Aero2Params(), {"Kpp": 2e-6, "K": 0.03}
-    save_params_yaml(model, tmp_path / "params.yaml", "test", 0)
-    fit = FitResult(params=model, start=Aero2Params(), fitted=tuple(stderr),
-                    estimate={k: getattr(model, k) for k in stderr}, stderr=dict(stderr),
-                    noise=dict(RIG_NOISE), condition_number=1.0, warnings=[], iterations=1,
-                    windows=1)
-    (tmp_path / "fit.json").write_text(json.dumps(fit_summary(fit)))
-    return tmp_path / "params.yaml"
+    from test_shield_model_file import _identified_with_noise
+
+    return _identified_with_noise(tmp_path, RIG_NOISE)
 
 
 def test_rig_ekf_shield_weighs_the_loops_measurements(tmp_path):

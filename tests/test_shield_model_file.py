@@ -114,15 +114,15 @@ def test_delayed_shield_gets_the_queued_commands_in_rollouts(tmp_path):
 FULL_NOISE = {"theta": 0.0035, "theta_dot": 0.017, "omega0": 2.0, "omega1": 2.0}  # moderate
 
 
-def _identified_with_noise(tmp_path):
+def _identified_with_noise(tmp_path, noise=None):
     """The nominal model identified with every sensor's noise in fit.json (the EKF weighs
-    each), for a plant with noisy sensors."""
+    each; default ``FULL_NOISE``), for a plant with noisy sensors."""
     model, stderr = Aero2Params(), {"Kpp": 2e-6, "K": 0.03}
     save_params_yaml(model, tmp_path / "params.yaml", "test", 0)
     fit = FitResult(params=model, start=Aero2Params(), fitted=tuple(stderr),
                     estimate={k: getattr(model, k) for k in stderr}, stderr=dict(stderr),
-                    noise=dict(FULL_NOISE), condition_number=1.0, warnings=[], iterations=1,
-                    windows=1)
+                    noise=dict(FULL_NOISE if noise is None else noise), condition_number=1.0,
+                    warnings=[], iterations=1, windows=1)
     (tmp_path / "fit.json").write_text(json.dumps(_summary(fit, None)))
     return tmp_path / "params.yaml"
 
