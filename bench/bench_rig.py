@@ -123,10 +123,12 @@ def deploy_study(out: Path, runs: dict, levels=("moderate", "severe"), seed=901,
 
 def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901,
                    minutes: float = 10.0, speedup: float = 2.0, every: int = 2,
-                   model_params: str | None = None) -> list[dict]:
+                   model_params: str | None = None,
+                   shield_estimator: str | None = None) -> list[dict]:
     """rig-finetune ``run`` on sim:LEVEL:SEED, then every ``every``-th snapshot evaluated
-    offline on the same plant (profile, shield on the run's latest identified model) against
-    the MPC on the final identified model; the model's error against the true plant."""
+    offline on the same plant (profile, shield on the run's latest identified model, from
+    its EKF with ``shield_estimator``) against the MPC on the final identified model; the
+    model's error against the true plant."""
     import csv
 
     from physafe.controllers import make_controller
@@ -148,7 +150,8 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
         t0 = time.perf_counter()
         summ = rig_finetune(run, spec, ft, minutes=minutes,
                             rig_options=RIG if speedup else {}, episode_seconds=20.0,
-                            reidentify_every=2, model_params=model_params)
+                            reidentify_every=2, model_params=model_params,
+                            shield_estimator=shield_estimator)
         wall = time.perf_counter() - t0
         timing.write_text(json.dumps({"wall_s": wall}))
     plant = {"mismatch": level, "mismatch_seed": seed}
@@ -177,8 +180,11 @@ def finetune_study(out: Path, run: str, level: str = "moderate", seed: int = 901
         if done:
             shield_model = str(ft / "models" / f"update_{int(done[-1]['update']):04d}"
                                / "params.yaml")
+        shield = {} if shield_model is None else {"model": shield_model}
+        if shield_estimator is not None:
+            shield["estimator"] = shield_estimator
         res = evaluate_target(str(snap), out=out / f"eval_{ep:04d}", plant=plant,
-                              shield={} if shield_model is None else {"model": shield_model})
+                              shield=shield)
         row = {"episode": ep, "rig_minutes": float(prog["rig_seconds"]) / 60,
                "rmse_safe_deg": res["rmse_safe_deg"],
                "ratio_to_mpc": res["rmse_safe_deg"] / mpc["rmse_safe_deg"],
@@ -238,7 +244,13 @@ def main() -> None:
                     choices=("timing", "faults", "deploy", "finetune"))
     ap.add_argument("--minutes", type=float, default=10.0, help="--what finetune: rig time")
     ap.add_argument("--model-params", help="--what finetune: the starting model")
-    ap.add_argument("--levels", nargs="+", default=["moderate", "severe"])
+    ap.add_argument("--levels", nargs="+", default=["moderate", "severe"],
+                    help="--what deploy: the levels; --what finetune: the first is the plant's")
+    ap.add_argument("--plant-seed", type=int, default=901, help="--what finetune: the plant")
+    ap.add_argument("--shield-estimator", choices=("ekf",),
+                    help="--what finetune: the shield certifies from the loop's EKF")
+    ap.add_argument("--name", default=None,
+                    help="results file name (default rig_<what>): OUT/NAME.md and .json")
     ap.add_argument("--speedup", type=float, default=2.0,
                     help="SimulatedRig speed-up; 0: the lockstep rig (no clock)")
     ap.add_argument("--runs", nargs="*", default=[], metavar="NAME=DIR",
@@ -265,12 +277,14 @@ def main() -> None:
         if args.what == "faults":
             rows = fault_study(work)
         elif args.what == "finetune":
-            rows = finetune_study(work, args.target, minutes=args.minutes,
-                                  model_params=args.model_params, speedup=args.speedup)
+            rows = finetune_study(work, args.target, args.levels[0], args.plant_seed,
+                                  minutes=args.minutes, model_params=args.model_params,
+                                  speedup=args.speedup,
+                                  shield_estimator=args.shield_estimator)
         else:
             rows = deploy_study(work, dict(r.split("=", 1) for r in args.runs),
                                 levels=tuple(args.levels), speedup=args.speedup)
-        name = f"rig_{args.what}"
+        name = args.name or f"rig_{args.what}"
         command = "python bench/bench_rig.py " + " ".join(_portable(a) for a in sys.argv[1:])
         atomic_write_json(Path(args.out) / f"{name}.json", {
             "rows": rows, "command": command, "load_average_at_end": os.getloadavg()})
