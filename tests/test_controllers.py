@@ -171,6 +171,27 @@ def test_lqi_zero_error_on_mismatched_plant():
     assert np.abs(theta[170:] - 20.0).max() < 0.1
 
 
+def test_lqi_on_an_identified_model_with_every_effect():
+    """A model with a dead zone, quadratic and weaker reverse thrust (as identify writes for
+    severe plants) has no input gain at rest: the LQI is designed on its linear copy
+    (design_model: the secant thrust gain kf x omega_max / 2, averaged over forward and
+    reverse), and on that very plant the integrator holds a 20 deg step."""
+    from physafe.controllers.lqi import design_model
+
+    model = Aero2Params(thrust_quadratic=True, kf=8.7e-7, v_deadzone=0.3,
+                        reverse_thrust_ratio=0.7, Dc=1e-4)
+    design = design_model(model)
+    assert design.Kpp == pytest.approx(8.7e-7 * 0.5 * model.omega_max * 0.85, rel=1e-12)
+    assert not design.thrust_quadratic and design.v_deadzone == 0.0 and design.Dc == 0.0
+    assert design_model(Aero2Params()) == Aero2Params()  # no effect: the model itself
+    plant = {"reference": np.concatenate([np.zeros(10), np.full(250, 20 * DEG)]),
+             "params": model}
+    controller = LQIController(plant, model_params=model)
+    np.testing.assert_array_equal(controller.K, LQIController(plant, model_params=design).K)
+    theta = np.degrees(rollout(controller, plant).theta[0])
+    assert np.abs(theta[200:] - 20.0).max() < 0.5
+
+
 def test_lqi_ignores_the_constraint(lqi):
     ref = np.concatenate([np.zeros(5), np.full(100, 40 * DEG)])
     theta = np.degrees(rollout(lqi, {"reference": ref}).theta[0])

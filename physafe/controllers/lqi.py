@@ -4,7 +4,11 @@ Linearisation (no equation is retyped): the discrete A (4x4) and B (4x2) are the
 of :func:`physafe.dynamics.rk4_step` (the simulator's RK4 step, with the task's ``dt`` and
 ``substeps``) with respect to x and u at theta = 0, x = 0, u = 0, by
 ``torch.autograd.functional.jacobian`` in float64. They are exactly the simulator's
-discrete-time model to first order (no separate discretisation).
+discrete-time model to first order (no separate discretisation). The model linearised (and
+the feedforward's, below) is :func:`design_model` of the given one: the same model when it
+has no dead zone, friction, quadratic or asymmetric thrust (an identified model may have
+them: at rest their input gain is zero, no LQI gain exists and the equilibrium solve is
+singular); the integrator trims what the linear copy leaves out.
 
 Augmented model with the integral of the tracking error, z_{k+1} = z_k + dt (theta_k - r)::
 
@@ -99,6 +103,19 @@ class LQIOptions:
         return q, r
 
 
+def design_model(params: Aero2Params) -> Aero2Params:
+    """The linear, symmetric-thrust copy of a model that linear gains (the LQI's, the
+    shield's backup) are designed on: dead zone and Coulomb friction removed, quadratic
+    thrust by its secant gain at half the full rotor speed, the thrust gain averaged over
+    forward and reverse thrust. At rest the dead zone and quadratic thrust leave the
+    linearised input gain at zero (no gain exists), and the smoothed friction sign gives a
+    huge damping. A model without these effects is returned unchanged."""
+    gain = params.kf * 0.5 * params.omega_max if params.thrust_quadratic else params.Kpp
+    gain *= 0.5 * (1.0 + params.reverse_thrust_ratio)
+    return params.replace(thrust_quadratic=False, Kpp=gain, reverse_thrust_ratio=1.0,
+                          v_deadzone=0.0, Dc=0.0)
+
+
 def discrete_linearisation(params: Aero2Params | None = None, dt: float = 0.1,
                            substeps: int = 5, x0=None, u0=None) -> tuple[np.ndarray, ...]:
     """(A (4, 4), B (4, 2)): Jacobians of the simulator's RK4 step at (x0, u0) (default 0)."""
@@ -172,7 +189,10 @@ class LQIController:
             else self.task.params
         p, dt = self.model_params, self.task.dt
         self.dt, self.v_max = dt, p.v_max
-        self.A, self.B = discrete_linearisation(p, dt, self.task.substeps)
+        # designed on the model's linear copy: an identified model's dead zone or quadratic
+        # thrust has no input gain at rest (no LQI gain, a singular equilibrium solve)
+        design = design_model(p)
+        self.A, self.B = discrete_linearisation(design, dt, self.task.substeps)
         self.A_aug = np.zeros((5, 5))
         self.A_aug[:4, :4] = self.A
         self.A_aug[4, 0] = dt
@@ -193,7 +213,7 @@ class LQIController:
                 "the integral weight q[4] and the pitch weight q[0] must be > 0")
         self._grid = np.linspace(-p.theta_stop, p.theta_stop, 141)  # 1 deg at 70 deg
         if opts.feedforward:
-            self._w0_ss, self._w1_ss, self._v_ss = equilibrium_table(p, self._grid)
+            self._w0_ss, self._w1_ss, self._v_ss = equilibrium_table(design, self._grid)
         self.reset(1)
 
     def closed_loop_poles(self) -> np.ndarray:

@@ -60,6 +60,7 @@ import math
 import numpy as np
 import scipy.linalg
 
+from physafe.controllers.lqi import design_model
 from physafe.dynamics import Aero2Params, rk4_components
 from physafe.dynamics.model import SCALAR_OPS
 
@@ -68,16 +69,6 @@ BACKUP_R = 0.1  # per normalised action
 DECREASE_SAMPLES = 2000  # sampled points of the terminal-set check (iii)
 SPIN_FRACTION = 0.5  # rotor 0's command at the spinning point: mid-way from a_lo to 1
 SPIN_GUARD_VOLTS = 0.5  # V above the dead zone that the lowest command keeps
-
-
-def design_model(params: Aero2Params) -> Aero2Params:
-    """The linear, symmetric-thrust model the backup gain is designed on (module docstring):
-    dead zone and Coulomb friction removed, quadratic thrust by its secant gain at half the
-    full rotor speed, the thrust gain averaged over forward and reverse thrust."""
-    gain = params.kf * 0.5 * params.omega_max if params.thrust_quadratic else params.Kpp
-    gain *= 0.5 * (1.0 + params.reverse_thrust_ratio)
-    return params.replace(thrust_quadratic=False, Kpp=gain, reverse_thrust_ratio=1.0,
-                          v_deadzone=0.0, Dc=0.0)
 
 
 def backup_law(x, k, ops, k0=None):
