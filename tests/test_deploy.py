@@ -387,6 +387,35 @@ def test_rig_finetune_with_the_ekf_shield(tmp_path):
     assert len(rows) >= 1
 
 
+@pytest.mark.slow  # ~15 s CPU: PPO updates and identifications while the rig holds
+def test_rig_finetune_keeps_the_starting_models_delay(tmp_path, monkeypatch):
+    """A starting model identified with a 1-step delay: the loop predicts through it and
+    every model update is written with it (the next shield certifies through it)."""
+    from test_rig_shield_model import _identified
+
+    from physafe.identification.params_io import load_delay_steps
+    from physafe.rig import online
+
+    delays = []
+    loop_class = online.RigLoop
+
+    def spy(*args, **kwargs):
+        delays.append(kwargs.get("delay_steps", 0))
+        return loop_class(*args, **kwargs)
+
+    monkeypatch.setattr(online, "RigLoop", spy)
+    run = _untrained_run(tmp_path, ["safety.lam=0"])
+    (tmp_path / "id").mkdir()
+    start = _identified(tmp_path / "id", delay=1)
+    summ = online.rig_finetune(str(run), PlantRig(quantise=True, pace=0.005), tmp_path / "ft",
+                               minutes=0.25, episode_seconds=5.0, reidentify_every=1,
+                               identify_seconds=30, fit=("Ksp",), model_params=str(start))
+    assert summ["stop"] == "completed" and summ["model_updates"] >= 1
+    assert delays == [1]
+    updates = sorted((tmp_path / "ft" / "models").glob("update_*/params.yaml"))
+    assert updates and all(load_delay_steps(u) == 1 for u in updates)
+
+
 # the shared test machine stalls processes for tenths of a second: a longer amplifier
 # watchdog than the real rig's two periods, so that a stall is not a test failure
 RIG = {"max_voltage": 24.0, "watchdog_periods": 20}
@@ -424,3 +453,32 @@ def test_lockstep_rig_is_the_evaluated_plant(tmp_path):
     assert read_csv(tmp_path / "d" / "log.csv")[0].samples == 10 + 50 + 1
     with pytest.raises(ValueError, match="lockstep:LEVEL:SEED"):
         open_spec("lockstep:moderate")
+
+
+@pytest.mark.slow  # two identifications (~13 s on a loaded 2-core machine)
+def test_rig_finetune_fit_realigns_for_the_plants_delay():
+    """rig-finetune's online fit on a record of a plant with a 1-step actuation delay (the
+    sample and the command written after it, as the loop logs them): re-aligned for the
+    delay it recovers the rotor gain and lag exactly; without, the lag comes out biased."""
+    import torch
+
+    from physafe.envs import BatchedAero2Env, make_task
+    from physafe.rig.online import _identify
+
+    task = make_task(delay_steps=1, episode_seconds=100.0)
+    env = BatchedAero2Env(1, task, dtype=torch.float64)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    rows, a = [], np.zeros(2)
+    for k in range(200):
+        if k % 5 == 0:
+            a = rng.uniform(-0.6, 0.6, 2)
+        x = env.physical_state[0].numpy().copy()
+        rows.append((x[0], x[2], x[3], *(a * task.params.v_max)))
+        env.step(torch.as_tensor(a[None]))
+    start = Aero2Params(K=25.0, tau=0.25)
+    aligned = _identify(np.array(rows), task.dt, start, ("K", "tau"), 20.0, delay_steps=1)
+    assert aligned.estimate["K"] == pytest.approx(task.params.K, rel=1e-3)
+    assert aligned.estimate["tau"] == pytest.approx(task.params.tau, rel=1e-3)
+    naive = _identify(np.array(rows), task.dt, start, ("K", "tau"), 20.0)
+    assert abs(naive.estimate["tau"] / task.params.tau - 1) > 0.2

@@ -51,18 +51,23 @@ DEFAULT_FIT = ("Kpp", "Dp", "Ksp", "K", "tau")
 MIN_IDENTIFY_SECONDS = 10.0  # of rig data before the first model update
 
 
-def _identify(history: np.ndarray, dt: float, start, fit, seconds: float):
-    """Fit ``fit`` to the last ``seconds`` of ``history`` (rows theta, w0, w1, v0, v1)."""
+def _identify(history: np.ndarray, dt: float, start, fit, seconds: float,
+              delay_steps: int = 0):
+    """Fit ``fit`` to the last ``seconds`` of ``history`` (rows theta, w0, w1, v0, v1: the
+    sample and the command written after it), re-aligned for the plant's actuation delay
+    (the command written ``delay_steps`` periods before acts, as ``identify --delays``)."""
     import warnings
 
     from physafe.identification.data import Experiment
+    from physafe.identification.delay import shifted
     from physafe.identification.fit import IdentificationWarning, identify
 
     rows = history[-max(20, round(seconds / dt)):]
     e = Experiment("rig", dt, rows[:, 0].copy(), rows[:, 1:3].copy(), rows[:, 3:5].copy())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)
-        return identify([e], tuple(fit), start=start, window_seconds=3.0)
+        return identify([shifted(e, delay_steps)], tuple(fit), start=start,
+                        window_seconds=3.0)
 
 
 def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float,
@@ -167,6 +172,10 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     if resume and state["model_updates"]:
         start_file = out / "models" / f"update_{state['model_updates']:04d}" / "params.yaml"
     shield, look, _ = build_models(model, start_file)
+    # the plant's actuation delay as the starting model records it (identify --delays): the
+    # loop predicts with the command that acts, every fit re-aligns for it, every model
+    # update keeps it
+    delay = shield.delay_steps
     from physafe.controllers import make_controller
 
     hold = make_controller("lqi", task, model_params=model)
@@ -176,7 +185,7 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     loop = RigLoop(rig_obj, out / "log.csv", model=model, theta_max=task.theta_max,
                    v_scale=v_scale, shield=shield, experiment=f"session{state['session']}",
                    append=resume, progress=progress, max_missed=None,
-                   substeps=task.substeps)
+                   substeps=task.substeps, delay_steps=delay)
     history: list = []
     # a lockstep rig has no clock: its holds are paced here, so that rig time spent
     # holding is the update's real duration (as on a real rig)
@@ -281,17 +290,17 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
                     if reident:
                         t1 = time.perf_counter()
                         job["fit"] = _identify(hist[:, :5], task.dt, model, fit,
-                                               identify_seconds)
+                                               identify_seconds, delay)
                         job["identify_seconds"] = time.perf_counter() - t1
                         new = job["fit"].params.replace(v_max=v_scale)
                         # the model and its fit on disk first: the shield reads both
                         k = state["model_updates"] + 1
                         mdir = out / "models" / f"update_{k:04d}"
                         save_params_yaml(new, mdir / "params.yaml",
-                                         f"rig-finetune model update {k}")
+                                         f"rig-finetune model update {k}", delay)
                         atomic_write_json(mdir / "fit.json", fit_summary(job["fit"]))
                         save_params_yaml(new, out / "models" / f"model_{k:04d}.yaml",
-                                         f"rig-finetune model update {k}")
+                                         f"rig-finetune model update {k}", delay)
                         job["models"] = build_models(new, mdir / "params.yaml")
                         job["model"] = new
                         # the loop's EKF on the new model (compiled here, not in a period)
