@@ -389,11 +389,16 @@ def test_rig_finetune_with_the_ekf_shield(tmp_path):
 
 @pytest.mark.slow  # ~15 s CPU: PPO updates and identifications while the rig holds
 def test_rig_finetune_keeps_the_starting_models_delay(tmp_path, monkeypatch):
-    """A starting model identified with a 1-step delay: the loop predicts through it and
-    every model update is written with it (the next shield certifies through it)."""
-    from test_rig_shield_model import _identified
+    """A starting model identified with a 1-step delay and quadratic thrust (as identify
+    writes for severe plants): the loop predicts through the delay, every model update is
+    written with it (the next shield certifies through it), and the default fit takes kf
+    for the thrust (Kpp is not a parameter of quadratic thrust)."""
+    import csv
+    import json
 
-    from physafe.identification.params_io import load_delay_steps
+    from physafe.identification.fit import FitResult
+    from physafe.identification.params_io import load_delay_steps, save_params_yaml
+    from physafe.identification.run import fit_summary
     from physafe.rig import online
 
     delays = []
@@ -405,15 +410,23 @@ def test_rig_finetune_keeps_the_starting_models_delay(tmp_path, monkeypatch):
 
     monkeypatch.setattr(online, "RigLoop", spy)
     run = _untrained_run(tmp_path, ["safety.lam=0"])
-    (tmp_path / "id").mkdir()
-    start = _identified(tmp_path / "id", delay=1)
+    model = Aero2Params(thrust_quadratic=True, kf=8.4e-7)
+    stderr = {"kf": 1e-8}
+    start = tmp_path / "id" / "params.yaml"
+    save_params_yaml(model, start, "test", 1)
+    fit = FitResult(params=model, start=Aero2Params(), fitted=tuple(stderr),
+                    estimate={"kf": model.kf}, stderr=stderr, noise={"theta": 0.003},
+                    condition_number=1.0, warnings=[], iterations=1, windows=1)
+    (start.parent / "fit.json").write_text(json.dumps(fit_summary(fit)))
     summ = online.rig_finetune(str(run), PlantRig(quantise=True, pace=0.005), tmp_path / "ft",
                                minutes=0.25, episode_seconds=5.0, reidentify_every=1,
-                               identify_seconds=30, fit=("Ksp",), model_params=str(start))
+                               identify_seconds=30, model_params=str(start))
     assert summ["stop"] == "completed" and summ["model_updates"] >= 1
     assert delays == [1]
     updates = sorted((tmp_path / "ft" / "models").glob("update_*/params.yaml"))
     assert updates and all(load_delay_steps(u) == 1 for u in updates)
+    rows = list(csv.DictReader((tmp_path / "ft" / "models.csv").open()))
+    assert "kf" in rows[0] and "Kpp" not in rows[0]
 
 
 # the shared test machine stalls processes for tenths of a second: a longer amplifier

@@ -133,6 +133,9 @@ def rig_finetune(target: str, rig: str | Rig, out: str | Path, *, minutes: float
     else:
         model = lookahead_model(cfg) or task.params
     model = model.replace(v_max=v_scale)
+    # a model with quadratic thrust (identify's on severe plants) has kf, not Kpp, as its
+    # thrust parameter
+    fit = tuple("kf" if name == "Kpp" and model.thrust_quadratic else name for name in fit)
     state = {"episode": 0, "rig_seconds": 0.0, "session": 0, "model_updates": 0}
     torch.manual_seed(seed)
     shuffle = torch.Generator().manual_seed(seed + 104729)
