@@ -291,7 +291,6 @@ class RigLoop:
         self.estimate_wide = 0  # periods whose filter std exceeded the shield's box
         self.converge_samples = 0  # preflight samples an EKF shield waited for its filter
         self.noise_std: tuple | None = None  # measured in the preflight
-        self._noise_samples = 0
         self._spread: float | None = None
         self.log_path, self.experiment, self.append = Path(log_path), experiment, append
         self.progress = progress
@@ -339,7 +338,7 @@ class RigLoop:
         try:
             self.rig.write(np.zeros(2))
             samples = []
-            for _ in range(max(2, self.settle_samples)):
+            for _ in range(self._preflight_samples()):
                 s = self._read_checked(settle=True)
                 self.rig.write(np.zeros(2))  # a command every period (amplifier watchdog)
                 samples.append(s)
@@ -363,7 +362,6 @@ class RigLoop:
         self.noise_std = measurement_noise_std(
             float(np.std(th, ddof=1)), float(np.std(rate, ddof=1)) if rate.size > 1 else 0.0,
             (float(np.std(om[:, 0], ddof=1)), float(np.std(om[:, 1], ddof=1))), self.dt)
-        self._noise_samples = len(samples)
         if self.estimator.spec is not None:
             self._check_noise(self.estimator.spec)
         self.estimator.configure(self.noise_std)
@@ -375,14 +373,18 @@ class RigLoop:
         if self._spread is None:
             from scipy.stats import chi2
 
-            dof = max(2, self.settle_samples) - 1
+            dof = self._preflight_samples() - 1
             self._spread = math.sqrt(chi2.ppf(NOISE_QUANTILE, dof) / dof)
         return self._spread
+
+    def _preflight_samples(self) -> int:
+        """The samples the preflight measures the noise on (at least two)."""
+        return max(2, self.settle_samples)
 
     def _check_noise(self, spec) -> None:
         """An EKF shield's box holds for the noise its filter was built for: a rig whose
         preflight noise is larger (beyond the sample std's sampling spread) stops."""
-        dof = self._noise_samples - 1
+        samples = self._preflight_samples()
         spread = self._noise_spread()
         names = ("theta", "theta_dot", "omega0", "omega1")
         for name, got, built in zip(names, self.noise_std, spec.noise_std):
@@ -390,7 +392,7 @@ class RigLoop:
                 raise SafeStop("noise", f"preflight {name} noise std {got:.4g} (SI) beyond "
                                         f"the {built:.4g} the EKF shield's box was built for "
                                         f"(x {spread:.2f}, its {NOISE_QUANTILE:.1%} sampling "
-                                        f"bound over {dof + 1} samples): identify on this "
+                                        f"bound over {samples} samples): identify on this "
                                         "rig's data again")
 
     def new_estimator(self, shield, model: Aero2Params) -> RateEstimator:
@@ -432,16 +434,15 @@ class RigLoop:
         x = self.estimator.update(samples[0], None)
         for s in samples[1:]:
             x = self.estimator.update(s, np.zeros(2))
-        limit = [s * (1.0 + 1e-6) for s in self.estimator.spec.std]
+        spec = self.estimator.spec
         extra = 0
-        while any(s > m for s, m in zip(self.estimator.std(), limit)) \
-                or not self.estimator.consistent:
+        while spec.wide(self.estimator.std()) or not self.estimator.consistent:
             if extra >= CONVERGE_SAMPLES or not self.estimator.consistent:
                 raise SafeStop("estimate", f"the EKF shield's filter did not settle within "
                                            f"its box at zero volts ({extra} samples after the "
                                            "preflight; std "
                                            f"{[round(v, 5) for v in self.estimator.std()]}, "
-                                           f"box built for {[round(v, 5) for v in limit]}, "
+                                           f"box built for {[round(v, 5) for v in spec.std]}, "
                                            f"consistent: {self.estimator.consistent})")
             s = self._read_checked(settle=True)
             self.rig.write(np.zeros(2))
@@ -460,8 +461,7 @@ class RigLoop:
             raise SafeStop("estimate", "the EKF shield's filter failed its consistency "
                                        "monitor: the model does not explain the rig's samples,"
                                        " so the box the shield certifies over does not hold")
-        self.estimate_wide += any(s > m * (1.0 + 1e-6) for s, m in
-                                  zip(self.estimator.std(), self.estimator.spec.std))
+        self.estimate_wide += self.estimator.spec.wide(self.estimator.std())
 
     def close(self) -> None:
         """Zero volts and release the rig (idempotent); restore signal handlers."""

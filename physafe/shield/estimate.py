@@ -73,6 +73,13 @@ class EstimateSpec:
         return {"estimator": "ekf", "noise_std": list(self.noise_std),
                 "process_std": list(self.process_std), "std": list(self.std)}
 
+    def wide(self, std) -> bool:
+        """Whether a filter's std (4 floats, SI) exceeds the one the box was built for on
+        any state (beyond float rounding): the box then does not cover 3 of its std. In
+        Python floats: NumPy reductions on 4 values measured ~0.3 ms a call between
+        environment steps."""
+        return any(s > m * (1.0 + 1e-6) for s, m in zip(std, self.std))
+
 
 def check_estimator(value) -> str | None:
     """None (the raw measurement) or one of :data:`ESTIMATORS`."""
@@ -291,7 +298,6 @@ class StateEstimator:
                  substeps: int):
         self.params, self.spec, self.delay_steps = params, spec, int(delay_steps)
         self.kalman, self.backend = shield_kalman(params, spec, dt, substeps)
-        self._std_limit_list = [s * (1.0 + 1e-6) for s in spec.std]
         self.reset(1)
 
     def reset(self, num_envs: int) -> None:
@@ -321,10 +327,9 @@ class StateEstimator:
         std = np.sqrt(np.maximum(np.diagonal(self.kalman.p, axis1=1, axis2=2).copy(), 0.0))
         self.steps += self.num_envs
         # counted without NumPy reductions: np.any(..., axis=1).sum() measured ~0.3 ms a call
-        # between environment steps, the loop below ~0.01 ms per row
+        # between environment steps, these ~0.01 ms per row
         self.fallback_steps += self.num_envs - int(np.count_nonzero(self.kalman.consistent))
-        limit = self._std_limit_list
-        self.wide_steps += sum(any(s > m for s, m in zip(row, limit)) for row in std.tolist())
+        self.wide_steps += sum(self.spec.wide(row) for row in std.tolist())
         return out
 
     def sent(self, commands: np.ndarray) -> None:
