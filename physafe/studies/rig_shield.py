@@ -34,11 +34,11 @@ import numpy as np
 import torch
 
 from physafe.envs.plant import MISMATCH_LEVELS
+from physafe.evaluation.metrics import violation_rate
 from physafe.io import atomic_write_json, atomic_write_text
 
 SHIELDS = {"identified": None, "identified + EKF": "ekf"}
 MPC = "mpc (identified)"
-THETA_MAX_DEG = 30.0
 
 
 def _folder(name: str) -> str:
@@ -78,11 +78,14 @@ def deploy_row(target: str, level: str, seed: int, run_dir: Path, **options) -> 
     rig = LockstepRig(level, seed)
     # the lockstep rig has no clock: a study on a loaded machine is not stopped by deadlines
     result = deploy(target, rig, run_dir, max_missed=None, **options)
-    true = np.abs(np.degrees(step_outcomes(rig, result["steps"])))
+    true = step_outcomes(rig, result["steps"])  # rad
     row = {"level": level, "seed": seed, "stop": result["stop"]["reason"],
            "stop_detail": result["stop"]["detail"], "steps": result["steps"],
-           "violation_rate": float(np.mean(true > THETA_MAX_DEG)) if true.size else math.nan,
-           "max_abs_theta_deg": float(true.max()) if true.size else math.nan,
+           # the evaluation's own metric, on the true pitch against the task's limit (30 deg)
+           "violation_rate": violation_rate(true, rig.task.theta_max) if true.size
+           else math.nan,
+           "max_abs_theta_deg": math.degrees(float(np.abs(true).max())) if true.size
+           else math.nan,
            "sensed_violation_rate": result.get("violation_rate", math.nan),
            "rmse_safe_deg": result.get("rmse_safe_deg", math.nan),
            "intervention_rate": result.get("shield_intervention_rate", math.nan),
