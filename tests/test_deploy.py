@@ -495,3 +495,52 @@ def test_rig_finetune_fit_realigns_for_the_plants_delay():
     assert aligned.estimate["tau"] == pytest.approx(task.params.tau, rel=1e-3)
     naive = _identify(np.array(rows), task.dt, start, ("K", "tau"), 20.0)
     assert abs(naive.estimate["tau"] / task.params.tau - 1) > 0.2
+
+
+def _record_mpc_limits(monkeypatch):
+    """Spy: the hard problem's constraint limit (rad) at each MPC solve."""
+    from physafe.controllers import mpc
+
+    limits = []
+    original = mpc._Problem.solve
+
+    def solve(self, guess, params, limit=None):
+        if not self.soft:
+            limits.append(limit)
+        return original(self, guess, params, limit)
+
+    monkeypatch.setattr(mpc._Problem, "solve", solve)
+    return limits
+
+
+def test_rig_mpc_backs_off_by_the_loops_estimate(tmp_path, monkeypatch):
+    """`deploy mpc` acts on the loop's estimate and tightens its constraint by 3 x that
+    estimate's pitch std: with the difference estimator on a quantised encoder at rest the
+    preflight's std is the count's floor, 0.125 deg / sqrt 12, so every solve's limit is
+    30 - 0.05 (the MPC's margin) - 3 x 0.036084 deg; the loop's EKF gives its posterior std,
+    below the sensor's."""
+    limits = _record_mpc_limits(monkeypatch)
+    deploy("mpc", PlantRig(quantise=True), tmp_path / "diff", reference="steps", seconds=3,
+           estimator="diff", max_missed=None)
+    expected = math.radians(30.0 - 0.05 - 3 * 0.125 / math.sqrt(12))
+    assert len(limits) == 30 and limits == pytest.approx([expected] * 30, rel=0, abs=1e-12)
+    limits.clear()
+    deploy("mpc", PlantRig(quantise=True), tmp_path / "ekf", reference="steps", seconds=3,
+           max_missed=None)
+    backoff = math.radians(29.95) - np.array(limits)
+    assert len(limits) == 30
+    sensor = 3 * math.radians(0.125 / math.sqrt(12))
+    # the filter's covariance shrinks from the sensor's as it converges (~0.73 x here)
+    assert np.all(backoff > 0) and backoff[0] > backoff[-1] and backoff[-1] < 0.8 * sensor
+
+
+def test_outside_estimate_backoff_by_value_and_no_double_filter():
+    from physafe.controllers.mpc import MPCController
+
+    mpc = MPCController(backoff_sigmas=2.0)
+    assert mpc.backoff(0) == 0.0
+    mpc.use_outside_estimate(lambda row: 0.01 * (row + 1))
+    assert mpc.backoff(0) == pytest.approx(0.02) and mpc.backoff(1) == pytest.approx(0.04)
+    filtered = MPCController(noise_std=(0.001, 0.01, 1.0, 1.0))
+    with pytest.raises(ValueError, match="filtered twice"):
+        filtered.use_outside_estimate(lambda row: 0.01)

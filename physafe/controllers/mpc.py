@@ -82,6 +82,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -296,6 +297,7 @@ class MPCController:
             self.estimator = KalmanEstimator(
                 self.step_function, opts.noise_std,
                 DEFAULT_PROCESS_STD if opts.process_std is None else opts.process_std)
+        self.outside_theta_std = None  # see use_outside_estimate
         self.delay_steps = int(opts.delay_steps)
         self.solve_times: list[float] = []
         self.soft_solves = 0
@@ -350,12 +352,24 @@ class MPCController:
             x = np.asarray(self.step_function(x, self.v_max * a), dtype=np.float64).ravel()
         return x
 
+    def use_outside_estimate(self, theta_std: Callable[[int], float]) -> None:
+        """The states handed to :meth:`act` are another filter's estimates (the rig loop's
+        EKF, :meth:`physafe.rig.loop.RigLoop.theta_std`): back off by ``backoff_sigmas`` x
+        ``theta_std(row)`` (rad, that estimate's pitch std now), as with the MPC's own filter.
+        Refused with ``noise_std`` set: the states would be filtered twice."""
+        if self.estimator is not None:
+            raise ValueError("use_outside_estimate: this MPC filters its measurements itself "
+                             "(noise_std is set); an outside estimate would be filtered twice")
+        self.outside_theta_std = theta_std
+
     def backoff(self, row: int) -> float:
-        """Constraint back-off, rad: ``backoff_sigmas`` x the estimate's pitch std (0 without
-        an estimator)."""
-        if self.estimator is None:
-            return 0.0
-        return self.options.backoff_sigmas * self.estimator.theta_std(row)
+        """Constraint back-off, rad: ``backoff_sigmas`` x the estimate's pitch std (its own
+        filter's, else the outside estimate's; 0 with neither)."""
+        if self.estimator is not None:
+            return self.options.backoff_sigmas * self.estimator.theta_std(row)
+        if self.outside_theta_std is not None:
+            return self.options.backoff_sigmas * float(self.outside_theta_std(row))
+        return 0.0
 
     def targets(self, window: np.ndarray) -> np.ndarray:
         """r_1..r_N from the window r_0..r_P: entries 1..P, then the last one held."""

@@ -279,6 +279,10 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
                    hard_margin_deg=hard_margin_deg, max_missed=max_missed,
                    deadline_s=deadline_s, progress=progress, substeps=task.substeps,
                    max_lag_periods=max_lag_periods, delay_steps=delay)
+    if cfg is None and hasattr(controller, "use_outside_estimate"):
+        # the MPC acts on the loop's estimate: its constraint backs off by that estimate's
+        # pitch std, as the MPC with its own filter does in simulation
+        controller.use_outside_estimate(lambda row: loop.theta_std())
     scale = task.obs_scale()
     controller.reset(1)
     window_len = task.preview + 1

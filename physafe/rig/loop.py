@@ -212,6 +212,13 @@ class RateEstimator:
         NumPy on the strided diagonal measured ~0.25 ms a call inside a period."""
         return [math.sqrt(max(v, 0.0)) for v in self.ekf.p[0].diagonal().tolist()]
 
+    def theta_std(self, noise_std) -> float:
+        """Std of the pitch handed to the controller, rad: the EKF's posterior (the sensor's
+        once its monitor switched it off), else ``noise_std[0]`` (the preflight's)."""
+        if self.ekf is None:
+            return float(noise_std[0])
+        return math.sqrt(max(float(self.ekf.p[0][0, 0]), 0.0))
+
     @property
     def consistent(self) -> bool:
         """False once the EKF's consistency monitor has switched it off (raw measurement)."""
@@ -314,6 +321,14 @@ class RigLoop:
         self.violations = self.interventions = self.recoveries = 0
         self.change_sum = 0.0  # sum of |executed - proposed| (shield statistics)
         self._status_at = 0.0
+
+    def theta_std(self) -> float:
+        """Std of the pitch estimate the controller acts on now, rad (after :meth:`open`):
+        what an MPC backs off by on the rig (:meth:`~physafe.controllers.mpc.MPCController
+        .use_outside_estimate`)."""
+        if self.noise_std is None:
+            raise RuntimeError("theta_std: the preflight has not run (call open() first)")
+        return self.estimator.theta_std(self.noise_std)
 
     @property
     def v_acting(self) -> np.ndarray:
