@@ -15,7 +15,9 @@ the same filter with ``kernel="python"``, the rollouts on Python floats) in the 
   random-action rollout, nominal and identified;
 * certifying from the EKF's estimate (``--identified``; :mod:`physafe.shield.estimate`)
   against from the raw measurement, per step on the identified model's noisy plant, the
-  EKF's own update timed beside the certificate;
+  EKF's own update timed beside the certificate; and the EKF's update over 1, 16 and 128
+  rows (training's vector envs; ``--only ekf-rows``), all rows in one compiled call against
+  the per-row loop it replaced and against the environment's own step;
 * shielded training against unshielded, same config, after a warm-up run in the same
   process: the fast config (128 envs) and the paper's ``naive`` config (preset sb3, one env,
   2,048 steps per update), shielded with the kernel and with the float path.
@@ -180,6 +182,72 @@ def ekf_per_step(identified: Path) -> dict:
     return out
 
 
+def ekf_rows(identified: Path, sizes=(1, 16, 128), steps: int = 200) -> dict:
+    """The EKF's update over N rows (training's vector envs): ``StateEstimator.update`` (every
+    row in one compiled call) against the per-row loop it replaced (``KalmanEstimator.
+    estimate`` row by row, the same numbers; checked here) and against the peer every
+    training step pays anyway, ``BatchedAero2Env.step`` of the same N rows, same states."""
+    from physafe.envs import BatchedAero2Env
+    from physafe.shield.estimate import estimator_for
+
+    info = json.loads((identified / "plant.json").read_text())
+    task = make_task({"mismatch": info["mismatch"], "mismatch_seed": info["mismatch_seed"]})
+    shield = SafetyFilter.from_identified(identified / "params.yaml",
+                                          noise_std=tuple(task.plant.obs_noise_std),
+                                          estimator="ekf")
+    noise = np.asarray(task.plant.obs_noise_std)
+    out = {"plant": f"{info['mismatch']} {info['mismatch_seed']}", "steps": steps,
+           "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_at_start": os.getloadavg(),
+           "rows": {}}
+    for n in sizes:
+        env = BatchedAero2Env(n, task, dtype=torch.float64)
+        env.reset(seed=0)
+        est = estimator_for(shield)
+        est.reset(n)
+        per_row = estimator_for(shield)
+        per_row.reset(n)
+        kalman = per_row.kalman
+        gen = torch.Generator().manual_seed(0)
+        times = {"batched": [], "per row": [], "env step": []}
+        same = True
+        y_true = env.physical_state.numpy()
+        for k in range(steps):
+            # as training steps: measure, estimate, send the command, step the env; the
+            # commands near hover (a third of the range) keep the bar off its end stops
+            y = y_true + np.random.default_rng(k).normal(size=(n, 4)) * noise
+            v = shield.params.v_max * est._history[:, 0]  # what acted over the last step
+            # the same arguments for both (the update's bookkeeping, identical in both, is
+            # left out of both times)
+            t = time.thread_time()
+            got = est._estimate_rows(y, v)
+            times["batched"].append(time.thread_time() - t)
+            t = time.thread_time()
+            want = np.stack([kalman.estimate(i, y[i], v[i]) for i in range(n)])
+            times["per row"].append(time.thread_time() - t)
+            same = same and np.array_equal(got, want)
+            a = (torch.rand(n, 2, generator=gen, dtype=torch.float64) * 2 - 1) / 3
+            for e in (est, per_row):
+                e.sent(a.numpy())
+            t = time.thread_time()
+            _, _, terminated, truncated, _ = env.step(a)
+            times["env step"].append(time.thread_time() - t)
+            y_true = env.physical_state.numpy()
+            for e in (est, per_row):  # a row whose episode ended starts afresh
+                e.reset_rows((terminated | truncated).numpy())
+        row = {name: stats(t) for name, t in times.items()}
+        row["same numbers"] = bool(same)
+        row["rows filtering at the end"] = int(est.kalman.consistent.sum())
+        row["backend"] = est.backend
+        row["ratio per row / batched"] = row["per row"]["median_ms"] / row["batched"]["median_ms"]
+        row["ratio batched / env step"] = row["batched"]["median_ms"] / \
+            row["env step"]["median_ms"]
+        out["rows"][str(n)] = row
+        print("ekf rows", n, json.dumps({k: (v["median_ms"] if isinstance(v, dict) else v)
+                                         for k, v in row.items()}), flush=True)
+    out["load_at_end"] = os.getloadavg()
+    return out
+
+
 def batched(models: dict, rows: int = 128) -> dict:
     from physafe.envs import BatchedAero2Env
 
@@ -284,7 +352,7 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
     path = out_dir / "shield.json"
     result = json.loads(path.read_text()) if only and path.exists() else {}
     result.setdefault("machine", {})
-    if only != "ekf":  # the EKF part records its own date and load
+    if only not in ("ekf", "ekf-rows"):  # the EKF parts record their own date and load
         result["machine"].update({"python": sys.version.split()[0],
                                   "platform": platform.platform(),
                                   "cpu_count": os.cpu_count(),
@@ -317,11 +385,13 @@ def run(out_dir: Path, identified: str | None, train_configs: list, only: str | 
         result["batched_128"] = batched(models)
     if only in (None, "ekf") and identified:
         result["ekf_per_step"] = ekf_per_step(Path(identified))
+    if only in (None, "ekf", "ekf-rows") and identified:
+        result["ekf_rows"] = ekf_rows(Path(identified))
     if only in (None, "training"):
         result["training"] = {}
         for config, steps, warm in train_configs:
             result["training"][config] = training(config, steps, warm, repeats)
-    if only != "ekf":
+    if only not in ("ekf", "ekf-rows"):
         result["machine"]["load_at_end"] = os.getloadavg()
     out_dir.mkdir(parents=True, exist_ok=True)
     from physafe.io import atomic_write_json, atomic_write_text
@@ -390,6 +460,27 @@ def markdown(r: dict) -> str:
         lines.append(f"\nWorst p99 of the EKF shield's step (update + certificate): "
                      f"{worst:.3f} ms (goal <= 1 ms). Building: "
                      + ", ".join(f"{k} {v:.1f} s" for k, v in e["build_s"].items()) + ".")
+    if "ekf_rows" in r:
+        e = r["ekf_rows"]
+        lines += ["", f"## Batched: the EKF's update over N rows (plant {e['plant']})", "",
+                  f"Measured {e['date']} (load {e['load_at_start'][0]:.1f} at start, "
+                  f"{e['load_at_end'][0]:.1f} at end; `--only ekf-rows`), {e['steps']} steps "
+                  "of random commands. `StateEstimator.update` (all rows in one compiled "
+                  "call) against the per-row loop it replaced (`KalmanEstimator.estimate` "
+                  "row by row) and against `BatchedAero2Env.step` of the same rows, the "
+                  "peer every training step pays; rows restarted where their episode ends, "
+                  "as in training. Thread CPU ms.", "",
+                  "| rows | update, batched median / p99 | per-row loop median / p99 | env "
+                  "step median | per row / batched | batched / env step | same numbers | "
+                  "rows filtering at the end |",
+                  "|---:|---|---|---:|---:|---:|---|---:|"]
+        for n, v in e["rows"].items():
+            b, p, env = v["batched"], v["per row"], v["env step"]
+            lines.append(f"| {n} | {b['median_ms']:.3f} / {b['p99_ms']:.3f} | "
+                         f"{p['median_ms']:.3f} / {p['p99_ms']:.3f} | {env['median_ms']:.3f} "
+                         f"| {v['ratio per row / batched']:.1f}x | "
+                         f"{v['ratio batched / env step']:.2f}x | {v['same numbers']} | "
+                         f"{v['rows filtering at the end']} |")
     if "batched_128" in r:
         bt = r["batched_128"]
         lines += ["", "## Batched: filter_batch over 128 rows", "",
@@ -453,7 +544,7 @@ def main() -> None:
                         help="training steps of the paper's naive config (2,048 per update)")
     parser.add_argument("--repeats", type=int, default=3,
                         help="repeats of each training run (interleaved; median ratio)")
-    parser.add_argument("--only", choices=("filters", "ekf", "training"),
+    parser.add_argument("--only", choices=("filters", "ekf", "ekf-rows", "training"),
                         help="rerun one part into an existing shield.json")
     args = parser.parse_args()
     configs = [("fast", args.fast_steps, 2048), ("naive", args.naive_steps, 2048)]

@@ -329,3 +329,54 @@ def test_ekf_shielded_env_passes_sb3s_checker_and_is_reproducible(tmp_path):
         runs.append(np.stack([env.step(rng.uniform(-1, 1, 2))[4]["shield_estimate"]
                               for _ in range(40)]))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+def test_state_estimator_rows_at_once_are_the_per_row_filter(tmp_path, monkeypatch, backend):
+    """StateEstimator.update steps all rows at once; each row's numbers are those of
+    KalmanEstimator.estimate called row by row (the MPC's filter, its rules): bit for bit,
+    through resets, a delay's history and a row whose monitor trips (a measurement 50 deg
+    off: the row takes the raw measurement from then on, the others keep filtering)."""
+    import copy
+
+    import physafe.shield.estimate as estimate
+
+    if backend == "numpy":
+        monkeypatch.setattr(estimate, "compiled_ekf_step", lambda *a: None)
+    path = tmp_path / "params.yaml"
+    path.write_text("delay_steps: 1\n")
+    shield = SafetyFilter.from_identified(path, noise_std=MODERATE_NOISE, estimator="ekf")
+    est = estimate.estimator_for(shield)
+    if est.backend != backend:
+        pytest.skip("no C compiler")
+    n = 5
+    est.reset(n)
+    reference = copy.deepcopy(est.kalman)  # the per-row path, fed the same inputs
+    rng = np.random.default_rng(3)
+    x = np.zeros((n, 4))
+    sent = [np.zeros((n, 2)), np.zeros((n, 2))]  # 1-step delay: the command 2 steps back
+    params = shield.params
+    for t in range(60):
+        volts = params.v_max * sent[-2]  # what acted over the last step
+        if t:  # the plant is the model: the filter's monitor stays quiet
+            x = np.stack([np.array(rk4_components(tuple(x[i]), tuple(volts[i]), params, 0.1,
+                                                  5)) for i in range(n)])
+        y = x + rng.normal(size=(n, 4)) * MODERATE_NOISE
+        if t == 30:
+            y[2, 0] += math.radians(50.0)  # row 2's monitor trips
+        if t in (20, 45):  # rows 1 and 4 start a new episode
+            est.reset_rows(np.array([False, True, False, False, True]))
+            reference.started[[1, 4]] = False
+            reference.consistent[[1, 4]] = True
+            reference.nis_mean[[1, 4]] = 4.0
+            sent = [np.where(np.isin(np.arange(n), [1, 4])[:, None], 0.0, c) for c in sent]
+        got = est.update(y)
+        want = np.stack([reference.estimate(i, y[i], volts[i]) for i in range(n)])
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(est.kalman.p, reference.p)
+        np.testing.assert_array_equal(est.kalman.nis_mean, reference.nis_mean)
+        commands = rng.uniform(-0.3, 0.3, (n, 2))
+        est.sent(commands)
+        sent = [sent[-1], commands]
+    assert est.kalman.consistent.tolist() == reference.consistent.tolist() \
+        == [True, True, False, True, True]

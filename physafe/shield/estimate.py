@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physafe.controllers.estimator import NIS_LIMIT, NIS_MEMORY
 from physafe.dynamics import Aero2Params, rk4_components
 
 ESTIMATORS = ("ekf",)
@@ -204,6 +205,15 @@ CASADI_SYMBOL_EXPORT void physafe_ekf_call(const double* x, const double* p, con
   res[0] = xo; res[1] = po; res[2] = nis;
   casadi_f0(arg, res, iw, w, 0);
 }
+CASADI_SYMBOL_EXPORT void physafe_ekf_rows(long long n, const unsigned char* active,
+    const double* x, const double* p, const double* y, const double* v, const double* q,
+    const double* r, double* xo, double* po, double* nis) {
+  long long i;
+  for (i = 0; i < n; ++i) {
+    if (active[i]) physafe_ekf_call(x + 4 * i, p + 16 * i, y + 4 * i, v + 2 * i, q, r,
+                                    xo + 4 * i, po + 16 * i, nis + i);
+  }
+}
 """
 
 
@@ -234,10 +244,9 @@ def ekf_step_function(params: Aero2Params, dt: float, substeps: int):
 _EKF_LIBRARIES: dict = {}
 
 
-def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
-    """``step(x, p, y, v, q_var, r_var) -> (x, P, nis)`` compiled to C (the shield kernel's
-    compiler and cache, :mod:`physafe.shield.kernel`), or None (no compiler or CasADi: the
-    caller keeps the NumPy equations)."""
+def compiled_ekf_library(params: Aero2Params, dt: float, substeps: int):
+    """The EKF step compiled to C (the shield kernel's compiler and cache,
+    :mod:`physafe.shield.kernel`) as a ctypes library, or None (no compiler or CasADi)."""
     import ctypes
 
     from physafe.shield.kernel import cache_dir, casadi, compile_library, compiler
@@ -256,8 +265,18 @@ def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
             return None
         lib.physafe_ekf_call.argtypes = [ctypes.c_void_p] * 9
         lib.physafe_ekf_call.restype = None
+        lib.physafe_ekf_rows.argtypes = [ctypes.c_longlong] + [ctypes.c_void_p] * 10
+        lib.physafe_ekf_rows.restype = None
         _EKF_LIBRARIES[key] = lib
-    lib = _EKF_LIBRARIES[key]
+    return _EKF_LIBRARIES[key]
+
+
+def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
+    """``step(x, p, y, v, q_var, r_var) -> (x, P, nis)`` compiled to C
+    (:func:`compiled_ekf_library`), or None (the caller keeps the NumPy equations)."""
+    lib = compiled_ekf_library(params, dt, substeps)
+    if lib is None:
+        return None
     xo, po, nis = np.zeros(4), np.zeros((4, 4)), np.zeros(1)
 
     def step(x, p, y, v, q_var, r_var):
@@ -267,6 +286,29 @@ def compiled_ekf_step(params: Aero2Params, dt: float, substeps: int):
         return xo.copy(), po.T.copy(), float(nis[0])  # CasADi's matrices are column-major
 
     return step
+
+
+def compiled_ekf_rows(params: Aero2Params, dt: float, substeps: int):
+    """``rows(active (N,) bool, x (N, 4), p (N, 4, 4), y (N, 4), v (N, 2) volts, q_var (4,),
+    r_var (4,)) -> (x (N, 4), P (N, 4, 4), nis (N,))``: the compiled step on every active
+    row in one call (each row the same C call as :func:`compiled_ekf_step`'s, so the same
+    numbers; inactive rows come back as zeros), or None."""
+    lib = compiled_ekf_library(params, dt, substeps)
+    if lib is None:
+        return None
+
+    def rows(active, x, p, y, v, q_var, r_var):
+        n = len(active)
+        mask = np.ascontiguousarray(active, dtype=np.uint8)
+        # P is symmetric (the update symmetrises it): row- and column-major agree on input
+        args = [np.ascontiguousarray(a, dtype=np.float64) for a in (x, p, y, v, q_var, r_var)]
+        xo, po, nis = np.zeros((n, 4)), np.zeros((n, 4, 4)), np.zeros(n)
+        lib.physafe_ekf_rows(n, mask.ctypes.data, *(a.ctypes.data for a in args),
+                             xo.ctypes.data, po.ctypes.data, nis.ctypes.data)
+        # column-major out, but the update returns 0.5 (P + P^T): exactly symmetric
+        return xo, po, nis
+
+    return rows
 
 
 def shield_kalman(params: Aero2Params, spec: EstimateSpec, dt: float, substeps: int):
@@ -298,6 +340,11 @@ class StateEstimator:
                  substeps: int):
         self.params, self.spec, self.delay_steps = params, spec, int(delay_steps)
         self.kalman, self.backend = shield_kalman(params, spec, dt, substeps)
+        # every row's step in one compiled call (a Python loop over the rows cost ~0.2 ms
+        # a row per environment step, 13 ms for 64 envs)
+        self._rows = compiled_ekf_rows(params, dt, substeps) if self.backend == "c" else None
+        self._q_var = np.diag(self.kalman.q).copy()
+        self._r_var = np.diag(self.kalman.r).copy()
         self.reset(1)
 
     def reset(self, num_envs: int) -> None:
@@ -320,8 +367,7 @@ class StateEstimator:
         if y.shape != (self.num_envs, 4):
             raise ValueError(f"measured state: shape {y.shape}, expected ({self.num_envs}, 4)")
         v = self.params.v_max * self._history[:, 0]
-        # a row's first measurement after a reset initialises it (KalmanEstimator.started)
-        out = np.stack([self.kalman.estimate(i, y[i], v[i]) for i in range(self.num_envs)])
+        out = self._estimate_rows(y, v)
         # a ufunc on the strided diagonal view measured ~0.25 ms a call between environment
         # steps (~0.01 ms on a contiguous copy); np.clip(..., 0.0, None) was as slow
         std = np.sqrt(np.maximum(np.diagonal(self.kalman.p, axis1=1, axis2=2).copy(), 0.0))
@@ -331,6 +377,33 @@ class StateEstimator:
         self.fallback_steps += self.num_envs - int(np.count_nonzero(self.kalman.consistent))
         self.wide_steps += sum(self.spec.wide(row) for row in std.tolist())
         return out
+
+    def _estimate_rows(self, y: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """:meth:`KalmanEstimator.estimate <physafe.controllers.estimator.KalmanEstimator
+        .estimate>` on every row at once (the same rules, the same numbers): a row not
+        started (a reset) or switched off by the monitor takes the measurement (P = R); the
+        others predict + update, and a row whose innovations' mean leaves ``NIS_LIMIT``
+        switches off and takes the measurement."""
+        k = self.kalman
+        fresh = ~(k.started & k.consistent)
+        stepped = ~fresh
+        if stepped.any():
+            if self._rows is not None:
+                x_new, p_new, nis = self._rows(stepped, k.x, k.p, y, v, self._q_var,
+                                               self._r_var)
+            else:
+                x_new, p_new, nis = np.zeros_like(k.x), np.zeros_like(k.p), np.zeros(len(y))
+                for i in np.flatnonzero(stepped):
+                    x_new[i], p_new[i], nis[i] = k.step(k.x[i], k.p[i], y[i], v[i])
+            k.nis_mean[stepped] += (nis[stepped] - k.nis_mean[stepped]) / NIS_MEMORY
+            failed = stepped & ~(k.nis_mean <= NIS_LIMIT)  # (NaN fails too)
+            k.consistent[failed] = False
+            kept = stepped & ~failed
+            k.x[kept], k.p[kept] = x_new[kept], p_new[kept]
+            fresh = fresh | failed
+        k.x[fresh], k.p[fresh] = y[fresh], k.r
+        k.started[fresh] = True
+        return k.x.copy()
 
     def sent(self, commands: np.ndarray) -> None:
         c = np.minimum(np.maximum(np.asarray(commands, dtype=np.float64), -1.0), 1.0)
