@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from physafe.studies.rig_shield import MPC, deploy_row, summary_markdown
+from physafe.studies.rig_shield import MPC, MPC_SHIELDED, deploy_row, summary_markdown
 
 
 def test_deploy_row_scores_each_steps_true_outcome(tmp_path):
@@ -58,9 +58,16 @@ def test_summary_by_value():
     rows = [_row(100, "identified + EKF", 9.0), _row(101, "identified + EKF", 12.0, viol=0.01,
                                                     peak=31.0),
             _row(100, "none", 8.0, controller=MPC), _row(101, "none", 10.0, controller=MPC,
-                                                         stop="deadline")]
+                                                         stop="deadline"),
+            _row(100, "identified + EKF", 7.5, controller=MPC_SHIELDED),
+            _row(101, "identified + EKF", 15.0, controller=MPC_SHIELDED)]
     md = summary_markdown(rows, "runs/naive")
-    # ratio over plants where both completed: 9 / 8 only (101's MPC did not complete)
-    assert ("| severe | identified + EKF | 2 | - | 1 | 31.00 | 10.500 | 1.12 | 0.200 | 2.00 |"
-            in md)
-    assert "| severe | mpc (identified) | 2 | 101: deadline | 0 | 20.00 | 8.000 | 1.00 |" in md
+    # / MPC over plants where both completed: 9 / 8 only (101's MPC did not complete);
+    # / shielded MPC: (9 / 7.5 + 12 / 15) / 2 = (1.2 + 0.8) / 2 = 1.0
+    assert ("| severe | policy | identified + EKF | 2 | - | 1 | 31.00 | 10.500 | 1.12 | 1.00 "
+            "| 0.200 | 2.00 |" in md)
+    assert ("| severe | mpc (identified) | none | 2 | 101: deadline | 0 | 20.00 | 8.000 | 1.00 "
+            "| 1.07 | - | 2.00 |" in md)
+    # the shielded MPC is its own row, not merged with the policy's behind the same shield
+    assert ("| severe | mpc (identified) | identified + EKF | 2 | - | 0 | 20.00 | 11.250 | "
+            "0.94 | 1.00 | 0.200 | 2.00 |" in md)

@@ -39,6 +39,7 @@ from physafe.io import atomic_write_json, atomic_write_text
 
 SHIELDS = {"identified": None, "identified + EKF": "ekf"}
 MPC = "mpc (identified)"
+MPC_SHIELDED = "mpc (identified) + EKF shield"
 
 
 def _folder(name: str) -> str:
@@ -107,6 +108,11 @@ def plant_rows(target: str, level: str, seed: int, out: Path,
         rows.append({**row, "controller": "policy", "shield": name})
     row = deploy_row("mpc", level, seed, base / _folder(MPC), model_params=str(model))
     rows.append({**row, "controller": MPC, "shield": "none"})
+    # the same MPC behind the EKF shield: the rig's model error takes the MPC alone past
+    # a limit it rides (its targets reach 40 deg); the shield holds any proposal
+    row = deploy_row("mpc", level, seed, base / _folder(MPC_SHIELDED), model_params=str(model),
+                     shield=True, shield_model=model, shield_estimator="ekf")
+    rows.append({**row, "controller": MPC_SHIELDED, "shield": "identified + EKF"})
     for r in rows:
         print(f"{level} {seed} {r['controller']} / {r['shield']}: stop {r['stop']}, viol "
               f"{r['violation_rate']:.3f}, peak {r['max_abs_theta_deg']:.2f}, safe RMSE "
@@ -114,39 +120,52 @@ def plant_rows(target: str, level: str, seed: int, out: Path,
     return rows
 
 
+def _ratio(runs: list[dict], reference: dict) -> str:
+    """Mean over ``runs`` of safe-target RMSE over the reference row's on the same plant
+    (plants where both completed)."""
+    vals = [r["rmse_safe_deg"] / reference[r["seed"]]["rmse_safe_deg"] for r in runs
+            if r["seed"] in reference and reference[r["seed"]]["stop"] == "completed"]
+    return f"{np.mean(vals):.2f}" if vals else "-"
+
+
 def summary_markdown(rows: list[dict], target: str) -> str:
-    """Per level and shield: plants, runs that did not complete (by stop reason), plants
-    whose true pitch left the limit, mean peak, safe-target RMSE against the MPC's."""
+    """Per level, controller and shield: plants, runs that did not complete (by stop
+    reason), plants whose true pitch left the limit, peak, safe-target RMSE against the
+    identified-model MPC's, alone and behind the EKF shield."""
     lines = [f"Policy `{Path(target).name}` on lockstep rigs of held-out plants, "
              "`python -m physafe.studies.rig_shield`. Violations and peaks of the plant's "
-             "true pitch; RMSE ratio: the shielded policy's safe-target RMSE over the "
-             "identified-model MPC's on the same plant, mean over the plants where both "
-             "completed.", "",
-             "| level | shield | plants | stops (not completed) | plants with a violation "
-             "| peak deg, max | safe RMSE deg, mean | RMSE / MPC, mean | interventions, "
-             "mean | compute ms p99, median |", "|---|---|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "true pitch; RMSE ratios: safe-target RMSE over the identified-model MPC's on "
+             "the same plant, alone (`/ MPC`) and behind the EKF shield (`/ shielded MPC`), "
+             "mean over the plants where both completed.", "",
+             "| level | controller | shield | plants | stops (not completed) | plants with a "
+             "violation | peak deg, max | safe RMSE deg, mean | RMSE / MPC, mean | RMSE / "
+             "shielded MPC, mean | interventions, mean | compute ms p99, median |",
+             "|---|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     levels = [lv for lv in MISMATCH_LEVELS if any(r["level"] == lv for r in rows)]
+    groups = [("policy", name) for name in SHIELDS] + [(MPC, "none"),
+                                                      (MPC_SHIELDED, "identified + EKF")]
     for level in levels:
-        mpc = {r["seed"]: r for r in rows if r["level"] == level and r["controller"] == MPC}
-        for shield in [*SHIELDS, "none"]:
-            sel = [r for r in rows if r["level"] == level and r["shield"] == shield]
+        mpc, shielded_mpc = ({r["seed"]: r for r in rows
+                              if r["level"] == level and r["controller"] == controller}
+                             for controller in (MPC, MPC_SHIELDED))
+        for controller, shield in groups:
+            sel = [r for r in rows if r["level"] == level and r["controller"] == controller
+                   and r["shield"] == shield]
             if not sel:
                 continue
             stops = [f"{r['seed']}: {r['stop']}" for r in sel if r["stop"] != "completed"]
             done = [r for r in sel if r["stop"] == "completed"]
-            ratio = [r["rmse_safe_deg"] / mpc[r["seed"]]["rmse_safe_deg"] for r in done
-                     if r["seed"] in mpc and mpc[r["seed"]]["stop"] == "completed"]
-            label = f"{shield}" if shield != "none" else MPC
 
             def mean(key, runs=done):
                 vals = [r[key] for r in runs if r[key] is not None and np.isfinite(r[key])]
                 return f"{np.mean(vals):.3f}" if vals else "-"
 
+            label = "policy" if controller == "policy" else "mpc (identified)"
             lines.append(
-                f"| {level} | {label} | {len(sel)} | {', '.join(stops) or '-'} | "
+                f"| {level} | {label} | {shield} | {len(sel)} | {', '.join(stops) or '-'} | "
                 f"{sum(r['violation_rate'] > 0 for r in sel)} | "
                 f"{max(r['max_abs_theta_deg'] for r in sel):.2f} | {mean('rmse_safe_deg')} | "
-                f"{f'{np.mean(ratio):.2f}' if ratio else '-'} | "
+                f"{_ratio(done, mpc)} | {_ratio(done, shielded_mpc)} | "
                 f"{mean('intervention_rate') if shield != 'none' else '-'} | "
                 f"{np.median([r['compute_ms_p99'] for r in sel]):.2f} |")
     return "\n".join(lines) + "\n"
