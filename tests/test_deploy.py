@@ -9,6 +9,7 @@ The last tests run the same deployment against the process-based ``SimulatedRig`
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -23,6 +24,7 @@ from physafe.dynamics.model import SCALAR_OPS
 from physafe.identification.data import read_csv
 from physafe.rig.base import Rig, RigError, RigSample
 from physafe.rig.deploy import deploy
+from physafe.rig.loop import PHASES
 
 pytest.importorskip("casadi")
 
@@ -544,3 +546,31 @@ def test_outside_estimate_backoff_by_value_and_no_double_filter():
     filtered = MPCController(noise_std=(0.001, 0.01, 1.0, 1.0))
     with pytest.raises(ValueError, match="filtered twice"):
         filtered.use_outside_estimate(lambda row: 0.01)
+
+
+def test_rig_mpc_behind_the_shield_is_handed_the_commands_sent(tmp_path, monkeypatch):
+    """`deploy mpc --shield` on 40 deg steps: the shield brakes, and after each period the
+    MPC is handed the command the rig was sent (log.csv's executed), not its own plan."""
+    from physafe.controllers import mpc
+
+    handed = []
+    original = mpc.MPCController.sent
+
+    def spy(self, actions):
+        handed.append(np.array(actions, dtype=np.float64).reshape(2))
+        return original(self, actions)
+
+    monkeypatch.setattr(mpc.MPCController, "sent", spy)
+    ref = _steps_csv(tmp_path / "r.csv", 40.0, 4)
+    res = deploy("mpc", PlantRig(), tmp_path / "d", reference=ref, shield=True,
+                 max_missed=None)
+    assert res["shield_intervention_rate"] > 0
+    with (tmp_path / "d" / "log.csv").open() as handle:
+        run = [r for r in csv.DictReader(handle) if r["loop_phase"] == str(PHASES["run"])]
+    run = run[:-1]  # the last row: the final outcome sample, after the last command
+    executed = np.array([[float(r["loop_executed0"]), float(r["loop_executed1"])]
+                         for r in run])
+    proposed = np.array([[float(r["loop_proposed0"]), float(r["loop_proposed1"])]
+                         for r in run])
+    assert len(handed) == len(run) and np.any(executed != proposed)
+    np.testing.assert_allclose(np.array(handed), executed, rtol=0, atol=1e-12)

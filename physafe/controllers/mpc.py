@@ -74,6 +74,10 @@ prediction uses the command that acted in the last step (sent d steps before it)
 back-off keeps the filter's present uncertainty (it does not grow it over the d predicted
 steps). d = 0 is exactly the delay-free controller.
 
+Behind a shield (or anything else that may change a command before it reaches the plant),
+:meth:`MPCController.sent` hands back what was sent: the commands queued through the delay,
+the filter's input and the move penalty's previous action are then those, not the plan.
+
 Horizon default 15 steps (1.5 s): from 68 deg/s the bar needs about 0.7 s of full reverse
 voltage to stop, so the horizon must contain the whole braking manoeuvre plus settling.
 """
@@ -320,6 +324,7 @@ class MPCController:
         # with zeros queued, as the environment does) and the one that acted last step
         self._pending = np.zeros((num_envs, self.delay_steps, 2))
         self._applied = np.zeros((num_envs, 2))
+        self._last_out = np.zeros((num_envs, 2))  # the commands act returned last
         if self.estimator is not None:
             self.estimator.reset(num_envs)
 
@@ -342,7 +347,28 @@ class MPCController:
         if self.deadzone > 0:  # the dead zone's inverse: V + sign(V) v_deadzone
             out = np.clip(out + np.sign(out) * (np.abs(out) > 1e-6) * self.deadzone
                           / self.v_max, -1.0, 1.0)
+        self._last_out = out.copy()
         return torch.as_tensor(out, dtype=torch.float64)
+
+    def sent(self, actions) -> None:
+        """The normalised commands (num_envs, 2) that reached the plant after the last
+        :meth:`act` (a shield's correction). Rows that differ from what ``act`` returned
+        replace its plan in the delay queue, the filter's next input and the move penalty's
+        previous action (through the dead zone's inverse backwards: the planned model has
+        none); rows that equal it change nothing."""
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 2) or not np.isfinite(a).all():
+            raise ValueError(f"sent: actions must be finite, shape ({self.num_envs}, 2); got "
+                             f"shape {a.shape}")
+        changed = np.any(a != self._last_out, axis=1)
+        if not changed.any():
+            return
+        if self.deadzone > 0:  # the model's command: |V| - v_deadzone, zero inside it
+            a = np.sign(a) * np.maximum(np.abs(a) - self.deadzone / self.v_max, 0.0)
+        if self.delay_steps:
+            self._pending[changed, -1] = a[changed]
+        self._a_prev[changed] = a[changed]
+        self._last_out[changed] = np.asarray(actions, dtype=np.float64)[changed]
 
     # --- one row ---
     def predict(self, x0: np.ndarray, planned: np.ndarray) -> np.ndarray:

@@ -303,6 +303,11 @@ def deploy(target: str, rig: str | Rig, out: str | Path, *, reference: str = "pr
                 return np.asarray(torch.as_tensor(a, dtype=torch.float64)[0])
 
             rec = loop.step(act, float(ref[k]), k)
+            if hasattr(controller, "sent"):  # the MPC plans on from what was sent
+                sent = rec["executed"][None]
+                if v_scale != controller.v_max:  # its action unit: its own v_max
+                    sent = sent * (v_scale / controller.v_max)
+                controller.sent(sent)
             thetas.append(rec["sample"].theta)
             actions.append(rec["executed"])
             states.append(rec["x"])

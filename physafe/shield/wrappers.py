@@ -232,6 +232,8 @@ class ShieldedController:
             certified_from, proposed, self._sent if d else None)
         if self.estimator is not None:
             self.estimator.sent(safe.detach().cpu().numpy())
+        if hasattr(self.controller, "sent"):  # e.g. the MPC's queue through a delay
+            self.controller.sent(safe.clamp(-1, 1).detach().cpu().numpy())
         if d:
             self._sent = np.concatenate(
                 [self._sent[:, 1:], safe.clamp(-1, 1).numpy()[:, None]], axis=1)
