@@ -465,12 +465,14 @@ def markdown(r: dict) -> str:
         lines += ["", f"## Batched: the EKF's update over N rows (plant {e['plant']})", "",
                   f"Measured {e['date']} (load {e['load_at_start'][0]:.1f} at start, "
                   f"{e['load_at_end'][0]:.1f} at end; `--only ekf-rows`), {e['steps']} steps "
-                  "of random commands. `StateEstimator.update` (all rows in one compiled "
-                  "call) against the per-row loop it replaced (`KalmanEstimator.estimate` "
-                  "row by row) and against `BatchedAero2Env.step` of the same rows, the "
-                  "peer every training step pays; rows restarted where their episode ends, "
-                  "as in training. Thread CPU ms.", "",
-                  "| rows | update, batched median / p99 | per-row loop median / p99 | env "
+                  "of random commands. `StateEstimator`'s filter step (all rows in one "
+                  "compiled call) against the per-row loop it replaced "
+                  "(`KalmanEstimator.estimate` row by row), on the same arguments (the "
+                  "update's bookkeeping, the same in both, is in neither time), and against "
+                  "`BatchedAero2Env.step` of the same rows, the peer every training step "
+                  "pays; rows restarted where their episode ends, as in training. Thread CPU "
+                  "ms.", "",
+                  "| rows | filter step, batched median / p99 | per-row loop median / p99 | env "
                   "step median | per row / batched | batched / env step | same numbers | "
                   "rows filtering at the end |",
                   "|---:|---|---|---:|---:|---:|---|---:|"]
@@ -481,6 +483,10 @@ def markdown(r: dict) -> str:
                          f"| {v['ratio per row / batched']:.1f}x | "
                          f"{v['ratio batched / env step']:.2f}x | {v['same numbers']} | "
                          f"{v['rows filtering at the end']} |")
+        slower = [n for n, v in e["rows"].items() if v["ratio per row / batched"] < 1]
+        if slower:  # the compiled call's fixed cost, above the loop's at few rows
+            lines += ["", f"The per-row loop is faster at {', '.join(slower)} row(s): the "
+                      "compiled call's fixed cost."]
     if "batched_128" in r:
         bt = r["batched_128"]
         lines += ["", "## Batched: filter_batch over 128 rows", "",
