@@ -218,12 +218,14 @@ def ekf_rows(identified: Path, sizes=(1, 16, 128), steps: int = 200) -> dict:
             v = shield.params.v_max * est._history[:, 0]  # what acted over the last step
             # the same arguments for both (the update's bookkeeping, identical in both, is
             # left out of both times)
-            t = time.thread_time()
-            got = est._estimate_rows(y, v)
-            times["batched"].append(time.thread_time() - t)
-            t = time.thread_time()
-            want = np.stack([kalman.estimate(i, y[i], v[i]) for i in range(n)])
-            times["per row"].append(time.thread_time() - t)
+            # alternate which goes first: the first after the env step finds colder caches
+            for name in (("batched", "per row") if k % 2 == 0 else ("per row", "batched")):
+                t = time.thread_time()
+                if name == "batched":
+                    got = est._estimate_rows(y, v)
+                else:
+                    want = np.stack([kalman.estimate(i, y[i], v[i]) for i in range(n)])
+                times[name].append(time.thread_time() - t)
             same = same and np.array_equal(got, want)
             a = (torch.rand(n, 2, generator=gen, dtype=torch.float64) * 2 - 1) / 3
             for e in (est, per_row):
@@ -466,12 +468,12 @@ def markdown(r: dict) -> str:
                   f"Measured {e['date']} (load {e['load_at_start'][0]:.1f} at start, "
                   f"{e['load_at_end'][0]:.1f} at end; `--only ekf-rows`), {e['steps']} steps "
                   "of random commands. `StateEstimator`'s filter step (all rows in one "
-                  "compiled call) against the per-row loop it replaced "
-                  "(`KalmanEstimator.estimate` row by row), on the same arguments (the "
+                  "compiled call; one row: that row's own call) against the per-row loop "
+                  "it replaced (`KalmanEstimator.estimate` row by row), on the same arguments (the "
                   "update's bookkeeping, the same in both, is in neither time), and against "
                   "`BatchedAero2Env.step` of the same rows, the peer every training step "
-                  "pays; rows restarted where their episode ends, as in training. Thread CPU "
-                  "ms.", "",
+                  "pays; rows restarted where their episode ends, as in training; the two "
+                  "filters take turns going first. Thread CPU ms.", "",
                   "| rows | filter step, batched median / p99 | per-row loop median / p99 | env "
                   "step median | per row / batched | batched / env step | same numbers | "
                   "rows filtering at the end |",

@@ -380,3 +380,40 @@ def test_state_estimator_rows_at_once_are_the_per_row_filter(tmp_path, monkeypat
         sent = [sent[-1], commands]
     assert est.kalman.consistent.tolist() == reference.consistent.tolist() \
         == [True, True, False, True, True]
+
+
+def test_state_estimator_one_row_is_the_batched_filter(tmp_path):
+    """One row takes the row's own call, the batched call's numbers: the same measurements
+    through a 1-row and a 2-row estimator (row 0 of each) agree bit for bit, through a
+    reset and a tripped monitor."""
+    path = tmp_path / "params.yaml"
+    path.write_text("delay_steps: 1\n")
+    shield = SafetyFilter.from_identified(path, noise_std=MODERATE_NOISE, estimator="ekf")
+    from physafe.shield.estimate import estimator_for
+
+    one, two = estimator_for(shield), estimator_for(shield)
+    one.reset(1)
+    two.reset(2)
+    rng = np.random.default_rng(5)
+    x = np.zeros(4)
+    params = shield.params
+    sent = [np.zeros(2), np.zeros(2)]  # 1-step delay: the command 2 steps back acted
+    for t in range(40):
+        if t:
+            x = np.array(rk4_components(tuple(x), tuple(params.v_max * sent[-2]), params,
+                                        0.1, 5))
+        y = x + rng.normal(size=4) * MODERATE_NOISE
+        if t == 25:
+            y[0] += math.radians(50.0)  # the monitor trips
+        if t == 15:
+            one.reset_rows(np.array([True]))
+            two.reset_rows(np.array([True, False]))
+        got_one = one.update(y[None])
+        got_two = two.update(np.stack([y, y * 0.5]))
+        np.testing.assert_array_equal(got_one[0], got_two[0])
+        np.testing.assert_array_equal(one.kalman.p[0], two.kalman.p[0])
+        c = rng.uniform(-0.3, 0.3, 2)
+        one.sent(c[None])
+        two.sent(np.stack([c, -c]))
+        sent = [sent[-1], c]
+    assert not one.kalman.consistent[0]

@@ -385,6 +385,10 @@ class StateEstimator:
         others predict + update, and a row whose innovations' mean leaves ``NIS_LIMIT``
         switches off and takes the measurement."""
         k = self.kalman
+        if len(y) == 1:  # one row (evaluation, the rig): its own call is cheaper than the
+            # masks below (bench_shield --only ekf-rows), with the same numbers
+            k.estimate(0, y[0], v[0])
+            return k.x.copy()
         fresh = ~(k.started & k.consistent)
         stepped = ~fresh
         if stepped.any():
