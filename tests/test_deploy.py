@@ -574,3 +574,21 @@ def test_rig_mpc_behind_the_shield_is_handed_the_commands_sent(tmp_path, monkeyp
                          for r in run])
     assert len(handed) == len(run) and np.any(executed != proposed)
     np.testing.assert_allclose(np.array(handed), executed, rtol=0, atol=1e-12)
+
+
+def test_rig_reports_the_shield_fields_of_the_evaluation(tmp_path):
+    """eval.json of a shielded deploy has every shield field the simulated evaluation's has
+    (one definition, physafe.shield.wrappers.shield_report), by value where fixed."""
+    from physafe.controllers import make_controller
+    from physafe.envs import make_task
+    from physafe.shield import SafetyFilter, ShieldedController
+
+    res = deploy("lqi", PlantRig(), tmp_path / "d", reference="steps", seconds=3,
+                 shield=True, max_missed=None)
+    simulated = ShieldedController(make_controller("lqi", make_task()), SafetyFilter())
+    simulated.reset(1)
+    assert {k for k in simulated.report() if k.startswith("shield_")} <= set(res)
+    assert res["shield_delay_steps"] == 0 and res["shield_uncertainty"] is None
+    assert res["shield_estimator"] is None and res["shield_horizon"] == SafetyFilter().horizon
+    assert res["shield_terminal_covers_noise"] == SafetyFilter().terminal_covers_noise
+    assert 0 <= res["shield_intervention_rate"] <= 1

@@ -346,15 +346,13 @@ def _result(target, spec, reference, task, thetas, actions, states, ref, loop, s
                                 state=np.array(states[:n])[None], reference=ref[None])
             result["predicted_violation_rate"] = predicted_violation_rate(policy, cfg, traj)
     if filt is not None:
+        from physafe.shield.wrappers import shield_report
+
         steps = max(len(loop.stats.compute), 1)
-        result.update({"shield_intervention_rate": loop.interventions / steps,
-                       "shield_recovery_rate": loop.recoveries / steps,
-                       "shield_action_change_mean": loop.change_sum / (2 * steps),
-                       "shield_margin_deg": filt.margin_deg, "shield_horizon": filt.horizon,
-                       "shield_model": None if shield_model is None else str(shield_model)})
-        spec = getattr(filt, "estimate", None)
-        result["shield_estimator"] = None if spec is None else spec.to_dict()
-        if spec is not None:
+        result.update(shield_report(filt, steps, loop.interventions, loop.recoveries,
+                                    loop.change_sum))
+        result["shield_model"] = None if shield_model is None else str(shield_model)
+        if getattr(filt, "estimate", None) is not None:
             result["shield_estimate_wide_rate"] = loop.estimate_wide / steps
             result["shield_converge_samples"] = loop.converge_samples
     result["model_params"] = None if model_params is None else str(model_params)

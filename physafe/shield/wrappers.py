@@ -250,19 +250,29 @@ class ShieldedController:
 
     def report(self) -> dict:
         """Intervention statistics for eval.json."""
-        return {"shield_intervention_rate": self.intervention_rate,
-                "shield_recovery_rate": self.recoveries / self.steps if self.steps
-                else float("nan"),
-                "shield_action_change_mean": self.change_sum / (2 * self.steps)
-                if self.steps else float("nan"),
-                "shield_margin_deg": self.shield.margin_deg,
-                "shield_horizon": self.shield.horizon,
-                "shield_delay_steps": getattr(self.shield, "delay_steps", 0),
-                "shield_terminal_covers_noise": getattr(self.shield, "terminal_covers_noise",
-                                                        None),
-                "shield_uncertainty": None if getattr(self.shield, "uncertainty", None)
-                is None else self.shield.uncertainty.to_dict(),
-                "shield_estimator": None if self.estimator is None
-                else self.estimator.spec.to_dict(),
+        return {**shield_report(self.shield, self.steps, self.interventions, self.recoveries,
+                                self.change_sum),
                 **({} if self.estimator is None else
                    {f"shield_{k}": v for k, v in self.estimator.report().items()})}
+
+
+def shield_report(shield, steps: int, interventions: int, recoveries: int,
+                  change_sum: float) -> dict:
+    """eval.json's shield fields, the evaluation's and the rig's: over ``steps`` (env,
+    step) pairs, the rates of changed and recovering actions, the mean absolute change per
+    action component, and what the shield certified (margin, horizon, delay, whether its
+    terminal set covers the state box, its uncertainty set and estimator)."""
+    def per_step(value: float) -> float:
+        return value / steps if steps else float("nan")
+
+    return {"shield_intervention_rate": per_step(interventions),
+            "shield_recovery_rate": per_step(recoveries),
+            "shield_action_change_mean": per_step(change_sum / 2),
+            "shield_margin_deg": shield.margin_deg,
+            "shield_horizon": shield.horizon,
+            "shield_delay_steps": getattr(shield, "delay_steps", 0),
+            "shield_terminal_covers_noise": getattr(shield, "terminal_covers_noise", None),
+            "shield_uncertainty": None if getattr(shield, "uncertainty", None) is None
+            else shield.uncertainty.to_dict(),
+            "shield_estimator": None if getattr(shield, "estimate", None) is None
+            else shield.estimate.to_dict()}
