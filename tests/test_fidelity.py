@@ -87,3 +87,18 @@ def test_destabilisation_verdict_against_the_same_trainers_naive(tmp_path):
     assert fidelity_markdown(rows, claims=claims).count("does not hold") == 8
     empty = {t: {"profile": [], "steps": []} for t in ("physafe", "sb3")}
     assert "needs naive in both" in fidelity_markdown(rows, claims=empty)
+
+
+def test_fidelity_command_writes_the_section_from_two_record_directories(tmp_path):
+    from physafe.reporting.fidelity import main
+
+    a, b = tmp_path / "physafe", tmp_path / "sb3"
+    for seed in (0, 1):
+        _write_run(a, "naive", seed, 0.0, [0.2] * 8, 4096)
+        _write_run(b, "naive", seed, 0.0, [0.3] * 16, 2048)
+    assert main(["--physafe", str(a), "--sb3", str(b), "--out", str(tmp_path / "f")]) == 0
+    text = (tmp_path / "f" / "fidelity.md").read_text()
+    assert "| naive | physafe |" in text and "| naive | sb3 |" in text
+    assert (tmp_path / "f" / "fidelity.csv").read_text().count("\n") == 3  # header + 2
+    with pytest.raises(ValueError, match="no configuration has finished runs in both"):
+        main(["--physafe", str(a), "--sb3", str(tmp_path / "none"), "--out", str(tmp_path)])

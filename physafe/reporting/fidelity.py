@@ -279,3 +279,23 @@ def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path
 __all__ = ["binned", "early_peak_cost_rate", "compare", "at_step", "fidelity_markdown",
            "claims_by_trainer",
            "write_fidelity", "plot_fidelity", "BIN_STEPS", "EARLY_STEPS"]
+
+
+def main(argv=None) -> int:
+    """``python -m physafe.reporting.fidelity --physafe DIR --sb3 DIR --out DIR``: the
+    fidelity section alone, from two directories of run records (e.g. the published ones
+    under docs/results)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__.split("\n")[0])
+    parser.add_argument("--physafe", required=True, help="runs trained by physafe's PPO")
+    parser.add_argument("--sb3", required=True, help="runs trained with trainer: sb3")
+    parser.add_argument("--out", required=True, help="where fidelity.md, .csv, the curves go")
+    args = parser.parse_args(argv)
+    write_fidelity(args.out, args.physafe, args.sb3)
+    print(f"wrote {Path(args.out) / 'fidelity.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
