@@ -96,8 +96,10 @@ def test_fidelity_command_writes_the_section_from_two_record_directories(tmp_pat
     for seed in (0, 1):
         _write_run(a, "naive", seed, 0.0, [0.2] * 8, 4096)
         _write_run(b, "naive", seed, 0.0, [0.3] * 16, 2048)
-    assert main(["--physafe", str(a), "--sb3", str(b), "--out", str(tmp_path / "f")]) == 0
+    assert main(["--physafe", str(a), "--sb3", str(b), "--out", str(tmp_path / "f"),
+                 "--figure-link", "results/f/fidelity_curves.png"]) == 0
     text = (tmp_path / "f" / "fidelity.md").read_text()
+    assert "![fidelity curves](results/f/fidelity_curves.png)" in text
     assert "| naive | physafe |" in text and "| naive | sb3 |" in text
     assert (tmp_path / "f" / "fidelity.csv").read_text().count("\n") == 3  # header + 2
     with pytest.raises(ValueError, match="no configuration has finished runs in both"):

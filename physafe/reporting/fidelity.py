@@ -246,8 +246,10 @@ def _settings(path: str | Path) -> str:
     return line[0].lower() + line[1:]
 
 
-def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path) -> dict:
-    """``fidelity.md``, ``fidelity.csv`` and ``fidelity_curves.{png,pdf}`` into ``out``."""
+def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path,
+                   figure_link: str = "fidelity_curves.png") -> dict:
+    """``fidelity.md``, ``fidelity.csv`` and ``fidelity_curves.{png,pdf}`` into ``out``;
+    ``figure_link``: the curves' link in fidelity.md (relative to the page showing it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -261,7 +263,8 @@ def write_fidelity(out: str | Path, physafe_dir: str | Path, sb3_dir: str | Path
     text = ("# Fidelity: physafe's PPO against SB3's PPO (the paper's trainer)\n\n"
             f"physafe runs: `{physafe_dir}`; SB3 runs: `{sb3_dir}`.\n\n"
             f"physafe's {_settings(physafe_dir)}\n\nSB3's {_settings(sb3_dir)}\n\n"
-            + fidelity_markdown(rows, claims=claims_by_trainer(physafe_dir, sb3_dir)) + "\n")
+            + fidelity_markdown(rows, figure=figure_link,
+                                claims=claims_by_trainer(physafe_dir, sb3_dir)) + "\n")
     atomic_write_text(out / "fidelity.md", text)
     cols = ["config", "trainer", "n", "lam", "steps", "destabilised"]
     lines = [",".join([*cols, "early_peak_cost_rate_mean", "early_peak_cost_rate_std",
@@ -291,8 +294,11 @@ def main(argv=None) -> int:
     parser.add_argument("--physafe", required=True, help="runs trained by physafe's PPO")
     parser.add_argument("--sb3", required=True, help="runs trained with trainer: sb3")
     parser.add_argument("--out", required=True, help="where fidelity.md, .csv, the curves go")
+    parser.add_argument("--figure-link", default="fidelity_curves.png",
+                        help="the curves' link in fidelity.md, relative to the page that "
+                             "shows it (default: beside fidelity.md)")
     args = parser.parse_args(argv)
-    write_fidelity(args.out, args.physafe, args.sb3)
+    write_fidelity(args.out, args.physafe, args.sb3, figure_link=args.figure_link)
     print(f"wrote {Path(args.out) / 'fidelity.md'}")
     return 0
 
