@@ -356,19 +356,20 @@ class MPCController:
         replace its plan in the delay queue, the filter's next input and the move penalty's
         previous action (through the dead zone's inverse backwards: the planned model has
         none); rows that equal it change nothing."""
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 2) or not np.isfinite(a).all():
+        sent = np.asarray(actions, dtype=np.float64)
+        if sent.shape != (self.num_envs, 2) or not np.isfinite(sent).all():
             raise ValueError(f"sent: actions must be finite, shape ({self.num_envs}, 2); got "
-                             f"shape {a.shape}")
-        changed = np.any(a != self._last_out, axis=1)
+                             f"shape {sent.shape}")
+        changed = np.any(sent != self._last_out, axis=1)
         if not changed.any():
             return
+        a = sent
         if self.deadzone > 0:  # the model's command: |V| - v_deadzone, zero inside it
             a = np.sign(a) * np.maximum(np.abs(a) - self.deadzone / self.v_max, 0.0)
         if self.delay_steps:
             self._pending[changed, -1] = a[changed]
         self._a_prev[changed] = a[changed]
-        self._last_out[changed] = np.asarray(actions, dtype=np.float64)[changed]
+        self._last_out[changed] = sent[changed]
 
     # --- one row ---
     def predict(self, x0: np.ndarray, planned: np.ndarray) -> np.ndarray:

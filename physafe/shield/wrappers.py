@@ -230,13 +230,13 @@ class ShieldedController:
             self.estimates.append(certified_from)
         safe, intervened, recovering = self.shield.filter_batch(
             certified_from, proposed, self._sent if d else None)
+        executed = safe.clamp(-1, 1).detach().cpu().numpy()  # what reaches the plant
         if self.estimator is not None:
-            self.estimator.sent(safe.detach().cpu().numpy())
+            self.estimator.sent(executed)
         if hasattr(self.controller, "sent"):  # e.g. the MPC's queue through a delay
-            self.controller.sent(safe.clamp(-1, 1).detach().cpu().numpy())
+            self.controller.sent(executed)
         if d:
-            self._sent = np.concatenate(
-                [self._sent[:, 1:], safe.clamp(-1, 1).numpy()[:, None]], axis=1)
+            self._sent = np.concatenate([self._sent[:, 1:], executed[:, None]], axis=1)
         self.steps += int(intervened.numel())
         self.interventions += int(intervened.sum())
         self.recoveries += int(recovering.sum())
