@@ -336,8 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train one run (resumes if DIR holds a checkpoint)")
     tr.add_argument("--config", help="YAML file, or a built-in name: naive, balanced, "
-                                     "overpenalised, balanced_h6, fast, ppo_lagrangian, "
-                                     "reward_shaping, balanced_braking")
+                                     "overpenalised, balanced_h6, balanced_h10, fast, "
+                                     "ppo_lagrangian, reward_shaping, balanced_braking")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config key (repeatable), e.g. --set safety.lam=150")
     tr.add_argument("--env", help="train on a Gymnasium id instead of the Aero 2")

@@ -331,11 +331,12 @@ def test_builtin_configs(name, lam):
 
 def test_builtin_config_names_and_unknown_name():
     assert builtin_config_names() == ["adaptive", "balanced", "balanced_braking",
-                                      "balanced_h6", "fast", "naive", "overpenalised",
-                                      "ppo_lagrangian", "reward_shaping"]
+                                      "balanced_h10", "balanced_h6", "fast", "naive",
+                                      "overpenalised", "ppo_lagrangian", "reward_shaping"]
     with pytest.raises(ConfigError, match="no built-in config 'nave'; available: adaptive, "
-                                          "balanced, balanced_braking, balanced_h6, fast, naive, "
-                                          "overpenalised, ppo_lagrangian, reward_shaping"):
+                                          "balanced, balanced_braking, balanced_h10, "
+                                          "balanced_h6, fast, naive, overpenalised, "
+                                          "ppo_lagrangian, reward_shaping"):
         builtin_config_path("nave")
 
 
@@ -354,11 +355,12 @@ def test_safety_subsample_size_is_validated():
         load_config(None, ["safety.batch_size=0"])
 
 
-def test_extension_config_differs_from_balanced_only_in_horizon():
-    base, h6 = load_config(builtin_config_path("balanced")), load_config(
-        builtin_config_path("balanced_h6"))
-    assert h6.safety.horizon == 6 and h6.safety.lam == base.safety.lam == 150.0
-    assert dataclasses.replace(h6, name=base.name, safety=base.safety) == base
+@pytest.mark.parametrize("name, horizon", [("balanced_h6", 6), ("balanced_h10", 10)])
+def test_extension_config_differs_from_balanced_only_in_horizon(name, horizon):
+    base, ext = load_config(builtin_config_path("balanced")), load_config(
+        builtin_config_path(name))
+    assert ext.safety.horizon == horizon and ext.safety.lam == base.safety.lam == 150.0
+    assert dataclasses.replace(ext, name=base.name, safety=base.safety) == base
 
 
 def test_to_task_kwargs_constructs_the_task():

@@ -24,7 +24,7 @@ from physafe.config import (
 from physafe.training import build_policy
 
 PAPER = ("naive", "balanced", "overpenalised", "ppo_lagrangian", "reward_shaping",
-         "balanced_h6", "balanced_braking", "adaptive")
+         "balanced_h6", "balanced_h10", "balanced_braking", "adaptive")
 
 
 def sb3_defaults() -> dict:

@@ -96,6 +96,44 @@ def test_shield_training_table_by_value():
     assert ekf.startswith("| nominal | shielded (EKF) | 1 | 0 ± 0 | 15 ± 0 | 1.5 ± 0 |")
 
 
+TINY = ("ppo.num_envs=1", "ppo.num_steps=64", "ppo.num_minibatches=2", "ppo.update_epochs=1",
+        "compile=false", "task.episode_seconds=3.0")
+
+
+def test_shield_training_study_in_seed_groups(tmp_path):
+    import json
+
+    import torch
+    import yaml
+
+    from physafe.studies.shield_training import run_study
+
+    out = tmp_path / "study"
+    result = run_study(out, "naive", seeds=2, steps=128, extra=TINY, group=True,
+                       only="nominal")
+    rows = {(r["variant"], r["seed"]): r for r in result["rows"]}
+    assert sorted(rows) == [("shielded", 0), ("shielded", 1), ("unshielded", 0),
+                            ("unshielded", 1)]
+    assert not (out / "identified").exists()  # the mismatched plant was not asked for
+    for variant in ("unshielded", "shielded"):
+        ck = torch.load(out / "groups" / "nominal" / variant / "checkpoint.pt",
+                        weights_only=False)
+        assert ck["seeds"] == [0, 1]
+        # one group's wall clock, shared equally; each seed its own violating steps
+        assert rows[(variant, 0)]["train_seconds"] == rows[(variant, 1)]["train_seconds"] > 0
+        for seed in (0, 1):
+            meta = yaml.safe_load((out / "runs" / "nominal" / variant / f"seed_{seed}"
+                               / "config.yaml").read_text())
+            assert meta["seed"] == seed and meta["shield"]["enabled"] == (variant == "shielded")
+    assert not (out / "shield_training.md").exists()  # --only writes no table
+    stamp = (out / "groups" / "nominal" / "shielded" / "checkpoint.pt").stat().st_mtime_ns
+    again = run_study(out, "naive", seeds=2, steps=128, extra=TINY, group=True, only="nominal")
+    assert json.dumps(again["rows"]) == json.dumps(result["rows"])  # read back (NaN-equal)
+    assert (out / "groups" / "nominal" / "shielded" / "checkpoint.pt").stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="only = 'both'"):
+        run_study(out, "naive", seeds=2, only="both")
+
+
 def test_truth_inside_uses_the_certified_ranges(tmp_path):
     import json
 

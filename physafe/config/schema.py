@@ -11,8 +11,8 @@ full dotted key (``ppo.learning_rate``) and what is allowed.
 
 Precedence: defaults < YAML file (may set only some keys) < ``--set key=value`` items.
 The paper's three configurations ship in :data:`CONFIG_DIR` (``naive``, ``balanced``,
-``overpenalised``), with the extension ``balanced_h6`` and the quick ``fast``; see
-:func:`builtin_config_path`.
+``overpenalised``), with the extensions ``balanced_h6`` and ``balanced_h10`` (longer
+horizons) and the quick ``fast``; see :func:`builtin_config_path`.
 
 Metadata keys understood by the validator (numbers; for tuples they apply to each item):
 ``min``/``max`` (inclusive), ``min_open``/``max_open`` (make that bound exclusive),

@@ -3,7 +3,7 @@ with and without the shield, wall clock against the same run unshielded.
 
     python -m physafe.studies.shield_training --out DIR [--config fast] [--seeds 10]
         [--steps N] [--level moderate] [--plant-seed 100] [--estimator ekf]
-        [--set KEY=VALUE ...]
+        [--group] [--only nominal|mismatched] [--set KEY=VALUE ...]
 
 Two plants: the nominal one (the shield's model is the nominal model with its margin) and
 one held-out mismatched plant (``--level``, ``--plant-seed``), whose shield model is the one
@@ -16,6 +16,12 @@ time on the mismatched plant, its shield certifying from the EKF's estimate
 on the evaluation profile of its plant with and without the same shield. Runs live in
 ``DIR/runs/<plant>/<variant>/seed_<k>`` and resume; the table (mean +/- std over seeds) is
 ``DIR/shield_training.md`` and the rows ``shield_training.json``.
+
+``--group``: each (plant, variant) trains its seeds as one seed group
+(:mod:`physafe.training.group`, checkpoint in ``DIR/groups/<plant>/<variant>``; the
+group's wall clock is shared out equally among its runs), which is how a 1M-step study
+fits on a laptop. ``--only`` trains one plant's runs (two processes, one per plant, use
+both cores); the same command without it then reads every run back and writes the table.
 """
 
 from __future__ import annotations
@@ -53,6 +59,31 @@ def _train(cfg_path: str, items: list[str], run_dir: Path) -> dict:
     return result
 
 
+def _train_group(cfg_path: str, items: list[str], seeds: list[int], run_dirs: list[Path],
+                 group_dir: Path) -> list[dict]:
+    """Train (or resume, or read back) one seed group; per seed its result as :func:`_train`
+    (``train_seconds``, ``wall_seconds``: the group's, divided among its runs)."""
+    from physafe.config import load_config
+    from physafe.io import read_csv_rows
+    from physafe.training.group import train_group
+
+    done = group_dir / "study_train.json"
+    if done.exists():
+        return json.loads(done.read_text())["members"]
+    t0 = time.perf_counter()
+    train_group(load_config(cfg_path, items), seeds, run_dirs, group_dir, progress=False)
+    share = (time.perf_counter() - t0) / len(seeds)
+    members = []
+    for run_dir in run_dirs:
+        last = read_csv_rows(run_dir / "progress.csv")[-1]
+        members.append({"violating_steps": float(last["violating_steps"]),
+                        "train_seconds": share, "wall_seconds": share,
+                        "train_intervention_rate": float(last["shield_intervention_rate"]),
+                        "seed_group": True})
+    atomic_write_json(done, {"members": members})
+    return members
+
+
 def _evaluate(run_dir: Path, plant: dict, shield: dict | None) -> dict:
     from physafe.evaluation.evaluate_run import evaluate_target
 
@@ -72,14 +103,18 @@ EKF = "shielded (EKF)"
 
 def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | None = None,
               level: str = "moderate", plant_seed: int = 100, extra=(),
-              estimator: str | None = None) -> dict:
-    """The study (module docstring); returns {"rows": [...], "table": markdown}."""
+              estimator: str | None = None, group: bool = False,
+              only: str | None = None) -> dict:
+    """The study (module docstring); returns {"rows": [...], "table": markdown}
+    (``only``: "nominal" or "mismatched", that plant's runs alone, no table written)."""
+    if only not in (None, "nominal", "mismatched"):
+        raise ValueError(f"only = {only!r}: allowed None, 'nominal', 'mismatched'")
     from physafe.config import builtin_config_path
     from physafe.identification.run import run_identify
 
     cfg_path = str(builtin_config_path(config)) if not Path(config).exists() else config
     ident = out / "identified" / f"{level}_{plant_seed}"
-    if not (ident / "params.yaml").exists():
+    if only != "nominal" and not (ident / "params.yaml").exists():
         run_identify(ident, plant=level, mismatch_seed=plant_seed, figure=False)
     model_item = f"shield.model_file={ident / 'params.yaml'}"
     # per plant: the plant, and per variant its training overrides and evaluation shield
@@ -96,14 +131,22 @@ def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | Non
                       if estimator else {})})}
     rows = []
     for pname, (plant, variants) in plants.items():
+        if only is not None and (pname == "nominal") != (only == "nominal"):
+            continue
         plant_items = [f"task.{k}={v}" for k, v in plant.items()]
-        for seed in range(seeds):
-            base = [f"seed={seed}", *plant_items, *(f"total_steps={steps}",) * bool(steps),
-                    *extra]
-            for variant, (items, eval_shield) in variants.items():
-                folder = variant.replace(" (", "_").replace(")", "")
-                run_dir = out / "runs" / pname.replace(":", "_") / folder / f"seed_{seed}"
-                tr = _train(cfg_path, [*base, *items], run_dir)
+        shared = [*plant_items, *(f"total_steps={steps}",) * bool(steps), *extra]
+        for variant, (items, eval_shield) in variants.items():
+            folder = variant.replace(" (", "_").replace(")", "")
+            run_dirs = [out / "runs" / pname.replace(":", "_") / folder / f"seed_{seed}"
+                        for seed in range(seeds)]
+            if group:
+                trained = _train_group(cfg_path, [*shared, *items], list(range(seeds)),
+                                       run_dirs, out / "groups" / pname.replace(":", "_")
+                                       / folder)
+            else:
+                trained = [_train(cfg_path, [f"seed={seed}", *shared, *items], run_dir)
+                           for seed, run_dir in enumerate(run_dirs)]
+            for seed, (run_dir, tr) in enumerate(zip(run_dirs, trained)):
                 row = {"plant": pname, "variant": variant, "seed": seed, **tr}
                 for tag, sh in (("bare", None), ("shield", eval_shield)):
                     row.update({f"{tag}_{k}": v for k, v in
@@ -111,6 +154,8 @@ def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | Non
                 rows.append(row)
                 print(f"{pname} {variant} seed {seed}: violating steps "
                       f"{tr['violating_steps']:.0f}, {tr['wall_seconds']:.1f} s", flush=True)
+    if only is not None:
+        return {"rows": rows, "table": summary_markdown(rows, config, steps)}
     table = summary_markdown(rows, config, steps)
     atomic_write_json(out / "shield_training.json", {"rows": rows})
     atomic_write_text(out / "shield_training.md", table)
@@ -165,6 +210,10 @@ def main(argv=None) -> int:
     ap.add_argument("--estimator", choices=("ekf",),
                     help="also train on the mismatched plant with its shield certifying from "
                          "the EKF's estimate (shield.estimator)")
+    ap.add_argument("--group", action="store_true",
+                    help="train each plant and variant's seeds as one seed group")
+    ap.add_argument("--only", choices=("nominal", "mismatched"),
+                    help="train one plant's runs (no table; run again without it)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     if args.seeds < 1:
@@ -173,7 +222,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     result = run_study(args.out, args.config, args.seeds, args.steps, args.level,
-                       args.plant_seed, args.set, args.estimator)
+                       args.plant_seed, args.set, args.estimator, args.group, args.only)
     print(result["table"])
     return 0
 
