@@ -106,6 +106,7 @@ def test_shield_training_study_in_seed_groups(tmp_path):
     import torch
     import yaml
 
+    from physafe.io import read_csv_rows
     from physafe.studies.shield_training import run_study
 
     out = tmp_path / "study"
@@ -119,8 +120,13 @@ def test_shield_training_study_in_seed_groups(tmp_path):
         ck = torch.load(out / "groups" / "nominal" / variant / "checkpoint.pt",
                         weights_only=False)
         assert ck["seeds"] == [0, 1]
-        # one group's wall clock, shared equally; each seed its own violating steps
-        assert rows[(variant, 0)]["train_seconds"] == rows[(variant, 1)]["train_seconds"] > 0
+        # the group's time, shared equally (its progress rows' rollout + update seconds)
+        progress = [read_csv_rows(out / "runs" / "nominal" / variant / f"seed_{seed}"
+                                  / "progress.csv") for seed in (0, 1)]
+        assert progress[0][0]["update_seconds"] == progress[1][0]["update_seconds"]
+        assert rows[(variant, 0)]["train_seconds"] == pytest.approx(
+            sum(r["rollout_seconds"] + r["update_seconds"] for r in progress[0]), rel=1e-12)
+        assert rows[(variant, 0)]["wall_seconds"] == rows[(variant, 1)]["wall_seconds"] > 0
         for seed in (0, 1):
             meta = yaml.safe_load((out / "runs" / "nominal" / variant / f"seed_{seed}"
                                / "config.yaml").read_text())

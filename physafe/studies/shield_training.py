@@ -62,7 +62,9 @@ def _train(cfg_path: str, items: list[str], run_dir: Path) -> dict:
 def _train_group(cfg_path: str, items: list[str], seeds: list[int], run_dirs: list[Path],
                  group_dir: Path) -> list[dict]:
     """Train (or resume, or read back) one seed group; per seed its result as :func:`_train`
-    (``train_seconds``, ``wall_seconds``: the group's, divided among its runs)."""
+    (``train_seconds``: the group's rollout and update seconds, which its progress rows
+    divide equally among its runs; ``wall_seconds``: this call's wall clock, compilation
+    included, divided the same way)."""
     from physafe.config import load_config
     from physafe.io import read_csv_rows
     from physafe.training.group import train_group
@@ -75,9 +77,12 @@ def _train_group(cfg_path: str, items: list[str], seeds: list[int], run_dirs: li
     share = (time.perf_counter() - t0) / len(seeds)
     members = []
     for run_dir in run_dirs:
-        last = read_csv_rows(run_dir / "progress.csv")[-1]
+        rows = read_csv_rows(run_dir / "progress.csv")
+        last = rows[-1]
         members.append({"violating_steps": float(last["violating_steps"]),
-                        "train_seconds": share, "wall_seconds": share,
+                        "train_seconds": float(sum(r["rollout_seconds"] + r["update_seconds"]
+                                                   for r in rows)),
+                        "wall_seconds": share,
                         "train_intervention_rate": float(last["shield_intervention_rate"]),
                         "seed_group": True})
     atomic_write_json(done, {"members": members})
