@@ -116,7 +116,7 @@ def _identify(args: argparse.Namespace) -> int:
     result = run_identify(args.out, args.data, plant=args.plant,
                           mismatch_seed=args.mismatch_seed, fit=fit, seconds=args.seconds,
                           window_seconds=args.window_seconds, delays=_int_list(args.delays),
-                          thrust=args.thrust)
+                          thrust=args.thrust, excitation_seed=args.excitation_seed)
     if args.delays:
         print(f"  actuation delay: {result.delay_steps} control step(s)")
     for name in result.fitted:
@@ -395,6 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run a safe excitation on a simulated plant of this mismatch")
     ide.add_argument("--mismatch-seed", type=int, default=0, help="which plant (with --plant)")
     ide.add_argument("--seconds", type=float, default=60.0, help="experiment length (--plant)")
+    ide.add_argument("--excitation-seed", type=int, default=None,
+                     help="seed of the experiment's excitation and sensor noise (--plant; "
+                          "default: --mismatch-seed)")
     ide.add_argument("--fit", help="comma-separated Aero2Params names (default: Kpp,Dp,Ksp,"
                                    "K,tau,K1_scale,tau1_scale; --plant adds v_deadzone,Dc,"
                                    "reverse_thrust_ratio)")

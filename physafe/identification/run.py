@@ -40,7 +40,7 @@ PLANT_FIT = DEFAULT_FIT + ("v_deadzone", "Dc", "reverse_thrust_ratio")
 # r separates from kf (severe plant 108: r 0.82 +/- 0.02, truth 0.79, instead of "absent")
 COMMON_SECONDS = 30.0
 COMMON_VOLTS = 10.0  # V, the bias on both rotors, its sign alternating per setpoint
-COMMON_SEED_OFFSET = 1000  # the second record's seed: mismatch_seed + this
+COMMON_SEED_OFFSET = 1000  # the second record's seed: the excitation seed + this
 
 
 def run_identify(out: str | Path, data=None, *, plant: str | None = None,
@@ -48,7 +48,8 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
                  seconds: float = 60.0, noise: bool = True, window_seconds: float = 3.0,
                  figure: bool = True, delays: tuple[int, ...] | None = None,
                  thrust: str | None = None,
-                 common_seconds: float = COMMON_SECONDS) -> FitResult:
+                 common_seconds: float = COMMON_SECONDS,
+                 excitation_seed: int | None = None) -> FitResult:
     """Identify from ``data`` (CSV paths) or from an experiment on the preset ``plant``.
 
     ``delays``: candidate actuation delays (control steps); the one whose fit predicts the
@@ -62,6 +63,8 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
     experiment with a common-mode bias (:data:`COMMON_VOLTS`) after which the quadratic law
     is fitted to both records, starting from (and its weak prior centred on) the first
     record's quadratic fit (0: none). A linear-law plant gets no second record.
+    ``excitation_seed``: with ``plant``, the seed of the experiment's excitation and sensor
+    noise (default ``mismatch_seed``): another experiment on the same plant.
     """
     from physafe.identification.thrust import THRUSTS, identify_thrust, thrust_fit
 
@@ -80,7 +83,13 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
 
         task = make_task(mismatch=plant, mismatch_seed=mismatch_seed)
         supervisor = {}
-        record, true_states = record_excitation(task, seconds, seed=mismatch_seed,
+        if excitation_seed is None:
+            excitation_seed = mismatch_seed
+        elif isinstance(excitation_seed, bool) or not isinstance(excitation_seed, int) \
+                or excitation_seed < 0:
+            raise ValueError(f"excitation_seed = {excitation_seed!r}: allowed a non-negative "
+                             "integer")
+        record, true_states = record_excitation(task, seconds, seed=excitation_seed,
                                                 noise=noise, supervisor=supervisor)
         peak = math.degrees(float(np.abs(true_states[:, 0]).max()))
         # the samples at which the experiment's supervisor backed the LQI off, per record
@@ -113,7 +122,7 @@ def run_identify(out: str | Path, data=None, *, plant: str | None = None,
         result.delay_steps = 0 if scan is None else best
         if plant is not None and law == "quadratic" and common_seconds > 0:
             second, second_true = record_excitation(
-                task, common_seconds, seed=mismatch_seed + COMMON_SEED_OFFSET, noise=noise,
+                task, common_seconds, seed=excitation_seed + COMMON_SEED_OFFSET, noise=noise,
                 common_volts=COMMON_VOLTS, name="common_mode", supervisor=supervisor,
                 start_backoffs=len(backoffs[record.name]))  # the gain the first ended at
             peak = max(peak, math.degrees(float(np.abs(second_true[:, 0]).max())))
