@@ -251,8 +251,8 @@ def test_unknown_config_name_lists_the_available_ones(tmp_path, monkeypatch):
     forbid_training(monkeypatch)
     with pytest.raises(ConfigError, match="no built-in config 'balanced2'") as err:
         reproduce(tmp_path, configs=["naive", "balanced2"], seeds=1, progress=False)
-    assert ("available: adaptive, balanced, balanced_braking, balanced_h6, fast, naive, "
-            "overpenalised, ppo_lagrangian, reward_shaping") in str(err.value)
+    assert ("available: adaptive, balanced, balanced_braking, balanced_h10, balanced_h6, "
+            "fast, naive, overpenalised, ppo_lagrangian, reward_shaping") in str(err.value)
     with pytest.raises(FileNotFoundError, match="missing.yaml"):
         reproduce(tmp_path, configs=[str(tmp_path / "missing.yaml")], seeds=1,
                   progress=False)
@@ -285,8 +285,8 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, monkeypatch, capsys):
     assert cli.main(["reproduce", "--configs", "nope", "--out", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "no built-in config 'nope'" in err
-    assert ("balanced, balanced_braking, balanced_h6, fast, naive, overpenalised, "
-            "ppo_lagrangian, reward_shaping") in err
+    assert ("balanced, balanced_braking, balanced_h10, balanced_h6, fast, naive, "
+            "overpenalised, ppo_lagrangian, reward_shaping") in err
 
 
 # --------------------------------------------------------------------------- claims
