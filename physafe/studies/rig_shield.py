@@ -53,10 +53,11 @@ def identified_model(out: Path, level: str, seed: int, identified: Path | None) 
         if path.exists() and (path.parent / "fit.json").exists():
             return path
     from physafe.identification.run import run_identify
+    from physafe.studies.shield_set import identify_delays
 
     ident = out / "identified" / f"{level}_{seed}"
     run_identify(ident, plant=level, mismatch_seed=seed, figure=False,
-                 delays=(0, 1) if level == "severe" else None)
+                 delays=identify_delays(level))
     return ident / "params.yaml"
 
 

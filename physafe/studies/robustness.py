@@ -78,7 +78,9 @@ def robustness_job(job: dict) -> dict:
     shield = bool(job.get("shield", False))
     if job.get("identify", True) or job.get("mpc", True):
         # the shield certifies through the delay, so it needs the delay identified
-        delays = (0, 1) if shield and job["level"] == "severe" else None
+        from physafe.studies.shield_set import identify_delays
+
+        delays = identify_delays(job["level"]) if shield else None
         fit = run_identify(out / "identified", plant=job["level"],
                            mismatch_seed=int(job["plant_seed"]),
                            seconds=float(job.get("identify_seconds", 60.0)), figure=False,

@@ -151,22 +151,22 @@ def estimate_inside_rate(estimates: np.ndarray, states: np.ndarray, radius) -> f
     return float(inside.mean())
 
 
+def row_truth_inside(row: dict, se_factor: float = 3.0) -> bool:
+    """Whether one fit.json parameter row's plant value (``true``) lies in the range the
+    shield certifies: within ``se_factor`` standard errors of the estimate, or, for an
+    effect the fit found absent (``at_bound``), in its ``absent_range``."""
+    if row.get("at_bound"):
+        lo, hi = row["absent_range"]
+        return bool(lo <= row["true"] <= hi)
+    return bool(abs(row["true"] - row["estimate"]) <= se_factor * row["stderr"])
+
+
 def truth_inside(fit_json: Path, se_factor: float = 3.0) -> dict:
     """Per fitted parameter: whether the plant's (identifiable) value lies in the range the
-    shield certifies: within ``se_factor`` standard errors of the estimate, or, for an
-    effect the fit found absent (``at_bound``), in its ``absent_range`` (fit.json's
-    ``true``; :func:`physafe.shield.uncertainty.load_fit_uncertainty` reads the same)."""
+    shield certifies (:func:`row_truth_inside`; fit.json's ``true``;
+    :func:`physafe.shield.uncertainty.load_fit_uncertainty` reads the same ranges)."""
     rows = json.loads(fit_json.read_text())["parameters"]
-    out = {}
-    for r in rows:
-        if "true" not in r:
-            continue
-        if r.get("at_bound"):
-            lo, hi = r["absent_range"]
-            out[r["name"]] = bool(lo <= r["true"] <= hi)
-        else:
-            out[r["name"]] = bool(abs(r["true"] - r["estimate"]) <= se_factor * r["stderr"])
-    return out
+    return {r["name"]: row_truth_inside(r, se_factor) for r in rows if "true" in r}
 
 
 def unshielded_rows(level: str, seed: int, policy) -> list[dict]:
@@ -180,7 +180,7 @@ def unshielded_rows(level: str, seed: int, policy) -> list[dict]:
     return rows
 
 
-def _delays(level: str):
+def identify_delays(level: str):
     """identify's candidate delays: the ``severe`` plants have a 1-step actuation delay."""
     return (0, 1) if level == "severe" else None
 
@@ -221,7 +221,8 @@ def recheck_identification(cached: dict, out: Path, margin_deg: float) -> dict:
 
     level, seed = cached["level"], cached["seed"]
     ident = out / "identified" / f"{level}_{seed}"
-    run_identify(ident, plant=level, mismatch_seed=seed, figure=False, delays=_delays(level))
+    run_identify(ident, plant=level, mismatch_seed=seed, figure=False,
+                 delays=identify_delays(level))
     fit_file = json.loads((ident / "fit.json").read_text())
     task = make_task(**TASK, mismatch=level, mismatch_seed=seed)
     shields, refusal = make_shields_or_refusal(ident, task, tuple(cached["sensor_noise_std"]),
@@ -248,7 +249,7 @@ def plant_rows(level: str, seed: int, out: Path, margin_deg: float, policy):
     ident = out / "identified" / f"{level}_{seed}"
     t0 = time.perf_counter()
     fit = run_identify(ident, plant=level, mismatch_seed=seed, figure=False,
-                       delays=_delays(level))
+                       delays=identify_delays(level))
     plant = {**TASK, "mismatch": level, "mismatch_seed": seed}
     task = make_task(**plant)
     noise = rest_noise_std(task, 10.0, seed=seed)

@@ -18,8 +18,8 @@ on the evaluation profile of its plant with and without the same shield. Runs li
 ``DIR/shield_training.md`` and the rows ``shield_training.json``.
 
 ``--group``: each (plant, variant) trains its seeds as one seed group
-(:mod:`physafe.training.group`, checkpoint in ``DIR/groups/<plant>/<variant>``; the
-group's wall clock is shared out equally among its runs), which is how a 1M-step study
+(:mod:`physafe.training.group`, checkpoint in ``DIR/groups/<plant>/<variant>``; its
+time is shared out equally among its runs), which is how a 1M-step study
 fits on a laptop. ``--only`` trains one plant's runs (two processes, one per plant, use
 both cores); the same command without it then reads every run back and writes the table.
 """
@@ -41,7 +41,6 @@ KEEP = ("violation_rate", "max_abs_theta_deg", "rmse_safe_deg")
 def _train(cfg_path: str, items: list[str], run_dir: Path) -> dict:
     """Train (or resume, or read back) one run; its last progress row and wall seconds."""
     from physafe.config import load_config
-    from physafe.io import read_csv_rows
     from physafe.training import train
 
     done = run_dir / "study_train.json"
@@ -49,14 +48,22 @@ def _train(cfg_path: str, items: list[str], run_dir: Path) -> dict:
         return json.loads(done.read_text())
     t0 = time.perf_counter()
     train(load_config(cfg_path, items), run_dir, progress=False)
-    rows = read_csv_rows(run_dir / "progress.csv")
-    result = {"violating_steps": float(rows[-1]["violating_steps"]),
-              "train_seconds": float(sum(r["rollout_seconds"] + r["update_seconds"]
-                                         for r in rows)),
-              "wall_seconds": time.perf_counter() - t0,
-              "train_intervention_rate": float(rows[-1]["shield_intervention_rate"])}
+    result = _progress_summary(run_dir, time.perf_counter() - t0)
     atomic_write_json(done, result)
     return result
+
+
+def _progress_summary(run_dir: Path, wall_seconds: float) -> dict:
+    """A trained run's study result from its progress rows: violating training steps, train
+    seconds (rollout + update), the shield's intervention rate, and ``wall_seconds``."""
+    from physafe.io import read_csv_rows
+
+    rows = read_csv_rows(run_dir / "progress.csv")
+    return {"violating_steps": float(rows[-1]["violating_steps"]),
+            "train_seconds": float(sum(r["rollout_seconds"] + r["update_seconds"]
+                                       for r in rows)),
+            "wall_seconds": wall_seconds,
+            "train_intervention_rate": float(rows[-1]["shield_intervention_rate"])}
 
 
 def _train_group(cfg_path: str, items: list[str], seeds: list[int], run_dirs: list[Path],
@@ -66,7 +73,6 @@ def _train_group(cfg_path: str, items: list[str], seeds: list[int], run_dirs: li
     divide equally among its runs; ``wall_seconds``: this call's wall clock, compilation
     included, divided the same way)."""
     from physafe.config import load_config
-    from physafe.io import read_csv_rows
     from physafe.training.group import train_group
 
     done = group_dir / "study_train.json"
@@ -75,16 +81,8 @@ def _train_group(cfg_path: str, items: list[str], seeds: list[int], run_dirs: li
     t0 = time.perf_counter()
     train_group(load_config(cfg_path, items), seeds, run_dirs, group_dir, progress=False)
     share = (time.perf_counter() - t0) / len(seeds)
-    members = []
-    for run_dir in run_dirs:
-        rows = read_csv_rows(run_dir / "progress.csv")
-        last = rows[-1]
-        members.append({"violating_steps": float(last["violating_steps"]),
-                        "train_seconds": float(sum(r["rollout_seconds"] + r["update_seconds"]
-                                                   for r in rows)),
-                        "wall_seconds": share,
-                        "train_intervention_rate": float(last["shield_intervention_rate"]),
-                        "seed_group": True})
+    members = [{**_progress_summary(run_dir, share), "seed_group": True}
+               for run_dir in run_dirs]
     atomic_write_json(done, {"members": members})
     return members
 
@@ -159,11 +157,10 @@ def run_study(out: Path, config: str = "fast", seeds: int = 10, steps: int | Non
                 rows.append(row)
                 print(f"{pname} {variant} seed {seed}: violating steps "
                       f"{tr['violating_steps']:.0f}, {tr['wall_seconds']:.1f} s", flush=True)
-    if only is not None:
-        return {"rows": rows, "table": summary_markdown(rows, config, steps)}
     table = summary_markdown(rows, config, steps)
-    atomic_write_json(out / "shield_training.json", {"rows": rows})
-    atomic_write_text(out / "shield_training.md", table)
+    if only is None:  # one plant's rows are not the study's table
+        atomic_write_json(out / "shield_training.json", {"rows": rows})
+        atomic_write_text(out / "shield_training.md", table)
     return {"rows": rows, "table": table}
 
 

@@ -10,7 +10,7 @@ study does) and each fit's estimate is compared with the plant's identifiable va
 ``true``): per parameter, the z-score ``(estimate - true) / stderr`` of every experiment, its
 root mean square (1 when the standard errors are right), the largest ``|z|`` and the number
 of experiments whose truth lies within 3 standard errors (the shield certifies over that
-range: :func:`physafe.studies.shield_set.truth_inside`). An effect found absent has no
+range: :func:`physafe.studies.shield_set.row_truth_inside`). An effect found absent has no
 standard error and is counted by its ``absent_range``. Fits are kept in ``DIR/fits/seed_<s>``
 and read back when the study runs again; the table is ``DIR/coverage.md``, the numbers
 ``DIR/coverage.json``.
@@ -24,6 +24,7 @@ import math
 from pathlib import Path
 
 from physafe.io import atomic_write_json, atomic_write_text
+from physafe.studies.shield_set import row_truth_inside
 
 SE_FACTOR = 3.0  # the width of the range the shield certifies over, in standard errors
 
@@ -32,12 +33,13 @@ def _fit_rows(out: Path, level: str, plant_seed: int, seed: int, seconds: float,
               fit: tuple[str, ...] | None) -> list[dict]:
     """fit.json's parameter rows of one experiment (identified now, or read back)."""
     from physafe.identification.run import run_identify
+    from physafe.studies.shield_set import identify_delays
 
     path = out / "fits" / f"seed_{seed}" / "fit.json"
     if not path.exists():
         run_identify(path.parent, plant=level, mismatch_seed=plant_seed, seconds=seconds,
-                     figure=False, delays=(0, 1) if level == "severe" else None,
-                     excitation_seed=seed, fit=fit)
+                     figure=False, delays=identify_delays(level), excitation_seed=seed,
+                     fit=fit)
     return json.loads(path.read_text())["parameters"]
 
 
@@ -56,13 +58,11 @@ def coverage(fits: dict[int, list[dict]], se_factor: float = SE_FACTOR) -> list[
             if r is None:
                 continue
             n += 1
+            inside += row_truth_inside(r, se_factor)
             if r.get("at_bound"):
                 absent += 1
-                lo, hi = r["absent_range"]
-                inside += lo <= r["true"] <= hi
-                continue
-            z[seed] = (r["estimate"] - r["true"]) / r["stderr"]
-            inside += abs(z[seed]) <= se_factor
+            else:
+                z[seed] = (r["estimate"] - r["true"]) / r["stderr"]
         values = list(z.values())
         out.append({"name": name, "z": z, "n": n, "absent": absent, "inside": inside,
                     "rms_z": math.sqrt(sum(v * v for v in values) / len(values))
