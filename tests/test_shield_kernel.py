@@ -330,3 +330,22 @@ def test_construction_on_the_kernel_equals_the_float_path(identified):
     assert floats._lim == sh._lim and floats._lev == sh._lev
     assert (floats.min_horizon, floats.horizon) == (sh.min_horizon, sh.horizon)
     assert floats.tube_theta_deg == sh.tube_theta_deg
+
+
+@pytest.mark.parametrize("which", ["nominal", "identified", "spinning"])
+def test_compiled_search_equals_the_lockstep_search(which, request):
+    # the search in one C call (certificates, backup, bisection) against the NumPy lockstep
+    # over the same certificates and against the float path, down to the bit, for batches
+    # below and above BATCH_NUMPY_MIN
+    sh, py = request.getfixturevalue(which)
+    x, a = _states(sh, 120, 11)
+    pend = _pending(sh, 120, 12)
+    got = sh._search_compiled(x, a, pend)
+    lockstep = sh._search_numpy(x, a, pend, compiled=False)
+    floats = py._search_numpy(x, a, pend)
+    for g, w, f in zip(got, lockstep, floats):
+        assert g.tolist() == w.tolist() == f.tolist()
+    assert set(got[1].tolist()) == {0, 1, 2}
+    for n in (1, 3):
+        small = sh.filter_batch(x[:n], a[:n], pend[:n] if sh.delay_steps else None)
+        assert small[0].tolist() == got[0][:n].tolist()

@@ -600,7 +600,15 @@ class SafetyFilter:
         (bool), ``recovering`` (bool: nothing certified, backup applied).
         """
         a = _action_tuple(action)
-        out, status = self._search(_state_tuple(x), a, None, self._pending(pending))
+        xt = _state_tuple(x)
+        if self._c is not None:  # the whole search in one compiled call
+            pend = self._pending(pending)
+            found, st = self._search_compiled(np.array([xt]), np.array([a]),
+                                              np.array(pend, dtype=np.float64).reshape(
+                                                  1, self.delay_steps, 2))
+            out, status = tuple(found[0].tolist()), int(st[0])
+        else:
+            out, status = self._search(xt, a, None, self._pending(pending))
         if status == 0:
             return action, {"intervened": False, "recovering": False}
         return np.array(out, dtype=np.float64), {"intervened": True, "recovering": status == 2}
@@ -620,7 +628,7 @@ class SafetyFilter:
             raise ValueError(f"states {x_shape} / actions {a_shape}: expected (N, 4) and "
                              "(N, 2)")
         a_np = None if is_tensor else a_in
-        if n < BATCH_NUMPY_MIN:  # row by row on Python floats: no per-array-op overhead
+        if n < BATCH_NUMPY_MIN and self._c is None:  # row by row on Python floats
             xs, acts = x_in.tolist(), a_in.tolist()
             if not all(math.isfinite(v) for row in (*xs, *acts) for v in row):
                 raise ValueError("states / actions: need finite values (NaN or inf found)")
@@ -709,8 +717,21 @@ class SafetyFilter:
                 break
         return result
 
-    def _search_numpy(self, x: np.ndarray, a: np.ndarray, pending: np.ndarray):
-        """(actions (n, 2), status (n,)): :meth:`_search` for every row, in lockstep."""
+    def _search_compiled(self, x: np.ndarray, a: np.ndarray, pending: np.ndarray):
+        """(actions (n, 2), status (n,)): :meth:`_search` for every row in one call of the
+        compiled kernel (its certificates, backup and bisection; the same decisions and
+        bits as the NumPy lockstep below)."""
+        steps = self.horizon
+        if self.robust and pending.shape[1] + 1 + steps > self._max_steps:
+            steps = self._max_steps - pending.shape[1] - 1  # as _certified_numpy clamps
+        return self._c.search_rows(x, pending, a, steps, self.candidates)
+
+    def _search_numpy(self, x: np.ndarray, a: np.ndarray, pending: np.ndarray,
+                      compiled: bool = True):
+        """(actions (n, 2), status (n,)): :meth:`_search` for every row, in lockstep
+        (``compiled``: in one call of the compiled kernel where it is built)."""
+        if compiled and self._c is not None:
+            return self._search_compiled(x, a, pending)
         n = x.shape[0]
         steps = self.horizon
         out = a.copy()

@@ -71,7 +71,7 @@ BACKENDS = ("c", "casadi", "python")
 EFFECT_NEUTRAL = {"reverse_thrust_ratio": 1.0, "v_deadzone": 0.0, "Dc": 0.0,
                   "K1_scale": 1.0, "tau1_scale": 1.0}
 CFLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
-KERNEL_VERSION = 2  # bump when the driver's interface changes
+KERNEL_VERSION = 3  # bump when the driver's interface changes
 _LOADED: dict = {}  # library path -> ctypes library (one load per process)
 _TRACED: dict = {}  # _structure(params, dt, substeps) -> the traced CasADi functions
 _LIBRARIES: dict = {}  # (that key, compiler, cache directory) -> library path
@@ -117,46 +117,91 @@ static void ps_law(const double* x, const double* par, double* out) {
 
 CASADI_SYMBOL_EXPORT int physafe_kernel_version(void) { return %(version)d; }
 
+/* One row's rollout: backup steps to the terminal set, or -1. lev[s] < 0 marks steps whose
+   tube admits no terminal entry (V >= 0 > lev[s]): V is not evaluated there. */
+static int ps_certify_row(const double* x, const double* pend, const double* a, long d,
+    long steps, const double* lim, const double* lev, const double* par) {
+  long s, k;
+  double st[4], nx[4];
+  memcpy(st, x, sizeof st);
+  for (s = 1; s <= d + 1; ++s) {
+    ps_open(st, (s <= d) ? pend + 2 * (s - 1) : a, par, nx);
+    memcpy(st, nx, sizeof st);
+    if (fabs(st[0]) > lim[s]) return -1;
+  }
+  for (k = 0; k <= steps; ++k) {
+    s = d + 1 + k;
+    if (k) {
+      ps_back(st, par, nx);
+      memcpy(st, nx, sizeof st);
+      if (fabs(st[0]) > lim[s]) return -1;
+    }
+    if (lev[s] >= 0.0 && ps_lyap(st, par) <= lev[s]) return (int) k;
+  }
+  return -1;
+}
+
+/* The backup's action at the state predicted through one row's d pending commands. */
+static void ps_backup_row(const double* x, const double* pend, long d, const double* par,
+    double* out) {
+  long s;
+  double st[4], nx[4];
+  memcpy(st, x, sizeof st);
+  for (s = 0; s < d; ++s) {
+    ps_open(st, pend + 2 * s, par, nx);
+    memcpy(st, nx, sizeof st);
+  }
+  ps_law(st, par, out);
+}
+
 CASADI_SYMBOL_EXPORT void physafe_certify(long n, const double* x, const double* pend,
     const double* a, long d, long steps, const double* lim, const double* lev,
     const double* par, int* out) {
-  long i, s, k;
-  for (i = 0; i < n; ++i) {
-    double st[4], nx[4];
-    int bad = 0;
-    out[i] = -1;
-    memcpy(st, x + 4 * i, sizeof st);
-    for (s = 1; s <= d + 1; ++s) {
-      const double* u = (s <= d) ? pend + 2 * (i * d + s - 1) : a + 2 * i;
-      ps_open(st, u, par, nx);
-      memcpy(st, nx, sizeof st);
-      if (fabs(st[0]) > lim[s]) { bad = 1; break; }
-    }
-    if (bad) continue;
-    for (k = 0; k <= steps; ++k) {
-      s = d + 1 + k;
-      if (k) {
-        ps_back(st, par, nx);
-        memcpy(st, nx, sizeof st);
-        if (fabs(st[0]) > lim[s]) break;
-      }
-      if (ps_lyap(st, par) <= lev[s]) { out[i] = (int) k; break; }
-    }
-  }
+  long i;
+  for (i = 0; i < n; ++i)
+    out[i] = ps_certify_row(x + 4 * i, pend + 2 * i * d, a + 2 * i, d, steps, lim, lev, par);
 }
 
 /* The state after the pending commands and the backup's action there, (n, 2). */
 CASADI_SYMBOL_EXPORT void physafe_backup_action(long n, const double* x, const double* pend,
     long d, const double* par, double* out) {
-  long i, s;
+  long i;
+  for (i = 0; i < n; ++i) ps_backup_row(x + 4 * i, pend + 2 * i * d, d, par, out + 2 * i);
+}
+
+/* SafetyFilter._search per row (n rows), one call per control step: the proposal if
+   certified (status 0); else the backup b (status 2 if b is not certified either); else the
+   bisection over alpha = m / ncand between the proposal (m = 0) and b (m = ncand), the
+   certified candidate closest to the proposal (status 1). out (n, 2), status (n,). */
+CASADI_SYMBOL_EXPORT void physafe_search(long n, const double* x, const double* pend,
+    const double* a, long d, long steps, const double* lim, const double* lev,
+    const double* par, long ncand, double* out, int* status) {
+  long i;
   for (i = 0; i < n; ++i) {
-    double st[4], nx[4];
-    memcpy(st, x + 4 * i, sizeof st);
-    for (s = 0; s < d; ++s) {
-      ps_open(st, pend + 2 * (i * d + s), par, nx);
-      memcpy(st, nx, sizeof st);
+    const double* xi = x + 4 * i;
+    const double* pi = pend + 2 * i * d;
+    const double* ai = a + 2 * i;
+    double b[2], best[2], c[2];
+    long lo = 0, hi = ncand;
+    out[2 * i] = ai[0]; out[2 * i + 1] = ai[1]; status[i] = 0;
+    if (ps_certify_row(xi, pi, ai, d, steps, lim, lev, par) >= 0) continue;
+    ps_backup_row(xi, pi, d, par, b);
+    out[2 * i] = b[0]; out[2 * i + 1] = b[1];
+    if (ps_certify_row(xi, pi, b, d, steps, lim, lev, par) < 0) { status[i] = 2; continue; }
+    status[i] = 1;
+    best[0] = b[0]; best[1] = b[1];
+    while (hi - lo > 1) {
+      long mid = (lo + hi) / 2;
+      double alpha = (double) mid / (double) ncand;
+      c[0] = ai[0] + alpha * (b[0] - ai[0]);
+      c[1] = ai[1] + alpha * (b[1] - ai[1]);
+      if (ps_certify_row(xi, pi, c, d, steps, lim, lev, par) >= 0) {
+        hi = mid; best[0] = c[0]; best[1] = c[1];
+      } else {
+        lo = mid;
+      }
     }
-    ps_law(st, par, out + 2 * i);
+    out[2 * i] = best[0]; out[2 * i + 1] = best[1];
   }
 }
 
@@ -317,6 +362,9 @@ def _load(lib_path: Path) -> ctypes.CDLL:
         lib.physafe_certify.restype = None
         lib.physafe_backup_action.argtypes = [lng, ptr, ptr, lng, ptr, ptr]
         lib.physafe_backup_action.restype = None
+        lib.physafe_search.argtypes = [lng, ptr, ptr, ptr, lng, lng, ptr, ptr, ptr, lng, ptr,
+                                       ptr]
+        lib.physafe_search.restype = None
         lib.physafe_trajectory.argtypes = [ptr, ptr, ptr, lng, lng, ptr, ptr]
         lib.physafe_trajectory.restype = None
         _LOADED[key] = lib
@@ -436,6 +484,23 @@ class Kernel:
                                   self.lev.ctypes.data, self.par.ctypes.data,
                                   out.ctypes.data)
         return out
+
+    def search_rows(self, x: np.ndarray, pending: np.ndarray, a: np.ndarray, steps: int,
+                    candidates: int) -> tuple[np.ndarray, np.ndarray]:
+        """(actions (n, 2), status (n,) int64): the filter's whole search per row in one call
+        (status 0 passed, 1 corrected, 2 recovering; the same decisions and bits as
+        ``SafetyFilter._search_numpy``); x (n, 4), pending (n, d, 2), a (n, 2) in [-1, 1]."""
+        n = x.shape[0]
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        pend = np.ascontiguousarray(pending, dtype=np.float64)
+        out = np.empty((n, 2))
+        status = np.empty(n, dtype=np.int32)
+        self._lib.physafe_search(n, x.ctypes.data, pend.ctypes.data, a.ctypes.data,
+                                 self.delay, steps, self.lim.ctypes.data,
+                                 self.lev.ctypes.data, self.par.ctypes.data, int(candidates),
+                                 out.ctypes.data, status.ctypes.data)
+        return out, status.astype(np.int64)
 
     def backup_actions(self, x: np.ndarray, pending: np.ndarray) -> np.ndarray:
         """(n, 2) backup actions at the states predicted through ``pending`` (n, d, 2)."""
