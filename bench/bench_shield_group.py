@@ -30,7 +30,6 @@ is recorded: the seconds are load-bound, the ratios less so.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
