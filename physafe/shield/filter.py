@@ -99,7 +99,7 @@ MAX_HORIZON = 1000
 TUBE_STEPS = 60  # backup steps the tube covers (a robust certificate must end within them)
 TUBE_RANDOM_STARTS = 64
 TUBE_CHECK_CORNERS = 8  # random corners of the parameter box in the terminal-set check
-BATCH_NUMPY_MIN = 4  # rows from which filter_batch runs vectorised (NumPy) rollouts
+BATCH_NUMPY_MIN = 4  # rows from which filter_batch searches all rows at once (C or NumPy)
 _MIN_HORIZON_CACHE: dict = {}
 
 
@@ -600,15 +600,7 @@ class SafetyFilter:
         (bool), ``recovering`` (bool: nothing certified, backup applied).
         """
         a = _action_tuple(action)
-        xt = _state_tuple(x)
-        if self._c is not None:  # the whole search in one compiled call
-            pend = self._pending(pending)
-            found, st = self._search_compiled(np.array([xt]), np.array([a]),
-                                              np.array(pend, dtype=np.float64).reshape(
-                                                  1, self.delay_steps, 2))
-            out, status = tuple(found[0].tolist()), int(st[0])
-        else:
-            out, status = self._search(xt, a, None, self._pending(pending))
+        out, status = self._search(_state_tuple(x), a, None, self._pending(pending))
         if status == 0:
             return action, {"intervened": False, "recovering": False}
         return np.array(out, dtype=np.float64), {"intervened": True, "recovering": status == 2}
@@ -628,7 +620,7 @@ class SafetyFilter:
             raise ValueError(f"states {x_shape} / actions {a_shape}: expected (N, 4) and "
                              "(N, 2)")
         a_np = None if is_tensor else a_in
-        if n < BATCH_NUMPY_MIN and self._c is None:  # row by row on Python floats
+        if n < BATCH_NUMPY_MIN:  # row by row on Python floats: no per-array-op overhead
             xs, acts = x_in.tolist(), a_in.tolist()
             if not all(math.isfinite(v) for row in (*xs, *acts) for v in row):
                 raise ValueError("states / actions: need finite values (NaN or inf found)")
