@@ -47,6 +47,8 @@ from physafe.evaluation.rollout import evaluate
 from physafe.shield import SafetyFilter, ShieldedController
 from physafe.studies.shield_study import RandomActions
 
+from _shield_timing import timed_filter_batch  # bench/ is on sys.path when run as a script
+
 
 class TimedFilter:
     """A filter whose ``filter_batch`` calls are timed (thread CPU time and wall) and whose
@@ -290,23 +292,12 @@ def _train_once(config: str, steps: int, shielded: bool, backend: str | None) ->
     old = os.environ.get("PHYSAFE_SHIELD_KERNEL")
     if backend:
         os.environ["PHYSAFE_SHIELD_KERNEL"] = backend
-    inner, spent = SafetyFilter.filter_batch, [0.0]
-
-    def timed(self, *args, **kwargs):  # the shield's own CPU time inside the run
-        t0 = time.thread_time()
-        try:
-            return inner(self, *args, **kwargs)
-        finally:
-            spent[0] += time.thread_time() - t0
-
-    SafetyFilter.filter_batch = timed
-    try:
-        with tempfile.TemporaryDirectory() as d:
+    try:  # spent: the shield's own CPU time inside the run
+        with tempfile.TemporaryDirectory() as d, timed_filter_batch() as spent:
             t, c = time.perf_counter(), time.process_time()
             row = train(cfg, Path(d) / "run", progress=False)
             wall, cpu = time.perf_counter() - t, time.process_time() - c
     finally:
-        SafetyFilter.filter_batch = inner
         if backend:
             if old is None:
                 os.environ.pop("PHYSAFE_SHIELD_KERNEL")

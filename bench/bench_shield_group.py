@@ -44,6 +44,8 @@ from physafe.io import atomic_write_json, atomic_write_text, read_csv_rows
 from physafe.shield import SafetyFilter
 from physafe.training.group import train_group
 
+from _shield_timing import timed_filter_batch  # bench/ is on sys.path when run as a script
+
 
 def _lockstep(self, x, a, pending):  # the search as before: NumPy rounds of kernel calls
     return SafetyFilter._search_numpy(self, x, a, pending, compiled=False)
@@ -53,20 +55,11 @@ def _train(config: str, items: list[str], seeds: int, updates: int, lockstep: bo
     """One fresh group: per update (after the first) its seconds per run, and the shield's
     thread CPU seconds per update and run."""
     cfg = load_config(builtin_config_path(config), items)
-    inner, compiled, spent = SafetyFilter.filter_batch, SafetyFilter._search_compiled, [0.0]
-
-    def timed(self, *args, **kwargs):
-        t0 = time.thread_time()
-        try:
-            return inner(self, *args, **kwargs)
-        finally:
-            spent[0] += time.thread_time() - t0
-
-    SafetyFilter.filter_batch = timed
+    compiled = SafetyFilter._search_compiled
     if lockstep:
         SafetyFilter._search_compiled = _lockstep
     try:
-        with tempfile.TemporaryDirectory() as d:
+        with tempfile.TemporaryDirectory() as d, timed_filter_batch() as spent:
             dirs = [Path(d) / f"seed_{s}" for s in range(seeds)]
             t0 = time.perf_counter()
             train_group(cfg, list(range(seeds)), dirs, Path(d) / "group", progress=False,
@@ -74,7 +67,7 @@ def _train(config: str, items: list[str], seeds: int, updates: int, lockstep: bo
             wall = time.perf_counter() - t0
             rows = read_csv_rows(dirs[0] / "progress.csv")
     finally:
-        SafetyFilter.filter_batch, SafetyFilter._search_compiled = inner, compiled
+        SafetyFilter._search_compiled = compiled
     per_update = [r["rollout_seconds"] + r["update_seconds"] for r in rows[1:]]
     return {"seconds_per_update": per_update,
             "rollout_seconds": [r["rollout_seconds"] for r in rows[1:]],
