@@ -41,13 +41,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _shield_timing import timed_filter_batch  # bench/ is on sys.path when run as a script
 
 from physafe.envs.task import make_task
 from physafe.evaluation.rollout import evaluate
 from physafe.shield import SafetyFilter, ShieldedController
 from physafe.studies.shield_study import RandomActions
-
-from _shield_timing import timed_filter_batch  # bench/ is on sys.path when run as a script
 
 
 class TimedFilter:

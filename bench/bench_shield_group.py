@@ -38,13 +38,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _shield_timing import timed_filter_batch  # bench/ is on sys.path when run as a script
 
 from physafe.config import builtin_config_path, load_config
 from physafe.io import atomic_write_json, atomic_write_text, read_csv_rows
 from physafe.shield import SafetyFilter
 from physafe.training.group import train_group
-
-from _shield_timing import timed_filter_batch  # bench/ is on sys.path when run as a script
 
 
 def _lockstep(self, x, a, pending):  # the search as before: NumPy rounds of kernel calls
