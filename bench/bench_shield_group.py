@@ -71,6 +71,7 @@ def _train(config: str, items: list[str], seeds: int, updates: int, lockstep: bo
     return {"seconds_per_update": per_update,
             "rollout_seconds": [r["rollout_seconds"] for r in rows[1:]],
             "update_seconds": [r["update_seconds"] for r in rows[1:]],
+            "intervention_rate": [r["shield_intervention_rate"] for r in rows[1:]],
             "filter_cpu_s_per_update": spent[0] / len(rows) / seeds,
             "wall_s": wall}
 
@@ -119,10 +120,16 @@ def run(configs, seeds, updates, rounds, identified, plant) -> dict:
                                                    for v in res[name]])),
                 "filter_cpu_s_per_update": float(np.median([v["filter_cpu_s_per_update"]
                                                             for v in res[name]])),
+                "intervention_rate": float(np.nanmean([v["intervention_rate"]
+                                                       for v in res[name]])),
                 "ratio": float(np.median(ratios)), "ratios": [float(x) for x in ratios]}
         result["configs"][config] = {"table": table, "raw": res}
     result["load_at_end"] = os.getloadavg()
     return result
+
+
+def _rate(value: float) -> str:
+    return "-" if value != value else f"{value:.3f}"  # NaN: an unshielded run
 
 
 def markdown(result: dict) -> str:
@@ -134,16 +141,20 @@ def markdown(result: dict) -> str:
              f"variant, {result['updates']} updates each (the first, compilation, left out), "
              f"{result['rounds']} rounds in turn; seconds per run and update (the group's, "
              "divided by its seeds); ratio: median over rounds of the variant's median "
-             "update against the same round's unshielded one.", ""]
+             "update against the same round's unshielded one. These are a run's first "
+             "updates: its intervention rate (the shield's changed actions, mean over the "
+             "timed updates) is lower than over a whole run, and an intervention costs "
+             "several certificates.", ""]
     for config, block in result["configs"].items():
         lines += [f"## {config}", "",
                   "| plant, variant | s per run and update | rollout s | update s | "
-                  "shield CPU s | ratio to unshielded |",
-                  "|---|---|---|---|---|---|"]
+                  "shield CPU s | intervention rate | ratio to unshielded |",
+                  "|---|---|---|---|---|---|---|"]
         for name, row in block["table"].items():
             lines.append(f"| {name} | {row['seconds_per_update']:.4f} | "
                          f"{row['rollout_seconds']:.4f} | {row['update_seconds']:.4f} | "
-                         f"{row['filter_cpu_s_per_update']:.4f} | {row['ratio']:.2f}x |")
+                         f"{row['filter_cpu_s_per_update']:.4f} | "
+                         f"{_rate(row['intervention_rate'])} | {row['ratio']:.2f}x |")
         lines.append("")
     return "\n".join(lines)
 
